@@ -1,0 +1,8 @@
+//! portplan: CT-based port placement and arm set-up planning for robot-assisted surgery.
+//!
+//! A library with a thin binary: every stage is a module with a function from a typed input artifact to a typed
+//! output artifact; [`pipeline`] owns all disk I/O and caching. See `ARCHITECTURE.md` for the map.
+
+pub mod labels;
+pub mod nifti;
+pub mod volume;

@@ -6,3 +6,5 @@
 pub mod labels;
 pub mod nifti;
 pub mod volume;
+pub mod phantom;
+pub mod segment;

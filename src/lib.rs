@@ -5,6 +5,6 @@
 
 pub mod labels;
 pub mod nifti;
-pub mod volume;
 pub mod phantom;
 pub mod segment;
+pub mod volume;

@@ -156,13 +156,18 @@ pub fn encode_nii_gz<T: NiftiSample>(geometry: &Geometry, samples: &[T], descrip
     // About 2 MiB of raw data per chunk.
     let per_chunk = (2 << 20) / (T::BITS as usize / 8);
     let mut raw_chunks: Vec<Vec<u8>> = vec![header];
-    raw_chunks.extend(samples.par_chunks(per_chunk.max(1)).map(|c| {
-        let mut v = Vec::with_capacity(c.len() * (T::BITS as usize / 8));
-        for s in c {
-            s.write_le(&mut v);
-        }
-        v
-    }).collect::<Vec<_>>());
+    raw_chunks.extend(
+        samples
+            .par_chunks(per_chunk.max(1))
+            .map(|c| {
+                let mut v = Vec::with_capacity(c.len() * (T::BITS as usize / 8));
+                for s in c {
+                    s.write_le(&mut v);
+                }
+                v
+            })
+            .collect::<Vec<_>>(),
+    );
     gzip_parallel(&raw_chunks)
 }
 
@@ -182,7 +187,8 @@ pub fn gzip_parallel(chunks: &[Vec<u8>]) -> Vec<u8> {
                 if out.capacity() - out.len() < 1024 {
                     out.reserve(chunk.len() / 4 + 4096);
                 }
-                let status = c.compress_vec(&chunk[consumed..], &mut out, flush).expect("deflate cannot fail on memory input");
+                let status =
+                    c.compress_vec(&chunk[consumed..], &mut out, flush).expect("deflate cannot fail on memory input");
                 let done_input = c.total_in() as usize == chunk.len();
                 match (n == last, status) {
                     (true, flate2::Status::StreamEnd) => break,
@@ -275,7 +281,10 @@ fn decode(b: &[u8]) -> Result<NiftiImage, DecodeFail> {
     let i32_at = |o: usize| i32::from_le_bytes([b[o], b[o + 1], b[o + 2], b[o + 3]]);
     let f32_at = |o: usize| f32::from_le_bytes([b[o], b[o + 1], b[o + 2], b[o + 3]]) as f64;
     if i32_at(0) != 348 {
-        return Err(DecodeFail::Format(format!("sizeof_hdr is {}, not 348 (big-endian files are not supported)", i32_at(0))));
+        return Err(DecodeFail::Format(format!(
+            "sizeof_hdr is {}, not 348 (big-endian files are not supported)",
+            i32_at(0)
+        )));
     }
     if &b[344..347] != b"n+1" {
         return Err(DecodeFail::Format("magic is not n+1 (only single-file NIfTI-1 is supported)".into()));
@@ -336,7 +345,11 @@ fn decode(b: &[u8]) -> Result<NiftiImage, DecodeFail> {
     };
     let need = vox_offset + n * size;
     if b.len() < need {
-        return Err(DecodeFail::Format(format!("data are {} bytes, the header needs {}", b.len().saturating_sub(vox_offset), n * size)));
+        return Err(DecodeFail::Format(format!(
+            "data are {} bytes, the header needs {}",
+            b.len().saturating_sub(vox_offset),
+            n * size
+        )));
     }
     let d = &b[vox_offset..need];
     let mut data: Vec<f32> = match datatype {
@@ -365,7 +378,12 @@ mod tests {
         // Oblique, anisotropic, head-first-supine-like grid.
         let a0 = [0.96, 0.28, 0.0];
         let a1 = [-0.28, 0.96, 0.0];
-        Geometry { dims: [7, 5, 3], spacing: [0.7, 0.8, 2.5], origin: [-120.0, -80.5, 300.25], axes: [a0, a1, cross(a0, a1)] }
+        Geometry {
+            dims: [7, 5, 3],
+            spacing: [0.7, 0.8, 2.5],
+            origin: [-120.0, -80.5, 300.25],
+            axes: [a0, a1, cross(a0, a1)],
+        }
     }
 
     #[test]
@@ -396,7 +414,8 @@ mod tests {
 
     #[test]
     fn parallel_gzip_of_many_chunks_is_one_valid_member() {
-        let chunks: Vec<Vec<u8>> = (0..9).map(|n| (0..100_000u32).map(|v| ((v * (n + 3)) % 251) as u8).collect()).collect();
+        let chunks: Vec<Vec<u8>> =
+            (0..9).map(|n| (0..100_000u32).map(|v| ((v * (n + 3)) % 251) as u8).collect()).collect();
         let gz = gzip_parallel(&chunks);
         let mut raw = Vec::new();
         // GzDecoder reads exactly one member: everything must be in it.

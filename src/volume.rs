@@ -146,7 +146,12 @@ mod tests {
         let (c, s) = (0.8f64, 0.6f64);
         let a0 = [c, s, 0.0];
         let a1 = [-s, c, 0.0];
-        Geometry { dims: [4, 5, 6], spacing: [0.7, 0.9, 2.5], origin: [10.0, -20.0, 30.0], axes: [a0, a1, cross(a0, a1)] }
+        Geometry {
+            dims: [4, 5, 6],
+            spacing: [0.7, 0.9, 2.5],
+            origin: [10.0, -20.0, 30.0],
+            axes: [a0, a1, cross(a0, a1)],
+        }
     }
 
     #[test]

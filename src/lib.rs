@@ -8,3 +8,7 @@ pub mod nifti;
 pub mod phantom;
 pub mod segment;
 pub mod volume;
+pub mod ingest;
+pub mod pipeline;
+pub mod error;
+pub mod cli;

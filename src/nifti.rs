@@ -150,65 +150,70 @@ fn rotation_from_quaternion(q: [f64; 4]) -> [[f64; 3]; 3] {
 }
 
 /// Encode a whole `.nii.gz` file (header + samples in `i`-fastest order) as gzip bytes, compressing in parallel.
+///
+/// Raw bytes are produced chunk by chunk inside the workers, so peak memory is the compressed output plus a few
+/// chunks, not a second copy of the volume.
 pub fn encode_nii_gz<T: NiftiSample>(geometry: &Geometry, samples: &[T], description: &str) -> Vec<u8> {
     assert_eq!(samples.len(), geometry.len(), "sample count does not match the geometry");
     let header = header_bytes::<T>(geometry, description);
-    // About 2 MiB of raw data per chunk.
-    let per_chunk = (2 << 20) / (T::BITS as usize / 8);
-    let mut raw_chunks: Vec<Vec<u8>> = vec![header];
-    raw_chunks.extend(
-        samples
-            .par_chunks(per_chunk.max(1))
-            .map(|c| {
-                let mut v = Vec::with_capacity(c.len() * (T::BITS as usize / 8));
-                for s in c {
-                    s.write_le(&mut v);
-                }
-                v
-            })
-            .collect::<Vec<_>>(),
-    );
-    gzip_parallel(&raw_chunks)
+    let width = T::BITS as usize / 8;
+    let per_chunk = ((2 << 20) / width).max(1);
+    let n_data = samples.len().div_ceil(per_chunk);
+    gzip_parallel(1 + n_data, |n| {
+        if n == 0 {
+            return header.clone();
+        }
+        let c = &samples[(n - 1) * per_chunk..(n * per_chunk).min(samples.len())];
+        let mut v = Vec::with_capacity(c.len() * width);
+        for s in c {
+            s.write_le(&mut v);
+        }
+        v
+    })
 }
 
-/// One gzip member whose deflate stream is the concatenation of independently compressed chunks.
-pub fn gzip_parallel(chunks: &[Vec<u8>]) -> Vec<u8> {
-    use flate2::{Compress, Compression, FlushCompress};
-    let last = chunks.len().saturating_sub(1);
-    let deflated: Vec<Vec<u8>> = chunks
-        .par_iter()
-        .enumerate()
-        .map(|(n, chunk)| {
+/// One gzip member whose deflate stream is the concatenation of `n` independently compressed chunks, chunk `i`
+/// being `chunk(i)`. Each chunk but the last ends with a sync flush (byte-aligned, non-final blocks), the last with
+/// the final block; CRCs are combined. The header carries no time stamp, so the bytes are deterministic.
+pub fn gzip_parallel(n: usize, chunk: impl Fn(usize) -> Vec<u8> + Sync) -> Vec<u8> {
+    use flate2::{Compress, Compression, FlushCompress, Status};
+    let last = n.saturating_sub(1);
+    let parts: Vec<(Vec<u8>, crc32fast::Hasher, u64)> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let raw = chunk(i);
+            let mut crc = crc32fast::Hasher::new();
+            crc.update(&raw);
             let mut c = Compress::new(Compression::new(1), false);
-            let mut out = Vec::with_capacity(chunk.len() / 2 + 1024);
-            let flush = if n == last { FlushCompress::Finish } else { FlushCompress::Sync };
+            let mut out = Vec::with_capacity(raw.len() / 2 + 1024);
+            let flush = if i == last { FlushCompress::Finish } else { FlushCompress::Sync };
             loop {
-                let consumed = c.total_in() as usize;
-                if out.capacity() - out.len() < 1024 {
-                    out.reserve(chunk.len() / 4 + 4096);
+                if out.capacity() - out.len() < 64 {
+                    out.reserve(raw.len() / 4 + 4096);
                 }
-                let status =
-                    c.compress_vec(&chunk[consumed..], &mut out, flush).expect("deflate cannot fail on memory input");
-                let done_input = c.total_in() as usize == chunk.len();
-                match (n == last, status) {
-                    (true, flate2::Status::StreamEnd) => break,
-                    (false, _) if done_input && out.capacity() > out.len() => break,
-                    _ => {}
+                let consumed = c.total_in() as usize;
+                let status = c.compress_vec(&raw[consumed..], &mut out, flush).expect("deflate of memory input");
+                let all_in = c.total_in() as usize == raw.len();
+                if i == last {
+                    if status == Status::StreamEnd {
+                        break;
+                    }
+                } else if all_in && out.capacity() - out.len() >= 64 {
+                    // The flush completed with room to spare: nothing is pending.
+                    break;
                 }
             }
-            out
+            (out, crc, raw.len() as u64)
         })
         .collect();
     let mut crc = crc32fast::Hasher::new();
     let mut total: u64 = 0;
-    for c in chunks {
-        crc.update(c);
-        total += c.len() as u64;
-    }
-    let mut out = Vec::with_capacity(deflated.iter().map(Vec::len).sum::<usize>() + 18);
-    out.extend_from_slice(&[0x1f, 0x8b, 8, 0, 0, 0, 0, 0, 0, 0xff]); // no mtime: deterministic bytes
-    for d in &deflated {
-        out.extend_from_slice(d);
+    let mut out = Vec::with_capacity(parts.iter().map(|p| p.0.len()).sum::<usize>() + 18);
+    out.extend_from_slice(&[0x1f, 0x8b, 8, 0, 0, 0, 0, 0, 0, 0xff]);
+    for (d, c, len) in parts {
+        out.extend_from_slice(&d);
+        crc.combine(&c);
+        total += len;
     }
     out.extend_from_slice(&crc.finalize().to_le_bytes());
     out.extend_from_slice(&(total as u32).to_le_bytes());

@@ -1,0 +1,109 @@
+//! Command-line interface: argument parsing and dispatch to the pipeline runner. No stage logic lives here.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+
+use crate::ingest::{self, IngestConfig};
+use crate::pipeline::{Runner, Verbosity};
+
+/// CT-based port placement and arm set-up planning for robot-assisted surgery.
+#[derive(Debug, Parser)]
+#[command(name = "portplan", version, about, long_about = None)]
+pub struct Cli {
+    /// Print only errors.
+    #[arg(long, short, global = true)]
+    pub quiet: bool,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Options shared by every stage command.
+#[derive(Debug, clap::Args)]
+pub struct StageArgs {
+    /// Folder holding the DICOM series (searched recursively; files are recognised by content).
+    pub dir: PathBuf,
+    /// Output folder; each stage writes OUT/<stage>/.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Recompute the stage(s) even when the cache is up to date.
+    #[arg(long)]
+    pub force: bool,
+    /// SeriesInstanceUID to use instead of the automatic choice.
+    #[arg(long)]
+    pub series: Option<String>,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// List every series under DIR and say which one `ingest` would pick and why.
+    Info {
+        dir: PathBuf,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// DICOM series -> HU volume (OUT/ingest/volume.bin, volume.nii.gz).
+    Ingest(StageArgs),
+}
+
+fn runner(args: &StageArgs, quiet: bool) -> Runner {
+    Runner { out: args.out.clone(), force: args.force, verbosity: if quiet { Verbosity::Quiet } else { Verbosity::Normal } }
+}
+
+fn ingest_config(args: &StageArgs) -> IngestConfig {
+    IngestConfig { series: args.series.clone() }
+}
+
+fn info(dir: &Path, json: bool) -> Result<()> {
+    let scan = ingest::scan(dir)?;
+    let choice = ingest::choose(&scan, None);
+    let infos: Vec<_> = scan.series.iter().map(|s| s.info()).collect();
+    if json {
+        let v = serde_json::json!({
+            "dir": dir.display().to_string(),
+            "files_seen": scan.files_seen,
+            "skipped": scan.skipped.iter().map(|(p, w)| serde_json::json!({"path": p.display().to_string(), "reason": w})).collect::<Vec<_>>(),
+            "series": infos,
+            "chosen": choice.as_ref().ok().map(|c| scan.series[c.index].uid.clone()),
+            "reason": choice.as_ref().map(|c| c.reason.clone()).unwrap_or_else(|e| e.to_string()),
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    println!("{}: {} file(s), {} series, {} skipped", dir.display(), scan.files_seen, infos.len(), scan.skipped.len());
+    for (n, s) in infos.iter().enumerate() {
+        let chosen = matches!(&choice, Ok(c) if c.index == n);
+        println!("{} series {}", if chosen { "*" } else { " " }, s.uid);
+        println!("    modality {}, \"{}\", {} slices, {}x{} (cols x rows)", s.modality, s.description, s.slices, s.cols, s.rows);
+        let ps = s.pixel_spacing_mm.map(|p| format!("{:.4} x {:.4} mm (row x col)", p[0], p[1])).unwrap_or("?".into());
+        let ss = s.slice_spacing_mm.map(|v| format!("{v:.4} mm")).unwrap_or("?".into());
+        println!("    pixel spacing {ps}, slice spacing {ss}, orientation {}", s.orientation_name);
+        println!("    transfer syntax {} ({})", s.transfer_syntax, s.transfer_syntax_name);
+        if let Some(e) = &s.excluded {
+            println!("    not eligible: {e}");
+        }
+    }
+    for (p, why) in &scan.skipped {
+        println!("  skipped {}: {why}", p.display());
+    }
+    match choice {
+        Ok(c) => println!("ingest would pick {}: {}", scan.series[c.index].uid, c.reason),
+        Err(e) => println!("ingest would fail: {e}"),
+    }
+    Ok(())
+}
+
+/// Run the parsed command.
+pub fn run(cli: Cli) -> Result<()> {
+    match &cli.command {
+        Command::Info { dir, json } => info(dir, *json),
+        Command::Ingest(args) => {
+            runner(args, cli.quiet)
+                .ingest(&args.dir, &ingest_config(args))
+                .with_context(|| format!("ingest of {} failed", args.dir.display()))?;
+            Ok(())
+        }
+    }
+}

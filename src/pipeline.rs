@@ -1,0 +1,465 @@
+//! The pipeline runner: the only code that touches the output folder.
+//!
+//! Each stage writes `OUT/<stage>/` holding its artifacts and a `manifest.json` (artifact format version, a cache
+//! key, timings, warnings, metadata). The key hashes the upstream keys, the stage's configuration, the tool version
+//! and the artifact format version, so changing one stage's configuration reruns that stage and those after it and
+//! never those before; a format bump makes stale caches rebuild instead of being misread.
+//!
+//! Atomicity: a stage is written into `OUT/.<stage>.tmp-<pid>/`, its manifest last, and the folder is renamed into
+//! place only when complete. A killed run therefore leaves at most a temporary folder (removed by the next run), and
+//! a stage folder is trusted only if its manifest parses, its format version and key match, and every file it lists
+//! is there with the recorded size.
+//!
+//! Stages themselves (`ingest`, `segment`, ...) are pure functions of typed artifacts; this module loads their inputs,
+//! calls them, and serialises their outputs.
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::io::{BufReader, BufWriter, Read, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::ingest::{self, IngestConfig, StudyMeta};
+use crate::volume::{Geometry, Volume};
+
+/// The tool version that goes into every cache key.
+pub const TOOL_VERSION: &str = env!("CARGO_PKG_VERSION");
+
+/// Format version of the ingest artifacts (`volume.bin`, `volume.nii.gz`, the manifest's metadata).
+pub const INGEST_FORMAT_VERSION: u32 = 1;
+
+/// One file a stage wrote.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct FileRecord {
+    pub name: String,
+    pub bytes: u64,
+}
+
+/// `OUT/<stage>/manifest.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Manifest {
+    pub stage: String,
+    pub format_version: u32,
+    pub tool_version: String,
+    /// Hex SHA-256 over the upstream keys, configuration, tool version and format version.
+    pub key: String,
+    pub upstream_keys: Vec<String>,
+    pub config: serde_json::Value,
+    pub files: Vec<FileRecord>,
+    /// Wall-clock seconds per step.
+    pub timings_s: BTreeMap<String, f64>,
+    pub warnings: Vec<String>,
+    pub metadata: serde_json::Value,
+}
+
+/// A stage's artifact together with the key and manifest it came with.
+#[derive(Debug)]
+pub struct Stage<T> {
+    pub value: T,
+    pub manifest: Manifest,
+    /// True when it was loaded from the cache rather than computed.
+    pub reused: bool,
+}
+
+/// SHA-256 of the concatenated parts, as hex.
+pub fn hash_parts(parts: &[&[u8]]) -> String {
+    let mut h = Sha256::new();
+    for p in parts {
+        h.update((p.len() as u64).to_le_bytes());
+        h.update(p);
+    }
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The cache key of a stage.
+pub fn stage_key(stage: &str, format_version: u32, config: &serde_json::Value, upstream: &[String]) -> String {
+    let cfg = serde_json::to_vec(config).expect("a JSON value serialises");
+    let mut parts: Vec<&[u8]> = vec![stage.as_bytes(), TOOL_VERSION.as_bytes()];
+    let fv = format_version.to_le_bytes();
+    parts.push(&fv);
+    parts.push(&cfg);
+    for u in upstream {
+        parts.push(u.as_bytes());
+    }
+    hash_parts(&parts)
+}
+
+/// A fingerprint of a DICOM folder: every file's relative path, size and modification time.
+pub fn folder_fingerprint(dir: &Path) -> Result<String> {
+    let files = ingest::list_files(dir)?;
+    let mut h = Sha256::new();
+    for f in &files {
+        let md = fs::metadata(f).with_context(|| format!("{}: cannot stat", f.display()))?;
+        let rel = f.strip_prefix(dir).unwrap_or(f);
+        h.update(rel.to_string_lossy().as_bytes());
+        h.update(md.len().to_le_bytes());
+        let mtime = md.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok());
+        h.update(mtime.map(|d| d.as_nanos()).unwrap_or(0).to_le_bytes());
+    }
+    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// A stage folder being written.
+#[derive(Debug)]
+pub struct StageWriter {
+    tmp: PathBuf,
+    dest: PathBuf,
+    files: Vec<FileRecord>,
+}
+
+impl StageWriter {
+    /// Start writing `OUT/<stage>/` (into a temporary folder beside it).
+    pub fn create(out: &Path, stage: &str) -> Result<Self> {
+        fs::create_dir_all(out).with_context(|| format!("{}: cannot create the output folder", out.display()))?;
+        let tmp = out.join(format!(".{stage}.tmp-{}", std::process::id()));
+        if tmp.exists() {
+            fs::remove_dir_all(&tmp).with_context(|| format!("{}: cannot remove", tmp.display()))?;
+        }
+        fs::create_dir(&tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
+        Ok(StageWriter { tmp, dest: out.join(stage), files: Vec::new() })
+    }
+
+    /// Write a whole file from bytes.
+    pub fn write(&mut self, name: &str, bytes: &[u8]) -> Result<()> {
+        self.write_with(name, |w| w.write_all(bytes))
+    }
+
+    /// Write a file through a buffered writer.
+    pub fn write_with(&mut self, name: &str, f: impl FnOnce(&mut BufWriter<fs::File>) -> std::io::Result<()>) -> Result<()> {
+        let path = self.tmp.join(name);
+        let file = fs::File::create(&path).with_context(|| format!("{}: cannot create", path.display()))?;
+        let mut w = BufWriter::with_capacity(1 << 20, file);
+        f(&mut w).with_context(|| format!("{}: write failed", path.display()))?;
+        let file = w.into_inner().map_err(|e| e.into_error()).with_context(|| format!("{}: write failed", path.display()))?;
+        file.sync_all().ok();
+        let bytes = file.metadata().map(|m| m.len()).unwrap_or(0);
+        self.files.push(FileRecord { name: name.to_string(), bytes });
+        Ok(())
+    }
+
+    /// Write the manifest and move the folder into place.
+    pub fn commit(self, mut manifest: Manifest) -> Result<Manifest> {
+        manifest.files = self.files.clone();
+        let json = serde_json::to_vec_pretty(&manifest)?;
+        let mpath = self.tmp.join("manifest.json");
+        fs::write(&mpath, json).with_context(|| format!("{}: cannot write", mpath.display()))?;
+        if self.dest.exists() {
+            let old = self.dest.with_file_name(format!(
+                ".{}.old-{}",
+                self.dest.file_name().and_then(|s| s.to_str()).unwrap_or("stage"),
+                std::process::id()
+            ));
+            fs::rename(&self.dest, &old).with_context(|| format!("{}: cannot move aside", self.dest.display()))?;
+            fs::rename(&self.tmp, &self.dest).with_context(|| format!("{}: cannot move into place", self.dest.display()))?;
+            fs::remove_dir_all(&old).ok();
+        } else {
+            fs::rename(&self.tmp, &self.dest).with_context(|| format!("{}: cannot move into place", self.dest.display()))?;
+        }
+        Ok(manifest)
+    }
+}
+
+impl Drop for StageWriter {
+    fn drop(&mut self) {
+        // An abandoned (failed) stage leaves nothing behind.
+        if self.tmp.exists() {
+            fs::remove_dir_all(&self.tmp).ok();
+        }
+    }
+}
+
+/// Remove temporary folders left by killed runs.
+fn clean_stale(out: &Path) {
+    let Ok(entries) = fs::read_dir(out) else { return };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().to_string();
+        if name.starts_with('.') && (name.contains(".tmp-") || name.contains(".old-")) {
+            fs::remove_dir_all(e.path()).ok();
+        }
+    }
+}
+
+/// The cached manifest of a stage, if it is complete and matches `key` and `format_version`.
+pub fn cached_manifest(out: &Path, stage: &str, format_version: u32, key: &str) -> Option<Manifest> {
+    let dir = out.join(stage);
+    let m: Manifest = serde_json::from_slice(&fs::read(dir.join("manifest.json")).ok()?).ok()?;
+    if m.stage != stage || m.format_version != format_version || m.key != key {
+        return None;
+    }
+    for f in &m.files {
+        if fs::metadata(dir.join(&f.name)).map(|md| md.len()).ok()? != f.bytes {
+            return None;
+        }
+    }
+    Some(m)
+}
+
+/// How the runner reports to the user.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Verbosity {
+    Quiet,
+    Normal,
+}
+
+/// The runner: an output folder and how to treat its cache.
+#[derive(Debug, Clone)]
+pub struct Runner {
+    pub out: PathBuf,
+    /// Recompute every stage asked for, ignoring the cache.
+    pub force: bool,
+    pub verbosity: Verbosity,
+}
+
+/// Magic of `volume.bin`.
+const VOLUME_MAGIC: &[u8; 8] = b"PPVOL\0\0\x01";
+
+/// The JSON header of `volume.bin`.
+#[derive(Debug, Serialize, Deserialize)]
+struct VolumeHeader {
+    format_version: u32,
+    geometry: Geometry,
+    dtype: String,
+}
+
+/// Write a volume as `magic | u32 header length | JSON header | int16 little-endian samples`.
+pub fn write_volume_bin(w: &mut impl Write, v: &Volume) -> std::io::Result<()> {
+    let header = serde_json::to_vec(&VolumeHeader {
+        format_version: INGEST_FORMAT_VERSION,
+        geometry: v.geometry.clone(),
+        dtype: "int16-le".into(),
+    })?;
+    w.write_all(VOLUME_MAGIC)?;
+    w.write_all(&(header.len() as u32).to_le_bytes())?;
+    w.write_all(&header)?;
+    let data = v.hu.as_slice().expect("volumes are contiguous");
+    let mut buf = Vec::with_capacity(1 << 20);
+    for chunk in data.chunks(1 << 19) {
+        buf.clear();
+        for s in chunk {
+            buf.extend_from_slice(&s.to_le_bytes());
+        }
+        w.write_all(&buf)?;
+    }
+    Ok(())
+}
+
+/// Read a volume written by [`write_volume_bin`].
+pub fn read_volume_bin(path: &Path) -> Result<Volume> {
+    let f = fs::File::open(path).with_context(|| format!("{}: cannot open", path.display()))?;
+    let mut r = BufReader::with_capacity(1 << 20, f);
+    let mut magic = [0u8; 8];
+    r.read_exact(&mut magic).with_context(|| format!("{}: truncated", path.display()))?;
+    if &magic != VOLUME_MAGIC {
+        bail!("{}: not a portplan volume file", path.display());
+    }
+    let mut len = [0u8; 4];
+    r.read_exact(&mut len)?;
+    let mut header = vec![0u8; u32::from_le_bytes(len) as usize];
+    r.read_exact(&mut header)?;
+    let h: VolumeHeader = serde_json::from_slice(&header).with_context(|| format!("{}: bad header", path.display()))?;
+    if h.format_version != INGEST_FORMAT_VERSION || h.dtype != "int16-le" {
+        bail!("{}: volume format {} ({}) is not {}", path.display(), h.format_version, h.dtype, INGEST_FORMAT_VERSION);
+    }
+    let g = h.geometry;
+    let mut data = vec![0i16; g.len()];
+    let mut buf = vec![0u8; 1 << 20];
+    for chunk in data.chunks_mut(1 << 19) {
+        let b = &mut buf[..chunk.len() * 2];
+        r.read_exact(b).with_context(|| format!("{}: truncated volume data", path.display()))?;
+        for (s, c) in chunk.iter_mut().zip(b.chunks_exact(2)) {
+            *s = i16::from_le_bytes([c[0], c[1]]);
+        }
+    }
+    let hu = ndarray::Array3::from_shape_vec(g.shape(), data)?;
+    Ok(Volume { geometry: g, hu })
+}
+
+/// The ingest artifact as later stages see it.
+#[derive(Debug, Clone)]
+pub struct IngestArtifact {
+    pub volume: Volume,
+    pub meta: StudyMeta,
+}
+
+/// Build a progress bar that draws only on an interactive terminal (never in pipes or CI).
+pub fn progress_bar(verbosity: Verbosity, prefix: &str) -> indicatif::ProgressBar {
+    use std::io::IsTerminal;
+    let interactive = verbosity == Verbosity::Normal && std::io::stderr().is_terminal() && std::env::var_os("CI").is_none();
+    if !interactive {
+        return indicatif::ProgressBar::hidden();
+    }
+    let pb = indicatif::ProgressBar::new(0);
+    if let Ok(style) = indicatif::ProgressStyle::with_template("{prefix:>8} [{bar:30}] {pos}/{len} {msg} ({elapsed})") {
+        pb.set_style(style.progress_chars("=> "));
+    }
+    pb.set_prefix(prefix.to_string());
+    pb
+}
+
+impl Runner {
+    fn say(&self, msg: &str) {
+        if self.verbosity == Verbosity::Normal {
+            eprintln!("{msg}");
+        }
+    }
+
+    /// Run (or reuse) the ingest stage on `dir`.
+    pub fn ingest(&self, dir: &Path, config: &IngestConfig) -> Result<Stage<IngestArtifact>> {
+        if !dir.exists() {
+            return Err(ingest::IngestError::PathNotFound(dir.to_path_buf()).into());
+        }
+        clean_stale(&self.out);
+        let fingerprint = folder_fingerprint(dir)?;
+        let cfg = serde_json::to_value(config)?;
+        let key = stage_key("ingest", INGEST_FORMAT_VERSION, &cfg, &[fingerprint.clone()]);
+        if !self.force {
+            if let Some(m) = cached_manifest(&self.out, "ingest", INGEST_FORMAT_VERSION, &key) {
+                let t = Instant::now();
+                let volume = read_volume_bin(&self.out.join("ingest/volume.bin"))?;
+                let meta: StudyMeta = serde_json::from_value(m.metadata["study"].clone()).unwrap_or_default();
+                self.say(&format!(
+                    "ingest: up to date, nothing to do (key {}, loaded in {:.2} s)",
+                    &key[..12],
+                    t.elapsed().as_secs_f64()
+                ));
+                return Ok(Stage { value: IngestArtifact { volume, meta }, manifest: m, reused: true });
+            }
+        }
+        let t0 = Instant::now();
+        let pb = progress_bar(self.verbosity, "ingest");
+        let scan = ingest::scan(dir)?;
+        let t_scan = t0.elapsed().as_secs_f64();
+        let choice = ingest::choose(&scan, config.series.as_deref())?;
+        let ingested = ingest::assemble(&scan, &choice, &pb)?;
+        pb.finish_and_clear();
+        let t_decode = t0.elapsed().as_secs_f64() - t_scan;
+        let mut w = StageWriter::create(&self.out, "ingest")?;
+        let t1 = Instant::now();
+        w.write_with("volume.bin", |f| write_volume_bin(f, &ingested.volume))?;
+        let t_bin = t1.elapsed().as_secs_f64();
+        let t2 = Instant::now();
+        let desc = format!("portplan {TOOL_VERSION} HU");
+        let gz = crate::nifti::encode_nii_gz(
+            &ingested.volume.geometry,
+            ingested.volume.hu.as_slice().expect("contiguous"),
+            &desc,
+        );
+        w.write("volume.nii.gz", &gz)?;
+        drop(gz);
+        let t_nii = t2.elapsed().as_secs_f64();
+        let g = &ingested.volume.geometry;
+        let metadata = serde_json::json!({
+            "input": dir.display().to_string(),
+            "input_fingerprint": fingerprint,
+            "study": ingested.meta,
+            "geometry": g,
+            "chosen_series": ingested.series_seen.first(),
+            "choice_reason": ingested.choice_reason,
+            "series_seen": ingested.series_seen,
+            "files_seen": scan.files_seen,
+            "files_skipped": scan.skipped.len(),
+        });
+        let mut timings = BTreeMap::new();
+        timings.insert("scan_headers".into(), t_scan);
+        timings.insert("decode".into(), t_decode);
+        timings.insert("write_volume_bin".into(), t_bin);
+        timings.insert("write_nifti".into(), t_nii);
+        timings.insert("total".into(), t0.elapsed().as_secs_f64());
+        let manifest = w.commit(Manifest {
+            stage: "ingest".into(),
+            format_version: INGEST_FORMAT_VERSION,
+            tool_version: TOOL_VERSION.into(),
+            key,
+            upstream_keys: vec![fingerprint],
+            config: cfg,
+            files: vec![],
+            timings_s: timings,
+            warnings: ingested.warnings.clone(),
+            metadata,
+        })?;
+        for wmsg in &ingested.warnings {
+            self.say(&format!("warning: {wmsg}"));
+        }
+        self.say(&format!(
+            "ingest: computed in {:.2} s: {} slices {}x{}, spacing {:.3} x {:.3} x {:.3} mm ({})",
+            t0.elapsed().as_secs_f64(),
+            g.dims[2],
+            g.dims[0],
+            g.dims[1],
+            g.spacing[0],
+            g.spacing[1],
+            g.spacing[2],
+            ingested.choice_reason
+        ));
+        Ok(Stage { value: IngestArtifact { volume: ingested.volume, meta: ingested.meta }, manifest, reused: false })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_change_with_config_and_upstream() {
+        let a = stage_key("segment", 1, &serde_json::json!({"x": 1}), &["up".into()]);
+        assert_eq!(a, stage_key("segment", 1, &serde_json::json!({"x": 1}), &["up".into()]));
+        assert_ne!(a, stage_key("segment", 1, &serde_json::json!({"x": 2}), &["up".into()]));
+        assert_ne!(a, stage_key("segment", 2, &serde_json::json!({"x": 1}), &["up".into()]));
+        assert_ne!(a, stage_key("segment", 1, &serde_json::json!({"x": 1}), &["other".into()]));
+        assert_ne!(a, stage_key("fit", 1, &serde_json::json!({"x": 1}), &["up".into()]));
+    }
+
+    #[test]
+    fn volume_bin_round_trip_and_truncation_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let g = Geometry { dims: [3, 2, 4], spacing: [0.5, 0.5, 2.0], origin: [1.0, 2.0, 3.0], axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] };
+        let hu = ndarray::Array3::from_shape_fn(g.shape(), |(k, j, i)| (k * 100 + j * 10 + i) as i16 - 1000);
+        let v = Volume { geometry: g, hu };
+        let p = dir.path().join("v.bin");
+        let mut f = fs::File::create(&p).unwrap();
+        write_volume_bin(&mut f, &v).unwrap();
+        drop(f);
+        let back = read_volume_bin(&p).unwrap();
+        assert_eq!(back.hu, v.hu);
+        assert_eq!(back.geometry, v.geometry);
+        let len = fs::metadata(&p).unwrap().len();
+        fs::OpenOptions::new().write(true).open(&p).unwrap().set_len(len - 3).unwrap();
+        assert!(read_volume_bin(&p).is_err());
+    }
+
+    #[test]
+    fn stage_writer_commits_atomically_and_cleans_up_on_drop() {
+        let dir = tempfile::tempdir().unwrap();
+        {
+            let mut w = StageWriter::create(dir.path(), "x").unwrap();
+            w.write("a.txt", b"hello").unwrap();
+            // dropped without commit
+        }
+        assert!(!dir.path().join("x").exists());
+        assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 0);
+        let mut w = StageWriter::create(dir.path(), "x").unwrap();
+        w.write("a.txt", b"hello").unwrap();
+        let m = Manifest {
+            stage: "x".into(),
+            format_version: 3,
+            tool_version: TOOL_VERSION.into(),
+            key: "k".into(),
+            upstream_keys: vec![],
+            config: serde_json::Value::Null,
+            files: vec![],
+            timings_s: BTreeMap::new(),
+            warnings: vec![],
+            metadata: serde_json::Value::Null,
+        };
+        w.commit(m).unwrap();
+        assert!(cached_manifest(dir.path(), "x", 3, "k").is_some());
+        assert!(cached_manifest(dir.path(), "x", 4, "k").is_none(), "a format bump invalidates");
+        assert!(cached_manifest(dir.path(), "x", 3, "other").is_none());
+        fs::write(dir.path().join("x/a.txt"), b"hell").unwrap();
+        assert!(cached_manifest(dir.path(), "x", 3, "k").is_none(), "a file of the wrong size invalidates");
+    }
+}

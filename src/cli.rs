@@ -49,7 +49,11 @@ pub enum Command {
 }
 
 fn runner(args: &StageArgs, quiet: bool) -> Runner {
-    Runner { out: args.out.clone(), force: args.force, verbosity: if quiet { Verbosity::Quiet } else { Verbosity::Normal } }
+    Runner {
+        out: args.out.clone(),
+        force: args.force,
+        verbosity: if quiet { Verbosity::Quiet } else { Verbosity::Normal },
+    }
 }
 
 fn ingest_config(args: &StageArgs) -> IngestConfig {
@@ -76,7 +80,10 @@ fn info(dir: &Path, json: bool) -> Result<()> {
     for (n, s) in infos.iter().enumerate() {
         let chosen = matches!(&choice, Ok(c) if c.index == n);
         println!("{} series {}", if chosen { "*" } else { " " }, s.uid);
-        println!("    modality {}, \"{}\", {} slices, {}x{} (cols x rows)", s.modality, s.description, s.slices, s.cols, s.rows);
+        println!(
+            "    modality {}, \"{}\", {} slices, {}x{} (cols x rows)",
+            s.modality, s.description, s.slices, s.cols, s.rows
+        );
         let ps = s.pixel_spacing_mm.map(|p| format!("{:.4} x {:.4} mm (row x col)", p[0], p[1])).unwrap_or("?".into());
         let ss = s.slice_spacing_mm.map(|v| format!("{v:.4} mm")).unwrap_or("?".into());
         println!("    pixel spacing {ps}, slice spacing {ss}, orientation {}", s.orientation_name);

@@ -312,8 +312,10 @@ pub fn list_files(dir: &Path) -> Result<Vec<PathBuf>, IngestError> {
     }
     let mut stack = vec![dir.to_path_buf()];
     while let Some(d) = stack.pop() {
-        let entries = std::fs::read_dir(&d)
-            .map_err(|e| IngestError::UnreadableSlice { path: d.clone(), reason: format!("cannot list folder: {e}") })?;
+        let entries = std::fs::read_dir(&d).map_err(|e| IngestError::UnreadableSlice {
+            path: d.clone(),
+            reason: format!("cannot list folder: {e}"),
+        })?;
         for e in entries.flatten() {
             let p = e.path();
             match e.file_type() {
@@ -450,10 +452,18 @@ pub fn scan(dir: &Path) -> Result<Scan, IngestError> {
 fn seen_list(scan: &Scan) -> String {
     scan.series
         .iter()
-        .map(|s| format!("{} {} ({} slices{})", s.modality, s.uid, s.slices.len(), match &s.excluded {
-            Some(e) => format!(", {e}"),
-            None => String::new(),
-        }))
+        .map(|s| {
+            format!(
+                "{} {} ({} slices{})",
+                s.modality,
+                s.uid,
+                s.slices.len(),
+                match &s.excluded {
+                    Some(e) => format!(", {e}"),
+                    None => String::new(),
+                }
+            )
+        })
         .collect::<Vec<_>>()
         .join("; ")
 }
@@ -642,13 +652,17 @@ fn decode_slice(h: &SliceHeader, out: &mut [i16]) -> Result<usize, IngestError> 
         });
     }
     if bits != 16 && bits != 8 {
-        return Err(IngestError::UnsupportedPixelFormat { path: h.path.clone(), what: format!("BitsAllocated {bits}") });
+        return Err(IngestError::UnsupportedPixelFormat {
+            path: h.path.clone(),
+            what: format!("BitsAllocated {bits}"),
+        });
     }
     let expected = rows * cols * bits / 8;
     // Native pixel data: check the element's own length before decoding.
     if let Ok(Some(e)) = obj.element_opt(tags::PIXEL_DATA) {
         if let Ok(bytes) = e.to_bytes() {
-            let native = !TransferSyntaxRegistry.get(&h.transfer_syntax).is_some_and(|t| t.is_encapsulated_pixel_data());
+            let native =
+                !TransferSyntaxRegistry.get(&h.transfer_syntax).is_some_and(|t| t.is_encapsulated_pixel_data());
             if native && bytes.len() < expected {
                 return Err(IngestError::PixelDataShort { path: h.path.clone(), got: bytes.len(), expected });
             }
@@ -686,11 +700,7 @@ fn decode_slice(h: &SliceHeader, out: &mut [i16]) -> Result<usize, IngestError> 
         let shift = 16 - stored.clamp(1, 16);
         for (o, c) in out.iter_mut().zip(data.chunks_exact(2)) {
             let u = u16::from_le_bytes([c[0], c[1]]);
-            let raw = if signed {
-                (((u << shift) as i16) >> shift) as f64
-            } else {
-                (u & (u16::MAX >> shift)) as f64
-            };
+            let raw = if signed { (((u << shift) as i16) >> shift) as f64 } else { (u & (u16::MAX >> shift)) as f64 };
             *o = to_hu(raw, &mut clamped);
         }
     } else {
@@ -780,17 +790,15 @@ pub fn assemble(scan: &Scan, choice: &Choice, progress: &indicatif::ProgressBar)
         }
     }
     let meta = study_meta(&slices[0], slices.len());
-    Ok(Ingested {
-        volume: Volume { geometry, hu },
-        meta,
-        series_seen,
-        choice_reason: choice.reason.clone(),
-        warnings,
-    })
+    Ok(Ingested { volume: Volume { geometry, hu }, meta, series_seen, choice_reason: choice.reason.clone(), warnings })
 }
 
 /// Scan, choose and assemble in one call (for tests and tools; the pipeline runner caches the result).
-pub fn ingest_dir(dir: &Path, config: &IngestConfig, progress: &indicatif::ProgressBar) -> Result<Ingested, IngestError> {
+pub fn ingest_dir(
+    dir: &Path,
+    config: &IngestConfig,
+    progress: &indicatif::ProgressBar,
+) -> Result<Ingested, IngestError> {
     let scan = scan(dir)?;
     let choice = choose(&scan, config.series.as_deref())?;
     assemble(&scan, &choice, progress)

@@ -3,12 +3,12 @@
 //! A library with a thin binary: every stage is a module with a function from a typed input artifact to a typed
 //! output artifact; [`pipeline`] owns all disk I/O and caching. See `ARCHITECTURE.md` for the map.
 
+pub mod cli;
+pub mod error;
+pub mod ingest;
 pub mod labels;
 pub mod nifti;
 pub mod phantom;
+pub mod pipeline;
 pub mod segment;
 pub mod volume;
-pub mod ingest;
-pub mod pipeline;
-pub mod error;
-pub mod cli;

@@ -421,7 +421,7 @@ mod tests {
     fn parallel_gzip_of_many_chunks_is_one_valid_member() {
         let chunks: Vec<Vec<u8>> =
             (0..9).map(|n| (0..100_000u32).map(|v| ((v * (n + 3)) % 251) as u8).collect()).collect();
-        let gz = gzip_parallel(&chunks);
+        let gz = gzip_parallel(chunks.len(), |i| chunks[i].clone());
         let mut raw = Vec::new();
         // GzDecoder reads exactly one member: everything must be in it.
         flate2::read::GzDecoder::new(&gz[..]).read_to_end(&mut raw).unwrap();

@@ -129,12 +129,17 @@ impl StageWriter {
     }
 
     /// Write a file through a buffered writer.
-    pub fn write_with(&mut self, name: &str, f: impl FnOnce(&mut BufWriter<fs::File>) -> std::io::Result<()>) -> Result<()> {
+    pub fn write_with(
+        &mut self,
+        name: &str,
+        f: impl FnOnce(&mut BufWriter<fs::File>) -> std::io::Result<()>,
+    ) -> Result<()> {
         let path = self.tmp.join(name);
         let file = fs::File::create(&path).with_context(|| format!("{}: cannot create", path.display()))?;
         let mut w = BufWriter::with_capacity(1 << 20, file);
         f(&mut w).with_context(|| format!("{}: write failed", path.display()))?;
-        let file = w.into_inner().map_err(|e| e.into_error()).with_context(|| format!("{}: write failed", path.display()))?;
+        let file =
+            w.into_inner().map_err(|e| e.into_error()).with_context(|| format!("{}: write failed", path.display()))?;
         file.sync_all().ok();
         let bytes = file.metadata().map(|m| m.len()).unwrap_or(0);
         self.files.push(FileRecord { name: name.to_string(), bytes });
@@ -154,10 +159,12 @@ impl StageWriter {
                 std::process::id()
             ));
             fs::rename(&self.dest, &old).with_context(|| format!("{}: cannot move aside", self.dest.display()))?;
-            fs::rename(&self.tmp, &self.dest).with_context(|| format!("{}: cannot move into place", self.dest.display()))?;
+            fs::rename(&self.tmp, &self.dest)
+                .with_context(|| format!("{}: cannot move into place", self.dest.display()))?;
             fs::remove_dir_all(&old).ok();
         } else {
-            fs::rename(&self.tmp, &self.dest).with_context(|| format!("{}: cannot move into place", self.dest.display()))?;
+            fs::rename(&self.tmp, &self.dest)
+                .with_context(|| format!("{}: cannot move into place", self.dest.display()))?;
         }
         Ok(manifest)
     }
@@ -288,7 +295,8 @@ pub struct IngestArtifact {
 /// Build a progress bar that draws only on an interactive terminal (never in pipes or CI).
 pub fn progress_bar(verbosity: Verbosity, prefix: &str) -> indicatif::ProgressBar {
     use std::io::IsTerminal;
-    let interactive = verbosity == Verbosity::Normal && std::io::stderr().is_terminal() && std::env::var_os("CI").is_none();
+    let interactive =
+        verbosity == Verbosity::Normal && std::io::stderr().is_terminal() && std::env::var_os("CI").is_none();
     if !interactive {
         return indicatif::ProgressBar::hidden();
     }
@@ -315,7 +323,7 @@ impl Runner {
         clean_stale(&self.out);
         let fingerprint = folder_fingerprint(dir)?;
         let cfg = serde_json::to_value(config)?;
-        let key = stage_key("ingest", INGEST_FORMAT_VERSION, &cfg, &[fingerprint.clone()]);
+        let key = stage_key("ingest", INGEST_FORMAT_VERSION, &cfg, std::slice::from_ref(&fingerprint));
         if !self.force {
             if let Some(m) = cached_manifest(&self.out, "ingest", INGEST_FORMAT_VERSION, &key) {
                 let t = Instant::now();
@@ -416,7 +424,12 @@ mod tests {
     #[test]
     fn volume_bin_round_trip_and_truncation_is_an_error() {
         let dir = tempfile::tempdir().unwrap();
-        let g = Geometry { dims: [3, 2, 4], spacing: [0.5, 0.5, 2.0], origin: [1.0, 2.0, 3.0], axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] };
+        let g = Geometry {
+            dims: [3, 2, 4],
+            spacing: [0.5, 0.5, 2.0],
+            origin: [1.0, 2.0, 3.0],
+            axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        };
         let hu = ndarray::Array3::from_shape_fn(g.shape(), |(k, j, i)| (k * 100 + j * 10 + i) as i16 - 1000);
         let v = Volume { geometry: g, hu };
         let p = dir.path().join("v.bin");

@@ -10,7 +10,8 @@ use portplan::pipeline::read_volume_bin;
 
 fn out_is_clean(out: &Path) {
     assert!(!out.join("ingest").exists(), "no ingest folder may be left after a failure");
-    let leftovers: Vec<String> = entries(out).into_iter().filter(|n| n.contains(".tmp-") || n.contains(".old-")).collect();
+    let leftovers: Vec<String> =
+        entries(out).into_iter().filter(|n| n.contains(".tmp-") || n.contains(".old-")).collect();
     assert!(leftovers.is_empty(), "temporary folders left behind: {leftovers:?}");
 }
 
@@ -64,10 +65,15 @@ fn good_fixture_is_sorted_by_position_rescaled_and_written_as_aligned_nifti() {
     // The NIfTI sform maps voxel (i,j,k) to RAS = (-x, -y, z) of the LPS position.
     let s = img.sform.unwrap();
     let p = v.geometry.index_to_lps([3.0, 5.0, 2.0]);
-    let ras = [s[0][0] * 3.0 + s[0][1] * 5.0 + s[0][2] * 2.0 + s[0][3], s[1][0] * 3.0 + s[1][1] * 5.0 + s[1][2] * 2.0 + s[1][3], s[2][0] * 3.0 + s[2][1] * 5.0 + s[2][2] * 2.0 + s[2][3]];
+    let ras = [
+        s[0][0] * 3.0 + s[0][1] * 5.0 + s[0][2] * 2.0 + s[0][3],
+        s[1][0] * 3.0 + s[1][1] * 5.0 + s[1][2] * 2.0 + s[1][3],
+        s[2][0] * 3.0 + s[2][1] * 5.0 + s[2][2] * 2.0 + s[2][3],
+    ];
     assert!((ras[0] + p[0]).abs() < 1e-3 && (ras[1] + p[1]).abs() < 1e-3 && (ras[2] - p[2]).abs() < 1e-3);
     assert!(img.data.iter().zip(v.hu.iter()).all(|(a, b)| *a == *b as f32));
-    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("ingest/manifest.json")).unwrap()).unwrap();
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("ingest/manifest.json")).unwrap()).unwrap();
     assert_eq!(m["format_version"], 1);
     assert_eq!(m["metadata"]["study"]["patient_name"], "TEST^FIXTURE");
     assert_eq!(m["warnings"].as_array().unwrap().len(), 2);
@@ -251,9 +257,13 @@ fn localizer_and_other_orientation_are_dropped_and_named() {
     let o = portplan(&["ingest", tmp.path().to_str().unwrap(), "--out", out.path().to_str().unwrap()]);
     let t = text(&o);
     assert!(o.status.success(), "{t}");
-    assert!(t.contains("1.2.826.0.1.3680043.8.498.2") && t.contains("1.2.826.0.1.3680043.8.498.3"), "others named: {t}");
+    assert!(
+        t.contains("1.2.826.0.1.3680043.8.498.2") && t.contains("1.2.826.0.1.3680043.8.498.3"),
+        "others named: {t}"
+    );
     // --series picks another one explicitly; an unknown UID is an error naming what exists.
-    let o = portplan(&["ingest", tmp.path().to_str().unwrap(), "--out", out.path().to_str().unwrap(), "--series", "9.9.9"]);
+    let o =
+        portplan(&["ingest", tmp.path().to_str().unwrap(), "--out", out.path().to_str().unwrap(), "--series", "9.9.9"]);
     assert_eq!(o.status.code(), Some(3));
     assert!(text(&o).contains("series 9.9.9 not found"), "{}", text(&o));
 }
@@ -298,7 +308,11 @@ fn header_geometry(dir: &Path) -> (usize, [f64; 2], f64, f64, (u32, u32)) {
     let mut ps = [0.0; 2];
     let mut rc = (0, 0);
     for e in std::fs::read_dir(dir).unwrap().flatten() {
-        let Ok(obj) = dicom_object::OpenFileOptions::new().read_until(dicom_dictionary_std::tags::PIXEL_DATA).open_file(e.path()) else { continue };
+        let Ok(obj) =
+            dicom_object::OpenFileOptions::new().read_until(dicom_dictionary_std::tags::PIXEL_DATA).open_file(e.path())
+        else {
+            continue;
+        };
         let ipp = obj.element(dicom_dictionary_std::tags::IMAGE_POSITION_PATIENT).unwrap().to_multi_float64().unwrap();
         let sp = obj.element(dicom_dictionary_std::tags::PIXEL_SPACING).unwrap().to_multi_float64().unwrap();
         ps = [sp[0], sp[1]];

@@ -15,7 +15,9 @@ pub fn shared_ct(name: &str) -> Option<PathBuf> {
     if p.is_dir() {
         Some(p)
     } else {
-        eprintln!("SKIPPED: ../shared/data/ct/{name} not found (a fresh clone without the shared data); CI runs this test");
+        eprintln!(
+            "SKIPPED: ../shared/data/ct/{name} not found (a fresh clone without the shared data); CI runs this test"
+        );
         None
     }
 }
@@ -72,7 +74,9 @@ pub fn series(n: usize, spacing: f64, rows: u16, cols: u16) -> Vec<SliceSpec> {
             orientation: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0],
             position: [-50.0, -40.0, 100.0 - spacing * k as f64],
             instance: (k * 7 % n) as i32 + 1,
-            pixels: (0..rows as usize * cols as usize).map(|p| pattern(p / cols as usize, p % cols as usize, k)).collect(),
+            pixels: (0..rows as usize * cols as usize)
+                .map(|p| pattern(p / cols as usize, p % cols as usize, k))
+                .collect(),
             slope: 2.0,
             intercept: -1024.0,
             image_type: "ORIGINAL\\PRIMARY\\AXIAL".into(),

@@ -12,3 +12,4 @@ pub mod phantom;
 pub mod pipeline;
 pub mod segment;
 pub mod volume;
+pub mod fit;

@@ -1,3 +1,267 @@
-//! fit: parametric curves and models from the segmentation, in LPS mm (the plan stage never sees voxels).
+//! fit: parametric curves and models from the segmentation, in LPS mm. The plan stage only sees what this stage
+//! writes (curves, surfaces, ellipsoids), never voxels.
+//!
+//! What it fits:
+//! - the port loci (Azimian Section V): for each side and ICS k, a cubic B-spline `c_k(u)`, `u in [0, 1]` by
+//!   normalised arc length, from the sternal border (u = 0) to the mid-axillary line (u = 1), along the middle of the
+//!   space at the depth of the rib centrelines; with the outward chest-wall normal, the width of the space (rib
+//!   edge to rib edge) and the skin entry point with the soft-tissue depth;
+//! - the reference lines a surgeon names ports by (midclavicular, anterior and mid-axillary lines);
+//! - the CABG targets: the LIMA harvest path and the LAD, either estimated from the CT or taken from a 3D Slicer
+//!   markups file the surgeon corrected (`--targets`);
+//! - the body surface (skin rings) and the table height the planner keeps the arms clear of;
+//! - for the abdominal procedure, Song et al.'s pneumoperitoneum and target models (see [`abdomen`]).
+//!
+//! What it deliberately does not do: segment (it reads the label map), choose ports (the planner does), or
+//! pretend to see what a non-contrast CT does not show: the LIMA is an anatomical estimate and says so in its
+//! provenance.
+
+pub mod abdomen;
+pub mod ics;
 pub mod markups;
 pub mod spline;
+pub mod surface;
+pub mod targets;
+
+use ndarray::Array3;
+use serde::{Deserialize, Serialize};
+
+use crate::labels::Side;
+use crate::segment::RibsReport;
+use crate::volume::{Geometry, Vec3, Volume};
+
+pub use ics::{IcsCurve, IcsSample, LineCrossing, ReferenceLine};
+pub use spline::Spline;
+pub use surface::BodySurface;
+pub use targets::{HeartModel, TargetCurve};
+
+/// Format version of `anatomy.json`; bump when the schema changes.
+pub const ANATOMY_FORMAT_VERSION: u32 = 1;
+
+/// Settings of the fit stage (hashed into the cache key; the procedure file may override them).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct FitConfig {
+    /// Control points of each ICS spline.
+    pub ics_control_points: usize,
+    /// Samples stored per ICS curve (u evenly spaced, both ends included).
+    pub ics_samples: usize,
+    /// The port locus starts this far lateral of the sternal border, mm.
+    pub sternal_margin_mm: f64,
+    /// LIMA distance lateral of the left sternal border, mm (anatomy: 10-20 mm).
+    pub lima_offset_mm: f64,
+    /// LIMA depth behind the inner face of the costal cartilages / ribs, mm.
+    pub lima_depth_mm: f64,
+    /// Number of LIMA target points (Azimian Section VI: 10, both ends included).
+    pub lima_points: usize,
+    /// Number of LAD target points on its middle third (Azimian: 5).
+    pub lad_points: usize,
+    /// Body-surface rings every this many mm in z.
+    pub surface_step_mm: f64,
+}
+
+impl Default for FitConfig {
+    fn default() -> Self {
+        FitConfig {
+            ics_control_points: 8,
+            ics_samples: 51,
+            sternal_margin_mm: 5.0,
+            lima_offset_mm: 15.0,
+            lima_depth_mm: 3.0,
+            lima_points: 10,
+            lad_points: 5,
+            surface_step_mm: 10.0,
+        }
+    }
+}
+
+/// Where a target curve came from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Provenance {
+    /// Estimated from the CT by this stage; the string says how.
+    Automatic(String),
+    /// Taken from a markups file (its path).
+    Markups(String),
+}
+
+/// The content of `anatomy.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Anatomy {
+    pub format_version: u32,
+    pub ics: Vec<IcsCurve>,
+    pub reference_lines: Vec<ReferenceLine>,
+    pub lima: Option<TargetCurve>,
+    pub lad: Option<TargetCurve>,
+    pub heart: Option<HeartModel>,
+    pub body: BodySurface,
+    pub abdomen: Option<abdomen::AbdomenModel>,
+    pub warnings: Vec<String>,
+}
+
+impl Anatomy {
+    /// The ICS curve of `side` number `k`, if fitted.
+    pub fn ics(&self, side: Side, k: u8) -> Option<&IcsCurve> {
+        self.ics.iter().find(|c| c.side == side && c.number == k)
+    }
+}
+
+/// Errors of the fit stage.
+#[derive(Debug, thiserror::Error)]
+pub enum FitError {
+    #[error("no intercostal space could be fitted: {0}")]
+    NoIcs(String),
+    #[error("{0}")]
+    Markups(#[from] markups::MarkupsError),
+    #[error("markups file {path}: {reason}")]
+    Targets { path: String, reason: String },
+}
+
+/// Everything the stage reads.
+#[derive(Debug)]
+pub struct FitInput<'a> {
+    pub volume: &'a Volume,
+    pub labels: &'a Array3<u8>,
+    pub ribs: &'a RibsReport,
+    /// Curves from `--targets` (name LIMA / LAD, case-insensitive), with the file's path.
+    pub targets: Option<(String, Vec<markups::NamedPoints>)>,
+    /// Body measurements for the abdominal model (from the procedure file), if that procedure is planned.
+    pub abdomen: Option<abdomen::BodyMeasurements>,
+}
+
+/// Voxel queries in LPS.
+#[derive(Debug, Clone, Copy)]
+pub struct Grid<'a> {
+    pub g: &'a Geometry,
+    pub labels: &'a Array3<u8>,
+    pub hu: &'a Array3<i16>,
+}
+
+impl Grid<'_> {
+    fn index(&self, p: Vec3) -> Option<[usize; 3]> {
+        let f = self.g.lps_to_index(p);
+        let mut idx = [0usize; 3];
+        for a in 0..3 {
+            let r = f[a].round();
+            if r < 0.0 || r >= self.g.dims[a] as f64 {
+                return None;
+            }
+            idx[a] = r as usize;
+        }
+        Some(idx)
+    }
+
+    /// Label at the voxel nearest `p` (0 outside the grid).
+    pub fn label(&self, p: Vec3) -> u8 {
+        self.index(p).map(|[i, j, k]| self.labels[[k, j, i]]).unwrap_or(0)
+    }
+
+    /// HU at the voxel nearest `p` (-1024 outside the grid).
+    pub fn hu(&self, p: Vec3) -> i16 {
+        self.index(p).map(|[i, j, k]| self.hu[[k, j, i]]).unwrap_or(-1024)
+    }
+
+    /// Inside the patient (any label but background and table).
+    pub fn inside_body(&self, p: Vec3) -> bool {
+        let l = self.label(p);
+        l != crate::labels::BACKGROUND && l != crate::labels::TABLE
+    }
+}
+
+/// Run the stage.
+pub fn run(input: &FitInput, config: &FitConfig, progress: &indicatif::ProgressBar) -> Result<Anatomy, FitError> {
+    let grid = Grid { g: &input.volume.geometry, labels: input.labels, hu: &input.volume.hu };
+    let mut warnings = Vec::new();
+    progress.set_length(5);
+    progress.set_message("body surface");
+    let body = surface::body_surface(&grid, config.surface_step_mm);
+    progress.inc(1);
+    progress.set_message("reference lines");
+    let reference_lines = ics::reference_lines(&grid, input.ribs, &body, &mut warnings);
+    progress.inc(1);
+    progress.set_message("intercostal spaces");
+    let ics = ics::fit_all(&grid, input.ribs, &reference_lines, &body, config, &mut warnings);
+    if ics.is_empty() && input.abdomen.is_none() {
+        return Err(FitError::NoIcs(format!(
+            "{} ICS mid-curve(s) from segment, none usable ({})",
+            input.ribs.ics.len(),
+            warnings.join("; ")
+        )));
+    }
+    progress.inc(1);
+    progress.set_message("targets");
+    let mut from_markups: (Option<TargetCurve>, Option<TargetCurve>) = (None, None);
+    if let Some((path, items)) = &input.targets {
+        from_markups = targets::from_markups(path, items, config)?;
+    }
+    let lima = match from_markups.0 {
+        Some(c) => Some(c),
+        None => targets::lima(&grid, &ics, config, &mut warnings),
+    };
+    let heart = targets::heart(&grid, &mut warnings);
+    let lad = match from_markups.1 {
+        Some(c) => Some(c),
+        None => heart.as_ref().and_then(|h| targets::lad(&grid, h, config, &mut warnings)),
+    };
+    progress.inc(1);
+    progress.set_message("abdomen");
+    let abdomen = input.abdomen.as_ref().map(|m| abdomen::model(&grid, input.ribs, &body, m, &mut warnings));
+    progress.inc(1);
+    Ok(Anatomy {
+        format_version: ANATOMY_FORMAT_VERSION,
+        ics,
+        reference_lines,
+        lima,
+        lad,
+        heart,
+        body,
+        abdomen,
+        warnings,
+    })
+}
+
+/// Vector helpers used across the fit modules.
+pub(crate) mod v {
+    use crate::volume::Vec3;
+
+    pub fn sub(a: Vec3, b: Vec3) -> Vec3 {
+        [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+    }
+    pub fn add(a: Vec3, b: Vec3) -> Vec3 {
+        [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+    }
+    pub fn scale(a: Vec3, s: f64) -> Vec3 {
+        [a[0] * s, a[1] * s, a[2] * s]
+    }
+    pub fn norm(a: Vec3) -> f64 {
+        (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt()
+    }
+    pub fn unit(a: Vec3) -> Vec3 {
+        let n = norm(a).max(1e-12);
+        [a[0] / n, a[1] / n, a[2] / n]
+    }
+    pub fn dist(a: Vec3, b: Vec3) -> f64 {
+        norm(sub(a, b))
+    }
+    pub fn lerp(a: Vec3, b: Vec3, t: f64) -> Vec3 {
+        [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, a[2] + (b[2] - a[2]) * t]
+    }
+    /// Closest point on a polyline to `p`, with the segment index and fraction.
+    pub fn closest_on_polyline(line: &[Vec3], p: Vec3) -> Option<(Vec3, f64)> {
+        let mut best: Option<(Vec3, f64)> = None;
+        for w in line.windows(2) {
+            let d = sub(w[1], w[0]);
+            let l2 = crate::volume::dot(d, d);
+            let t = if l2 > 0.0 { (crate::volume::dot(sub(p, w[0]), d) / l2).clamp(0.0, 1.0) } else { 0.0 };
+            let q = lerp(w[0], w[1], t);
+            let dd = dist(q, p);
+            if best.is_none_or(|b| dd < b.1) {
+                best = Some((q, dd));
+            }
+        }
+        if line.len() == 1 {
+            return Some((line[0], dist(line[0], p)));
+        }
+        best
+    }
+}

@@ -1,0 +1,651 @@
+//! CABG targets: the LIMA harvest path, the heart, and the LAD (Azimian et al. Section VI).
+//!
+//! - **LIMA**: not visible on a non-contrast CT, so it is placed where the anatomy puts it: `lima_offset_mm`
+//!   lateral of the left sternal border, `lima_depth_mm` behind the inner (posterior) face of the costal cartilages
+//!   or ribs (where the column passes between two ribs, just in front of the lung), from the level of the 1st to the
+//!   6th left ICS; sampled at `lima_points` evenly spaced points including both ends. Its provenance says so.
+//! - **Heart**: the segment stage's heart label when present; otherwise the soft tissue (-30..250 HU) inside the
+//!   lungs' per-slice convex hull, in front of the spine, opened and reduced to its largest connected part and cut
+//!   above and below where its cross-section falls under 35 % of its largest (the great vessels above, the liver
+//!   below).
+//! - **LAD**: along the anterior interventricular groove. From the heart's long axis (principal axis, turned
+//!   towards the apex, which points left, anterior and inferior), each short-axis slab's groove point is the
+//!   epicardial surface point in the anterior direction turned 25 degrees to the patient's left (the groove lies
+//!   between the right ventricle, the most anterior part, and the left ventricle); where coronary calcification
+//!   (> 130 HU) lies on the surface in that slab, its centroid is used instead. The middle third is sampled at
+//!   `lad_points` points.
+//!
+//! A surgeon's corrected curves (`--targets`, 3D Slicer markups named LIMA / LAD) replace either estimate.
+
+use nalgebra::{Matrix3, SymmetricEigen, Vector3};
+use serde::{Deserialize, Serialize};
+
+use super::ics::IcsCurve;
+use super::markups::NamedPoints;
+use super::v::*;
+use super::{FitConfig, FitError, Grid, Provenance, Spline};
+use crate::labels::{self, Side};
+use crate::volume::{cross, dot, Vec3};
+
+/// A target curve and the target points sampled on it.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TargetCurve {
+    pub name: String,
+    /// The whole curve (ordered polyline, LPS mm), as exported to markups.
+    pub curve: Vec<Vec3>,
+    /// The target points the planner uses.
+    pub targets: Vec<Vec3>,
+    pub provenance: Provenance,
+}
+
+/// The heart as a solid.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct HeartModel {
+    pub centroid: Vec3,
+    pub volume_ml: f64,
+    /// Unit long axis, base to apex.
+    pub long_axis: Vec3,
+    pub apex: Vec3,
+    pub bbox: [Vec3; 2],
+    /// Anterior surface points (for the report and checks), LPS mm.
+    pub anterior_surface: Vec<Vec3>,
+    pub source: String,
+    /// Voxel indices [i, j, k] are not stored; the mask is recomputed from the label map when needed.
+    #[serde(skip)]
+    pub mask: Vec<[usize; 3]>,
+}
+
+fn resample(curve: &[Vec3], n: usize, from: f64, to: f64) -> Option<Vec<Vec3>> {
+    let s = Spline::fit(curve, 6.min(curve.len().max(4))).ok()?;
+    Some((0..n).map(|i| s.point(from + (to - from) * i as f64 / (n.max(2) - 1) as f64)).collect())
+}
+
+/// LIMA / LAD curves from a markups file.
+pub fn from_markups(
+    path: &str,
+    items: &[NamedPoints],
+    config: &FitConfig,
+) -> Result<(Option<TargetCurve>, Option<TargetCurve>), FitError> {
+    let mut lima = None;
+    let mut lad = None;
+    for it in items {
+        let name = it.name.to_ascii_uppercase();
+        let which = if name.contains("LIMA") {
+            1
+        } else if name.contains("LAD") {
+            2
+        } else {
+            continue;
+        };
+        if it.points_lps.len() < 2 {
+            return Err(FitError::Targets {
+                path: path.into(),
+                reason: format!("curve \"{}\" has {} point(s), at least 2 are needed", it.name, it.points_lps.len()),
+            });
+        }
+        let prov = Provenance::Markups(path.into());
+        if which == 1 {
+            let targets = resample(&it.points_lps, config.lima_points, 0.0, 1.0).unwrap_or_default();
+            lima = Some(TargetCurve { name: "LIMA".into(), curve: it.points_lps.clone(), targets, provenance: prov });
+        } else {
+            let targets = resample(&it.points_lps, config.lad_points, 1.0 / 3.0, 2.0 / 3.0).unwrap_or_default();
+            lad = Some(TargetCurve { name: "LAD".into(), curve: it.points_lps.clone(), targets, provenance: prov });
+        }
+    }
+    if lima.is_none() && lad.is_none() {
+        return Err(FitError::Targets { path: path.into(), reason: "no curve named LIMA or LAD".into() });
+    }
+    Ok((lima, lad))
+}
+
+fn is_wall_bone(l: u8) -> bool {
+    labels::rib_of_label(l).is_some() || l == labels::COSTAL_CARTILAGE || l == labels::STERNUM
+}
+
+fn is_lung(l: u8) -> bool {
+    l == labels::LUNG_LEFT || l == labels::LUNG_RIGHT
+}
+
+/// The LIMA estimate.
+pub fn lima(grid: &Grid, ics: &[IcsCurve], config: &FitConfig, warnings: &mut Vec<String>) -> Option<TargetCurve> {
+    let left: Vec<&IcsCurve> = ics.iter().filter(|c| c.side == Side::Left && (1..=6).contains(&c.number)).collect();
+    let top = left.iter().min_by_key(|c| c.number)?;
+    let bottom = left.iter().max_by_key(|c| c.number)?;
+    if top.number != 1 || bottom.number != 6 {
+        warnings.push(format!(
+            "LIMA: left ICS 1 and 6 are needed for its ends; using ICS {} to {}",
+            top.number, bottom.number
+        ));
+    }
+    if top.number == bottom.number {
+        return None;
+    }
+    let (z_hi, z_lo) = (top.point(0.0)[2], bottom.point(0.0)[2]);
+    let steps = ((z_hi - z_lo) / 5.0).ceil().max(2.0) as usize;
+    let mut pts = Vec::new();
+    let mut last_border: Option<f64> = None;
+    let sternum = super::ics::sternum_extents(grid);
+    for s in 0..=steps {
+        let z = z_hi - (z_hi - z_lo) * s as f64 / steps as f64;
+        let border = super::ics::sternal_border(grid, &sternum, z, Side::Left).or(last_border);
+        let Some(border) = border else { continue };
+        last_border = Some(border);
+        let x = border + config.lima_offset_mm;
+        // Walk posteriorly from in front of the body.
+        let step = 0.5 * grid.g.spacing[1];
+        let y0 = grid.g.index_to_lps([0.0, 0.0, 0.0])[1].min(grid.g.index_to_lps([0.0, (grid.g.dims[1] - 1) as f64, 0.0])[1]);
+        let mut y = y0;
+        let mut skin: Option<f64> = None;
+        let mut bone_end: Option<f64> = None;
+        let mut in_bone = false;
+        let mut lung: Option<f64> = None;
+        while y < y0 + grid.g.extent_mm()[1] {
+            let l = grid.label([x, y, z]);
+            if skin.is_none() && grid.inside_body([x, y, z]) {
+                skin = Some(y);
+            }
+            if let Some(sy) = skin {
+                if y - sy > 60.0 {
+                    break;
+                }
+                if is_wall_bone(l) {
+                    in_bone = true;
+                } else if in_bone {
+                    bone_end = Some(y);
+                    break;
+                }
+                if is_lung(l) {
+                    lung = Some(y);
+                    break;
+                }
+            }
+            y += step;
+        }
+        let inner = match (bone_end, lung) {
+            (Some(b), _) => Some(b + config.lima_depth_mm),
+            (None, Some(l)) => Some(l - 1.0),
+            _ => None,
+        };
+        if let Some(yi) = inner {
+            pts.push([x, yi, z]);
+        }
+    }
+    if pts.len() < 3 {
+        warnings.push("LIMA: the inner chest wall was not found beside the sternum".into());
+        return None;
+    }
+    let targets = resample(&pts, config.lima_points, 0.0, 1.0)?;
+    let curve = resample(&pts, 20, 0.0, 1.0)?;
+    Some(TargetCurve {
+        name: "LIMA".into(),
+        curve,
+        targets,
+        provenance: Provenance::Automatic(format!(
+            "anatomical estimate: {:.0} mm lateral of the left sternal border, {:.0} mm behind the inner face of the \
+             costal cartilages, left ICS {} to {} (the vessel itself is not visible on CT)",
+            config.lima_offset_mm, config.lima_depth_mm, top.number, bottom.number
+        )),
+    })
+}
+
+/// Segment the heart (or take the segment stage's label).
+pub fn heart(grid: &Grid, warnings: &mut Vec<String>) -> Option<HeartModel> {
+    let g = grid.g;
+    let [ni, nj, nk] = g.dims;
+    let mut mask: Vec<[usize; 3]> = Vec::new();
+    for ((k, j, i), &l) in grid.labels.indexed_iter() {
+        if l == labels::HEART {
+            mask.push([i, j, k]);
+        }
+    }
+    let mut source = "segment stage's heart label".to_string();
+    let min_voxels = (100_000.0 / g.voxel_volume_mm3()) as usize; // 100 ml
+    if mask.len() < min_voxels {
+        source = "soft tissue between the lungs, opened, largest part, cut at 35 % of the largest cross-section".into();
+        mask = estimate_heart(grid);
+    }
+    if mask.len() < min_voxels {
+        warnings.push(format!(
+            "heart not found ({:.0} ml of candidate tissue, at least 100 ml expected)",
+            mask.len() as f64 * g.voxel_volume_mm3() / 1000.0
+        ));
+        return None;
+    }
+    let pts: Vec<Vec3> = mask.iter().map(|&[i, j, k]| g.index_to_lps([i as f64, j as f64, k as f64])).collect();
+    let n = pts.len() as f64;
+    let mut c = [0.0; 3];
+    for p in &pts {
+        for a in 0..3 {
+            c[a] += p[a] / n;
+        }
+    }
+    let mut cov = Matrix3::<f64>::zeros();
+    for p in &pts {
+        let d = Vector3::new(p[0] - c[0], p[1] - c[1], p[2] - c[2]);
+        cov += d * d.transpose() / n;
+    }
+    let eig = SymmetricEigen::new(cov);
+    let mut imax = 0;
+    for a in 1..3 {
+        if eig.eigenvalues[a] > eig.eigenvalues[imax] {
+            imax = a;
+        }
+    }
+    let e = eig.eigenvectors.column(imax);
+    let mut axis = unit([e[0], e[1], e[2]]);
+    // Apex points left, anterior, inferior: +x, -y, -z in LPS.
+    if dot(axis, unit([1.0, -1.0, -1.0])) < 0.0 {
+        axis = scale(axis, -1.0);
+    }
+    let mut proj: Vec<(f64, usize)> = pts.iter().enumerate().map(|(n, p)| (dot(sub(*p, c), axis), n)).collect();
+    proj.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let top = (proj.len() / 200).max(1);
+    let mut apex = [0.0; 3];
+    for &(_, idx) in &proj[..top] {
+        for a in 0..3 {
+            apex[a] += pts[idx][a] / top as f64;
+        }
+    }
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in &pts {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let _ = (ni, nj, nk);
+    let mut model = HeartModel {
+        centroid: c,
+        volume_ml: n * g.voxel_volume_mm3() / 1000.0,
+        long_axis: axis,
+        apex,
+        bbox: [lo, hi],
+        anterior_surface: vec![],
+        source,
+        mask,
+    };
+    model.anterior_surface = anterior_surface(grid, &model);
+    Some(model)
+}
+
+fn in_mask(set: &std::collections::HashSet<[usize; 3]>, g: &crate::volume::Geometry, p: Vec3) -> bool {
+    let f = g.lps_to_index(p);
+    let idx = [f[0].round(), f[1].round(), f[2].round()];
+    if idx.iter().zip(g.dims).any(|(v, d)| *v < 0.0 || *v >= d as f64) {
+        return false;
+    }
+    set.contains(&[idx[0] as usize, idx[1] as usize, idx[2] as usize])
+}
+
+fn anterior_surface(grid: &Grid, h: &HeartModel) -> Vec<Vec3> {
+    let set: std::collections::HashSet<[usize; 3]> = h.mask.iter().copied().collect();
+    let g = grid.g;
+    let mut out = Vec::new();
+    let step_z = 5.0;
+    let mut z = h.bbox[0][2];
+    while z <= h.bbox[1][2] {
+        let mut x = h.bbox[0][0];
+        while x <= h.bbox[1][0] {
+            let mut y = h.bbox[0][1] - 2.0;
+            while y <= h.bbox[1][1] {
+                if in_mask(&set, g, [x, y, z]) {
+                    out.push([x, y, z]);
+                    break;
+                }
+                y += 0.5 * g.spacing[1];
+            }
+            x += 5.0;
+        }
+        z += step_z;
+    }
+    out
+}
+
+fn estimate_heart(grid: &Grid) -> Vec<[usize; 3]> {
+    let g = grid.g;
+    let [ni, nj, nk] = g.dims;
+    // Per slice: candidates inside the lungs' convex hull, in front of the spine.
+    let mut cand = ndarray::Array3::<u8>::zeros((nk, nj, ni));
+    let mut area = vec![0usize; nk];
+    for k in 0..nk {
+        let mut lung_pts: Vec<[f64; 2]> = Vec::new();
+        let mut spine_front = f64::INFINITY;
+        for j in 0..nj {
+            for i in 0..ni {
+                let l = grid.labels[[k, j, i]];
+                if is_lung(l) {
+                    lung_pts.push([i as f64, j as f64]);
+                }
+                if labels::is_spine(l) {
+                    spine_front = spine_front.min(j as f64);
+                }
+            }
+        }
+        if lung_pts.len() < 200 {
+            continue;
+        }
+        let hull = convex_hull(&lung_pts);
+        for j in 0..nj {
+            if j as f64 >= spine_front {
+                continue;
+            }
+            for i in 0..ni {
+                let l = grid.labels[[k, j, i]];
+                let hu = grid.hu[[k, j, i]];
+                if !is_lung(l)
+                    && !is_wall_bone(l)
+                    && !labels::is_spine(l)
+                    && (-30..=250).contains(&hu)
+                    && inside_hull(&hull, [i as f64, j as f64])
+                {
+                    cand[[k, j, i]] = 1;
+                    area[k] += 1;
+                }
+            }
+        }
+    }
+    // Opening (erode then dilate) with a small in-plane cross, 3 voxels, to detach thin connections.
+    let r = ((4.0 / g.spacing[0]).round() as usize).max(1);
+    let eroded = morph2d(&cand, r, true);
+    let opened = morph2d(&eroded, r, false);
+    let opened = ndarray::Zip::from(&opened).and(&cand).map_collect(|a, b| a & b);
+    // Largest 6-connected component.
+    let comp = largest_component(&opened);
+    // Cut at 35 % of the largest cross-section, walking out from it.
+    let mut carea = vec![0usize; nk];
+    for &[_, _, k] in &comp {
+        carea[k] += 1;
+    }
+    let Some((kmax, &amax)) = carea.iter().enumerate().max_by_key(|(_, a)| **a) else { return vec![] };
+    let thr = (amax as f64 * 0.35) as usize;
+    let mut lo = kmax;
+    while lo > 0 && carea[lo - 1] >= thr {
+        lo -= 1;
+    }
+    let mut hi = kmax;
+    while hi + 1 < nk && carea[hi + 1] >= thr {
+        hi += 1;
+    }
+    comp.into_iter().filter(|&[_, _, k]| k >= lo && k <= hi).collect()
+}
+
+/// In-plane erosion (`erode`) or dilation with a (2r+1)^2 square, separably, within each slice's bounding box of
+/// set voxels (expanded by r), in parallel over slices.
+fn morph2d(m: &ndarray::Array3<u8>, r: usize, erode: bool) -> ndarray::Array3<u8> {
+    use rayon::prelude::*;
+    let (nk, nj, ni) = m.dim();
+    let mut out = ndarray::Array3::<u8>::zeros((nk, nj, ni));
+    let src = m.as_slice().expect("contiguous");
+    out.as_slice_mut().expect("contiguous").par_chunks_mut(nj * ni).enumerate().for_each(|(k, dst)| {
+        let sl = &src[k * nj * ni..(k + 1) * nj * ni];
+        let (mut j0, mut j1, mut i0, mut i1) = (usize::MAX, 0, usize::MAX, 0);
+        for j in 0..nj {
+            for i in 0..ni {
+                if sl[j * ni + i] != 0 {
+                    j0 = j0.min(j);
+                    j1 = j1.max(j);
+                    i0 = i0.min(i);
+                    i1 = i1.max(i);
+                }
+            }
+        }
+        if j0 == usize::MAX {
+            return;
+        }
+        let (j0, j1) = (j0.saturating_sub(r), (j1 + r).min(nj - 1));
+        let (i0, i1) = (i0.saturating_sub(r), (i1 + r).min(ni - 1));
+        let get = |j: isize, i: isize| -> u8 {
+            if j < 0 || i < 0 || j >= nj as isize || i >= ni as isize {
+                0
+            } else {
+                sl[j as usize * ni + i as usize]
+            }
+        };
+        let (w, h) = (i1 - i0 + 1, j1 - j0 + 1);
+        let mut tmp = vec![0u8; w * h];
+        let ri = r as isize;
+        for j in 0..h {
+            for i in 0..w {
+                let (jj, ii) = ((j + j0) as isize, (i + i0) as isize);
+                let mut v = if erode { 1 } else { 0 };
+                for d in -ri..=ri {
+                    let x = get(jj, ii + d);
+                    if erode && x == 0 {
+                        v = 0;
+                        break;
+                    }
+                    if !erode && x != 0 {
+                        v = 1;
+                        break;
+                    }
+                }
+                tmp[j * w + i] = v;
+            }
+        }
+        for j in 0..h {
+            for i in 0..w {
+                let mut v = if erode { 1 } else { 0 };
+                for d in -ri..=ri {
+                    let jj = j as isize + d;
+                    // Outside the expanded box every voxel is unset, for erosion and dilation alike.
+                    let x = if jj < 0 || jj >= h as isize { 0 } else { tmp[jj as usize * w + i] };
+                    if erode && x == 0 {
+                        v = 0;
+                        break;
+                    }
+                    if !erode && x != 0 {
+                        v = 1;
+                        break;
+                    }
+                }
+                dst[(j + j0) * ni + i + i0] = v;
+            }
+        }
+    });
+    out
+}
+
+fn largest_component(m: &ndarray::Array3<u8>) -> Vec<[usize; 3]> {
+    let (nk, nj, ni) = m.dim();
+    let mut seen = ndarray::Array3::<u8>::zeros((nk, nj, ni));
+    let mut best: Vec<[usize; 3]> = Vec::new();
+    for k in 0..nk {
+        for j in 0..nj {
+            for i in 0..ni {
+                if m[[k, j, i]] == 0 || seen[[k, j, i]] == 1 {
+                    continue;
+                }
+                let mut comp = Vec::new();
+                let mut stack = vec![[i, j, k]];
+                seen[[k, j, i]] = 1;
+                while let Some([x, y, z]) = stack.pop() {
+                    comp.push([x, y, z]);
+                    let nb = [
+                        (x as isize - 1, y as isize, z as isize),
+                        (x as isize + 1, y as isize, z as isize),
+                        (x as isize, y as isize - 1, z as isize),
+                        (x as isize, y as isize + 1, z as isize),
+                        (x as isize, y as isize, z as isize - 1),
+                        (x as isize, y as isize, z as isize + 1),
+                    ];
+                    for (a, b, c) in nb {
+                        if a < 0 || b < 0 || c < 0 || a >= ni as isize || b >= nj as isize || c >= nk as isize {
+                            continue;
+                        }
+                        let (a, b, c) = (a as usize, b as usize, c as usize);
+                        if m[[c, b, a]] == 1 && seen[[c, b, a]] == 0 {
+                            seen[[c, b, a]] = 1;
+                            stack.push([a, b, c]);
+                        }
+                    }
+                }
+                if comp.len() > best.len() {
+                    best = comp;
+                }
+            }
+        }
+    }
+    best
+}
+
+/// Convex hull (Andrew's monotone chain), counter-clockwise.
+fn convex_hull(pts: &[[f64; 2]]) -> Vec<[f64; 2]> {
+    let mut p = pts.to_vec();
+    p.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
+    p.dedup();
+    if p.len() < 3 {
+        return p;
+    }
+    let cr = |o: [f64; 2], a: [f64; 2], b: [f64; 2]| (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
+    let mut lower: Vec<[f64; 2]> = Vec::new();
+    for &q in &p {
+        while lower.len() >= 2 && cr(lower[lower.len() - 2], lower[lower.len() - 1], q) <= 0.0 {
+            lower.pop();
+        }
+        lower.push(q);
+    }
+    let mut upper: Vec<[f64; 2]> = Vec::new();
+    for &q in p.iter().rev() {
+        while upper.len() >= 2 && cr(upper[upper.len() - 2], upper[upper.len() - 1], q) <= 0.0 {
+            upper.pop();
+        }
+        upper.push(q);
+    }
+    lower.pop();
+    upper.pop();
+    lower.extend(upper);
+    lower
+}
+
+fn inside_hull(h: &[[f64; 2]], q: [f64; 2]) -> bool {
+    if h.len() < 3 {
+        return false;
+    }
+    (0..h.len()).all(|i| {
+        let (a, b) = (h[i], h[(i + 1) % h.len()]);
+        (b[0] - a[0]) * (q[1] - a[1]) - (b[1] - a[1]) * (q[0] - a[0]) >= 0.0
+    })
+}
+
+/// The LAD estimate on a heart.
+pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<String>) -> Option<TargetCurve> {
+    let set: std::collections::HashSet<[usize; 3]> = h.mask.iter().copied().collect();
+    let g = grid.g;
+    let a = h.long_axis;
+    // Extent along the axis.
+    let (mut tmin, mut tmax) = (f64::INFINITY, f64::NEG_INFINITY);
+    for &[i, j, k] in &h.mask {
+        let t = dot(sub(g.index_to_lps([i as f64, j as f64, k as f64]), h.centroid), a);
+        tmin = tmin.min(t);
+        tmax = tmax.max(t);
+    }
+    // In-plane anterior direction (-y projected), turned 25 degrees towards the patient's left about the axis.
+    let ant = unit(sub([0.0, -1.0, 0.0], scale(a, dot([0.0, -1.0, 0.0], a))));
+    let left = cross(a, ant);
+    let left = if dot(left, [1.0, 0.0, 0.0]) < 0.0 { scale(left, -1.0) } else { left };
+    let ang = 25f64.to_radians();
+    let dir = unit(add(scale(ant, ang.cos()), scale(left, ang.sin())));
+    let mut pts = Vec::new();
+    let mut used_calcium = 0;
+    let n = 24;
+    for s in 0..=n {
+        let t = tmin + (tmax - tmin) * (0.12 + 0.83 * s as f64 / n as f64);
+        let o = add(h.centroid, scale(a, t));
+        // March outward along dir to the last heart voxel.
+        let mut r = 0.0;
+        let mut last = None;
+        while r < 120.0 {
+            let p = add(o, scale(dir, r));
+            if in_mask(&set, g, p) {
+                last = Some(p);
+            }
+            r += 0.5 * g.spacing[0];
+        }
+        let Some(surf) = last else { continue };
+        // Calcification within 8 mm of the surface point, outside the mask, in this slab.
+        let mut calc = [0.0; 3];
+        let mut nc = 0.0;
+        let rr = 8.0;
+        let st = g.spacing[0].max(1.0);
+        let mut dx = -rr;
+        while dx <= rr {
+            let mut dy = -rr;
+            while dy <= rr {
+                let mut dz = -rr;
+                while dz <= rr {
+                    let p = add(surf, [dx, dy, dz]);
+                    if dx * dx + dy * dy + dz * dz <= rr * rr && grid.hu(p) > 130 && !is_wall_bone(grid.label(p)) {
+                        for c in 0..3 {
+                            calc[c] += p[c];
+                        }
+                        nc += 1.0;
+                    }
+                    dz += st;
+                }
+                dy += st;
+            }
+            dx += st;
+        }
+        if nc >= 3.0 {
+            used_calcium += 1;
+            pts.push(scale(calc, 1.0 / nc));
+        } else {
+            pts.push(add(surf, scale(dir, 2.0)));
+        }
+    }
+    if pts.len() < 4 {
+        warnings.push("LAD: the anterior surface of the heart was not found".into());
+        return None;
+    }
+    let curve = resample(&pts, 20, 0.0, 1.0)?;
+    let targets = resample(&pts, config.lad_points, 1.0 / 3.0, 2.0 / 3.0)?;
+    Some(TargetCurve {
+        name: "LAD".into(),
+        curve,
+        targets,
+        provenance: Provenance::Automatic(format!(
+            "anterior interventricular groove estimated on the heart ({}); coronary calcification guided {} of {} points",
+            h.source,
+            used_calcium,
+            pts.len()
+        )),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn hull_contains_interior_not_exterior() {
+        let pts = vec![[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0], [5.0, 5.0], [2.0, 8.0]];
+        let h = convex_hull(&pts);
+        assert_eq!(h.len(), 4);
+        assert!(inside_hull(&h, [5.0, 5.0]));
+        assert!(inside_hull(&h, [0.0, 5.0]));
+        assert!(!inside_hull(&h, [11.0, 5.0]));
+        assert!(!inside_hull(&h, [-0.1, -0.1]));
+    }
+
+    #[test]
+    fn largest_component_and_opening() {
+        let mut m = ndarray::Array3::<u8>::zeros((3, 20, 20));
+        for k in 0..3 {
+            for j in 2..12 {
+                for i in 2..12 {
+                    m[[k, j, i]] = 1;
+                }
+            }
+        }
+        m[[1, 15, 15]] = 1;
+        assert_eq!(largest_component(&m).len(), 300);
+        let e = morph2d(&m, 1, true);
+        assert_eq!(e[[1, 15, 15]], 0, "a lone voxel is eroded");
+        assert_eq!(e[[1, 2, 2]], 0, "an edge voxel is eroded");
+        assert_eq!(e[[1, 3, 3]], 1, "one voxel in from the edge survives a radius-1 square");
+        assert_eq!(e[[1, 5, 5]], 1);
+        let d = morph2d(&e, 1, false);
+        assert_eq!(d[[1, 5, 5]], 1);
+    }
+}

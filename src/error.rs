@@ -16,6 +16,8 @@ pub fn exit_code(err: &anyhow::Error) -> i32 {
         if cause.downcast_ref::<crate::ingest::IngestError>().is_some()
             || cause.downcast_ref::<crate::nifti::NiftiError>().is_some()
             || cause.downcast_ref::<toml::de::Error>().is_some()
+            || cause.downcast_ref::<crate::procedure::ProcedureError>().is_some()
+            || cause.downcast_ref::<crate::fit::FitError>().is_some()
         {
             return EXIT_INPUT;
         }

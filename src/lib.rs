@@ -13,3 +13,5 @@ pub mod pipeline;
 pub mod segment;
 pub mod volume;
 pub mod fit;
+pub mod render;
+pub mod procedure;

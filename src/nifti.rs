@@ -255,22 +255,60 @@ impl NiftiImage {
     }
 }
 
-/// Read a `.nii` or `.nii.gz` file.
-pub fn read(path: &std::path::Path) -> Result<NiftiImage, NiftiError> {
+fn read_bytes(path: &std::path::Path) -> Result<Vec<u8>, NiftiError> {
     let p = path.display().to_string();
     let io = |source| NiftiError::Io { path: p.clone(), source };
     let raw = std::fs::read(path).map_err(io)?;
-    let bytes = if raw.starts_with(&[0x1f, 0x8b]) {
-        let mut v = Vec::new();
+    Ok(if raw.starts_with(&[0x1f, 0x8b]) {
+        let mut v = Vec::with_capacity(raw.len() * 4);
         flate2::read::MultiGzDecoder::new(&raw[..]).read_to_end(&mut v).map_err(io)?;
         v
     } else {
         raw
-    };
-    decode(&bytes).map_err(|reason| match reason {
-        DecodeFail::Format(reason) => NiftiError::Format { path: p.clone(), reason },
-        DecodeFail::DataType(code) => NiftiError::DataType { path: p.clone(), code },
     })
+}
+
+fn fail(path: &std::path::Path, f: DecodeFail) -> NiftiError {
+    let p = path.display().to_string();
+    match f {
+        DecodeFail::Format(reason) => NiftiError::Format { path: p, reason },
+        DecodeFail::DataType(code) => NiftiError::DataType { path: p, code },
+    }
+}
+
+/// Read a `.nii` or `.nii.gz` file.
+pub fn read(path: &std::path::Path) -> Result<NiftiImage, NiftiError> {
+    let bytes = read_bytes(path)?;
+    decode(&bytes).map_err(|f| fail(path, f))
+}
+
+/// Read a uint8 label map as its LPS geometry and an `[k, j, i]` array, without a float copy.
+pub fn read_labels(path: &std::path::Path) -> Result<(Geometry, ndarray::Array3<u8>), NiftiError> {
+    let bytes = read_bytes(path)?;
+    // Decode the header alone (no data) to get the geometry.
+    let mut head = bytes[..bytes.len().min(352)].to_vec();
+    if head.len() >= 348 {
+        // Pretend the image has one voxel so that the header parses without the data.
+        for a in 0..7 {
+            head[42 + 2 * a..44 + 2 * a].copy_from_slice(&1i16.to_le_bytes());
+        }
+        head.resize(352 + 8, 0);
+    }
+    let mut hdr = decode(&head).map_err(|f| fail(path, f))?;
+    if hdr.datatype != DT_UINT8 {
+        return Err(NiftiError::DataType { path: path.display().to_string(), code: hdr.datatype });
+    }
+    let i16_at = |o: usize| i16::from_le_bytes([bytes[o], bytes[o + 1]]);
+    hdr.dims = [i16_at(42).max(1) as usize, i16_at(44).max(1) as usize, i16_at(46).max(1) as usize];
+    let geometry = hdr.geometry().ok_or_else(|| fail(path, DecodeFail::Format("no sform or qform".into())))?;
+    let off = f32::from_le_bytes([bytes[108], bytes[109], bytes[110], bytes[111]]) as usize;
+    let n = geometry.len();
+    if bytes.len() < off + n {
+        return Err(fail(path, DecodeFail::Format(format!("{} data bytes, {} needed", bytes.len().saturating_sub(off), n))));
+    }
+    let arr = ndarray::Array3::from_shape_vec(geometry.shape(), bytes[off..off + n].to_vec())
+        .map_err(|e| fail(path, DecodeFail::Format(e.to_string())))?;
+    Ok((geometry, arr))
 }
 
 enum DecodeFail {
@@ -415,6 +453,19 @@ mod tests {
             assert!((back.origin[a] - g.origin[a]).abs() < 1e-4);
             assert!((back.spacing[a] - g.spacing[a]).abs() < 1e-5);
         }
+    }
+
+    #[test]
+    fn label_maps_read_back_as_u8() {
+        let g = geometry();
+        let labels: Vec<u8> = (0..g.len()).map(|v| (v % 251) as u8).collect();
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("l.nii.gz");
+        std::fs::write(&p, encode_nii_gz(&g, &labels, "labels")).unwrap();
+        let (g2, arr) = read_labels(&p).unwrap();
+        assert_eq!(g2.dims, g.dims);
+        assert_eq!(arr.as_slice().unwrap(), &labels[..]);
+        assert!((g2.origin[0] - g.origin[0]).abs() < 1e-3);
     }
 
     #[test]

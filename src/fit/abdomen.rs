@@ -25,6 +25,7 @@ use crate::volume::Vec3;
 
 /// The body measurements of Song et al., mm (procedure file `[abdomen]`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct BodyMeasurements {
     /// Height H.
     pub h_mm: f64,

@@ -19,6 +19,7 @@
 pub mod abdomen;
 pub mod ics;
 pub mod markups;
+pub mod qc;
 pub mod spline;
 pub mod surface;
 pub mod targets;
@@ -40,7 +41,7 @@ pub const ANATOMY_FORMAT_VERSION: u32 = 1;
 
 /// Settings of the fit stage (hashed into the cache key; the procedure file may override them).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct FitConfig {
     /// Control points of each ICS spline.
     pub ics_control_points: usize,

@@ -1,6 +1,12 @@
 //! segment: body, lungs, bone, every rib labelled left/right 1-12, sternum, spine, and the intercostal spaces.
 //!
-//! (Interface pinned on main; the implementation is being written on the `segment` branch.)
+//! The stage runs classical image processing only (see the submodules): [`tissue`] (body, lungs, bone masks),
+//! [`spine`] (the vertebral column traced per slice), [`ribs`] (rib objects split from the spine, sternum, scapulae
+//! and clavicles, and numbered by their level along the spine with explicit anchors), [`ics`] (intercostal mid-curves
+//! and chest-wall regions) and [`qc`] (the quick-look picture). It does no file I/O: the pipeline runner writes
+//! `labels.nii.gz`, `ribs.json` and `qc.png` from the returned [`Segmentation`].
+//!
+//! Deliberately not done: organs other than the lungs, per-vertebra labels, oblique (non axis-aligned) grids.
 
 use ndarray::Array3;
 use serde::{Deserialize, Serialize};
@@ -12,8 +18,23 @@ use crate::volume::Vec3;
 pub const RIBS_FORMAT_VERSION: u32 = 1;
 
 /// Tunable settings of the stage (hashed into the cache key).
-#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
-pub struct SegmentConfig {}
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
+pub struct SegmentConfig {
+    /// Bone hysteresis: strong core threshold, HU.
+    pub bone_strong_hu: i16,
+    /// Bone hysteresis: weak threshold the core is grown into, HU.
+    pub bone_weak_hu: i16,
+    /// When neither rib 1 nor rib 12 can be proven in the field of view, still number the ribs (from the lowest rib
+    /// as 12, with a warning and low confidence) rather than leaving them unnumbered.
+    pub number_unanchored: bool,
+}
+
+impl Default for SegmentConfig {
+    fn default() -> Self {
+        SegmentConfig { bone_strong_hu: 200, bone_weak_hu: 130, number_unanchored: true }
+    }
+}
 
 /// One rib as found.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -61,4 +82,453 @@ pub struct Segmentation {
     pub report: RibsReport,
     /// The quick-look picture (`qc.png`).
     pub qc: image::RgbImage,
+}
+
+pub mod ics;
+pub mod morph;
+pub mod qc;
+pub mod ribs;
+pub mod spine;
+pub mod tissue;
+
+use rayon::prelude::*;
+
+use crate::labels;
+use crate::volume::Volume;
+use morph::Dims;
+use ribs::{Anchor, Kind, SPINE_ID};
+use tissue::{BODY, BONE, LUNG};
+
+/// Errors of the segment stage.
+#[derive(Debug, thiserror::Error)]
+pub enum SegmentError {
+    #[error("volume too small to segment: {0}")]
+    TooSmall(String),
+    #[error("the grid is not axis-aligned (axes {0:?}); resample to an axial grid first")]
+    Oblique([[f64; 3]; 3]),
+    #[error("no spine found: {0}")]
+    NoSpine(String),
+}
+
+/// Run the stage: label map, rib/ICS report and QC picture for `volume`.
+pub fn run(
+    volume: &Volume,
+    config: &SegmentConfig,
+    progress: &indicatif::ProgressBar,
+) -> Result<Segmentation, SegmentError> {
+    let g = &volume.geometry;
+    let [ni, nj, nk] = g.dims;
+    if ni < 32 || nj < 32 || nk < 3 {
+        return Err(SegmentError::TooSmall(format!("{ni}x{nj}x{nk}")));
+    }
+    for a in 0..3 {
+        let dom = g.axes[a][a].abs();
+        if dom < 0.999 {
+            return Err(SegmentError::Oblique(g.axes));
+        }
+    }
+    let hu = volume.hu.as_slice().expect("standard layout");
+    let d = Dims { ni, nj, nk };
+    let f = ribs::Frame {
+        d,
+        di: g.spacing[0],
+        dj: g.spacing[1],
+        dk: g.spacing[2],
+        sx: g.axes[0][0].signum(),
+        sy: g.axes[1][1].signum(),
+        geom: g.clone(),
+    };
+    progress.set_length(8);
+    let mut warnings = Vec::new();
+
+    let dbg = std::env::var_os("PORTPLAN_DEBUG").is_some();
+    let t0 = std::time::Instant::now();
+    let tick = |what: &str| {
+        if dbg {
+            eprintln!("  {what}: {:.2?}", t0.elapsed());
+        }
+    };
+    let mut cls = vec![0u8; d.len()];
+    tissue::body(hu, d, f.di, &mut cls);
+    tick("tissue::body");
+    progress.inc(1);
+    let voxel_ml = g.voxel_volume_mm3() / 1000.0;
+    let n_lung = tissue::lungs(hu, d, voxel_ml, &mut cls);
+    tick("tissue::lungs");
+    if n_lung == 0 {
+        warnings.push("no lungs found in the field of view".to_string());
+    }
+    progress.inc(1);
+    tissue::bone(hu, d, f.di, f.dj, config.bone_strong_hu, config.bone_weak_hu, &mut cls);
+    tick("tissue::bone");
+    progress.inc(1);
+    let sp = spine::trace(&cls, d, f.di, f.dj, f.dk, f.sy)
+        .ok_or_else(|| SegmentError::NoSpine("no midline bone behind the body centre in 3 slices".into()))?;
+    let rp = ribs::RibParams::default();
+    ribs::mark_zone(&mut cls, &f, &sp, &rp);
+    tick("ribs::mark_zone");
+    tissue::near_lung(&mut cls, d, f.di, f.dj, 18.0, 0.4);
+    tick("tissue::near_lung");
+    progress.inc(1);
+
+    // Chest axis: a vertical line in front of the vertebral bodies, at the lungs' mean depth (80 mm without lungs).
+    let n = d.slice_len();
+    let (sj, cnt) = cls
+        .par_chunks(n)
+        .enumerate()
+        .map(|(k, c)| {
+            let (mut s, mut m) = (0.0f64, 0usize);
+            for (p, &v) in c.iter().enumerate() {
+                if v & LUNG != 0 {
+                    s += sp.ya[k] - (p / ni) as f64;
+                    m += 1;
+                }
+            }
+            (s, m)
+        })
+        .reduce(|| (0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+    let off = if cnt > 1000 { sj / cnt as f64 } else { 80.0 / f.dj * f.sy };
+    let axis = ribs::Axis { off };
+
+    let objs = ribs::find_objects(&cls, &f, &sp, &rp);
+    tick("ribs::find_objects");
+    progress.inc(1);
+    let n_seeds = objs.obj.iter().filter(|&&o| o != SPINE_ID).copied().max().unwrap_or(0) as usize;
+    let _ = n_seeds;
+    let mut info = ribs::describe(&objs, &cls, &f, &sp, &axis, objs.n);
+    let vox = g.voxel_volume_mm3();
+    classify(&mut info, &objs, vox);
+    let slope = ribs::rib_slope(&info);
+    if dbg {
+        for o in info.iter().filter(|o| o.kind != Kind::Rib && o.count as f64 * vox > 2000.0) {
+            eprintln!(
+                "obj {} {:?} {:?} ml {:.1} dx {:.0} dp {:.0} bbox {:?}",
+                o.id,
+                o.kind,
+                o.side,
+                o.count as f64 * vox / 1000.0,
+                o.mean_dx,
+                o.mean_dp,
+                o.bbox_lps
+            );
+        }
+    }
+    tick("ribs::rib_slope");
+    progress.inc(1);
+
+    // Numbering per side.
+    let z_of = |k: f64| f.lps(0.0, 0.0, k)[2];
+    let (fov_bottom, fov_top) = {
+        let (a, b) = (z_of(0.0), z_of((nk - 1) as f64));
+        (a.min(b), a.max(b))
+    };
+    let mut numbered: Vec<(usize, Side, Option<u8>, f64, String)> = Vec::new();
+    let mut side_levels: Vec<(Side, Vec<(u8, f64)>, f64)> = Vec::new();
+    for side in Side::BOTH {
+        let cands = ribs::candidates(&info, side, slope, rp.zone_half_width + 12.0);
+        if cands.is_empty() {
+            warnings.push(format!("no {} ribs found", side.name()));
+            continue;
+        }
+        let (ord, gap) = ribs::ordinals(&cands);
+        let top = &cands[0];
+        let bot = cands.last().unwrap();
+        // Rib 1 is proven either by free field above the highest rib, or by the highest rib's anterior end meeting the
+        // manubrium just below the jugular notch (rib 2 meets the sternum at the sternal angle, 3-5 cm lower).
+        let by_space = top.reaches_spine && fov_top - top.z_top >= 25.0;
+        let by_manubrium = match (objs.sternum_top, cands.get(1)) {
+            (Some(st), Some(second)) => {
+                top.reaches_spine
+                    && fov_top - st >= 8.0
+                    && top.z_anterior >= st - 40.0
+                    && top.z_anterior <= st + 15.0
+                    && second.z_anterior < top.z_anterior - 5.0
+            }
+            _ => false,
+        };
+        if dbg {
+            eprintln!(
+                "{} top rib: by_space {by_space} by_manubrium {by_manubrium} (sternum top {:?}, anterior end {:.0})",
+                side.name(),
+                objs.sternum_top,
+                top.z_anterior
+            );
+        }
+        let top_ok = by_space || by_manubrium;
+        let bot_ok = bot.reaches_spine && bot.z_bottom - fov_bottom >= 30.0;
+        let last = *ord.last().unwrap();
+        let (anchor, first_number) = if top_ok {
+            if bot_ok && last + 1 != 12 {
+                warnings.push(format!(
+                    "{} side: counted {} rib levels from rib 1 to the lowest rib (12 expected): a rib may be missed \
+                     or merged, or the patient has {} ribs",
+                    side.name(),
+                    last + 1,
+                    last + 1
+                ));
+            }
+            (Anchor::Rib1, 1)
+        } else if bot_ok {
+            warnings.push(format!(
+                "{} side: rib 1 not provably in the field of view: numbered from the 12th rib upwards (assumes 12 \
+                 ribs)",
+                side.name()
+            ));
+            (Anchor::Rib12, 12 - last)
+        } else {
+            warnings.push(format!(
+                "{} side: neither rib 1 nor rib 12 is provably in the field of view{}",
+                side.name(),
+                if config.number_unanchored {
+                    ": numbered from the lowest rib seen as 12, UNVERIFIED"
+                } else {
+                    ": ribs left unnumbered"
+                }
+            ));
+            (Anchor::Unverified, 12 - last)
+        };
+        let mut lv = Vec::new();
+        for (c, &o) in cands.iter().zip(&ord) {
+            let num = first_number + o;
+            let (number, conf, reason) = match anchor {
+                Anchor::Rib1 => (
+                    num,
+                    if by_space { 0.9 } else { 0.8 },
+                    if by_space {
+                        format!(
+                            "level {} counted down from rib 1 (the highest rib, head at the spine, {:.0} mm of field \
+                             above it with no rib)",
+                            o + 1,
+                            fov_top - top.z_top
+                        )
+                    } else {
+                        format!(
+                            "level {} counted down from rib 1 (the highest rib reaching the spine; its anterior end \
+                             meets the manubrium {:.0} mm below the jugular notch)",
+                            o + 1,
+                            objs.sternum_top.unwrap_or(0.0) - top.z_anterior
+                        )
+                    },
+                ),
+                Anchor::Rib12 => (
+                    num,
+                    0.6,
+                    format!(
+                        "counted up from the lowest rib taken as rib 12 ({:.0} mm of field below it)",
+                        bot.z_bottom - fov_bottom
+                    ),
+                ),
+                Anchor::Unverified => (num, 0.25, "UNVERIFIED: counted up from the lowest rib seen, assumed 12".into()),
+            };
+            let valid = (1..=12).contains(&number) && (anchor != Anchor::Unverified || config.number_unanchored);
+            if !(1..=12).contains(&number) {
+                warnings.push(format!(
+                    "{} rib at level {:.0} mm would be number {number}: left unnumbered",
+                    side.name(),
+                    c.level
+                ));
+            }
+            let nb = if valid { Some(number as u8) } else { None };
+            if let Some(nn) = nb {
+                lv.push((nn, c.level));
+            }
+            for &m in &c.members {
+                numbered.push((m, side, nb, conf, reason.clone()));
+            }
+        }
+        side_levels.push((side, lv, gap));
+    }
+    // Left/right agreement: rib k on both sides at the same level.
+    let mut lr_bad = false;
+    if side_levels.len() == 2 {
+        let (l, r) = (&side_levels[0].1, &side_levels[1].1);
+        let gap = 0.5 * (side_levels[0].2 + side_levels[1].2);
+        let mut diffs: Vec<f64> = Vec::new();
+        for (nl, zl) in l {
+            if let Some((_, zr)) = r.iter().find(|(nr, _)| nr == nl) {
+                diffs.push(zl - zr);
+            }
+        }
+        diffs.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        if let Some(&md) = diffs.get(diffs.len() / 2) {
+            if md.abs() > 0.5 * gap {
+                lr_bad = true;
+                warnings.push(format!(
+                    "left and right rib numbers disagree: left rib k sits {md:.0} mm from right rib k (rib spacing \
+                     {gap:.0} mm); numbering is NOT reliable"
+                ));
+            }
+        }
+    }
+    progress.inc(1);
+
+    // Label map.
+    let mut rib_label = vec![0u8; objs.n + 1];
+    let mut kind_of = vec![Kind::Other; objs.n + 1];
+    for o in &info {
+        kind_of[o.id as usize] = o.kind;
+    }
+    for (m, side, nb, _, _) in &numbered {
+        let id = info[*m].id as usize;
+        rib_label[id] = nb.map(|n| labels::rib(*side, n)).unwrap_or(labels::OTHER_BONE);
+    }
+    let side_of: Vec<Side> = {
+        let mut v = vec![Side::Left; objs.n + 1];
+        for o in &info {
+            v[o.id as usize] = o.side;
+        }
+        v
+    };
+    let mut lab = vec![0u8; d.len()];
+    lab.par_chunks_mut(n).enumerate().for_each(|(k, lrow)| {
+        for p in 0..n {
+            let q = k * n + p;
+            let c = cls[q];
+            let (i, j) = (p % ni, p / ni);
+            let v = if c & BONE != 0 {
+                let o = objs.obj[q];
+                if o == SPINE_ID {
+                    labels::SPINE
+                } else if o == 0 {
+                    labels::OTHER_BONE
+                } else {
+                    let oi = o as usize;
+                    match kind_of[oi] {
+                        Kind::Rib => {
+                            let l = rib_label[oi];
+                            if l != labels::OTHER_BONE
+                                && ribs::theta(&f, &sp, &axis, i, j, k) > 120.0
+                                && f.dx(&sp, i, k).abs() < 45.0
+                            {
+                                labels::COSTAL_CARTILAGE
+                            } else {
+                                l
+                            }
+                        }
+                        Kind::Sternum => {
+                            if f.dx(&sp, i, k).abs() > 22.0 {
+                                labels::COSTAL_CARTILAGE
+                            } else {
+                                labels::STERNUM
+                            }
+                        }
+                        Kind::Cartilage => labels::COSTAL_CARTILAGE,
+                        Kind::Clavicle => match side_of[oi] {
+                            Side::Left => labels::CLAVICLE_LEFT,
+                            Side::Right => labels::CLAVICLE_RIGHT,
+                        },
+                        Kind::Scapula => match side_of[oi] {
+                            Side::Left => labels::SCAPULA_LEFT,
+                            Side::Right => labels::SCAPULA_RIGHT,
+                        },
+                        Kind::Spine => labels::SPINE,
+                        Kind::Other => labels::OTHER_BONE,
+                    }
+                }
+            } else if c & LUNG != 0 {
+                if f.dx(&sp, i, k) >= 0.0 {
+                    labels::LUNG_LEFT
+                } else {
+                    labels::LUNG_RIGHT
+                }
+            } else if c & BODY != 0 {
+                labels::BODY
+            } else {
+                labels::BACKGROUND
+            };
+            lrow[p] = v;
+        }
+    });
+    drop(cls);
+    tick("drop");
+
+    // Report.
+    let mut ribs_out: Vec<RibInfo> = Vec::new();
+    let mut counts = std::collections::HashMap::new();
+    for &x in &lab {
+        if labels::rib_of_label(x).is_some() {
+            *counts.entry(x).or_insert(0usize) += 1;
+        }
+    }
+    // One RibInfo per (side, number); unnumbered rib objects each get their own.
+    let mut by_key: std::collections::BTreeMap<(Side, u8), Vec<usize>> = Default::default();
+    for (m, side, nb, conf, reason) in &numbered {
+        match nb {
+            Some(nn) => by_key.entry((*side, *nn)).or_default().push(*m),
+            None => {
+                let o = &info[*m];
+                ribs_out.push(RibInfo {
+                    side: *side,
+                    number: None,
+                    label: labels::OTHER_BONE,
+                    voxel_count: o.count,
+                    centreline: o.centreline.iter().map(|p| p.1).collect(),
+                    bbox: o.bbox_lps,
+                    confidence: *conf,
+                    reason: reason.clone(),
+                });
+            }
+        }
+    }
+    let mut tagged: Vec<(Side, u8, Vec<(f64, Vec3)>)> = Vec::new();
+    for ((side, nn), members) in &by_key {
+        let (_, _, _, conf, reason) = numbered.iter().find(|x| x.0 == members[0]).unwrap();
+        let mut cl: Vec<(f64, Vec3)> = members.iter().flat_map(|&m| info[m].centreline.clone()).collect();
+        cl.sort_by(|a, b| b.0.partial_cmp(&a.0).unwrap());
+        let mut bb = info[members[0]].bbox_lps;
+        for &m in members {
+            for a in 0..3 {
+                bb[0][a] = bb[0][a].min(info[m].bbox_lps[0][a]);
+                bb[1][a] = bb[1][a].max(info[m].bbox_lps[1][a]);
+            }
+        }
+        let label = labels::rib(*side, *nn);
+        tagged.push((*side, *nn, cl.clone()));
+        ribs_out.push(RibInfo {
+            side: *side,
+            number: Some(*nn),
+            label,
+            voxel_count: counts.get(&label).copied().unwrap_or(0),
+            centreline: cl.iter().map(|p| p.1).collect(),
+            bbox: bb,
+            confidence: if lr_bad { conf * 0.4 } else { *conf },
+            reason: reason.clone(),
+        });
+    }
+    ribs_out.sort_by_key(|r| (r.side, r.number.unwrap_or(99)));
+    let (ics_out, pairs) = ics::mid_curves(&tagged);
+    let mut labels_arr = Array3::from_shape_vec((nk, nj, ni), lab).expect("shape");
+    ics::paint_regions(&mut labels_arr, g, &pairs);
+    let report = RibsReport { format_version: RIBS_FORMAT_VERSION, ribs: ribs_out, ics: ics_out, warnings };
+    let qc = qc::render(volume, &labels_arr, &report);
+    tick("qc::render");
+    progress.inc(1);
+    Ok(Segmentation { labels: labels_arr, report, qc })
+}
+
+/// Decide what each object is from its shape and position.
+fn classify(info: &mut [ribs::ObjInfo], objs: &ribs::Objects, vox: f64) {
+    for o in info.iter_mut() {
+        let ml = o.count as f64 * vox / 1000.0;
+        let ext = [
+            o.bbox_lps[1][0] - o.bbox_lps[0][0],
+            o.bbox_lps[1][1] - o.bbox_lps[0][1],
+            o.bbox_lps[1][2] - o.bbox_lps[0][2],
+        ];
+        o.kind = if Some(o.id) == objs.sternum {
+            Kind::Sternum
+        } else if ribs::rib_like(o, vox) && o.seeded_or_free() {
+            Kind::Rib
+        } else if ml >= 15.0 && o.mean_dx.abs() >= 50.0 && o.mean_dp >= -20.0 {
+            Kind::Scapula
+        } else if ml >= 3.0 && ext[0] >= 60.0 && ext[2] <= 0.8 * ext[0] && o.mean_dp < -20.0 {
+            Kind::Clavicle
+        } else if o.mean_dp < -40.0 && ml < 20.0 {
+            Kind::Cartilage
+        } else if o.min_abs_dx < 45.0 && ml < 10.0 {
+            Kind::Spine
+        } else {
+            Kind::Other
+        };
+    }
 }

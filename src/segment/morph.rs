@@ -1,0 +1,374 @@
+//! Image-processing helpers on flat `u8` masks in the `[nk, nj, ni]` layout (i fastest): 2D and 3D connected
+//! components, 2D hole filling, 2D square erosion/dilation, per-slice 2D Euclidean distance transforms in mm and a
+//! 3D hysteresis threshold. Hand-written rather than taken from ndarray-ndimage so that every pass works on `u8`
+//! masks in place with rayon over slices and never materialises an `i32`/`f64` copy of the volume.
+//!
+//! These helpers know nothing about anatomy; they do not resample and assume the mask layout above.
+
+use rayon::prelude::*;
+
+/// Grid size `[ni, nj, nk]`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Dims {
+    pub ni: usize,
+    pub nj: usize,
+    pub nk: usize,
+}
+
+impl Dims {
+    pub fn slice_len(&self) -> usize {
+        self.ni * self.nj
+    }
+    pub fn len(&self) -> usize {
+        self.ni * self.nj * self.nk
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    #[inline]
+    pub fn idx(&self, i: usize, j: usize, k: usize) -> usize {
+        (k * self.nj + j) * self.ni + i
+    }
+    #[inline]
+    pub fn ijk(&self, idx: usize) -> (usize, usize, usize) {
+        let i = idx % self.ni;
+        let r = idx / self.ni;
+        (i, r % self.nj, r / self.nj)
+    }
+}
+
+/// Connected components of a 2D mask (8-connected when `conn8`), as a label image (0 = background, 1.. = component)
+/// and the pixel count of each component (index 0 unused).
+pub fn label_2d(mask: &[bool], ni: usize, nj: usize, conn8: bool) -> (Vec<u32>, Vec<usize>) {
+    let mut lab = vec![0u32; ni * nj];
+    let mut sizes = vec![0usize];
+    let mut stack = Vec::new();
+    for start in 0..ni * nj {
+        if !mask[start] || lab[start] != 0 {
+            continue;
+        }
+        let id = sizes.len() as u32;
+        let mut n = 0usize;
+        lab[start] = id;
+        stack.push(start);
+        while let Some(p) = stack.pop() {
+            n += 1;
+            let (i, j) = ((p % ni) as isize, (p / ni) as isize);
+            for dj in -1isize..=1 {
+                for di in -1isize..=1 {
+                    if (di == 0 && dj == 0) || (!conn8 && di != 0 && dj != 0) {
+                        continue;
+                    }
+                    let (x, y) = (i + di, j + dj);
+                    if x < 0 || y < 0 || x >= ni as isize || y >= nj as isize {
+                        continue;
+                    }
+                    let q = y as usize * ni + x as usize;
+                    if mask[q] && lab[q] == 0 {
+                        lab[q] = id;
+                        stack.push(q);
+                    }
+                }
+            }
+        }
+        sizes.push(n);
+    }
+    (lab, sizes)
+}
+
+/// Fill the holes of a 2D mask: background pixels not 4-connected to the image border become foreground. Only holes
+/// of at most `max_hole` pixels are filled (`usize::MAX` fills all).
+pub fn fill_holes_2d(mask: &mut [bool], ni: usize, nj: usize, max_hole: usize) {
+    let bg: Vec<bool> = mask.iter().map(|&m| !m).collect();
+    let (lab, sizes) = label_2d(&bg, ni, nj, false);
+    let mut touches = vec![false; sizes.len()];
+    for i in 0..ni {
+        touches[lab[i] as usize] = true;
+        touches[lab[(nj - 1) * ni + i] as usize] = true;
+    }
+    for j in 0..nj {
+        touches[lab[j * ni] as usize] = true;
+        touches[lab[j * ni + ni - 1] as usize] = true;
+    }
+    for p in 0..ni * nj {
+        let l = lab[p] as usize;
+        if l != 0 && !touches[l] && sizes[l] <= max_hole {
+            mask[p] = true;
+        }
+    }
+}
+
+/// 2D binary erosion (`erode`) or dilation by a (2r+1)x(2r+1) square, separable.
+pub fn square_morph_2d(mask: &[bool], ni: usize, nj: usize, r: usize, erode: bool) -> Vec<bool> {
+    let mut tmp = vec![false; ni * nj];
+    let mut out = vec![false; ni * nj];
+    let r = r as isize;
+    for j in 0..nj {
+        let row = &mask[j * ni..(j + 1) * ni];
+        // Running count of foreground pixels in the window.
+        let cnt = |a: isize, b: isize| -> (usize, usize) {
+            let (lo, hi) = (a.max(0) as usize, (b.min(ni as isize - 1)) as usize);
+            (row[lo..=hi].iter().filter(|&&v| v).count(), (b - a + 1) as usize)
+        };
+        for i in 0..ni as isize {
+            let (c, w) = cnt(i - r, i + r);
+            tmp[j * ni + i as usize] = if erode { c == w } else { c > 0 };
+        }
+    }
+    for i in 0..ni {
+        for j in 0..nj as isize {
+            let (lo, hi) = ((j - r).max(0) as usize, ((j + r).min(nj as isize - 1)) as usize);
+            let w = (2 * r + 1) as usize;
+            let c = (lo..=hi).filter(|&y| tmp[y * ni + i]).count();
+            out[j as usize * ni + i] = if erode { c == w } else { c > 0 };
+        }
+    }
+    out
+}
+
+/// 1D squared-distance transform (Felzenszwalb & Huttenlocher) of `f` (0 at sites, large elsewhere), with sample
+/// spacing `h` (so distances are in mm^2).
+fn dt1d(f: &[f64], h: f64, out: &mut [f64], v: &mut Vec<usize>, z: &mut Vec<f64>) {
+    let n = f.len();
+    v.clear();
+    z.clear();
+    v.resize(n, 0);
+    z.resize(n + 1, 0.0);
+    let inter = |q: usize, p: usize| {
+        let (a, b) = (q as f64 * h, p as f64 * h);
+        ((f[q] + a * a) - (f[p] + b * b)) / (2.0 * (a - b))
+    };
+    let mut k = 0usize;
+    z[0] = f64::NEG_INFINITY;
+    z[1] = f64::INFINITY;
+    for q in 1..n {
+        let mut s = inter(q, v[k]);
+        while s <= z[k] {
+            k -= 1;
+            s = inter(q, v[k]);
+        }
+        k += 1;
+        v[k] = q;
+        z[k] = s;
+        z[k + 1] = f64::INFINITY;
+    }
+    k = 0;
+    for q in 0..n {
+        while z[k + 1] < q as f64 * h {
+            k += 1;
+        }
+        let p = v[k];
+        let d = (q as f64 - p as f64) * h;
+        out[q] = d * d + f[p];
+    }
+}
+
+/// Exact 2D Euclidean distance (mm) from every pixel to the nearest foreground pixel of `mask`; pixel size
+/// `di` x `dj` mm. Pixels of an empty mask get `f32::INFINITY`.
+pub fn edt_2d(mask: &[bool], ni: usize, nj: usize, di: f32, dj: f32) -> Vec<f32> {
+    const BIG: f64 = 1e12;
+    let mut g = vec![BIG; ni * nj];
+    let (mut v, mut z) = (Vec::new(), Vec::new());
+    let mut col = vec![0f64; nj];
+    let mut colo = vec![0f64; nj];
+    for i in 0..ni {
+        for j in 0..nj {
+            col[j] = if mask[j * ni + i] { 0.0 } else { BIG };
+        }
+        dt1d(&col, dj as f64, &mut colo, &mut v, &mut z);
+        for j in 0..nj {
+            g[j * ni + i] = colo[j].min(BIG);
+        }
+    }
+    let mut out = vec![0f32; ni * nj];
+    let mut rowo = vec![0f64; ni];
+    for j in 0..nj {
+        dt1d(&g[j * ni..(j + 1) * ni], di as f64, &mut rowo, &mut v, &mut z);
+        for i in 0..ni {
+            out[j * ni + i] = if rowo[i] >= BIG * 0.5 { f32::INFINITY } else { rowo[i].sqrt() as f32 };
+        }
+    }
+    out
+}
+
+/// Connected components of the voxels where `pred(mask[idx])` holds, 26-connected when `conn26` (else 6).
+/// Returns the voxels of each component (flat indices), largest first.
+pub fn components_3d(mask: &[u8], d: Dims, pred: impl Fn(u8) -> bool, conn26: bool) -> Vec<Vec<u32>> {
+    let mut seen = vec![0u64; d.len().div_ceil(64)];
+    let mut comps = Vec::new();
+    let mut stack: Vec<u32> = Vec::new();
+    let offs = neighbour_offsets(conn26);
+    for start in 0..d.len() {
+        if !pred(mask[start]) || (seen[start >> 6] >> (start & 63)) & 1 == 1 {
+            continue;
+        }
+        seen[start >> 6] |= 1 << (start & 63);
+        let mut comp = Vec::new();
+        stack.push(start as u32);
+        while let Some(p) = stack.pop() {
+            comp.push(p);
+            let (i, j, k) = d.ijk(p as usize);
+            for &(di, dj, dk) in &offs {
+                let (x, y, z) = (i as isize + di, j as isize + dj, k as isize + dk);
+                if x < 0 || y < 0 || z < 0 || x >= d.ni as isize || y >= d.nj as isize || z >= d.nk as isize {
+                    continue;
+                }
+                let q = d.idx(x as usize, y as usize, z as usize);
+                if pred(mask[q]) && (seen[q >> 6] >> (q & 63)) & 1 == 0 {
+                    seen[q >> 6] |= 1 << (q & 63);
+                    stack.push(q as u32);
+                }
+            }
+        }
+        comps.push(comp);
+    }
+    comps.sort_by_key(|c| std::cmp::Reverse(c.len()));
+    comps
+}
+
+/// The 6 or 26 neighbour offsets `(di, dj, dk)`.
+pub fn neighbour_offsets(conn26: bool) -> Vec<(isize, isize, isize)> {
+    let mut v = Vec::new();
+    for dk in -1isize..=1 {
+        for dj in -1isize..=1 {
+            for di in -1isize..=1 {
+                let n = di.abs() + dj.abs() + dk.abs();
+                if n == 0 || (!conn26 && n > 1) {
+                    continue;
+                }
+                v.push((di, dj, dk));
+            }
+        }
+    }
+    v
+}
+
+/// Hysteresis threshold: voxels with `value >= strong` and every voxel with `value >= weak` 26-connected to one,
+/// restricted to voxels where `allowed` is true. Returns a 0/1 mask.
+pub fn hysteresis(values: &[i16], d: Dims, strong: i16, weak: i16, allowed: &[bool]) -> Vec<u8> {
+    let mut out: Vec<u8> = values
+        .par_iter()
+        .zip(allowed.par_iter())
+        .map(|(&v, &a)| {
+            if a && v >= strong {
+                2
+            } else if a && v >= weak {
+                1
+            } else {
+                0
+            }
+        })
+        .collect();
+    let offs = neighbour_offsets(true);
+    let mut stack: Vec<usize> = out.iter().enumerate().filter(|(_, &v)| v == 2).map(|(p, _)| p).collect();
+    while let Some(p) = stack.pop() {
+        let (i, j, k) = d.ijk(p);
+        for &(di, dj, dk) in &offs {
+            let (x, y, z) = (i as isize + di, j as isize + dj, k as isize + dk);
+            if x < 0 || y < 0 || z < 0 || x >= d.ni as isize || y >= d.nj as isize || z >= d.nk as isize {
+                continue;
+            }
+            let q = d.idx(x as usize, y as usize, z as usize);
+            if out[q] == 1 {
+                out[q] = 2;
+                stack.push(q);
+            }
+        }
+    }
+    out.par_iter_mut().for_each(|v| *v = (*v == 2) as u8);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn label_2d_counts_components() {
+        // Two blobs touching diagonally: one component with 8-connectivity, two with 4.
+        let (ni, nj) = (5, 4);
+        let mut m = vec![false; ni * nj];
+        m[0] = true;
+        m[ni + 1] = true;
+        m[3 * ni + 4] = true;
+        let (_, s8) = label_2d(&m, ni, nj, true);
+        let (_, s4) = label_2d(&m, ni, nj, false);
+        assert_eq!(s8.len() - 1, 2);
+        assert_eq!(s4.len() - 1, 3);
+    }
+
+    #[test]
+    fn fill_holes_fills_only_enclosed_and_small() {
+        let (ni, nj) = (7, 7);
+        let mut m = vec![false; ni * nj];
+        for j in 1..6 {
+            for i in 1..6 {
+                m[j * ni + i] = !(2..=4).contains(&i) || !(2..=4).contains(&j);
+            }
+        }
+        let mut small = m.clone();
+        fill_holes_2d(&mut small, ni, nj, 4);
+        assert!(!small[3 * ni + 3], "a 9-pixel hole is larger than 4");
+        fill_holes_2d(&mut m, ni, nj, usize::MAX);
+        assert!(m[3 * ni + 3]);
+        assert!(!m[0]);
+    }
+
+    #[test]
+    fn edt_matches_brute_force() {
+        let (ni, nj) = (9, 6);
+        let mut m = vec![false; ni * nj];
+        m[2 * ni + 3] = true;
+        m[5 * ni + 8] = true;
+        let d = edt_2d(&m, ni, nj, 0.7, 1.3);
+        for j in 0..nj {
+            for i in 0..ni {
+                let mut best = f32::INFINITY;
+                for (q, &f) in m.iter().enumerate() {
+                    if f {
+                        let (x, y) = ((q % ni) as f32, (q / ni) as f32);
+                        let dd = (((i as f32 - x) * 0.7).powi(2) + ((j as f32 - y) * 1.3).powi(2)).sqrt();
+                        best = best.min(dd);
+                    }
+                }
+                assert!((d[j * ni + i] - best).abs() < 1e-4, "({i},{j}) {} vs {best}", d[j * ni + i]);
+            }
+        }
+        assert!(edt_2d(&[false; 4], 2, 2, 1.0, 1.0)[0].is_infinite());
+    }
+
+    #[test]
+    fn square_morph_erodes_and_dilates() {
+        let (ni, nj) = (8, 8);
+        let mut m = vec![false; ni * nj];
+        for j in 2..6 {
+            for i in 2..6 {
+                m[j * ni + i] = true;
+            }
+        }
+        let e = square_morph_2d(&m, ni, nj, 1, true);
+        assert_eq!(e.iter().filter(|&&v| v).count(), 4);
+        let dl = square_morph_2d(&m, ni, nj, 1, false);
+        assert_eq!(dl.iter().filter(|&&v| v).count(), 36);
+    }
+
+    #[test]
+    fn components_and_hysteresis_3d() {
+        let d = Dims { ni: 6, nj: 3, nk: 3 };
+        let mut v = vec![0i16; d.len()];
+        // A weak bar along i at (j=1,k=1) with one strong voxel; a separate weak voxel.
+        for i in 0..4 {
+            v[d.idx(i, 1, 1)] = 150;
+        }
+        v[d.idx(0, 1, 1)] = 300;
+        v[d.idx(5, 0, 0)] = 150;
+        let allowed = vec![true; d.len()];
+        let h = hysteresis(&v, d, 200, 120, &allowed);
+        assert_eq!(h.iter().filter(|&&x| x == 1).count(), 4);
+        let mut m = h.clone();
+        m[d.idx(5, 0, 0)] = 1;
+        let c = components_3d(&m, d, |x| x == 1, true);
+        assert_eq!(c.len(), 2);
+        assert_eq!(c[0].len(), 4);
+    }
+}

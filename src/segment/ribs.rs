@@ -1,0 +1,537 @@
+//! Ribs: cut the bone mask at the spine zone, seed one object per rib where ribs leave the spine (a paravertebral
+//! band), grow the seeds (and a sternum seed) through the bone by competing breadth-first fronts so that ribs joined
+//! by cartilage or touching the vertebrae are split where the fronts meet, then grow ribs and spine into the spine
+//! zone to recover rib necks and heads. Objects are described by a centreline (centroids of angular bins around the
+//! chest axis), kept as ribs when long and thin, and numbered per side by their level along the spine.
+//!
+//! Numbering (see [`number_side`]): ribs are sorted by a level key (the height the rib would have at the spine,
+//! `z + s * theta`, with the rib slope `s` measured on the scan), gaps larger than 1.6 rib spacings count as missing
+//! ribs, and the count is anchored at rib 1 when the field of view shows the space above it, else at rib 12 when the
+//! field shows the space below it; otherwise the numbers are marked unverified.
+//!
+//! Deliberately not done: per-vertebra labels, rib-fracture handling, cervical/lumbar rib variants (a warning only).
+
+use rayon::prelude::*;
+
+use super::morph::{self, Dims};
+use super::spine::SpineTrace;
+use super::tissue::{BONE, NEAR, ZONE};
+use crate::labels::Side;
+use crate::volume::{Geometry, Vec3};
+
+/// Object id of the spine in the object map.
+pub const SPINE_ID: u16 = u16::MAX;
+
+/// Axis-aligned frame helper: lateral/posterior offsets from the spine in mm.
+#[derive(Debug, Clone)]
+pub struct Frame {
+    pub d: Dims,
+    pub di: f64,
+    pub dj: f64,
+    pub dk: f64,
+    /// +1 when i increases towards patient left.
+    pub sx: f64,
+    /// +1 when j increases posteriorly.
+    pub sy: f64,
+    pub geom: Geometry,
+}
+
+impl Frame {
+    /// Lateral offset (mm, + = patient left) of column `i` in slice `k` from the spine midline.
+    #[inline]
+    pub fn dx(&self, sp: &SpineTrace, i: usize, k: usize) -> f64 {
+        (i as f64 - sp.xs[k]) * self.di * self.sx
+    }
+    /// Posterior offset (mm, + = posterior) of row `j` in slice `k` from the vertebral body's anterior edge.
+    #[inline]
+    pub fn dp(&self, sp: &SpineTrace, j: usize, k: usize) -> f64 {
+        (j as f64 - sp.ya[k]) * self.dj * self.sy
+    }
+    pub fn lps(&self, i: f64, j: f64, k: f64) -> Vec3 {
+        self.geom.index_to_lps([i, j, k])
+    }
+}
+
+/// Parameters of the rib search, mm.
+#[derive(Debug, Clone)]
+pub struct RibParams {
+    pub zone_half_width: f64,
+    pub zone_front: f64,
+    pub zone_back: f64,
+    pub seed_band: f64,
+    pub seed_back: f64,
+    pub core_half_width: f64,
+}
+
+impl Default for RibParams {
+    fn default() -> Self {
+        RibParams {
+            zone_half_width: 38.0,
+            zone_front: -8.0,
+            zone_back: 110.0,
+            seed_band: 16.0,
+            seed_back: 70.0,
+            core_half_width: 15.0,
+        }
+    }
+}
+
+/// Mark the spine zone (`ZONE`) in `cls`.
+pub fn mark_zone(cls: &mut [u8], f: &Frame, sp: &SpineTrace, p: &RibParams) {
+    let n = f.d.slice_len();
+    cls.par_chunks_mut(n).enumerate().for_each(|(k, c)| {
+        for j in 0..f.d.nj {
+            let dp = f.dp(sp, j, k);
+            if dp < p.zone_front || dp > p.zone_back {
+                continue;
+            }
+            for i in 0..f.d.ni {
+                if f.dx(sp, i, k).abs() < p.zone_half_width {
+                    c[j * f.d.ni + i] |= ZONE;
+                }
+            }
+        }
+    });
+}
+
+/// Multi-source breadth-first growth over voxels where `allowed(idx)` and `obj == 0`, from every voxel already
+/// labelled in `front` (26-connected): competing fronts, each voxel goes to the first to reach it.
+fn grow(obj: &mut [u16], d: Dims, mut front: Vec<u32>, allowed: impl Fn(usize) -> bool + Sync) {
+    let offs = morph::neighbour_offsets(true);
+    while !front.is_empty() {
+        let mut next = Vec::new();
+        for &p in &front {
+            let id = obj[p as usize];
+            let (i, j, k) = d.ijk(p as usize);
+            for &(a, b, c) in &offs {
+                let (x, y, z) = (i as isize + a, j as isize + b, k as isize + c);
+                if x < 0 || y < 0 || z < 0 || x >= d.ni as isize || y >= d.nj as isize || z >= d.nk as isize {
+                    continue;
+                }
+                let q = d.idx(x as usize, y as usize, z as usize);
+                if obj[q] == 0 && allowed(q) {
+                    obj[q] = id;
+                    next.push(q as u32);
+                }
+            }
+        }
+        front = next;
+    }
+}
+
+/// Result of the object search.
+#[derive(Debug)]
+pub struct Objects {
+    /// Object id per voxel (0 = none, `SPINE_ID` = spine).
+    pub obj: Vec<u16>,
+    /// Number of object ids used (ids 1..=n).
+    pub n: usize,
+    /// Id of the sternum object, if found.
+    pub sternum: Option<u16>,
+    /// Highest LPS z of the sternum's midline core (the jugular notch), mm.
+    pub sternum_top: Option<f64>,
+}
+
+/// Seed, grow and collect bone objects.
+pub fn find_objects(cls: &[u8], f: &Frame, sp: &SpineTrace, p: &RibParams) -> Objects {
+    let d = f.d;
+    let n = d.slice_len();
+    // Seed band and sternum band.
+    const SEED: u8 = 1;
+    const STERN: u8 = 2;
+    let mut tmp = vec![0u8; d.len()];
+    tmp.par_chunks_mut(n).enumerate().for_each(|(k, t)| {
+        for j in 0..d.nj {
+            let dp = f.dp(sp, j, k);
+            for i in 0..d.ni {
+                let c = cls[k * n + j * d.ni + i];
+                if c & BONE == 0 || c & ZONE != 0 {
+                    continue;
+                }
+                let ax = f.dx(sp, i, k).abs();
+                if c & NEAR != 0
+                    && ax >= p.zone_half_width
+                    && ax < p.zone_half_width + p.seed_band
+                    && dp > -5.0
+                    && dp < p.seed_back
+                {
+                    t[j * d.ni + i] = SEED;
+                } else if ax < 12.0 && dp < -45.0 {
+                    t[j * d.ni + i] = STERN;
+                }
+            }
+        }
+    });
+    let vox_mm3 = f.di * f.dj * f.dk;
+    let mut obj = vec![0u16; d.len()];
+    let mut id: u16 = 0;
+    let mut front = Vec::new();
+    for c in morph::components_3d(&tmp, d, |t| t == SEED, true) {
+        if (c.len() as f64) * vox_mm3 < 15.0 || id as usize >= 60000 {
+            break;
+        }
+        id += 1;
+        for &q in &c {
+            obj[q as usize] = id;
+        }
+        front.extend_from_slice(&c);
+    }
+    let mut sternum = None;
+    let mut sternum_top = None;
+    let mut stern_front = Vec::new();
+    if let Some(c) = morph::components_3d(&tmp, d, |t| t == STERN, true).into_iter().next() {
+        if (c.len() as f64) * vox_mm3 > 1500.0 {
+            id += 1;
+            sternum = Some(id);
+            let mut top = f64::NEG_INFINITY;
+            for &q in &c {
+                obj[q as usize] = id;
+                let (_, _, k) = d.ijk(q as usize);
+                top = top.max(f.lps(0.0, 0.0, k as f64)[2]);
+            }
+            sternum_top = Some(top);
+            stern_front = c;
+        }
+    }
+    drop(tmp);
+    let allowed_a = |q: usize| {
+        let c = cls[q];
+        if c & BONE == 0 || c & ZONE != 0 {
+            return false;
+        }
+        if c & NEAR != 0 {
+            return true;
+        }
+        // The sternum lies in front of the lungs, further than ribs do.
+        let (i, j, k) = d.ijk(q);
+        f.dx(sp, i, k).abs() < 30.0 && f.dp(sp, j, k) < -45.0
+    };
+    // Ribs first (the sternum seed is an obstacle), so that a rib keeps its whole length up to the sternum; then the
+    // sternum takes what is left of the anterior midline bone.
+    grow(&mut obj, d, front, allowed_a);
+    grow(&mut obj, d, stern_front, allowed_a);
+    // Phase B: into the spine zone, ribs against the spine core.
+    let mut front: Vec<u32> = Vec::new();
+    for (q, o) in obj.iter_mut().enumerate() {
+        let c = cls[q];
+        if c & BONE == 0 {
+            continue;
+        }
+        if *o != 0 {
+            front.push(q as u32);
+        } else if c & ZONE != 0 {
+            let (i, _, k) = d.ijk(q);
+            if f.dx(sp, i, k).abs() < p.core_half_width {
+                *o = SPINE_ID;
+                front.push(q as u32);
+            }
+        }
+    }
+    grow(&mut obj, d, front, |q| cls[q] & BONE != 0 && cls[q] & ZONE != 0);
+    // Unreached zone bone is spine; unreached bone elsewhere gets new ids per component.
+    for (q, o) in obj.iter_mut().enumerate() {
+        if *o == 0 && cls[q] & BONE != 0 && cls[q] & ZONE != 0 {
+            *o = SPINE_ID;
+        }
+    }
+    let mut rest = vec![0u8; d.len()];
+    rest.par_iter_mut().zip(obj.par_iter()).zip(cls.par_iter()).for_each(|((r, &o), &c)| {
+        *r = (o == 0 && c & BONE != 0) as u8;
+    });
+    for c in morph::components_3d(&rest, d, |t| t == 1, true) {
+        if id as usize >= 65000 {
+            break;
+        }
+        id += 1;
+        for &q in &c {
+            obj[q as usize] = id;
+        }
+    }
+    Objects { obj, n: id as usize, sternum, sternum_top }
+}
+
+/// What an object is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    Rib,
+    Sternum,
+    Cartilage,
+    Clavicle,
+    Scapula,
+    Spine,
+    Other,
+}
+
+/// Description of one bone object.
+#[derive(Debug, Clone)]
+pub struct ObjInfo {
+    pub id: u16,
+    pub count: usize,
+    /// Mean lateral offset from the spine, mm (+ left).
+    pub mean_dx: f64,
+    /// Mean posterior offset from the vertebral front, mm.
+    pub mean_dp: f64,
+    pub min_abs_dx: f64,
+    pub bbox_lps: [Vec3; 2],
+    /// Voxel-index bounding box [min, max] as (i, j, k).
+    pub bbox_idx: [[usize; 3]; 2],
+    pub centroid_z: f64,
+    /// Centreline points with their angle (deg, 0 = posterior, 180 = anterior), ordered anterior to posterior.
+    pub centreline: Vec<(f64, Vec3)>,
+    pub arc_mm: f64,
+    pub kind: Kind,
+    pub side: Side,
+    pub seeded: bool,
+}
+
+/// Chest axis for the angular parametrisation: spine midline per slice and a fixed row.
+#[derive(Debug, Clone)]
+pub struct Axis {
+    /// Distance (rows, along +j) from the vertebral front to the axis: the axis row in slice k is `ya[k] - off`.
+    pub off: f64,
+}
+
+/// Angle (deg) of voxel (i, j, k) around the chest axis: 0 posterior, 90 lateral, 180 anterior.
+#[inline]
+pub fn theta(f: &Frame, sp: &SpineTrace, ax: &Axis, i: usize, j: usize, k: usize) -> f64 {
+    let dx = f.dx(sp, i, k).abs();
+    let dy = (j as f64 - (sp.ya[k] - ax.off)) * f.dj * f.sy;
+    dx.atan2(dy).to_degrees()
+}
+
+/// Collect the voxels of each object (bone only) and describe them.
+pub fn describe(objs: &Objects, cls: &[u8], f: &Frame, sp: &SpineTrace, ax: &Axis, n_seeds: usize) -> Vec<ObjInfo> {
+    let d = f.d;
+    let mut lists: Vec<Vec<u32>> = vec![Vec::new(); objs.n + 1];
+    for (q, &o) in objs.obj.iter().enumerate() {
+        if o != 0 && o != SPINE_ID && cls[q] & BONE != 0 {
+            lists[o as usize].push(q as u32);
+        }
+    }
+    let vox = f.di * f.dj * f.dk;
+    lists
+        .par_iter()
+        .enumerate()
+        .skip(1)
+        .filter(|(_, l)| !l.is_empty())
+        .map(|(id, l)| {
+            let (mut sdx, mut sdp, mut sz, mut mindx) = (0.0, 0.0, 0.0, f64::INFINITY);
+            let mut bmin = [usize::MAX; 3];
+            let mut bmax = [0usize; 3];
+            // Angular bins of 3 degrees.
+            let nb = 60;
+            let mut bins = vec![(0usize, 0.0f64, 0.0f64, 0.0f64); nb + 1];
+            for &q in l {
+                let (i, j, k) = d.ijk(q as usize);
+                let dx = f.dx(sp, i, k);
+                sdx += dx;
+                sdp += f.dp(sp, j, k);
+                sz += k as f64;
+                mindx = mindx.min(dx.abs());
+                for (a, v) in [i, j, k].iter().enumerate() {
+                    bmin[a] = bmin[a].min(*v);
+                    bmax[a] = bmax[a].max(*v);
+                }
+                let t = theta(f, sp, ax, i, j, k);
+                let b = ((t / 3.0) as usize).min(nb);
+                let e = &mut bins[b];
+                e.0 += 1;
+                e.1 += i as f64;
+                e.2 += j as f64;
+                e.3 += k as f64;
+            }
+            let c = l.len() as f64;
+            let mut cl: Vec<(f64, Vec3)> = Vec::new();
+            for b in (0..=nb).rev() {
+                let e = bins[b];
+                if (e.0 as f64) * vox >= 8.0 {
+                    let (i, j, k) = (e.1 / e.0 as f64, e.2 / e.0 as f64, e.3 / e.0 as f64);
+                    cl.push(((b as f64 + 0.5) * 3.0, f.lps(i, j, k)));
+                }
+            }
+            let arc: f64 = cl.windows(2).map(|w| crate::volume::norm(sub(w[1].1, w[0].1))).sum();
+            let a = f.lps(bmin[0] as f64, bmin[1] as f64, bmin[2] as f64);
+            let b = f.lps(bmax[0] as f64, bmax[1] as f64, bmax[2] as f64);
+            let bb =
+                [[a[0].min(b[0]), a[1].min(b[1]), a[2].min(b[2])], [a[0].max(b[0]), a[1].max(b[1]), a[2].max(b[2])]];
+            let mean_dx = sdx / c;
+            ObjInfo {
+                id: id as u16,
+                count: l.len(),
+                mean_dx,
+                mean_dp: sdp / c,
+                min_abs_dx: mindx,
+                bbox_lps: bb,
+                bbox_idx: [bmin, bmax],
+                centroid_z: f.lps(0.0, 0.0, sz / c)[2],
+                centreline: cl,
+                arc_mm: arc,
+                kind: Kind::Other,
+                side: if mean_dx >= 0.0 { Side::Left } else { Side::Right },
+                seeded: id <= n_seeds,
+            }
+        })
+        .collect()
+}
+
+pub fn sub(a: Vec3, b: Vec3) -> Vec3 {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+/// Is this object shaped like a rib (long, thin, curving round the chest away from the midline)?
+pub fn rib_like(o: &ObjInfo, vox_mm3: f64) -> bool {
+    if o.centreline.len() < 3 || o.mean_dx.abs() < 25.0 {
+        return false;
+    }
+    let span = o.centreline.first().unwrap().0 - o.centreline.last().unwrap().0;
+    let area = o.count as f64 * vox_mm3 / o.arc_mm.max(1.0);
+    o.arc_mm >= 30.0 && span >= 12.0 && area <= 320.0
+}
+
+/// A rib candidate on one side for numbering.
+#[derive(Debug, Clone)]
+pub struct Cand {
+    /// Indices into the object list (several fragments of one rib are merged).
+    pub members: Vec<usize>,
+    /// Level key, mm (higher = more cranial).
+    pub level: f64,
+    pub z_top: f64,
+    pub z_bottom: f64,
+    pub reaches_spine: bool,
+    pub theta_min: f64,
+    pub theta_max: f64,
+    /// z of the most anterior centreline point, mm.
+    pub z_anterior: f64,
+}
+
+/// Slope (mm of descent per degree of angle) of the ribs, measured on the rib-like objects; default 0.55.
+pub fn rib_slope(objs: &[ObjInfo]) -> f64 {
+    let mut s: Vec<f64> = Vec::new();
+    for o in objs.iter().filter(|o| o.kind == Kind::Rib) {
+        let pts: Vec<(f64, f64)> =
+            o.centreline.iter().filter(|(t, _)| *t >= 20.0 && *t <= 130.0).map(|(t, p)| (*t, p[2])).collect();
+        if pts.len() < 6 {
+            continue;
+        }
+        let n = pts.len() as f64;
+        let (mt, mz) = (pts.iter().map(|p| p.0).sum::<f64>() / n, pts.iter().map(|p| p.1).sum::<f64>() / n);
+        let (mut sxy, mut sxx) = (0.0, 0.0);
+        for (t, z) in &pts {
+            sxy += (t - mt) * (z - mz);
+            sxx += (t - mt) * (t - mt);
+        }
+        if sxx > 0.0 {
+            s.push(-sxy / sxx);
+        }
+    }
+    if s.len() < 3 {
+        return 0.55;
+    }
+    s.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    s[s.len() / 2].clamp(0.15, 1.2)
+}
+
+/// Level key of an object: the height it has at its vertebral end, brought to a common angle of 20 degrees with
+/// the measured rib slope (for a rib whose posterior part is out of the field, an extrapolation).
+pub fn level_of(o: &ObjInfo, slope: f64) -> f64 {
+    let tmin = o.centreline.last().map(|p| p.0).unwrap_or(0.0);
+    let v: Vec<f64> =
+        o.centreline.iter().filter(|(t, _)| *t <= tmin + 9.0).map(|(t, p)| p[2] + slope * (t - 20.0)).collect();
+    v.iter().sum::<f64>() / v.len().max(1) as f64
+}
+
+/// Group the rib objects of one side into candidates (fragments at the same level with disjoint angle ranges are
+/// one rib) and sort them cranial to caudal.
+pub fn candidates(objs: &[ObjInfo], side: Side, slope: f64, fov_dx_spine: f64) -> Vec<Cand> {
+    let mut c: Vec<Cand> = objs
+        .iter()
+        .enumerate()
+        .filter(|(_, o)| o.kind == Kind::Rib && o.side == side)
+        .map(|(n, o)| Cand {
+            members: vec![n],
+            level: level_of(o, slope),
+            z_top: o.bbox_lps[1][2],
+            z_bottom: o.bbox_lps[0][2],
+            reaches_spine: o.min_abs_dx < fov_dx_spine && o.centreline.last().map(|p| p.0 < 40.0).unwrap_or(false),
+            theta_min: o.centreline.last().unwrap().0,
+            theta_max: o.centreline.first().unwrap().0,
+            z_anterior: o.centreline.first().unwrap().1[2],
+        })
+        .collect();
+    c.sort_by(|a, b| b.level.partial_cmp(&a.level).unwrap());
+    // With enough ribs reaching the spine, those are the backbone of the count and the other pieces are attached to
+    // the backbone rib at their level (or dropped from the count); without (a thin slab), every piece counts.
+    let backbone = c.iter().filter(|x| x.reaches_spine).count() >= 3;
+    let (mut merged, rest): (Vec<Cand>, Vec<Cand>) =
+        if backbone { c.into_iter().partition(|x| x.reaches_spine) } else { (Vec::new(), c) };
+    for x in rest {
+        let tol = if backbone { 11.0 } else { 7.0 };
+        let best = merged
+            .iter_mut()
+            .filter(|m| (m.theta_max.min(x.theta_max) - m.theta_min.max(x.theta_min)) < 8.0)
+            .min_by(|a, b| (a.level - x.level).abs().partial_cmp(&(b.level - x.level).abs()).unwrap());
+        match best {
+            Some(m) if (m.level - x.level).abs() < tol => {
+                m.members.extend(x.members);
+                m.z_top = m.z_top.max(x.z_top);
+                m.z_bottom = m.z_bottom.min(x.z_bottom);
+                m.theta_min = m.theta_min.min(x.theta_min);
+                if x.theta_max > m.theta_max {
+                    m.theta_max = x.theta_max;
+                    m.z_anterior = x.z_anterior;
+                }
+            }
+            _ if !backbone => merged.push(x),
+            _ => {}
+        }
+    }
+    merged.sort_by(|a, b| b.level.partial_cmp(&a.level).unwrap());
+    if std::env::var_os("PORTPLAN_DEBUG").is_some() {
+        for m in &merged {
+            eprintln!(
+                "cand {:?} level {:.0} z [{:.0},{:.0}] theta [{:.0},{:.0}] spine {} ant {:?} members {:?}",
+                side,
+                m.level,
+                m.z_bottom,
+                m.z_top,
+                m.theta_min,
+                m.theta_max,
+                m.reaches_spine,
+                m.members.iter().map(|&i| objs[i].centreline[0]).max_by(|a, b| a.0.partial_cmp(&b.0).unwrap()),
+                m.members.iter().map(|&i| (objs[i].id, objs[i].count)).collect::<Vec<_>>()
+            );
+        }
+    }
+    merged
+}
+
+/// How a side was numbered.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Anchor {
+    Rib1,
+    Rib12,
+    Unverified,
+}
+
+/// Ordinal positions (0-based, gaps counted) of the candidates, from their level gaps.
+pub fn ordinals(c: &[Cand]) -> (Vec<i32>, f64) {
+    if c.is_empty() {
+        return (vec![], 0.0);
+    }
+    let mut gaps: Vec<f64> = c.windows(2).map(|w| w[0].level - w[1].level).collect();
+    gaps.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let g = if gaps.is_empty() { 24.0 } else { gaps[gaps.len() / 2].clamp(12.0, 40.0) };
+    let mut ord = vec![0i32];
+    for w in c.windows(2) {
+        let steps = ((w[0].level - w[1].level) / g).round().max(1.0) as i32;
+        ord.push(ord.last().unwrap() + steps);
+    }
+    (ord, g)
+}
+
+impl ObjInfo {
+    /// Seeded objects and free fragments may both be ribs (a rib cut by the field of view has no seed).
+    pub fn seeded_or_free(&self) -> bool {
+        true
+    }
+}

@@ -517,6 +517,8 @@ fn classify(info: &mut [ribs::ObjInfo], objs: &ribs::Objects, vox: f64) {
         ];
         o.kind = if Some(o.id) == objs.sternum {
             Kind::Sternum
+        } else if objs.clavicles.contains(&o.id) {
+            Kind::Clavicle
         } else if ribs::rib_like(o, vox) && o.seeded_or_free() {
             Kind::Rib
         } else if ml >= 15.0 && o.mean_dx.abs() >= 50.0 && o.mean_dp >= -20.0 {

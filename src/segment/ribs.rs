@@ -128,6 +128,8 @@ pub struct Objects {
     pub n: usize,
     /// Id of the sternum object, if found.
     pub sternum: Option<u16>,
+    /// Ids of the clavicle objects.
+    pub clavicles: Vec<u16>,
     /// Highest LPS z of the sternum's midline core (the jugular notch), mm.
     pub sternum_top: Option<f64>,
 }
@@ -194,22 +196,61 @@ pub fn find_objects(cls: &[u8], f: &Frame, sp: &SpineTrace, p: &RibParams) -> Ob
         }
     }
     drop(tmp);
-    let allowed_a = |q: usize| {
+    // Clavicle seeds: anterior lateral bone above the jugular notch (rib 1 meets the manubrium below it).
+    let mut clavicles = Vec::new();
+    if let Some(top) = sternum_top {
+        let mut cm = vec![0u8; d.len()];
+        cm.par_chunks_mut(n).enumerate().for_each(|(k, t)| {
+            if f.lps(0.0, 0.0, k as f64)[2] < top - 3.0 {
+                return;
+            }
+            for j in 0..d.nj {
+                let dp = f.dp(sp, j, k);
+                if dp > -20.0 {
+                    continue;
+                }
+                for i in 0..d.ni {
+                    let q = k * n + j * d.ni + i;
+                    let ax = f.dx(sp, i, k).abs();
+                    if cls[q] & BONE != 0 && cls[q] & ZONE == 0 && obj[q] == 0 && ax > 15.0 && ax < 90.0 {
+                        t[j * d.ni + i] = 1;
+                    }
+                }
+            }
+        });
+        for c in morph::components_3d(&cm, d, |t| t == 1, true).into_iter().take(2) {
+            if (c.len() as f64) * vox_mm3 < 500.0 {
+                break;
+            }
+            id += 1;
+            clavicles.push(id);
+            for &q in &c {
+                obj[q as usize] = id;
+            }
+            front.extend_from_slice(&c);
+        }
+    }
+    // Ribs (and clavicles) first, with the sternum and the sternocostal joints as an obstacle, so that a rib keeps
+    // its length up to the sternum and no rib runs along the sternal edge into its neighbours' cartilages; then the
+    // sternum takes what is left of the anterior midline bone.
+    let allowed_rib = |q: usize| {
+        let c = cls[q];
+        if c & BONE == 0 || c & ZONE != 0 || c & NEAR == 0 {
+            return false;
+        }
+        let (i, j, k) = d.ijk(q);
+        !(f.dx(sp, i, k).abs() < 25.0 && f.dp(sp, j, k) < -45.0)
+    };
+    let allowed_st = |q: usize| {
         let c = cls[q];
         if c & BONE == 0 || c & ZONE != 0 {
             return false;
         }
-        if c & NEAR != 0 {
-            return true;
-        }
-        // The sternum lies in front of the lungs, further than ribs do.
         let (i, j, k) = d.ijk(q);
-        f.dx(sp, i, k).abs() < 30.0 && f.dp(sp, j, k) < -45.0
+        c & NEAR != 0 || (f.dx(sp, i, k).abs() < 30.0 && f.dp(sp, j, k) < -45.0)
     };
-    // Ribs first (the sternum seed is an obstacle), so that a rib keeps its whole length up to the sternum; then the
-    // sternum takes what is left of the anterior midline bone.
-    grow(&mut obj, d, front, allowed_a);
-    grow(&mut obj, d, stern_front, allowed_a);
+    grow(&mut obj, d, front, allowed_rib);
+    grow(&mut obj, d, stern_front, allowed_st);
     // Phase B: into the spine zone, ribs against the spine core.
     let mut front: Vec<u32> = Vec::new();
     for (q, o) in obj.iter_mut().enumerate() {
@@ -247,7 +288,7 @@ pub fn find_objects(cls: &[u8], f: &Frame, sp: &SpineTrace, p: &RibParams) -> Ob
             obj[q as usize] = id;
         }
     }
-    Objects { obj, n: id as usize, sternum, sternum_top }
+    Objects { obj, n: id as usize, sternum, sternum_top, clavicles }
 }
 
 /// What an object is.

@@ -23,7 +23,10 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use crate::fit::{self, Anatomy};
 use crate::ingest::{self, IngestConfig, StudyMeta};
+use crate::procedure::{Procedure, ProcedureKind};
+use crate::segment::{self, RibsReport};
 use crate::volume::{Geometry, Volume};
 
 /// The tool version that goes into every cache key.
@@ -404,6 +407,189 @@ impl Runner {
             ingested.choice_reason
         ));
         Ok(Stage { value: IngestArtifact { volume: ingested.volume, meta: ingested.meta }, manifest, reused: false })
+    }
+}
+
+/// The segment artifact as later stages see it.
+#[derive(Debug, Clone)]
+pub struct SegmentArtifact {
+    pub labels: ndarray::Array3<u8>,
+    pub report: RibsReport,
+}
+
+/// Options of the fit stage that come from the command line rather than the procedure.
+#[derive(Debug, Clone, Default)]
+pub struct FitOptions {
+    /// A 3D Slicer markups file with corrected LIMA / LAD curves.
+    pub targets: Option<PathBuf>,
+}
+
+fn json_value<T: Serialize>(v: &T) -> Result<serde_json::Value> {
+    Ok(serde_json::to_value(v)?)
+}
+
+impl Runner {
+    fn load_cached<T>(&self, stage: &str, version: u32, key: &str, load: impl FnOnce(&Path) -> Result<T>) -> Option<Stage<T>> {
+        if self.force {
+            return None;
+        }
+        let m = cached_manifest(&self.out, stage, version, key)?;
+        let t = Instant::now();
+        match load(&self.out.join(stage)) {
+            Ok(value) => {
+                self.say(&format!(
+                    "{stage}: up to date, nothing to do (key {}, loaded in {:.2} s)",
+                    &key[..12],
+                    t.elapsed().as_secs_f64()
+                ));
+                Some(Stage { value, manifest: m, reused: true })
+            }
+            Err(e) => {
+                self.say(&format!("{stage}: cached artifact unreadable ({e:#}); recomputing"));
+                None
+            }
+        }
+    }
+
+    /// Run (or reuse) segment, computing ingest first if needed.
+    pub fn segment(
+        &self,
+        dir: &Path,
+        ingest_cfg: &IngestConfig,
+        procedure: &Procedure,
+    ) -> Result<(Stage<IngestArtifact>, Stage<SegmentArtifact>)> {
+        let ing = self.ingest(dir, ingest_cfg)?;
+        let cfg = json_value(&procedure.segment)?;
+        let key = stage_key("segment", segment::RIBS_FORMAT_VERSION, &cfg, std::slice::from_ref(&ing.manifest.key));
+        if let Some(s) = self.load_cached("segment", segment::RIBS_FORMAT_VERSION, &key, |d| {
+            let (_, labels) = crate::nifti::read_labels(&d.join("labels.nii.gz"))?;
+            let report: RibsReport = serde_json::from_slice(&fs::read(d.join("ribs.json"))?)?;
+            if labels.dim() != ing.value.volume.hu.dim() {
+                bail!("labels.nii.gz does not match the volume's grid");
+            }
+            Ok(SegmentArtifact { labels, report })
+        }) {
+            return Ok((ing, s));
+        }
+        let t0 = Instant::now();
+        let pb = progress_bar(self.verbosity, "segment");
+        let seg = segment::run(&ing.value.volume, &procedure.segment, &pb)?;
+        pb.finish_and_clear();
+        let t_run = t0.elapsed().as_secs_f64();
+        let mut w = StageWriter::create(&self.out, "segment")?;
+        let gz = crate::nifti::encode_nii_gz(
+            &ing.value.volume.geometry,
+            seg.labels.as_slice().expect("contiguous"),
+            &format!("portplan {TOOL_VERSION} labels"),
+        );
+        w.write("labels.nii.gz", &gz)?;
+        drop(gz);
+        w.write("ribs.json", &serde_json::to_vec_pretty(&seg.report)?)?;
+        w.write("qc.png", &crate::render::png_bytes(&seg.qc))?;
+        let numbered = seg.report.ribs.iter().filter(|r| r.number.is_some()).count();
+        let mut timings = BTreeMap::new();
+        timings.insert("segment".into(), t_run);
+        timings.insert("total".into(), t0.elapsed().as_secs_f64());
+        let manifest = w.commit(Manifest {
+            stage: "segment".into(),
+            format_version: segment::RIBS_FORMAT_VERSION,
+            tool_version: TOOL_VERSION.into(),
+            key,
+            upstream_keys: vec![ing.manifest.key.clone()],
+            config: cfg,
+            files: vec![],
+            timings_s: timings,
+            warnings: seg.report.warnings.clone(),
+            metadata: serde_json::json!({ "ribs_found": seg.report.ribs.len(), "ribs_numbered": numbered, "ics": seg.report.ics.len() }),
+        })?;
+        for wmsg in &seg.report.warnings {
+            self.say(&format!("warning: {wmsg}"));
+        }
+        self.say(&format!(
+            "segment: computed in {:.2} s: {} ribs found, {numbered} numbered, {} intercostal spaces",
+            t0.elapsed().as_secs_f64(),
+            seg.report.ribs.len(),
+            seg.report.ics.len()
+        ));
+        Ok((ing, Stage { value: SegmentArtifact { labels: seg.labels, report: seg.report }, manifest, reused: false }))
+    }
+
+    /// Run (or reuse) fit, computing segment and ingest first if needed.
+    pub fn fit(
+        &self,
+        dir: &Path,
+        ingest_cfg: &IngestConfig,
+        procedure: &Procedure,
+        options: &FitOptions,
+    ) -> Result<(Stage<IngestArtifact>, Stage<SegmentArtifact>, Stage<Anatomy>)> {
+        let (ing, seg) = self.segment(dir, ingest_cfg, procedure)?;
+        let targets = match &options.targets {
+            Some(p) => {
+                let text = fs::read_to_string(p).with_context(|| format!("{}: cannot read the targets file", p.display()))?;
+                let items = fit::markups::parse(&p.display().to_string(), &text)?;
+                Some((p.display().to_string(), items, text))
+            }
+            None => None,
+        };
+        let abdomen = (procedure.kind == ProcedureKind::Abdominal).then(|| procedure.abdomen.clone()).flatten();
+        let cfg = serde_json::json!({
+            "fit": procedure.fit,
+            "abdomen": abdomen,
+            "targets_sha256": targets.as_ref().map(|t| hash_parts(&[t.2.as_bytes()])),
+        });
+        let key = stage_key("fit", fit::ANATOMY_FORMAT_VERSION, &cfg, std::slice::from_ref(&seg.manifest.key));
+        if let Some(s) = self.load_cached("fit", fit::ANATOMY_FORMAT_VERSION, &key, |d| {
+            Ok(serde_json::from_slice::<Anatomy>(&fs::read(d.join("anatomy.json"))?)?)
+        }) {
+            return Ok((ing, seg, s));
+        }
+        let t0 = Instant::now();
+        let pb = progress_bar(self.verbosity, "fit");
+        let input = fit::FitInput {
+            volume: &ing.value.volume,
+            labels: &seg.value.labels,
+            ribs: &seg.value.report,
+            targets: targets.as_ref().map(|t| (t.0.clone(), t.1.clone())),
+            abdomen,
+        };
+        let anatomy = fit::run(&input, &procedure.fit, &pb)?;
+        pb.finish_and_clear();
+        let t_run = t0.elapsed().as_secs_f64();
+        let mut w = StageWriter::create(&self.out, "fit")?;
+        w.write("anatomy.json", &serde_json::to_vec_pretty(&anatomy)?)?;
+        w.write("anatomy.mrk.json", &serde_json::to_vec_pretty(&fit::markups::to_markups(&fit::export_items(&anatomy)))?)?;
+        w.write("qc.png", &crate::render::png_bytes(&fit::qc::picture(&ing.value.volume, &anatomy)))?;
+        let mut timings = BTreeMap::new();
+        timings.insert("fit".into(), t_run);
+        timings.insert("total".into(), t0.elapsed().as_secs_f64());
+        let manifest = w.commit(Manifest {
+            stage: "fit".into(),
+            format_version: fit::ANATOMY_FORMAT_VERSION,
+            tool_version: TOOL_VERSION.into(),
+            key,
+            upstream_keys: vec![seg.manifest.key.clone()],
+            config: cfg,
+            files: vec![],
+            timings_s: timings,
+            warnings: anatomy.warnings.clone(),
+            metadata: serde_json::json!({
+                "ics_curves": anatomy.ics.len(),
+                "lima": anatomy.lima.as_ref().map(|t| &t.provenance),
+                "lad": anatomy.lad.as_ref().map(|t| &t.provenance),
+                "heart_ml": anatomy.heart.as_ref().map(|h| h.volume_ml),
+            }),
+        })?;
+        for wmsg in &anatomy.warnings {
+            self.say(&format!("warning: {wmsg}"));
+        }
+        self.say(&format!(
+            "fit: computed in {:.2} s: {} ICS curves, LIMA {}, LAD {}",
+            t0.elapsed().as_secs_f64(),
+            anatomy.ics.len(),
+            if anatomy.lima.is_some() { "yes" } else { "no" },
+            if anatomy.lad.is_some() { "yes" } else { "no" }
+        ));
+        Ok((ing, seg, Stage { value: anatomy, manifest, reused: false }))
     }
 }
 

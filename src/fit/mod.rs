@@ -221,6 +221,30 @@ pub fn run(input: &FitInput, config: &FitConfig, progress: &indicatif::ProgressB
     })
 }
 
+/// The curves a surgeon may want to see and correct in 3D Slicer: LIMA, LAD (by those names, which `--targets`
+/// reads back), every ICS curve and the reference lines.
+pub fn export_items(a: &Anatomy) -> Vec<markups::NamedPoints> {
+    let mut out = Vec::new();
+    for t in [&a.lima, &a.lad].into_iter().flatten() {
+        out.push(markups::NamedPoints { name: t.name.clone(), kind: "Curve".into(), points_lps: t.curve.clone() });
+    }
+    for c in &a.ics {
+        out.push(markups::NamedPoints {
+            name: format!("{} ICS {}", c.side.name(), c.number),
+            kind: "Curve".into(),
+            points_lps: c.spline.sample(21),
+        });
+    }
+    for l in &a.reference_lines {
+        out.push(markups::NamedPoints {
+            name: format!("{} {}", l.side.name(), l.name),
+            kind: "Curve".into(),
+            points_lps: l.points.clone(),
+        });
+    }
+    out
+}
+
 /// Vector helpers used across the fit modules.
 pub(crate) mod v {
     use crate::volume::Vec3;

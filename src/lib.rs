@@ -5,6 +5,7 @@
 
 pub mod labels;
 pub mod nifti;
+pub mod optim;
 pub mod phantom;
 pub mod segment;
 pub mod volume;

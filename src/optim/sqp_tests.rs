@@ -1,0 +1,365 @@
+//! Tests of the SQP solver on Hock–Schittkowski problems with published optima.
+
+use super::*;
+
+/// A test problem from closures. Inequalities are `h(x) <= 0`.
+struct Prob {
+    dims: NlpDims,
+    lo: Vec<f64>,
+    hi: Vec<f64>,
+    f: fn(&[f64]) -> f64,
+    c: fn(&[f64], &mut [f64], &mut [f64]),
+    grad: Option<fn(&[f64], &mut [f64])>,
+}
+
+impl Nlp for Prob {
+    fn dims(&self) -> NlpDims {
+        self.dims
+    }
+    fn bounds(&self, lo: &mut [f64], hi: &mut [f64]) {
+        lo.copy_from_slice(&self.lo);
+        hi.copy_from_slice(&self.hi);
+    }
+    fn objective(&self, x: &[f64]) -> f64 {
+        (self.f)(x)
+    }
+    fn constraints(&self, x: &[f64], eq: &mut [f64], ineq: &mut [f64]) {
+        (self.c)(x, eq, ineq)
+    }
+    fn gradient(&self, x: &[f64], g: &mut [f64]) -> bool {
+        match self.grad {
+            Some(gr) => {
+                gr(x, g);
+                true
+            }
+            None => false,
+        }
+    }
+}
+
+const INF: f64 = f64::INFINITY;
+
+fn hs071() -> Prob {
+    Prob {
+        dims: NlpDims { n: 4, n_eq: 1, n_in: 1 },
+        lo: vec![1.0; 4],
+        hi: vec![5.0; 4],
+        f: |x| x[0] * x[3] * (x[0] + x[1] + x[2]) + x[2],
+        c: |x, eq, ineq| {
+            eq[0] = x.iter().map(|v| v * v).sum::<f64>() - 40.0;
+            ineq[0] = 25.0 - x[0] * x[1] * x[2] * x[3];
+        },
+        grad: None,
+    }
+}
+
+fn hs035() -> Prob {
+    Prob {
+        dims: NlpDims { n: 3, n_eq: 0, n_in: 1 },
+        lo: vec![0.0; 3],
+        hi: vec![INF; 3],
+        f: |x| {
+            9.0 - 8.0 * x[0] - 6.0 * x[1] - 4.0 * x[2]
+                + 2.0 * x[0] * x[0]
+                + 2.0 * x[1] * x[1]
+                + x[2] * x[2]
+                + 2.0 * x[0] * x[1]
+                + 2.0 * x[0] * x[2]
+        },
+        c: |x, _, ineq| ineq[0] = x[0] + x[1] + 2.0 * x[2] - 3.0,
+        grad: None,
+    }
+}
+
+/// HS021: the general constraint is inactive at the optimum, the bound x1 >= 2 is active.
+fn hs021() -> Prob {
+    Prob {
+        dims: NlpDims { n: 2, n_eq: 0, n_in: 1 },
+        lo: vec![2.0, -50.0],
+        hi: vec![50.0, 50.0],
+        f: |x| 0.01 * x[0] * x[0] + x[1] * x[1] - 100.0,
+        c: |x, _, ineq| ineq[0] = -(10.0 * x[0] - x[1] - 10.0),
+        grad: None,
+    }
+}
+
+fn hs006() -> Prob {
+    Prob {
+        dims: NlpDims { n: 2, n_eq: 1, n_in: 0 },
+        lo: vec![-INF; 2],
+        hi: vec![INF; 2],
+        f: |x| (1.0 - x[0]).powi(2),
+        c: |x, eq, _| eq[0] = 10.0 * (x[1] - x[0] * x[0]),
+        grad: None,
+    }
+}
+
+fn hs007() -> Prob {
+    Prob {
+        dims: NlpDims { n: 2, n_eq: 1, n_in: 0 },
+        lo: vec![-INF; 2],
+        hi: vec![INF; 2],
+        f: |x| (1.0 + x[0] * x[0]).ln() - x[1],
+        c: |x, eq, _| eq[0] = (1.0 + x[0] * x[0]).powi(2) + x[1] * x[1] - 4.0,
+        grad: None,
+    }
+}
+
+fn rosenbrock(lo: Vec<f64>, hi: Vec<f64>) -> Prob {
+    Prob {
+        dims: NlpDims { n: 2, n_eq: 0, n_in: 0 },
+        lo,
+        hi,
+        f: |x| 100.0 * (x[1] - x[0] * x[0]).powi(2) + (1.0 - x[0]).powi(2),
+        c: |_, _, _| {},
+        grad: None,
+    }
+}
+
+fn run(p: &Prob, x0: &[f64]) -> SqpResult {
+    let r = solve(p, x0, &SqpOptions::default()).expect("valid problem");
+    eprintln!(
+        "status {:?} f {:.10} x {:?} viol {:.2e} kkt {:.2e} it {} ev {:?}",
+        r.status, r.f, r.x, r.max_violation, r.kkt_residual, r.iterations, r.evaluations
+    );
+    r
+}
+
+fn assert_close(a: &[f64], b: &[f64], tol: f64) {
+    for (x, y) in a.iter().zip(b) {
+        assert!((x - y).abs() <= tol, "{a:?} vs {b:?} (tol {tol})");
+    }
+}
+
+fn assert_converged(r: &SqpResult) {
+    assert_eq!(r.status, SqpStatus::Converged, "{r:?}");
+    assert!(r.kkt_residual <= 1e-6, "kkt {}", r.kkt_residual);
+    assert!(r.max_violation <= 1e-7, "violation {}", r.max_violation);
+}
+
+#[test]
+fn optim_sqp_hs071() {
+    let r = run(&hs071(), &[1.0, 5.0, 5.0, 1.0]);
+    assert_converged(&r);
+    assert!((r.f - 17.014_017_3).abs() < 1e-6, "f = {}", r.f);
+    assert_close(&r.x, &[1.0, 4.742_999_4, 3.821_150_3, 1.379_408_2], 1e-5);
+}
+
+#[test]
+fn optim_sqp_hs071_analytic_gradient_matches_fd_with_fewer_objective_calls() {
+    let fd = run(&hs071(), &[1.0, 5.0, 5.0, 1.0]);
+    let mut p = hs071();
+    p.grad = Some(|x, g| {
+        g[0] = x[3] * (2.0 * x[0] + x[1] + x[2]);
+        g[1] = x[0] * x[3];
+        g[2] = x[0] * x[3] + 1.0;
+        g[3] = x[0] * (x[0] + x[1] + x[2]);
+    });
+    let an = run(&p, &[1.0, 5.0, 5.0, 1.0]);
+    assert_converged(&an);
+    assert!(an.evaluations.gradient > 0);
+    assert_eq!(fd.evaluations.gradient, 0);
+    assert!(an.evaluations.objective < fd.evaluations.objective);
+    assert_close(&an.x, &fd.x, 1e-6);
+}
+
+/// The returned multipliers satisfy KKT, checked with gradients computed here, not by the solver; and they
+/// match HS071's published multipliers (Ipopt: constraint multipliers -0.552294, 0.161469; z_L1 = 1.087871).
+#[test]
+fn optim_sqp_hs071_multipliers_satisfy_kkt() {
+    let p = hs071();
+    let r = run(&p, &[1.0, 5.0, 5.0, 1.0]);
+    assert_converged(&r);
+    let x = &r.x;
+    let h = 1e-6;
+    let mut grad = |fun: &dyn Fn(&[f64]) -> f64| -> Vec<f64> {
+        (0..4)
+            .map(|k| {
+                let (mut a, mut b) = (x.clone(), x.clone());
+                a[k] += h;
+                b[k] -= h;
+                (fun(&a) - fun(&b)) / (2.0 * h)
+            })
+            .collect()
+    };
+    let gf = grad(&|y| (p.f)(y));
+    let ge = grad(&|y| y.iter().map(|v| v * v).sum::<f64>() - 40.0);
+    let gi = grad(&|y| 25.0 - y[0] * y[1] * y[2] * y[3]);
+    let m = &r.multipliers;
+    for k in 0..4 {
+        let res = gf[k] + m.eq[0] * ge[k] + m.ineq[0] * gi[k] - m.lower[k] + m.upper[k];
+        assert!(res.abs() < 1e-5, "stationarity component {k}: {res}");
+    }
+    assert!(m.ineq[0] >= 0.0 && m.lower.iter().chain(&m.upper).all(|v| *v >= 0.0));
+    let hval = 25.0 - x[0] * x[1] * x[2] * x[3];
+    assert!((m.ineq[0] * hval).abs() < 1e-6);
+    for k in 0..4 {
+        assert!((m.lower[k] * (x[k] - 1.0)).abs() < 1e-6 && (m.upper[k] * (5.0 - x[k])).abs() < 1e-6);
+    }
+    assert!((m.ineq[0] - 0.552_294).abs() < 1e-4, "mu = {}", m.ineq[0]);
+    assert!((m.eq[0] - 0.161_469).abs() < 1e-4, "lambda = {}", m.eq[0]);
+    assert!((m.lower[0] - 1.087_871).abs() < 1e-4, "z_L1 = {}", m.lower[0]);
+}
+
+#[test]
+fn optim_sqp_hs035() {
+    let r = run(&hs035(), &[0.5, 0.5, 0.5]);
+    assert_converged(&r);
+    assert!((r.f - 1.0 / 9.0).abs() < 1e-7, "f = {}", r.f);
+    assert_close(&r.x, &[4.0 / 3.0, 7.0 / 9.0, 4.0 / 9.0], 1e-5);
+    // Active constraint: multiplier 2/9 (from grad f = -mu grad h at the optimum).
+    assert!((r.multipliers.ineq[0] - 2.0 / 9.0).abs() < 1e-5, "mu = {}", r.multipliers.ineq[0]);
+}
+
+#[test]
+fn optim_sqp_hs021_inactive_constraint_and_active_bound() {
+    // The published start (-1, -1) is outside the bound x1 >= 2 and gets projected.
+    let r = run(&hs021(), &[-1.0, -1.0]);
+    assert_converged(&r);
+    assert!((r.f + 99.96).abs() < 1e-7, "f = {}", r.f);
+    assert_close(&r.x, &[2.0, 0.0], 1e-6);
+    assert!(r.multipliers.ineq[0].abs() < 1e-8, "inactive constraint multiplier {}", r.multipliers.ineq[0]);
+    // grad f = (0.04, 0) is held by the lower bound on x1.
+    assert!((r.multipliers.lower[0] - 0.04).abs() < 1e-6, "z_L1 = {}", r.multipliers.lower[0]);
+}
+
+#[test]
+fn optim_sqp_hs006_equality() {
+    let r = run(&hs006(), &[-1.2, 1.0]);
+    assert_converged(&r);
+    assert!(r.f.abs() < 1e-8, "f = {}", r.f);
+    assert_close(&r.x, &[1.0, 1.0], 1e-4);
+}
+
+#[test]
+fn optim_sqp_hs007_equality() {
+    let r = run(&hs007(), &[2.0, 2.0]);
+    assert_converged(&r);
+    assert!((r.f + 3f64.sqrt()).abs() < 1e-7, "f = {}", r.f);
+    assert_close(&r.x, &[0.0, 3f64.sqrt()], 1e-4);
+}
+
+#[test]
+fn optim_sqp_rosenbrock_unconstrained() {
+    let r = run(&rosenbrock(vec![-INF; 2], vec![INF; 2]), &[-1.2, 1.0]);
+    assert_converged(&r);
+    assert!(r.f < 1e-10, "f = {}", r.f);
+    assert_close(&r.x, &[1.0, 1.0], 1e-4);
+}
+
+#[test]
+fn optim_sqp_rosenbrock_with_active_upper_bound() {
+    // With x <= 0.5 the minimum is (0.5, 0.25), f = 0.25, held by the bound with multiplier 1.
+    let r = run(&rosenbrock(vec![-1.5, -1.5], vec![0.5, 2.0]), &[-1.2, 1.0]);
+    assert_converged(&r);
+    assert!((r.f - 0.25).abs() < 1e-8, "f = {}", r.f);
+    assert_close(&r.x, &[0.5, 0.25], 1e-5);
+    assert!((r.multipliers.upper[0] - 1.0).abs() < 1e-4, "z_U1 = {}", r.multipliers.upper[0]);
+}
+
+#[test]
+fn optim_sqp_infeasible_problem_is_reported_infeasible() {
+    // Unit disc and x + y >= 3 do not intersect.
+    let p = Prob {
+        dims: NlpDims { n: 2, n_eq: 0, n_in: 2 },
+        lo: vec![-5.0; 2],
+        hi: vec![5.0; 2],
+        f: |x| (x[0] - x[1]).powi(2) + x[0],
+        c: |x, _, ineq| {
+            ineq[0] = x[0] * x[0] + x[1] * x[1] - 1.0;
+            ineq[1] = 3.0 - x[0] - x[1];
+        },
+        grad: None,
+    };
+    for x0 in [[0.0, 0.0], [2.0, -1.0], [-3.0, 4.0]] {
+        let r = run(&p, &x0);
+        assert_eq!(r.status, SqpStatus::Infeasible, "{r:?}");
+        // Stalls at the minimiser of the l1 violation, (1, 1)/sqrt(2) with violation 3 - sqrt(2).
+        assert!((r.max_violation - (3.0 - 2f64.sqrt())).abs() < 1e-4, "violation {}", r.max_violation);
+        assert_close(&r.x, &[std::f64::consts::FRAC_1_SQRT_2; 2], 1e-3);
+    }
+}
+
+#[test]
+fn optim_sqp_elastic_mode_recovers_from_inconsistent_linearisation() {
+    // At x = 0 the linearisation of x^2 - 1 = 0 reads 0 = 1: only the elastic QP has a solution.
+    let p = Prob {
+        dims: NlpDims { n: 2, n_eq: 1, n_in: 0 },
+        lo: vec![-5.0; 2],
+        hi: vec![5.0; 2],
+        f: |x| (x[0] - 2.0).powi(2) + x[1] * x[1],
+        c: |x, eq, _| eq[0] = x[0] * x[0] - 1.0,
+        grad: None,
+    };
+    let r = run(&p, &[0.0, 0.5]);
+    assert_converged(&r);
+    assert_close(&r.x, &[1.0, 0.0], 1e-6);
+    assert!((r.f - 1.0).abs() < 1e-8);
+}
+
+#[test]
+fn optim_sqp_one_sided_differences_at_a_bound() {
+    // x^2.5 is NaN for x < 0: central differences at the bound x = 0 would poison the gradient.
+    let p = Prob {
+        dims: NlpDims { n: 2, n_eq: 0, n_in: 0 },
+        lo: vec![0.0, -2.0],
+        hi: vec![3.0, 2.0],
+        f: |x| x[0].powf(2.5) + (x[1] - 1.0).powi(2) + x[0],
+        c: |_, _, _| {},
+        grad: None,
+    };
+    let r = run(&p, &[2.0, 0.0]);
+    assert_converged(&r);
+    assert_close(&r.x, &[0.0, 1.0], 1e-6);
+    assert!((r.multipliers.lower[0] - 1.0).abs() < 1e-4);
+}
+
+#[test]
+fn optim_sqp_bad_input_is_a_typed_error() {
+    assert_eq!(
+        solve(&hs071(), &[1.0, 2.0], &SqpOptions::default()).unwrap_err(),
+        SqpError::DimensionMismatch { expected: 4, got: 2 }
+    );
+    let mut p = hs035();
+    p.lo[1] = 3.0;
+    p.hi[1] = 1.0;
+    assert!(matches!(solve(&p, &[0.5; 3], &SqpOptions::default()), Err(SqpError::InvalidBounds { index: 1, .. })));
+    assert!(matches!(
+        multistart(&hs071(), &[(1.0, 5.0); 3], 2, 0, &SqpOptions::default()),
+        Err(SqpError::StartBoxMismatch { expected: 4, got: 3 })
+    ));
+}
+
+#[test]
+fn optim_sqp_multistart_is_deterministic_and_independent_of_threads() {
+    let p = hs071();
+    let bx = [(1.0, 5.0); 4];
+    let opts = SqpOptions::default();
+    let in_pool = |threads: usize, seed: u64| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| multistart(&p, &bx, 8, seed, &opts).unwrap())
+    };
+    let one = in_pool(1, 7);
+    let two = in_pool(2, 7);
+    assert_eq!(one.len(), 8);
+    for (a, b) in one.iter().zip(&two) {
+        assert_eq!((a.index, a.seed), (b.index, b.seed));
+        assert_eq!(a.x0, b.x0);
+        assert_eq!(a.x0, start_point(&bx, 7, a.index));
+        let (ra, rb) = (a.result.as_ref().unwrap(), b.result.as_ref().unwrap());
+        assert_eq!(ra.x, rb.x);
+        assert_eq!(ra.f.to_bits(), rb.f.to_bits());
+        assert_eq!(ra.iterations, rb.iterations);
+    }
+    // Different starts across indices and seeds.
+    assert_ne!(one[0].x0, one[1].x0);
+    assert_ne!(in_pool(2, 8)[0].x0, one[0].x0);
+    let best = best_run(&one).unwrap().result.as_ref().unwrap();
+    assert_eq!(best.status, SqpStatus::Converged);
+    assert!((best.f - 17.014_017_3).abs() < 1e-6);
+    let n_conv = one.iter().filter(|r| r.result.as_ref().unwrap().status == SqpStatus::Converged).count();
+    eprintln!("multistart HS071: {n_conv}/8 converged");
+}

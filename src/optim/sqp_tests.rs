@@ -172,7 +172,7 @@ fn optim_sqp_hs071_multipliers_satisfy_kkt() {
     assert_converged(&r);
     let x = &r.x;
     let h = 1e-6;
-    let mut grad = |fun: &dyn Fn(&[f64]) -> f64| -> Vec<f64> {
+    let grad = |fun: &dyn Fn(&[f64]) -> f64| -> Vec<f64> {
         (0..4)
             .map(|k| {
                 let (mut a, mut b) = (x.clone(), x.clone());

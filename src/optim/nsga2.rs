@@ -542,14 +542,14 @@ pub fn nsga2<P: MultiObjectiveProblem + Sync + ?Sized>(
                 break;
             }
         }
+        // Survivors keep the rank and crowding computed in the combined population, as in Deb's code and
+        // pymoo (ranks are the same within the survivors, since whole better fronts survive).
         for (dst, &src) in chosen.iter().enumerate() {
             next.copy_from(dst, &pool, src);
+            rank[dst] = work.rank[src];
+            crowd[dst] = work.crowding[src];
         }
         std::mem::swap(&mut pool, &mut next);
-        // Rank and crowding of the new parents, within the parent population (as in Deb's code).
-        work.sort(&pool, np);
-        rank.copy_from_slice(&work.rank[..np]);
-        crowd.copy_from_slice(&work.crowding[..np]);
 
         if opts.record_stats {
             stats.push(generation_stats(gen + 1, &pool, np, &rank));

@@ -314,3 +314,19 @@ fn optim_nsga2_knee_and_weighted_choice() {
     assert_eq!(knee_point(&[]).unwrap_err(), Nsga2Error::EmptyFront);
     assert!(matches!(knee_point(&[vec![1.0, 2.0, 3.0]]), Err(Nsga2Error::ObjectiveCount { .. })));
 }
+
+#[test]
+fn optim_nsga2_reported_ranks_and_front_match_a_fresh_sort() {
+    let opts = Nsga2Options { pop_size: 40, generations: 40, seed: 9, ..Nsga2Options::default() };
+    let res = nsga2(&Tnk, &opts).unwrap();
+    let objs: Vec<Vec<f64>> = res.population.iter().map(|p| p.f.clone()).collect();
+    let viol: Vec<f64> = res.population.iter().map(|p| p.violation).collect();
+    let fronts = non_dominated_sort(&objs, &viol);
+    for (k, front) in fronts.iter().enumerate() {
+        for &i in front {
+            assert_eq!(res.population[i].rank, k, "member {i}");
+        }
+    }
+    assert_eq!(res.front.len(), fronts[0].len());
+    assert!(res.front.windows(2).all(|w| w[0].f[0] <= w[1].f[0]));
+}

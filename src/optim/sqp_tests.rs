@@ -10,6 +10,7 @@ struct Prob {
     f: fn(&[f64]) -> f64,
     c: fn(&[f64], &mut [f64], &mut [f64]),
     grad: Option<fn(&[f64], &mut [f64])>,
+    jac: Option<fn(&[f64], &mut [f64], &mut [f64])>,
 }
 
 impl Nlp for Prob {
@@ -35,6 +36,15 @@ impl Nlp for Prob {
             None => false,
         }
     }
+    fn jacobian(&self, x: &[f64], je: &mut [f64], ji: &mut [f64]) -> bool {
+        match self.jac {
+            Some(j) => {
+                j(x, je, ji);
+                true
+            }
+            None => false,
+        }
+    }
 }
 
 const INF: f64 = f64::INFINITY;
@@ -50,6 +60,7 @@ fn hs071() -> Prob {
             ineq[0] = 25.0 - x[0] * x[1] * x[2] * x[3];
         },
         grad: None,
+        jac: None,
     }
 }
 
@@ -68,6 +79,7 @@ fn hs035() -> Prob {
         },
         c: |x, _, ineq| ineq[0] = x[0] + x[1] + 2.0 * x[2] - 3.0,
         grad: None,
+        jac: None,
     }
 }
 
@@ -80,6 +92,7 @@ fn hs021() -> Prob {
         f: |x| 0.01 * x[0] * x[0] + x[1] * x[1] - 100.0,
         c: |x, _, ineq| ineq[0] = -(10.0 * x[0] - x[1] - 10.0),
         grad: None,
+        jac: None,
     }
 }
 
@@ -91,6 +104,7 @@ fn hs006() -> Prob {
         f: |x| (1.0 - x[0]).powi(2),
         c: |x, eq, _| eq[0] = 10.0 * (x[1] - x[0] * x[0]),
         grad: None,
+        jac: None,
     }
 }
 
@@ -102,6 +116,7 @@ fn hs007() -> Prob {
         f: |x| (1.0 + x[0] * x[0]).ln() - x[1],
         c: |x, eq, _| eq[0] = (1.0 + x[0] * x[0]).powi(2) + x[1] * x[1] - 4.0,
         grad: None,
+        jac: None,
     }
 }
 
@@ -113,10 +128,11 @@ fn rosenbrock(lo: Vec<f64>, hi: Vec<f64>) -> Prob {
         f: |x| 100.0 * (x[1] - x[0] * x[0]).powi(2) + (1.0 - x[0]).powi(2),
         c: |_, _, _| {},
         grad: None,
+        jac: None,
     }
 }
 
-fn run(p: &Prob, x0: &[f64]) -> SqpResult {
+fn run<P: Nlp>(p: &P, x0: &[f64]) -> SqpResult {
     let r = solve(p, x0, &SqpOptions::default()).expect("valid problem");
     eprintln!(
         "status {:?} f {:.10} x {:?} viol {:.2e} kkt {:.2e} it {} ev {:?}",
@@ -155,11 +171,18 @@ fn optim_sqp_hs071_analytic_gradient_matches_fd_with_fewer_objective_calls() {
         g[2] = x[0] * x[3] + 1.0;
         g[3] = x[0] * (x[0] + x[1] + x[2]);
     });
+    p.jac = Some(|x, je, ji| {
+        for k in 0..4 {
+            je[k] = 2.0 * x[k];
+            ji[k] = -x.iter().enumerate().filter(|&(i, _)| i != k).map(|(_, v)| v).product::<f64>();
+        }
+    });
     let an = run(&p, &[1.0, 5.0, 5.0, 1.0]);
     assert_converged(&an);
-    assert!(an.evaluations.gradient > 0);
-    assert_eq!(fd.evaluations.gradient, 0);
+    assert!(an.evaluations.gradient > 0 && an.evaluations.jacobian > 0);
+    assert_eq!((fd.evaluations.gradient, fd.evaluations.jacobian), (0, 0));
     assert!(an.evaluations.objective < fd.evaluations.objective);
+    assert!(an.evaluations.constraints < fd.evaluations.constraints);
     assert_close(&an.x, &fd.x, 1e-6);
 }
 
@@ -270,6 +293,7 @@ fn optim_sqp_infeasible_problem_is_reported_infeasible() {
             ineq[1] = 3.0 - x[0] - x[1];
         },
         grad: None,
+        jac: None,
     };
     for x0 in [[0.0, 0.0], [2.0, -1.0], [-3.0, 4.0]] {
         let r = run(&p, &x0);
@@ -290,6 +314,7 @@ fn optim_sqp_elastic_mode_recovers_from_inconsistent_linearisation() {
         f: |x| (x[0] - 2.0).powi(2) + x[1] * x[1],
         c: |x, eq, _| eq[0] = x[0] * x[0] - 1.0,
         grad: None,
+        jac: None,
     };
     let r = run(&p, &[0.0, 0.5]);
     assert_converged(&r);
@@ -307,6 +332,7 @@ fn optim_sqp_one_sided_differences_at_a_bound() {
         f: |x| x[0].powf(2.5) + (x[1] - 1.0).powi(2) + x[0],
         c: |_, _, _| {},
         grad: None,
+        jac: None,
     };
     let r = run(&p, &[2.0, 0.0]);
     assert_converged(&r);
@@ -362,4 +388,54 @@ fn optim_sqp_multistart_is_deterministic_and_independent_of_threads() {
     assert!((best.f - 17.014_017_3).abs() < 1e-6);
     let n_conv = one.iter().filter(|r| r.result.as_ref().unwrap().status == SqpStatus::Converged).count();
     eprintln!("multistart HS071: {n_conv}/8 converged");
+}
+
+/// Weighted projection of a point onto a random polytope with n = 20 variables and m = 100 inequalities
+/// (the BFGS matrix has to learn the weights), against the same convex QP solved directly by clarabel.
+#[test]
+fn optim_sqp_polytope_projection_n20_m100_matches_direct_qp() {
+    use clarabel::algebra::CscMatrix;
+    use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT};
+    use rand::{Rng, SeedableRng};
+    const N: usize = 20;
+    const M: usize = 100;
+    struct Poly {
+        a: Vec<f64>,
+        b: Vec<f64>,
+        c: Vec<f64>,
+        w: Vec<f64>,
+    }
+    impl Nlp for Poly {
+        fn dims(&self) -> NlpDims {
+            NlpDims { n: N, n_eq: 0, n_in: M }
+        }
+        fn objective(&self, x: &[f64]) -> f64 {
+            0.5 * (0..N).map(|k| self.w[k] * (x[k] - self.c[k]).powi(2)).sum::<f64>()
+        }
+        fn constraints(&self, x: &[f64], _: &mut [f64], ineq: &mut [f64]) {
+            for j in 0..M {
+                ineq[j] = dot(&self.a[j * N..(j + 1) * N], x) - self.b[j];
+            }
+        }
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let a: Vec<f64> = (0..M * N).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let b: Vec<f64> = (0..M).map(|_| rng.random_range(1.0..2.0)).collect();
+    let c: Vec<f64> = (0..N).map(|_| rng.random_range(-3.0..3.0)).collect();
+    let w: Vec<f64> = (0..N).map(|_| rng.random_range(0.2..5.0)).collect();
+    let p = Poly { a, b, c, w };
+    let r = run(&p, &[0.0; N]);
+    assert_converged(&r);
+
+    let pm = CscMatrix::new(N, N, (0..=N).collect(), (0..N).collect(), p.w.clone());
+    let q: Vec<f64> = (0..N).map(|k| -p.w[k] * p.c[k]).collect();
+    let am = dense_to_csc(M, N, &p.a);
+    let settings = DefaultSettings { verbose: false, ..DefaultSettings::default() };
+    let mut direct = DefaultSolver::new(&pm, &q, &am, &p.b, &[NonnegativeConeT(M)], settings).unwrap();
+    direct.solve();
+    let active = r.multipliers.ineq.iter().filter(|&&m| m > 1e-6).count();
+    eprintln!("polytope: {active} active constraints, {} iterations", r.iterations);
+    assert!(active >= 2 && r.iterations > 3, "the test point should be outside the polytope");
+    assert_close(&r.x, &direct.solution.x, 1e-5);
+    assert_close(&r.multipliers.ineq, &direct.solution.z, 1e-4);
 }

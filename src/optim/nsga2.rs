@@ -173,7 +173,7 @@ impl Pool {
         let fs = &mut self.f[range.start * no..range.end * no];
         let gs = &mut self.g[range.start * nc..range.end * nc];
         let cvs = &mut self.cv[range.start..range.end];
-        let eval = |(((x, f), g), cv): (((&[f64], &mut [f64]), &mut [f64]), &mut f64)| {
+        let eval = |x: &[f64], f: &mut [f64], g: &mut [f64], cv: &mut f64| {
             problem.evaluate(x, f, g);
             *cv = g.iter().map(|v| v.max(0.0)).sum();
         };
@@ -185,13 +185,13 @@ impl Pool {
                 .zip(fs.par_chunks_mut(no))
                 .zip(gs.par_chunks_mut(gw))
                 .zip(cvs.par_iter_mut())
-                .for_each(|(((x, f), g), cv)| eval((((x, f), &mut g[..nc]), cv)));
+                .for_each(|(((x, f), g), cv)| eval(x, f, &mut g[..nc], cv));
         } else {
             xs.chunks(nv)
                 .zip(fs.chunks_mut(no))
                 .zip(gs.chunks_mut(gw))
                 .zip(cvs.iter_mut())
-                .for_each(|(((x, f), g), cv)| eval((((x, f), &mut g[..nc]), cv)));
+                .for_each(|(((x, f), g), cv)| eval(x, f, &mut g[..nc], cv));
         }
     }
 }
@@ -468,7 +468,7 @@ pub fn nsga2<P: MultiObjectiveProblem + Sync + ?Sized>(
 ) -> Result<Nsga2Result, Nsga2Error> {
     let (nv, no, nc) = (problem.n_var(), problem.n_obj(), problem.n_constr());
     let np = opts.pop_size;
-    if np < 4 || np % 2 != 0 {
+    if np < 4 || !np.is_multiple_of(2) {
         return Err(Nsga2Error::PopulationSize(np));
     }
     if nv == 0 || no == 0 {

@@ -846,6 +846,15 @@ pub fn multistart<P: Nlp + Sync + ?Sized>(
         .collect())
 }
 
+/// Run [`solve`] from each of `starts` in parallel (rayon); results in the order of `starts`.
+pub fn solve_many<P: Nlp + Sync + ?Sized>(
+    problem: &P,
+    starts: &[Vec<f64>],
+    opts: &SqpOptions,
+) -> Vec<Result<SqpResult, SqpError>> {
+    starts.par_iter().map(|x0| solve(problem, x0, opts)).collect()
+}
+
 /// The best run: the converged one with the lowest objective, else the one with the lowest violation.
 pub fn best_run(runs: &[MultistartRun]) -> Option<&MultistartRun> {
     let ok = runs.iter().filter_map(|r| r.result.as_ref().ok().map(|res| (r, res)));

@@ -2,6 +2,9 @@
 
 use super::*;
 
+type GradFn = fn(&[f64], &mut [f64]);
+type JacFn = fn(&[f64], &mut [f64], &mut [f64]);
+
 /// A test problem from closures. Inequalities are `h(x) <= 0`.
 struct Prob {
     dims: NlpDims,
@@ -9,8 +12,8 @@ struct Prob {
     hi: Vec<f64>,
     f: fn(&[f64]) -> f64,
     c: fn(&[f64], &mut [f64], &mut [f64]),
-    grad: Option<fn(&[f64], &mut [f64])>,
-    jac: Option<fn(&[f64], &mut [f64], &mut [f64])>,
+    grad: Option<GradFn>,
+    jac: Option<JacFn>,
 }
 
 impl Nlp for Prob {
@@ -438,4 +441,19 @@ fn optim_sqp_polytope_projection_n20_m100_matches_direct_qp() {
     assert!(active >= 2 && r.iterations > 3, "the test point should be outside the polytope");
     assert_close(&r.x, &direct.solution.x, 1e-5);
     assert_close(&r.multipliers.ineq, &direct.solution.z, 1e-4);
+}
+
+#[test]
+fn optim_sqp_iteration_limit_is_reported_not_converged() {
+    let p = rosenbrock(vec![-INF; 2], vec![INF; 2]);
+    let r = solve(&p, &[-1.2, 1.0], &SqpOptions { max_iterations: 3, ..SqpOptions::default() }).unwrap();
+    assert_eq!(r.status, SqpStatus::MaxIterations);
+    assert_eq!(r.iterations, 3);
+    assert!(r.kkt_residual > 1e-3);
+    // solve_many gives the same as separate solves, in order.
+    let starts = vec![vec![-1.2, 1.0], vec![2.0, 2.0]];
+    let many = solve_many(&p, &starts, &SqpOptions::default());
+    for (x0, m) in starts.iter().zip(&many) {
+        assert_eq!(m.as_ref().unwrap().x, solve(&p, x0, &SqpOptions::default()).unwrap().x);
+    }
 }

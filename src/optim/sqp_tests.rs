@@ -457,3 +457,121 @@ fn optim_sqp_iteration_limit_is_reported_not_converged() {
         assert_eq!(m.as_ref().unwrap().x, solve(&p, x0, &SqpOptions::default()).unwrap().x);
     }
 }
+
+/// More Hock–Schittkowski problems, table-driven: (name, problem, start, f*, x*).
+#[test]
+fn optim_sqp_more_hock_schittkowski() {
+    let free = |n: usize| (vec![-INF; n], vec![INF; n]);
+    let cases: Vec<(&str, Prob, Vec<f64>, f64, Vec<f64>)> = vec![
+        (
+            "HS010",
+            Prob {
+                dims: NlpDims { n: 2, n_eq: 0, n_in: 1 },
+                lo: free(2).0,
+                hi: free(2).1,
+                f: |x| x[0] - x[1],
+                c: |x, _, h| h[0] = -(-3.0 * x[0] * x[0] + 2.0 * x[0] * x[1] - x[1] * x[1] + 1.0),
+                grad: None,
+                jac: None,
+            },
+            vec![-10.0, 10.0],
+            -1.0,
+            vec![0.0, 1.0],
+        ),
+        (
+            "HS012",
+            Prob {
+                dims: NlpDims { n: 2, n_eq: 0, n_in: 1 },
+                lo: free(2).0,
+                hi: free(2).1,
+                f: |x| 0.5 * x[0] * x[0] + x[1] * x[1] - x[0] * x[1] - 7.0 * x[0] - 7.0 * x[1],
+                c: |x, _, h| h[0] = -(25.0 - 4.0 * x[0] * x[0] - x[1] * x[1]),
+                grad: None,
+                jac: None,
+            },
+            vec![0.0, 0.0],
+            -30.0,
+            vec![2.0, 3.0],
+        ),
+        (
+            "HS039",
+            Prob {
+                dims: NlpDims { n: 4, n_eq: 2, n_in: 0 },
+                lo: free(4).0,
+                hi: free(4).1,
+                f: |x| -x[0],
+                c: |x, e, _| {
+                    e[0] = x[1] - x[0].powi(3) - x[2] * x[2];
+                    e[1] = x[0] * x[0] - x[1] - x[3] * x[3];
+                },
+                grad: None,
+                jac: None,
+            },
+            vec![2.0; 4],
+            -1.0,
+            vec![1.0, 1.0, 0.0, 0.0],
+        ),
+        (
+            "HS043",
+            Prob {
+                dims: NlpDims { n: 4, n_eq: 0, n_in: 3 },
+                lo: free(4).0,
+                hi: free(4).1,
+                f: |x| {
+                    x[0] * x[0] + x[1] * x[1] + 2.0 * x[2] * x[2] + x[3] * x[3] - 5.0 * x[0] - 5.0 * x[1] - 21.0 * x[2]
+                        + 7.0 * x[3]
+                },
+                c: |x, _, h| {
+                    let sq = |v: f64| v * v;
+                    h[0] = -(8.0 - sq(x[0]) - sq(x[1]) - sq(x[2]) - sq(x[3]) - x[0] + x[1] - x[2] + x[3]);
+                    h[1] = -(10.0 - sq(x[0]) - 2.0 * sq(x[1]) - sq(x[2]) - 2.0 * sq(x[3]) + x[0] + x[3]);
+                    h[2] = -(5.0 - 2.0 * sq(x[0]) - sq(x[1]) - sq(x[2]) - 2.0 * x[0] + x[1] + x[3]);
+                },
+                grad: None,
+                jac: None,
+            },
+            vec![0.0; 4],
+            -44.0,
+            vec![0.0, 1.0, 2.0, -1.0],
+        ),
+        (
+            "HS100",
+            Prob {
+                dims: NlpDims { n: 7, n_eq: 0, n_in: 4 },
+                lo: free(7).0,
+                hi: free(7).1,
+                f: |x| {
+                    (x[0] - 10.0).powi(2)
+                        + 5.0 * (x[1] - 12.0).powi(2)
+                        + x[2].powi(4)
+                        + 3.0 * (x[3] - 11.0).powi(2)
+                        + 10.0 * x[4].powi(6)
+                        + 7.0 * x[5] * x[5]
+                        + x[6].powi(4)
+                        - 4.0 * x[5] * x[6]
+                        - 10.0 * x[5]
+                        - 8.0 * x[6]
+                },
+                c: |x, _, h| {
+                    h[0] = -(127.0 - 2.0 * x[0] * x[0] - 3.0 * x[1].powi(4) - x[2] - 4.0 * x[3] * x[3] - 5.0 * x[4]);
+                    h[1] = -(282.0 - 7.0 * x[0] - 3.0 * x[1] - 10.0 * x[2] * x[2] - x[3] + x[4]);
+                    h[2] = -(196.0 - 23.0 * x[0] - x[1] * x[1] - 6.0 * x[5] * x[5] + 8.0 * x[6]);
+                    h[3] = -(-4.0 * x[0] * x[0] - x[1] * x[1] + 3.0 * x[0] * x[1] - 2.0 * x[2] * x[2] - 5.0 * x[5]
+                        + 11.0 * x[6]);
+                },
+                grad: None,
+                jac: None,
+            },
+            vec![1.0, 2.0, 0.0, 4.0, 0.0, 1.0, 1.0],
+            680.630_057_3,
+            vec![2.330_499, 1.951_372, -0.477_541_4, 4.365_726, -0.624_487_0, 1.038_131, 1.594_227],
+        ),
+    ];
+    for (name, p, x0, fstar, xstar) in cases {
+        eprint!("{name}: ");
+        let r = run(&p, &x0);
+        assert_converged(&r);
+        assert!((r.f - fstar).abs() <= 1e-6 * fstar.abs().max(1.0), "{name}: f = {} vs {fstar}", r.f);
+        assert_close(&r.x, &xstar, 1e-4);
+    }
+}

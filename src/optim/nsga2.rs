@@ -49,6 +49,11 @@ pub struct Nsga2Options {
     pub parallel: bool,
     /// Record [`GenerationStats`] every generation.
     pub record_stats: bool,
+    /// With two objectives, also record the hypervolume of the feasible first front w.r.t. this point.
+    pub hv_reference: Option<[f64; 2]>,
+    /// Known solutions to seed the first generation with (clamped into the bounds; at most `pop_size` are
+    /// used); the rest of the first generation is uniform random.
+    pub initial_population: Vec<Vec<f64>>,
 }
 
 impl Default for Nsga2Options {
@@ -63,6 +68,8 @@ impl Default for Nsga2Options {
             mutation_eta: 20.0,
             parallel: true,
             record_stats: true,
+            hv_reference: None,
+            initial_population: Vec::new(),
         }
     }
 }
@@ -91,6 +98,8 @@ pub struct GenerationStats {
     pub min_violation: f64,
     /// Per-objective minimum over the feasible members (`NaN` when none is feasible).
     pub ideal: Vec<f64>,
+    /// Hypervolume of the feasible first front (only with [`Nsga2Options::hv_reference`] and 2 objectives).
+    pub hypervolume: Option<f64>,
 }
 
 /// Outcome of [`nsga2`].
@@ -116,6 +125,8 @@ pub enum Nsga2Error {
     InvalidBounds { index: usize, lo: f64, hi: f64 },
     #[error("probability {name} = {value} is outside [0, 1]")]
     Probability { name: &'static str, value: f64 },
+    #[error("initial solution {index} has {got} variables, the problem has {expected}")]
+    InitialLength { index: usize, expected: usize, got: usize },
     #[error("empty front")]
     EmptyFront,
     #[error("{what} needs {expected} objectives, got {got}")]
@@ -490,12 +501,23 @@ pub fn nsga2<P: MultiObjectiveProblem + Sync + ?Sized>(
         lo[k] = a;
         hi[k] = b;
     }
+    for (index, x) in opts.initial_population.iter().enumerate() {
+        if x.len() != nv {
+            return Err(Nsga2Error::InitialLength { index, expected: nv, got: x.len() });
+        }
+    }
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
 
     // Parents occupy slots 0..np of `pool`, offspring np..2np; survival copies into `next`.
     let mut pool = Pool::new(2 * np, nv, no, nc);
     let mut next = Pool::new(2 * np, nv, no, nc);
     for i in 0..np {
+        if let Some(x) = opts.initial_population.get(i) {
+            for k in 0..nv {
+                pool.x[i * nv + k] = x[k].clamp(lo[k], hi[k]);
+            }
+            continue;
+        }
         for k in 0..nv {
             pool.x[i * nv + k] = if lo[k] == hi[k] { lo[k] } else { rng.random_range(lo[k]..hi[k]) };
         }
@@ -552,7 +574,7 @@ pub fn nsga2<P: MultiObjectiveProblem + Sync + ?Sized>(
         std::mem::swap(&mut pool, &mut next);
 
         if opts.record_stats {
-            stats.push(generation_stats(gen + 1, &pool, np, &rank));
+            stats.push(generation_stats(gen + 1, &pool, np, &rank, opts.hv_reference));
         }
     }
 
@@ -571,7 +593,13 @@ pub fn nsga2<P: MultiObjectiveProblem + Sync + ?Sized>(
     Ok(Nsga2Result { population, front, stats, evaluations, seed: opts.seed })
 }
 
-fn generation_stats(generation: usize, pool: &Pool, np: usize, rank: &[usize]) -> GenerationStats {
+fn generation_stats(
+    generation: usize,
+    pool: &Pool,
+    np: usize,
+    rank: &[usize],
+    hv_reference: Option<[f64; 2]>,
+) -> GenerationStats {
     let mut ideal = vec![f64::NAN; pool.n_obj];
     let mut n_feasible = 0;
     let mut min_violation = f64::INFINITY;
@@ -592,6 +620,11 @@ fn generation_stats(generation: usize, pool: &Pool, np: usize, rank: &[usize]) -
         first_front_size: rank.iter().filter(|&&r| r == 0).count(),
         min_violation,
         ideal,
+        hypervolume: hv_reference.filter(|_| pool.n_obj == 2).map(|r| {
+            let pts: Vec<[f64; 2]> =
+                (0..np).filter(|&i| rank[i] == 0 && pool.cv[i] <= 0.0).map(|i| [pool.f(i)[0], pool.f(i)[1]]).collect();
+            hypervolume_2d(&pts, r)
+        }),
     }
 }
 

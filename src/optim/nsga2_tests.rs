@@ -330,3 +330,30 @@ fn optim_nsga2_reported_ranks_and_front_match_a_fresh_sort() {
     assert_eq!(res.front.len(), fronts[0].len());
     assert!(res.front.windows(2).all(|w| w[0].f[0] <= w[1].f[0]));
 }
+
+#[test]
+fn optim_nsga2_seeded_initial_population_and_hypervolume_history() {
+    let problem = Zdt { which: 1, n: 30 };
+    // A true Pareto-optimal solution (x2.. = 0) seeded into generation 0 survives: elitism.
+    let mut opt = vec![0.0; 30];
+    opt[0] = 0.25;
+    let opts = Nsga2Options {
+        pop_size: 20,
+        generations: 5,
+        seed: 4,
+        hv_reference: Some([1.1, 1.1]),
+        initial_population: vec![opt.clone(), vec![7.0; 30]],
+        ..Nsga2Options::default()
+    };
+    let res = nsga2(&problem, &opts).unwrap();
+    assert!(res.population.iter().any(|p| p.x == opt), "seeded optimum lost");
+    let hv: Vec<f64> = res.stats.iter().map(|s| s.hypervolume.unwrap()).collect();
+    assert_eq!(hv.len(), 5);
+    // Elitism: while the first front fits in the population nothing non-dominated is dropped, so its
+    // hypervolume never decreases; and it is at least the seed's own box.
+    assert!(res.stats.iter().all(|s| s.first_front_size < 20));
+    assert!(hv.windows(2).all(|w| w[1] >= w[0] - 1e-12), "{hv:?}");
+    assert!(hv[0] >= (1.1 - 0.25) * (1.1 - 0.5) - 1e-12);
+    let bad = Nsga2Options { initial_population: vec![vec![0.0; 3]], ..Nsga2Options::default() };
+    assert_eq!(nsga2(&problem, &bad).unwrap_err(), Nsga2Error::InitialLength { index: 0, expected: 30, got: 3 });
+}

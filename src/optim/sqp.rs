@@ -151,6 +151,8 @@ pub struct SqpResult {
     pub iterations: usize,
     pub evaluations: Evaluations,
     pub status: SqpStatus,
+    /// Multipliers of the last QP subproblem (the estimate at `x`); after an elastic QP they are bounded by
+    /// the elastic weight and do not satisfy KKT for the original problem.
     pub multipliers: Multipliers,
     /// Final l1 merit penalty weight.
     pub penalty: f64,
@@ -163,6 +165,7 @@ pub enum SqpError {
     DimensionMismatch { expected: usize, got: usize },
     #[error("bound {index}: lower {lo} > upper {hi}")]
     InvalidBounds { index: usize, lo: f64, hi: f64 },
+    /// `index` counts equalities first, then inequalities.
     #[error("objective or constraints not finite at the start point (f = {f}, first bad constraint index {index:?})")]
     NonFiniteAtStart { f: f64, index: Option<usize> },
     #[error("start box has {got} intervals, problem has {expected} variables")]

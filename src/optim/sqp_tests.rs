@@ -462,7 +462,9 @@ fn optim_sqp_iteration_limit_is_reported_not_converged() {
 #[test]
 fn optim_sqp_more_hock_schittkowski() {
     let free = |n: usize| (vec![-INF; n], vec![INF; n]);
-    let cases: Vec<(&str, Prob, Vec<f64>, f64, Vec<f64>)> = vec![
+    /// (name, problem, start, f*, x*)
+    type Case = (&'static str, Prob, Vec<f64>, f64, Vec<f64>);
+    let cases: Vec<Case> = vec![
         (
             "HS010",
             Prob {

@@ -8,6 +8,7 @@ pub mod error;
 pub mod ingest;
 pub mod labels;
 pub mod nifti;
+pub mod optim;
 pub mod phantom;
 pub mod pipeline;
 pub mod segment;

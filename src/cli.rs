@@ -6,7 +6,8 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 use crate::ingest::{self, IngestConfig};
-use crate::pipeline::{Runner, Verbosity};
+use crate::pipeline::{FitOptions, Runner, Verbosity};
+use crate::procedure::Procedure;
 
 /// CT-based port placement and arm set-up planning for robot-assisted surgery.
 #[derive(Debug, Parser)]
@@ -46,6 +47,40 @@ pub enum Command {
     },
     /// DICOM series -> HU volume (OUT/ingest/volume.bin, volume.nii.gz).
     Ingest(StageArgs),
+    /// Volume -> labels (ribs numbered 1-12, sternum, spine, lungs, ...) and intercostal spaces (OUT/segment/).
+    Segment {
+        #[command(flatten)]
+        stage: StageArgs,
+        /// Procedure file (pipelines/*.toml); default: the built-in CABG procedure.
+        #[arg(long)]
+        procedure: Option<PathBuf>,
+    },
+    /// Segmentation -> ICS curves, reference lines, LIMA/LAD targets, body surface (OUT/fit/).
+    Fit {
+        #[command(flatten)]
+        stage: StageArgs,
+        #[arg(long)]
+        procedure: Option<PathBuf>,
+        /// 3D Slicer markups (.mrk.json) with corrected LIMA and/or LAD curves, used instead of the estimates.
+        #[arg(long)]
+        targets: Option<PathBuf>,
+    },
+    /// Every stage, DICOM to report.
+    Run {
+        #[command(flatten)]
+        stage: StageArgs,
+        #[arg(long)]
+        procedure: Option<PathBuf>,
+        #[arg(long)]
+        targets: Option<PathBuf>,
+    },
+}
+
+fn procedure(path: &Option<PathBuf>) -> Result<Procedure> {
+    match path {
+        Some(p) => Ok(Procedure::load(p)?),
+        None => Ok(Procedure::default_cabg()),
+    }
 }
 
 fn runner(args: &StageArgs, quiet: bool) -> Runner {
@@ -110,6 +145,20 @@ pub fn run(cli: Cli) -> Result<()> {
             runner(args, cli.quiet)
                 .ingest(&args.dir, &ingest_config(args))
                 .with_context(|| format!("ingest of {} failed", args.dir.display()))?;
+            Ok(())
+        }
+        Command::Segment { stage, procedure: p } => {
+            let proc_ = procedure(p)?;
+            runner(stage, cli.quiet)
+                .segment(&stage.dir, &ingest_config(stage), &proc_)
+                .with_context(|| format!("segment of {} failed", stage.dir.display()))?;
+            Ok(())
+        }
+        Command::Fit { stage, procedure: p, targets } | Command::Run { stage, procedure: p, targets } => {
+            let proc_ = procedure(p)?;
+            runner(stage, cli.quiet)
+                .fit(&stage.dir, &ingest_config(stage), &proc_, &FitOptions { targets: targets.clone() })
+                .with_context(|| format!("fit of {} failed", stage.dir.display()))?;
             Ok(())
         }
     }

@@ -6,14 +6,12 @@
 //!   6th left ICS; sampled at `lima_points` evenly spaced points including both ends. Its provenance says so.
 //! - **Heart**: the segment stage's heart label when present; otherwise the soft tissue (-30..250 HU) inside the
 //!   lungs' per-slice convex hull, in front of the spine, opened and reduced to its largest connected part and cut
-//!   above and below where its cross-section falls under 35 % of its largest (the great vessels above, the liver
+//!   above where its cross-section falls under 22 % of its largest (the great vessels), with candidates under the right lung base dropped (the liver
 //!   below).
-//! - **LAD**: along the anterior interventricular groove. From the heart's long axis (principal axis, turned
-//!   towards the apex, which points left, anterior and inferior), each short-axis slab's groove point is the
-//!   epicardial surface point in the anterior direction turned 25 degrees to the patient's left (the groove lies
-//!   between the right ventricle, the most anterior part, and the left ventricle); where coronary calcification
-//!   (> 130 HU) lies on the surface in that slab, its centroid is used instead. The middle third is sampled at
-//!   `lad_points` points.
+//! - **LAD**: along the anterior interventricular groove: per axial level, the deepest dent of the heart's anterior
+//!   outline (between the right ventricle in front and the left ventricle on the left), or the centroid of coronary
+//!   calcification (> 130 HU) beside it; smoothed from base to apex; its middle third is sampled at `lad_points`
+//!   points.
 //!
 //! A surgeon's corrected curves (`--targets`, 3D Slicer markups named LIMA / LAD) replace either estimate.
 
@@ -25,7 +23,7 @@ use super::markups::NamedPoints;
 use super::v::*;
 use super::{FitConfig, FitError, Grid, Provenance, Spline};
 use crate::labels::{self, Side};
-use crate::volume::{cross, dot, Vec3};
+use crate::volume::{dot, Vec3};
 
 /// A target curve and the target points sampled on it.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -201,7 +199,7 @@ pub fn heart(grid: &Grid, warnings: &mut Vec<String>) -> Option<HeartModel> {
     let mut source = "segment stage's heart label".to_string();
     let min_voxels = (100_000.0 / g.voxel_volume_mm3()) as usize; // 100 ml
     if mask.len() < min_voxels {
-        source = "soft tissue between the lungs, opened, largest part, cut at 35 % of the largest cross-section".into();
+        source = "soft tissue between the lungs, opened, largest part, cut at 22 % of the largest cross-section".into();
         mask = estimate_heart(grid);
     }
     if mask.len() < min_voxels {
@@ -345,33 +343,66 @@ fn estimate_heart(grid: &Grid) -> Vec<[usize; 3]> {
             }
         }
     }
-    // Opening (erode then dilate) with a small in-plane cross, 3 voxels, to detach thin connections.
-    let r = ((4.0 / g.spacing[0]).round() as usize).max(1);
-    let eroded = morph2d(&cand, r, true);
-    let opened = morph2d(&eroded, r, false);
+    // Under the right lung's base lies the liver dome, not the heart: drop candidates with right lung above them
+    // (within 50 mm in the same column).
+    let reach = (50.0 / g.spacing[2]).round() as usize;
+    for j in 0..nj {
+        for i in 0..ni {
+            let mut last_lung: Option<usize> = None;
+            for k in (0..nk).rev() {
+                if grid.labels[[k, j, i]] == labels::LUNG_RIGHT {
+                    last_lung = Some(k);
+                } else if cand[[k, j, i]] == 1 && last_lung.is_some_and(|kl| kl - k <= reach) {
+                    cand[[k, j, i]] = 0;
+                }
+            }
+        }
+    }
+    // 3D opening (box of radius ~5 mm in-plane and along z): cuts the thin bridges through the fat under the heart
+    // (to the liver) and around the great vessels.
+    let r = ((5.0 / g.spacing[0]).round() as usize).max(1);
+    let rz = ((5.0 / g.spacing[2]).round() as usize).max(1);
+    let eroded = morph_z(&morph2d(&cand, r, true), rz, true);
+    let opened = morph2d(&morph_z(&eroded, rz, false), r, false);
     let opened = ndarray::Zip::from(&opened).and(&cand).map_collect(|a, b| a & b);
     // Largest 6-connected component.
     let comp = largest_component(&opened);
-    // Cut at 35 % of the largest cross-section, walking out from it.
+    // Cut the great vessels: walking up from the largest cross-section, stop where it falls under 35 %.
     let mut carea = vec![0usize; nk];
     for &[_, _, k] in &comp {
         carea[k] += 1;
     }
     let Some((kmax, &amax)) = carea.iter().enumerate().max_by_key(|(_, a)| **a) else { return vec![] };
-    let thr = (amax as f64 * 0.35) as usize;
-    let mut lo = kmax;
-    while lo > 0 && carea[lo - 1] >= thr {
-        lo -= 1;
-    }
+    let thr = (amax as f64 * 0.22) as usize;
     let mut hi = kmax;
     while hi + 1 < nk && carea[hi + 1] >= thr {
         hi += 1;
     }
-    comp.into_iter().filter(|&[_, _, k]| k >= lo && k <= hi).collect()
+    let _ = area;
+    comp.into_iter().filter(|&[_, _, k]| k <= hi).collect()
 }
 
-/// In-plane erosion (`erode`) or dilation with a (2r+1)^2 square, separably, within each slice's bounding box of
-/// set voxels (expanded by r), in parallel over slices.
+/// Erosion or dilation along k (z) with a run of 2r+1 slices.
+fn morph_z(m: &ndarray::Array3<u8>, r: usize, erode: bool) -> ndarray::Array3<u8> {
+    let (nk, nj, ni) = m.dim();
+    let mut out = ndarray::Array3::<u8>::zeros((nk, nj, ni));
+    for k in 0..nk {
+        let k0 = k.saturating_sub(r);
+        let k1 = (k + r).min(nk - 1);
+        for j in 0..nj {
+            for i in 0..ni {
+                let v = if erode {
+                    k >= r && k + r < nk && (k0..=k1).all(|kk| m[[kk, j, i]] != 0)
+                } else {
+                    (k0..=k1).any(|kk| m[[kk, j, i]] != 0)
+                };
+                out[[k, j, i]] = v as u8;
+            }
+        }
+    }
+    out
+}
+
 fn morph2d(m: &ndarray::Array3<u8>, r: usize, erode: bool) -> ndarray::Array3<u8> {
     use rayon::prelude::*;
     let (nk, nj, ni) = m.dim();
@@ -528,76 +559,90 @@ fn inside_hull(h: &[[f64; 2]], q: [f64; 2]) -> bool {
     })
 }
 
-/// The LAD estimate on a heart.
+/// The LAD estimate on a heart: per axial level, the anterior interventricular groove is the deepest dent of the
+/// heart's anterior outline (between the right ventricle in front and the left ventricle on the left), at least
+/// 2 mm deep within 40 mm either side; the LAD point lies 1 mm in front of the outline there, or at the centroid of
+/// coronary calcification within 6 mm. The points from the top of the mask to the apex are smoothed by a spline.
 pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<String>) -> Option<TargetCurve> {
-    let set: std::collections::HashSet<[usize; 3]> = h.mask.iter().copied().collect();
     let g = grid.g;
-    let a = h.long_axis;
-    // Extent along the axis.
-    let (mut tmin, mut tmax) = (f64::INFINITY, f64::NEG_INFINITY);
+    let [ni, _, nk] = g.dims;
+    let mut by_k: Vec<Vec<(usize, usize)>> = vec![Vec::new(); nk];
     for &[i, j, k] in &h.mask {
-        let t = dot(sub(g.index_to_lps([i as f64, j as f64, k as f64]), h.centroid), a);
-        tmin = tmin.min(t);
-        tmax = tmax.max(t);
+        by_k[k].push((i, j));
     }
-    // In-plane anterior direction (-y projected), turned 25 degrees towards the patient's left about the axis.
-    let ant = unit(sub([0.0, -1.0, 0.0], scale(a, dot([0.0, -1.0, 0.0], a))));
-    let left = cross(a, ant);
-    let left = if dot(left, [1.0, 0.0, 0.0]) < 0.0 { scale(left, -1.0) } else { left };
-    let ang = 25f64.to_radians();
-    let dir = unit(add(scale(ant, ang.cos()), scale(left, ang.sin())));
-    let mut pts = Vec::new();
+    let ks: Vec<usize> = (0..nk).filter(|&k| by_k[k].len() > 50).collect();
+    let (&k_lo, &k_hi) = (ks.first()?, ks.last()?);
+    let span = (k_hi - k_lo) as f64;
+    let win = (40.0 / g.spacing[0]).round() as isize;
+    let mut pts: Vec<Vec3> = Vec::new();
     let mut used_calcium = 0;
-    let n = 24;
-    for s in 0..=n {
-        let t = tmin + (tmax - tmin) * (0.12 + 0.83 * s as f64 / n as f64);
-        let o = add(h.centroid, scale(a, t));
-        // March outward along dir to the last heart voxel.
-        let mut r = 0.0;
-        let mut last = None;
-        while r < 120.0 {
-            let p = add(o, scale(dir, r));
-            if in_mask(&set, g, p) {
-                last = Some(p);
-            }
-            r += 0.5 * g.spacing[0];
+    for &k in &ks {
+        // Skip the top 10 % (atria, roots) and the bottom 5 % (diaphragmatic surface).
+        let f = (k - k_lo) as f64 / span.max(1.0);
+        if !(0.05..=0.9).contains(&f) {
+            continue;
         }
-        let Some(surf) = last else { continue };
-        // Calcification within 8 mm of the surface point, outside the mask, in this slab.
-        let mut calc = [0.0; 3];
-        let mut nc = 0.0;
-        let rr = 8.0;
-        let st = g.spacing[0].max(1.0);
+        let mut front = vec![usize::MAX; ni];
+        for &(i, j) in &by_k[k] {
+            front[i] = front[i].min(j);
+        }
+        // Anteriority a(i) = -j, smoothed over 5 columns.
+        let a: Vec<Option<f64>> = (0..ni)
+            .map(|i| {
+                let vals: Vec<f64> = (i.saturating_sub(2)..=(i + 2).min(ni - 1))
+                    .filter(|&c| front[c] != usize::MAX)
+                    .map(|c| -(front[c] as f64) * g.spacing[1])
+                    .collect();
+                (vals.len() >= 3 && front[i] != usize::MAX).then(|| vals.iter().sum::<f64>() / vals.len() as f64)
+            })
+            .collect();
+        let mut best: Option<(f64, usize)> = None;
+        for i in 0..ni {
+            let Some(ai) = a[i] else { continue };
+            let side_max = |r: std::ops::Range<isize>| -> Option<f64> {
+                r.filter(|&c| c >= 0 && (c as usize) < ni).filter_map(|c| a[c as usize]).fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))))
+            };
+            let (Some(l), Some(r)) = (side_max(i as isize - win..i as isize), side_max(i as isize + 1..i as isize + 1 + win)) else {
+                continue;
+            };
+            let depth = l.min(r) - ai;
+            if depth > 2.0 && best.is_none_or(|b| depth > b.0) {
+                best = Some((depth, i));
+            }
+        }
+        let Some((_, i)) = best else { continue };
+        let surf = g.index_to_lps([i as f64, front[i] as f64, k as f64]);
+        let p = add(surf, [0.0, -1.0, 0.0]);
+        // Coronary calcification near the groove point.
+        let (mut c, mut n) = ([0.0; 3], 0.0);
+        let st = g.spacing[0].max(0.7);
+        let rr = 6.0;
         let mut dx = -rr;
         while dx <= rr {
             let mut dy = -rr;
             while dy <= rr {
-                let mut dz = -rr;
-                while dz <= rr {
-                    let p = add(surf, [dx, dy, dz]);
-                    if dx * dx + dy * dy + dz * dz <= rr * rr && grid.hu(p) > 130 && !is_wall_bone(grid.label(p)) {
-                        for c in 0..3 {
-                            calc[c] += p[c];
-                        }
-                        nc += 1.0;
-                    }
-                    dz += st;
+                let q = add(p, [dx, dy, 0.0]);
+                if dx * dx + dy * dy <= rr * rr && grid.hu(q) > 130 && !is_wall_bone(grid.label(q)) {
+                    c = add(c, q);
+                    n += 1.0;
                 }
                 dy += st;
             }
             dx += st;
         }
-        if nc >= 3.0 {
+        if n >= 2.0 {
             used_calcium += 1;
-            pts.push(scale(calc, 1.0 / nc));
+            pts.push(scale(c, 1.0 / n));
         } else {
-            pts.push(add(surf, scale(dir, 2.0)));
+            pts.push(p);
         }
     }
     if pts.len() < 4 {
-        warnings.push("LAD: the anterior surface of the heart was not found".into());
+        warnings.push(format!("LAD: the anterior interventricular groove was found on only {} level(s)", pts.len()));
         return None;
     }
+    // Base (superior) to apex (inferior).
+    pts.sort_by(|a, b| b[2].total_cmp(&a[2]));
     let curve = resample(&pts, 20, 0.0, 1.0)?;
     let targets = resample(&pts, config.lad_points, 1.0 / 3.0, 2.0 / 3.0)?;
     Some(TargetCurve {
@@ -605,7 +650,8 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
         curve,
         targets,
         provenance: Provenance::Automatic(format!(
-            "anterior interventricular groove estimated on the heart ({}); coronary calcification guided {} of {} points",
+            "anterior interventricular groove (deepest dent of the heart's anterior outline per level) on the heart ({}); \
+             coronary calcification guided {} of {} points",
             h.source,
             used_calcium,
             pts.len()

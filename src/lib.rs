@@ -6,5 +6,6 @@
 pub mod labels;
 pub mod nifti;
 pub mod phantom;
+pub mod robot;
 pub mod segment;
 pub mod volume;

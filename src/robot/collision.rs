@@ -1,0 +1,300 @@
+//! Arm collision geometry (capsules and spheres outside the body) and distances (Azimian eqs. 8-9).
+//!
+//! The fast path uses the exact closed-form segment-segment distance (Ericson, *Real-Time Collision Detection*,
+//! 5.1.9) minus the radii; it is signed (negative = overlap depth along the closest-point line) and continuous, which
+//! an optimiser can use. The `*_parry` functions compute the same quantities with parry3d's general queries
+//! (unsigned: 0 when shapes overlap) and exist to cross-check the fast path.
+
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use parry3d_f64::query;
+use parry3d_f64::shape::{Ball, Capsule, TriMesh};
+
+use super::dh::{JointVector, Pose};
+use super::model::{CollisionFrame, RobotModel, MAX_CAPSULES, MAX_SPHERES};
+
+/// A capsule in world coordinates, mm.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct WorldCapsule {
+    pub a: Point3<f64>,
+    pub b: Point3<f64>,
+    pub radius: f64,
+}
+
+/// A sphere in world coordinates, mm.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct WorldSphere {
+    pub center: Point3<f64>,
+    pub radius: f64,
+}
+
+/// An arm's primitives placed in the world for one configuration (fixed capacity, no heap).
+#[derive(Clone, Copy, Debug)]
+pub struct PosedGeometry {
+    pub capsules: [WorldCapsule; MAX_CAPSULES],
+    pub n_capsules: usize,
+    pub spheres: [WorldSphere; MAX_SPHERES],
+    pub n_spheres: usize,
+}
+
+impl Default for PosedGeometry {
+    fn default() -> Self {
+        let c = WorldCapsule { a: Point3::origin(), b: Point3::origin(), radius: 0.0 };
+        let s = WorldSphere { center: Point3::origin(), radius: 0.0 };
+        PosedGeometry { capsules: [c; MAX_CAPSULES], n_capsules: 0, spheres: [s; MAX_SPHERES], n_spheres: 0 }
+    }
+}
+
+impl PosedGeometry {
+    /// Places `model`'s collision primitives for joint values `q`, with the port (RCM) frame at `port` in the world.
+    pub fn pose(model: &RobotModel, port: &Pose, q: &JointVector) -> Self {
+        let mut g = PosedGeometry::default();
+        g.update(model, port, q);
+        g
+    }
+
+    /// In-place version of [`Self::pose`].
+    #[inline]
+    pub fn update(&mut self, model: &RobotModel, port: &Pose, q: &JointVector) {
+        let frames = [
+            model.collision_frame(CollisionFrame::Rcm, q),
+            model.collision_frame(CollisionFrame::Yaw, q),
+            model.collision_frame(CollisionFrame::Shaft, q),
+        ];
+        let idx = |f: CollisionFrame| match f {
+            CollisionFrame::Rcm => 0,
+            CollisionFrame::Yaw => 1,
+            CollisionFrame::Shaft => 2,
+        };
+        let rw = port.rotation.matrix();
+        let tw = port.translation.vector;
+        let place = |f: CollisionFrame, p: &[f64; 3]| -> Point3<f64> {
+            let local = frames[idx(f)] * Vector3::new(p[0], p[1], p[2]);
+            Point3::from(rw * local + tw)
+        };
+        let c = &model.collision;
+        self.n_capsules = c.capsules.len().min(MAX_CAPSULES);
+        for (i, cap) in c.capsules.iter().take(MAX_CAPSULES).enumerate() {
+            self.capsules[i] =
+                WorldCapsule { a: place(cap.frame, &cap.a_mm), b: place(cap.frame, &cap.b_mm), radius: cap.radius_mm };
+        }
+        self.n_spheres = c.spheres.len().min(MAX_SPHERES);
+        for (i, s) in c.spheres.iter().take(MAX_SPHERES).enumerate() {
+            self.spheres[i] = WorldSphere { center: place(s.frame, &s.center_mm), radius: s.radius_mm };
+        }
+    }
+
+    pub fn capsules(&self) -> &[WorldCapsule] {
+        &self.capsules[..self.n_capsules]
+    }
+
+    pub fn spheres(&self) -> &[WorldSphere] {
+        &self.spheres[..self.n_spheres]
+    }
+}
+
+/// Exact squared distance between segments `p1-q1` and `p2-q2`, with the closest-point parameters `(s, t)`.
+#[inline]
+pub fn segment_segment_sq(p1: &Point3<f64>, q1: &Point3<f64>, p2: &Point3<f64>, q2: &Point3<f64>) -> (f64, f64, f64) {
+    const EPS: f64 = 1e-18;
+    let d1 = q1 - p1;
+    let d2 = q2 - p2;
+    let r = p1 - p2;
+    let a = d1.dot(&d1);
+    let e = d2.dot(&d2);
+    let f = d2.dot(&r);
+    let (s, t);
+    if a <= EPS && e <= EPS {
+        return (r.dot(&r), 0.0, 0.0);
+    }
+    if a <= EPS {
+        s = 0.0;
+        t = (f / e).clamp(0.0, 1.0);
+    } else {
+        let c = d1.dot(&r);
+        if e <= EPS {
+            t = 0.0;
+            s = (-c / a).clamp(0.0, 1.0);
+        } else {
+            let b = d1.dot(&d2);
+            let denom = a * e - b * b;
+            let mut s0 = if denom > EPS * a * e { ((b * f - c * e) / denom).clamp(0.0, 1.0) } else { 0.0 };
+            let mut t0 = (b * s0 + f) / e;
+            if t0 < 0.0 {
+                t0 = 0.0;
+                s0 = (-c / a).clamp(0.0, 1.0);
+            } else if t0 > 1.0 {
+                t0 = 1.0;
+                s0 = ((b - c) / a).clamp(0.0, 1.0);
+            }
+            s = s0;
+            t = t0;
+        }
+    }
+    let c1 = p1 + d1 * s;
+    let c2 = p2 + d2 * t;
+    ((c1 - c2).norm_squared(), s, t)
+}
+
+/// Distance from a point to a segment.
+#[inline]
+pub fn point_segment_distance(x: &Point3<f64>, a: &Point3<f64>, b: &Point3<f64>) -> f64 {
+    let d = b - a;
+    let l2 = d.norm_squared();
+    let t = if l2 > 0.0 { ((x - a).dot(&d) / l2).clamp(0.0, 1.0) } else { 0.0 };
+    (x - (a + d * t)).norm()
+}
+
+/// Signed capsule-capsule distance (negative when overlapping).
+#[inline]
+pub fn capsule_capsule(a: &WorldCapsule, b: &WorldCapsule) -> f64 {
+    segment_segment_sq(&a.a, &a.b, &b.a, &b.b).0.sqrt() - a.radius - b.radius
+}
+
+/// Signed capsule-sphere distance.
+#[inline]
+pub fn capsule_sphere(a: &WorldCapsule, s: &WorldSphere) -> f64 {
+    point_segment_distance(&s.center, &a.a, &a.b) - a.radius - s.radius
+}
+
+/// Signed sphere-sphere distance.
+#[inline]
+pub fn sphere_sphere(a: &WorldSphere, b: &WorldSphere) -> f64 {
+    (a.center - b.center).norm() - a.radius - b.radius
+}
+
+/// Eq. 8: minimum signed distance between two arms' primitive sets, mm (`+inf` if either set is empty).
+#[inline]
+pub fn min_distance(x: &PosedGeometry, y: &PosedGeometry) -> f64 {
+    let mut d = f64::INFINITY;
+    for a in x.capsules() {
+        for b in y.capsules() {
+            d = d.min(capsule_capsule(a, b));
+        }
+        for s in y.spheres() {
+            d = d.min(capsule_sphere(a, s));
+        }
+    }
+    for s in x.spheres() {
+        for b in y.capsules() {
+            d = d.min(capsule_sphere(b, s));
+        }
+        for t in y.spheres() {
+            d = d.min(sphere_sphere(s, t));
+        }
+    }
+    d
+}
+
+/// Eq. 9: clearance `C = inf_k d_min(k)` over per-target minimum distances.
+pub fn clearance(dmins: &[f64]) -> f64 {
+    dmins.iter().copied().fold(f64::INFINITY, f64::min)
+}
+
+fn parry_capsule(c: &WorldCapsule) -> (Isometry3<f64>, Capsule) {
+    (Isometry3::identity(), Capsule::new(c.a, c.b, c.radius))
+}
+
+fn parry_ball(s: &WorldSphere) -> (Isometry3<f64>, Ball) {
+    (Isometry3::from_parts(Translation3::from(s.center.coords), UnitQuaternion::identity()), Ball::new(s.radius))
+}
+
+/// [`min_distance`] through parry3d (unsigned: 0 on overlap). For cross-checks.
+pub fn min_distance_parry(x: &PosedGeometry, y: &PosedGeometry) -> f64 {
+    let mut d = f64::INFINITY;
+    let mut upd = |v: Result<f64, _>| {
+        if let Ok(v) = v {
+            d = f64::min(d, v);
+        }
+    };
+    for a in x.capsules() {
+        let (pa, ga) = parry_capsule(a);
+        for b in y.capsules() {
+            let (pb, gb) = parry_capsule(b);
+            upd(query::distance(&pa, &ga, &pb, &gb));
+        }
+        for s in y.spheres() {
+            let (pb, gb) = parry_ball(s);
+            upd(query::distance(&pa, &ga, &pb, &gb));
+        }
+    }
+    for s in x.spheres() {
+        let (pa, ga) = parry_ball(s);
+        for b in y.capsules() {
+            let (pb, gb) = parry_capsule(b);
+            upd(query::distance(&pa, &ga, &pb, &gb));
+        }
+        for t in y.spheres() {
+            let (pb, gb) = parry_ball(t);
+            upd(query::distance(&pa, &ga, &pb, &gb));
+        }
+    }
+    d
+}
+
+/// Minimum signed distance from an arm's primitives to a set of body-surface points (e.g. skin vertices), mm.
+/// Brute force over the points; negative when a point lies inside a primitive.
+pub fn distance_to_points(g: &PosedGeometry, points: &[Point3<f64>]) -> f64 {
+    let mut d = f64::INFINITY;
+    for p in points {
+        for c in g.capsules() {
+            d = d.min(point_segment_distance(p, &c.a, &c.b) - c.radius);
+        }
+        for s in g.spheres() {
+            d = d.min((p - s.center).norm() - s.radius);
+        }
+    }
+    d
+}
+
+/// Minimum distance from an arm's primitives to a triangulated body surface (parry3d; 0 on contact/penetration).
+pub fn distance_to_mesh(g: &PosedGeometry, mesh: &TriMesh) -> f64 {
+    let id = Isometry3::identity();
+    let mut d = f64::INFINITY;
+    for c in g.capsules() {
+        let (pc, gc) = parry_capsule(c);
+        if let Ok(v) = query::distance(&pc, &gc, &id, mesh) {
+            d = d.min(v);
+        }
+    }
+    for s in g.spheres() {
+        let (ps, gs) = parry_ball(s);
+        if let Ok(v) = query::distance(&ps, &gs, &id, mesh) {
+            d = d.min(v);
+        }
+    }
+    d
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn crossing_segments() {
+        let (d2, s, t) = segment_segment_sq(
+            &Point3::new(-1.0, 0.0, 0.0),
+            &Point3::new(1.0, 0.0, 0.0),
+            &Point3::new(0.0, -1.0, 2.0),
+            &Point3::new(0.0, 1.0, 2.0),
+        );
+        assert!((d2 - 4.0).abs() < 1e-12 && (s - 0.5).abs() < 1e-12 && (t - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn parallel_and_degenerate_segments() {
+        let (d2, _, _) = segment_segment_sq(
+            &Point3::new(0.0, 0.0, 0.0),
+            &Point3::new(1.0, 0.0, 0.0),
+            &Point3::new(2.0, 1.0, 0.0),
+            &Point3::new(3.0, 1.0, 0.0),
+        );
+        assert!((d2 - 2.0).abs() < 1e-12);
+        let (d2, _, _) = segment_segment_sq(
+            &Point3::new(0.0, 0.0, 0.0),
+            &Point3::new(0.0, 0.0, 0.0),
+            &Point3::new(3.0, 4.0, -1.0),
+            &Point3::new(3.0, 4.0, 1.0),
+        );
+        assert!((d2 - 25.0).abs() < 1e-12);
+    }
+}

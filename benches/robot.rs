@@ -2,6 +2,7 @@
 //! (10 LIMA, 5 LAD), each with IK for both arms, kfp and kfo for both, manipulation/elevation/deflection angles, and
 //! the inter-arm capsule clearance. Run: `cargo bench --bench robot`.
 
+use std::f64::consts::FRAC_PI_2;
 use std::hint::black_box;
 use std::path::PathBuf;
 
@@ -10,25 +11,28 @@ use nalgebra::{Point3, Vector3};
 use portplan::robot::{EvalSettings, PairEvaluator, PortPose, RobotModel, Target, TargetKind};
 
 fn scene(m: &RobotModel) -> (PortPose, PortPose, Vec<Target>) {
-    let mut targets = Vec::new();
-    for k in 0..10 {
-        targets.push(Target {
-            position_mm: Point3::new(40.0, -60.0, 120.0 - 20.0 * k as f64),
-            approach: Vector3::new(0.3, -0.4, 0.0).normalize(),
-            kind: TargetKind::Lima,
-        });
-    }
-    for k in 0..5 {
-        targets.push(Target {
-            position_mm: Point3::new(30.0 + 2.0 * k as f64, 0.0, 20.0 - 10.0 * k as f64),
-            approach: Vector3::new(0.2, 0.6, -0.1).normalize(),
-            kind: TargetKind::Lad,
-        });
-    }
-    let centre = Point3::new(35.0, -35.0, 60.0);
+    // Approach: from between the two ports towards the target, tilted anteriorly (LIMA, on the chest wall) or
+    // posteriorly (LAD, on the heart).
     let pl = Point3::new(150.0, -40.0, 20.0);
     let pr = Point3::new(140.0, -50.0, 130.0);
-    (PortPose::aimed_at(m, pl, centre, centre - pl, 0.3), PortPose::aimed_at(m, pr, centre, centre - pr, -0.3), targets)
+    let mid = nalgebra::center(&pl, &pr);
+    let mut targets = Vec::new();
+    for k in 0..10 {
+        let p = Point3::new(40.0, -60.0, 120.0 - 20.0 * k as f64);
+        let approach = ((p - mid).normalize() + Vector3::new(0.0, -0.3, 0.0)).normalize();
+        targets.push(Target { position_mm: p, approach, kind: TargetKind::Lima });
+    }
+    for k in 0..5 {
+        let p = Point3::new(30.0 + 2.0 * k as f64, 0.0, 20.0 - 10.0 * k as f64);
+        let approach = ((p - mid).normalize() + Vector3::new(0.0, 0.4, 0.0)).normalize();
+        targets.push(Target { position_mm: p, approach, kind: TargetKind::Lad });
+    }
+    let centre = Point3::new(35.0, -35.0, 60.0);
+    (
+        PortPose::aimed_at(m, pl, centre, centre - pl, FRAC_PI_2),
+        PortPose::aimed_at(m, pr, centre, centre - pr, -FRAC_PI_2),
+        targets,
+    )
 }
 
 fn bench(c: &mut Criterion) {

@@ -552,28 +552,25 @@ mod robot {
 
     fn cabg_scene(m: &RobotModel) -> (PortPose, PortPose, Vec<Target>) {
         // LPS mm, supine: anterior is -y. LIMA along the inner left anterior chest wall, LAD on the heart below it.
-        let mut targets = Vec::new();
-        for k in 0..10 {
-            let z = 120.0 - 20.0 * k as f64;
-            targets.push(Target {
-                position_mm: Point3::new(40.0, -60.0, z),
-                approach: Vector3::new(0.3, -0.4, 0.0).normalize(),
-                kind: TargetKind::Lima,
-            });
-        }
-        for k in 0..5 {
-            let z = 20.0 - 10.0 * k as f64;
-            targets.push(Target {
-                position_mm: Point3::new(30.0 + 2.0 * k as f64, 0.0, z),
-                approach: Vector3::new(0.2, 0.6, -0.1).normalize(),
-                kind: TargetKind::Lad,
-            });
-        }
-        let centre = Point3::new(35.0, -35.0, 60.0);
+        // Approach: from between the two ports towards the target, tilted anteriorly (LIMA, on the chest wall) or
+        // posteriorly (LAD, on the heart).
         let pl = Point3::new(150.0, -40.0, 20.0);
         let pr = Point3::new(140.0, -50.0, 130.0);
-        let left = PortPose::aimed_at(m, pl, centre, centre - pl, 0.3);
-        let right = PortPose::aimed_at(m, pr, centre, centre - pr, -0.3);
+        let mid = nalgebra::center(&pl, &pr);
+        let mut targets = Vec::new();
+        for k in 0..10 {
+            let p = Point3::new(40.0, -60.0, 120.0 - 20.0 * k as f64);
+            let approach = ((p - mid).normalize() + Vector3::new(0.0, -0.3, 0.0)).normalize();
+            targets.push(Target { position_mm: p, approach, kind: TargetKind::Lima });
+        }
+        for k in 0..5 {
+            let p = Point3::new(30.0 + 2.0 * k as f64, 0.0, 20.0 - 10.0 * k as f64);
+            let approach = ((p - mid).normalize() + Vector3::new(0.0, 0.4, 0.0)).normalize();
+            targets.push(Target { position_mm: p, approach, kind: TargetKind::Lad });
+        }
+        let centre = Point3::new(35.0, -35.0, 60.0);
+        let left = PortPose::aimed_at(m, pl, centre, centre - pl, FRAC_PI_2);
+        let right = PortPose::aimed_at(m, pr, centre, centre - pr, -FRAC_PI_2);
         (left, right, targets)
     }
 
@@ -585,6 +582,9 @@ mod robot {
         let cap_before = ev.last().targets.capacity();
         let out = ev.evaluate(&left, &right, &targets).clone();
         assert_eq!(out.targets.len(), 15);
+        // The scene is a sensible one: everything reachable within limits, arms apart.
+        assert_eq!((out.summary.n_failed_left, out.summary.n_failed_right), (0, 0));
+        assert!(out.summary.clearance_mm > 0.0, "{}", out.summary.clearance_mm);
         assert_eq!(ev.last().targets.capacity(), cap_before, "buffer reallocated");
         let mut dmins = Vec::new();
         let mut fps = Vec::new();
@@ -623,11 +623,29 @@ mod robot {
             (out.summary.cgci - 0.5 * (out.summary.cgci_left + out.summary.cgci_right)).abs() < 1e-12
                 && out.summary.cgci_left >= 6.0
         );
+        // The insertion unit enters kfo (and only through the insertion column).
+        let mut ev2 = PairEvaluator::new(
+            m.clone(),
+            m.clone(),
+            EvalSettings { insertion_unit_mm: 100.0, ..EvalSettings::default() },
+            16,
+        );
+        let o2 = ev2.evaluate(&left, &right, &targets);
+        let t0 = &o2.targets[0].left;
+        let (_, mut j) = m.chain().jacobian(&t0.q);
+        j.column_mut(2).scale_mut(100.0);
+        assert_eq!(kappa_fp_fo(&j, 6), (t0.kfp, t0.kfo));
+        assert!(o2.summary.fogci_left < out.summary.fogci_left);
         // Moving the arms apart increases the clearance.
         let mut far_right = right;
         far_right.position_mm.z += 150.0;
-        let far =
-            PortPose::aimed_at(&m, far_right.position_mm, Point3::new(35.0, -35.0, 60.0), right.inward_normal, -0.3);
+        let far = PortPose::aimed_at(
+            &m,
+            far_right.position_mm,
+            Point3::new(35.0, -35.0, 60.0),
+            right.inward_normal,
+            -FRAC_PI_2,
+        );
         let c2 = ev.evaluate(&left, &far, &targets).summary.clearance_mm;
         assert!(c2 > out.summary.clearance_mm, "{c2} vs {}", out.summary.clearance_mm);
     }

@@ -76,11 +76,17 @@ pub struct EvalSettings {
     /// Weights of eq. 7.
     pub gamma_fp: f64,
     pub gamma_fo: f64,
+    /// Unit in which the insertion joint's rate enters `kfp`/`kfo`, mm (the insertion column of `J` is multiplied by
+    /// it). Azimian's formulas are not invariant to this choice (the projectors `I - J+ J` depend on the joint-space
+    /// metric). Default 1 mm, the crate's unit, i.e. the formulas taken literally. Measured on the benchmark CABG scene
+    /// (Azimian arm, ~100 mm insertion): with 1 mm, kfp ~ 10-15 and kfo ~ 95-125 (kfo dominated by mm/rad versus
+    /// mm/mm columns); with 100 mm both are ~3.0-3.2 (near isotropic, little contrast between configurations).
+    pub insertion_unit_mm: f64,
 }
 
 impl Default for EvalSettings {
     fn default() -> Self {
-        EvalSettings { up: Vector3::new(0.0, -1.0, 0.0), gamma_fp: 1.0, gamma_fo: 1.0 }
+        EvalSettings { up: Vector3::new(0.0, -1.0, 0.0), gamma_fp: 1.0, gamma_fo: 1.0, insertion_unit_mm: 1.0 }
     }
 }
 
@@ -186,7 +192,7 @@ impl PairEvaluator {
         port: &PortPose,
         port_pose: &Pose,
         target: &Target,
-        up: &Vector3<f64>,
+        settings: &EvalSettings,
         geom: &mut PosedGeometry,
     ) -> ArmTargetEval {
         let p_local = port_pose.inverse_transform_point(&target.position_mm);
@@ -195,7 +201,10 @@ impl PairEvaluator {
         match ik::solve_unchecked(model, &it) {
             Ok(sol) => {
                 let error = ik::check_limits(model, &sol, p_local.coords.norm()).err();
-                let (tip, j) = model.chain().jacobian(&sol.q);
+                let (tip, mut j) = model.chain().jacobian(&sol.q);
+                if settings.insertion_unit_mm != 1.0 {
+                    j.column_mut(2).scale_mut(settings.insertion_unit_mm);
+                }
                 let (kfp, kfo) = kappa_fp_fo(&j, model.dof());
                 let rot: &Rotation3<f64> = &port_pose.rotation;
                 let shaft = rot * sol.shaft;
@@ -208,7 +217,7 @@ impl PairEvaluator {
                     kfp,
                     kfo,
                     shaft,
-                    elevation_rad: elevation_angle(&shaft, up),
+                    elevation_rad: elevation_angle(&shaft, &settings.up),
                     deflection_rad: port_deflection(&shaft, &port.inward_normal),
                     tip_error_mm: (tip.translation.vector - p_local.coords).norm(),
                 }
@@ -239,7 +248,7 @@ impl PairEvaluator {
     pub fn evaluate(&mut self, left: &PortPose, right: &PortPose, targets: &[Target]) -> &PairEvaluation {
         let lp = left.pose();
         let rp = right.pose();
-        let up = self.settings.up;
+        let settings = self.settings;
         self.out.targets.clear();
         let mut gl = PosedGeometry::default();
         let mut gr = PosedGeometry::default();
@@ -249,8 +258,8 @@ impl PairEvaluator {
         let mut worst_margin = f64::INFINITY;
         let mut max_defl: f64 = 0.0;
         for t in targets {
-            let el = Self::evaluate_arm(&self.left, left, &lp, t, &up, &mut gl);
-            let er = Self::evaluate_arm(&self.right, right, &rp, t, &up, &mut gr);
+            let el = Self::evaluate_arm(&self.left, left, &lp, t, &settings, &mut gl);
+            let er = Self::evaluate_arm(&self.right, right, &rp, t, &settings, &mut gr);
             let (dmin, manip) = if el.solved && er.solved {
                 (min_distance(&gl, &gr), manipulation_angle(&el.shaft, &er.shaft))
             } else {

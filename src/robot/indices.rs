@@ -8,7 +8,9 @@
 //! `+inf`. The fast path ([`kappa_fp_fo`]) never forms the projectors: with `A = J J^T` split into 3x3 blocks,
 //! `Jfp Jfp^T = Aww - Awv Avv+ Avw` and `Jfo Jfo^T = Avv - Avw Aww+ Awv` (Schur complements), all fixed-size 3x3
 //! work. Both indices are invariant under a rotation of the base frame. They do depend on the joint-space metric:
-//! joint rates are taken in rad/s and mm/s (the crate's units), as the paper's formulas leave it.
+//! joint rates are taken in rad/s and mm/s (the crate's units), as the paper's formulas leave it; scale the insertion
+//! column first for another unit (see `eval::EvalSettings::insertion_unit_mm`). With fewer than 6 joints neither
+//! restricted Jacobian can have rank 3 and both indices are `+inf` (Song's 3-joint arm: use tcv/GDI instead).
 //!
 //! The global indices (eqs. 5-6) are the **mean of k over the target points** (the volume form `dPi` becomes
 //! uniform weights on the sampled LIMA/LAD points), and `CGCI = g1 FPGCI + g2 FOGCI` (eq. 7). Note that unlike
@@ -40,11 +42,12 @@ pub fn frobenius_kappa_from_gram(s: &Matrix3<f64>) -> f64 {
 #[inline]
 fn frobenius_kappa_scaled(s: &Matrix3<f64>, scale: f64) -> f64 {
     let tr = s.trace();
-    if !(tr > 1e-12 * scale) || !tr.is_finite() {
+    if tr.is_nan() || tr <= 1e-12 * scale || !tr.is_finite() {
         return f64::INFINITY;
     }
     // Relative singularity test on the determinant (scale-free: det/tr^3).
-    if !(s.determinant() > 1e-14 * tr * tr * tr) {
+    let det = s.determinant();
+    if det.is_nan() || det <= 1e-14 * tr * tr * tr {
         return f64::INFINITY;
     }
     match s.cholesky() {

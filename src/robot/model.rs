@@ -742,12 +742,12 @@ fn validate_collision(path: &str, c: &CollisionSpec) -> Result<(), ModelError> {
     }
     for (i, x) in c.capsules.iter().enumerate() {
         let ok = x.a_mm.iter().chain(x.b_mm.iter()).all(|v| v.is_finite());
-        if !ok || !(x.radius_mm.is_finite() && x.radius_mm >= 0.0) {
+        if !(ok && x.radius_mm.is_finite() && x.radius_mm >= 0.0) {
             return Err(invalid(path, format!("collision.capsules[{i}]"), "non-finite point or negative radius"));
         }
     }
     for (i, x) in c.spheres.iter().enumerate() {
-        if !x.center_mm.iter().all(|v| v.is_finite()) || !(x.radius_mm.is_finite() && x.radius_mm >= 0.0) {
+        if !(x.center_mm.iter().all(|v| v.is_finite()) && x.radius_mm.is_finite() && x.radius_mm >= 0.0) {
             return Err(invalid(path, format!("collision.spheres[{i}]"), "non-finite centre or negative radius"));
         }
     }

@@ -498,6 +498,13 @@ mod robot {
                     let a2 = t2.rotation.matrix().column(m.approach_axis).into_owned();
                     assert!((a2 - a).norm() < 1e-9, "{name}: approach off by {}", (a2 - a).norm());
                     assert_eq!(sol.q[4], 0.0);
+                    // The other planar-bend solution (roll + pi, yaw negated) reaches the same tip pose.
+                    let mut alt = sol.q;
+                    alt[3] += PI;
+                    alt[5] = -alt[5];
+                    let t3 = m.chain().tip(&alt);
+                    assert!((t3.translation.vector - p.coords).norm() < 1e-6);
+                    assert!((t3.rotation.matrix().column(m.approach_axis) - a).norm() < 1e-9);
                 } else {
                     assert!(sol.approach_error_rad < 1e-9);
                 }

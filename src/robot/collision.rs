@@ -55,11 +55,7 @@ impl PosedGeometry {
     /// In-place version of [`Self::pose`].
     #[inline]
     pub fn update(&mut self, model: &RobotModel, port: &Pose, q: &JointVector) {
-        let frames = [
-            model.collision_frame(CollisionFrame::Rcm, q),
-            model.collision_frame(CollisionFrame::Yaw, q),
-            model.collision_frame(CollisionFrame::Shaft, q),
-        ];
+        let frames = model.collision_frames(q);
         let idx = |f: CollisionFrame| match f {
             CollisionFrame::Rcm => 0,
             CollisionFrame::Yaw => 1,

@@ -23,7 +23,7 @@
 
 use nalgebra::{Matrix3, Point3, Vector3};
 
-use super::dh::{rot_axis, JointKind, JointVector};
+use super::dh::{JointKind, JointVector};
 use super::model::{JointRole, RobotModel};
 
 /// A tool-tip target in the port (RCM) frame.
@@ -92,6 +92,28 @@ pub fn pk1(w: &Vector3<f64>, u: &Vector3<f64>, v: &Vector3<f64>) -> f64 {
     w.dot(&up.cross(&vp)).atan2(up.dot(&vp))
 }
 
+/// [`pk1`] also returning the sine and cosine of the angle (without trigonometric calls).
+#[inline]
+pub fn pk1_sc(w: &Vector3<f64>, u: &Vector3<f64>, v: &Vector3<f64>) -> (f64, f64, f64) {
+    let up = u - w * w.dot(u);
+    let vp = v - w * w.dot(v);
+    let y = w.dot(&up.cross(&vp));
+    let x = up.dot(&vp);
+    let r = (x * x + y * y).sqrt();
+    if r > 0.0 {
+        (y.atan2(x), y / r, x / r)
+    } else {
+        (0.0, 0.0, 1.0)
+    }
+}
+
+/// Rotation about unit `w` by the angle with sine `s` and cosine `c`.
+#[inline]
+fn rot_axis_sc(w: &Vector3<f64>, s: f64, c: f64) -> Matrix3<f64> {
+    let k = w.cross_matrix();
+    Matrix3::identity() + k * s + k * k * (1.0 - c)
+}
+
 /// Paden-Kahan sub-problem 2 for axes through the origin: `(t1, t2)` with `R(w1, t1) R(w2, t2) u = v`.
 /// Returns the number of solutions (0, 1 or 2) written into `out`. `u`, `v` unit, `w1`, `w2` unit, not parallel.
 #[inline]
@@ -101,6 +123,23 @@ pub fn pk2(
     u: &Vector3<f64>,
     v: &Vector3<f64>,
     out: &mut [(f64, f64); 2],
+) -> usize {
+    let mut full = [(0.0, 0.0, 0.0, 1.0, 0.0, 1.0); 2];
+    let n = pk2_sc(w1, w2, u, v, &mut full);
+    for i in 0..n {
+        out[i] = (full[i].0, full[i].1);
+    }
+    n
+}
+
+/// [`pk2`] also returning `(t1, t2, sin t1, cos t1, sin t2, cos t2)`.
+#[inline]
+fn pk2_sc(
+    w1: &Vector3<f64>,
+    w2: &Vector3<f64>,
+    u: &Vector3<f64>,
+    v: &Vector3<f64>,
+    out: &mut [(f64, f64, f64, f64, f64, f64); 2],
 ) -> usize {
     let c = w1.dot(w2);
     let den = c * c - 1.0;
@@ -115,9 +154,9 @@ pub fn pk2(
     let mut k = 0;
     for sign in [1.0, -1.0] {
         let z = w1 * alpha + w2 * beta + x * (sign * g);
-        let t2 = pk1(w2, u, &z);
-        let t1 = pk1(w1, &z, v);
-        out[k] = (t1, t2);
+        let (t2, s2, c2) = pk1_sc(w2, u, &z);
+        let (t1, s1, c1) = pk1_sc(w1, &z, v);
+        out[k] = (t1, t2, s1, c1, s2, c2);
         k += 1;
         if g == 0.0 {
             break;
@@ -218,14 +257,14 @@ pub fn solve_unchecked(model: &RobotModel, target: &IkTarget) -> Result<IkSoluti
         let s = p / r;
         (s, r - h.depth0_mm, s)
     };
-    let mut yp = [(0.0, 0.0); 2];
-    let n_yp = pk2(&h.yaw_axis, &h.pitch_axis, &h.shaft, &s, &mut yp);
+    let mut yp = [(0.0, 0.0, 0.0, 1.0, 0.0, 1.0); 2];
+    let n_yp = pk2_sc(&h.yaw_axis, &h.pitch_axis, &h.shaft, &s, &mut yp);
     if n_yp == 0 {
         return Err(IkError::Unreachable { distance_mm: p.norm(), max_mm: max_reach(model) });
     }
     let mut best: Option<(JointVector, LimitReport)> = None;
-    for &(t1, t2) in &yp[..n_yp] {
-        let r12: Matrix3<f64> = rot_axis(&h.yaw_axis, t1) * rot_axis(&h.pitch_axis, t2);
+    for &(t1, t2, s1, c1, s2, c2) in &yp[..n_yp] {
+        let r12: Matrix3<f64> = rot_axis_sc(&h.yaw_axis, s1, c1) * rot_axis_sc(&h.pitch_axis, s2, c2);
         let mut cands = [JointVector::zeros(); 2];
         let mut nc = 0;
         let mut base = JointVector::zeros();
@@ -242,16 +281,19 @@ pub fn solve_unchecked(model: &RobotModel, target: &IkTarget) -> Result<IkSoluti
                 nc = 1;
             } else {
                 let n_hat = nvec / nn;
-                for sigma in [1.0, -1.0] {
-                    let w6_home = r12.transpose() * (n_hat * sigma);
-                    let q4 = pk1(&h.shaft, &h.wrist_yaw_axis, &w6_home);
-                    let r124 = r12 * rot_axis(&h.shaft, q4);
-                    let a_home = r124.transpose() * a_eff;
-                    let q6 = pk1(&h.wrist_yaw_axis, &h.shaft, &a_home);
+                // Yaw axis along +n; the other solution (yaw axis along -n) is roll + pi with the yaw negated,
+                // since a turn by -b about -n equals a turn by b about n (checked in the tests).
+                let w6_home = r12.transpose() * n_hat;
+                let (q4, s4, c4) = pk1_sc(&h.shaft, &h.wrist_yaw_axis, &w6_home);
+                let r124 = r12 * rot_axis_sc(&h.shaft, s4, c4);
+                let a_home = r124.transpose() * a_eff;
+                let q6 = pk1(&h.wrist_yaw_axis, &h.shaft, &a_home);
+                let other = if q4 > 0.0 { q4 - std::f64::consts::PI } else { q4 + std::f64::consts::PI };
+                for (r, y) in [(q4, q6), (other, -q6)] {
                     let mut q = base;
-                    q[3] = wrap_into(q4, lo[3], hi[3]);
+                    q[3] = wrap_into(r, lo[3], hi[3]);
                     q[4] = 0.0;
-                    q[5] = wrap_into(q6, lo[5], hi[5]);
+                    q[5] = wrap_into(y, lo[5], hi[5]);
                     cands[nc] = q;
                     nc += 1;
                 }
@@ -319,6 +361,7 @@ pub fn check_limits(model: &RobotModel, sol: &IkSolution, distance_mm: f64) -> R
 
 #[cfg(test)]
 mod tests {
+    use super::super::dh::rot_axis;
     use super::*;
 
     #[test]

@@ -690,6 +690,17 @@ impl RobotModel {
         }
     }
 
+    /// Rotations of the `[rcm, yaw, shaft]` collision frames at `q` (same as [`Self::collision_frame`], fewer trig calls).
+    #[inline]
+    pub fn collision_frames(&self, q: &JointVector) -> [Matrix3<f64>; 3] {
+        let h = &self.home;
+        let y0 = Matrix3::from_columns(&[h.pitch_axis, h.shaft.cross(&h.pitch_axis), h.shaft]);
+        let ry = rot_axis(&h.yaw_axis, q[0]);
+        let yaw = ry * y0;
+        let shaft = ry * rot_axis(&h.pitch_axis, q[1]) * y0;
+        [Matrix3::identity(), yaw, shaft]
+    }
+
     /// A copy with the collision geometry overridden (errors name this model's file).
     pub fn with_collision_override(&self, o: &CollisionOverride) -> Result<RobotModel, ModelError> {
         self.apply_override(o, &self.origin)

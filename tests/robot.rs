@@ -355,6 +355,9 @@ mod robot {
         let jn2 = indices::normalised_jacobian(&j, &kinds, 10.0 * l);
         assert!((indices::tcv(&jn2) - got).abs() > 1e-6);
         assert!((indices::gdi(&[got, got]) + got).abs() < 1e-12);
+        assert_eq!(indices::tcv_at(&m, &q), got);
+        // Song's Table 5-7 values are GDI ~ -4.5 (tcv ~ 4.5); ours must at least be positive and finite here.
+        assert!(got.is_finite() && got > 0.0, "{got}");
     }
 
     fn fib_sphere(n: usize) -> Vec<Vector3<f64>> {

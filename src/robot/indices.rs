@@ -184,6 +184,13 @@ pub fn tcv_from_singular_values(sv: &[f64]) -> f64 {
     (mu + smin) / sigma
 }
 
+/// Song's tcv of a model at joint values `q` (its active Jacobian normalised with the model's characteristic length).
+pub fn tcv_at(model: &super::model::RobotModel, q: &super::dh::JointVector) -> f64 {
+    let (_, j) = model.chain().jacobian(q);
+    let kinds: Vec<JointKind> = model.joints.iter().map(|j| j.kind).collect();
+    tcv(&normalised_jacobian(&j, &kinds, model.characteristic_length_mm))
+}
+
 /// Song's global dexterity index: `-mean(tcv)`.
 pub fn gdi(tcvs: &[f64]) -> f64 {
     -global_index(tcvs)

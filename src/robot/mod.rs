@@ -29,7 +29,7 @@
 //!   (= the dVRK's 9.1 + 10.2 mm pitch-to-tip length); the paper gives no value and no limits: the dVRK's are used.
 //! * **Song et al. 2020**: Table 1 (`alpha_4 = -3 pi/4`) is kept; it agrees with eq. 7 (RCM offset `+L4` along
 //!   `y_4`). Eq. 1 as printed is the active Jacobian for `alpha_4 = +3 pi/4`, i.e. the Table-1 Jacobian expressed in
-//!   frame 4 turned by `-pi/2` about `x_4` (`J_table = diag(R, R) J_eq1`, `R = RotX(pi/2)`), and it has three
+//!   frame 4 turned by `+pi/2` about `x_4` (`J_table = diag(R, R) J_eq1`, `R = RotX(pi/2)`), and it has three
 //!   misprints, corrected in [`song_eq1_jacobian`]: `J[0][2] = c5 s6` (not `c5 c6`; the column must be a unit
 //!   vector), `J[1][0] = -sqrt2/2 d7 c5 s6` (sign; it must equal `z5 x p`), `J[5][2] = 0` (a prismatic joint has no
 //!   angular column). The paper gives no link lengths: `a2`, `a3`, `d5` in the TOML are placeholders.
@@ -51,7 +51,7 @@ pub use model::{ModelError, RobotModel};
 use nalgebra::SMatrix;
 
 /// Song et al.'s eq. 1 with its misprints corrected (see the module docs): the 6x3 Jacobian of joints 5-7
-/// (`theta5`, `theta6` in rad, `d7` in mm) in the frame in which the paper wrote it (frame 4 turned by `-pi/2` about
+/// (`theta5`, `theta6` in rad, `d7` in mm) in the frame in which the paper wrote it (frame 4 turned by `+pi/2` about
 /// `x_4`, equivalently frame 4 of the table with `alpha_4 = +3 pi/4`).
 pub fn song_eq1_jacobian(theta5: f64, theta6: f64, d7: f64) -> SMatrix<f64, 6, 3> {
     let (s5, c5) = theta5.sin_cos();

@@ -320,6 +320,38 @@ mod robot {
         }
 
         #[test]
+        fn prop_segment_distance_matches_parry(c in proptest::collection::vec(-100.0f64..100.0, 12)) {
+            let p = |i: usize| Point3::new(c[i], c[i + 1], c[i + 2]);
+            let (d2, s, t) = portplan::robot::collision::segment_segment_sq(&p(0), &p(3), &p(6), &p(9));
+            let seg1 = parry3d_f64::shape::Segment::new(p(0), p(3));
+            let seg2 = parry3d_f64::shape::Segment::new(p(6), p(9));
+            let pd = parry3d_f64::query::details::distance_segment_segment(&nalgebra::Isometry3::identity(), &seg1, &seg2);
+            prop_assert!((d2.sqrt() - pd).abs() < 1e-9, "{} vs parry {}", d2.sqrt(), pd);
+            prop_assert!((0.0..=1.0).contains(&s) && (0.0..=1.0).contains(&t));
+        }
+
+        #[test]
+        fn prop_ik_round_trip_dvrk(u in proptest::collection::vec(0.01f64..0.99, 6)) {
+            let m = load("dvrk_psm_lnd.toml");
+            let mut q = JointVector::zeros();
+            for (i, j) in m.joints.iter().enumerate() {
+                q[i] = j.min + u[i] * (j.max - j.min);
+            }
+            let t = m.chain().tip(&q);
+            let p = Point3::from(t.translation.vector);
+            let a = t.rotation.matrix().column(2).into_owned();
+            match ik::solve_unchecked(&m, &IkTarget { position: p, approach: Some(a) }) {
+                Ok(sol) => {
+                    let t2 = m.chain().tip(&sol.q);
+                    prop_assert!((t2.translation.vector - p.coords).norm() < 1e-6);
+                    prop_assert!((t2.rotation.matrix().column(2) - a).norm() < 1e-9);
+                }
+                Err(IkError::TooClose { .. }) => {}
+                Err(e) => prop_assert!(false, "{e}"),
+            }
+        }
+
+        #[test]
         fn prop_tcv_scale_invariant(s in proptest::collection::vec(0.1f64..10.0, 6), k in 0.01f64..100.0) {
             let t1 = indices::tcv_from_singular_values(&s);
             let scaled: Vec<f64> = s.iter().map(|x| x * k).collect();

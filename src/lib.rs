@@ -11,6 +11,7 @@ pub mod nifti;
 pub mod optim;
 pub mod phantom;
 pub mod pipeline;
+pub mod robot;
 pub mod segment;
 pub mod volume;
 pub mod fit;

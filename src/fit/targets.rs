@@ -641,8 +641,22 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
         warnings.push(format!("LAD: the anterior interventricular groove was found on only {} level(s)", pts.len()));
         return None;
     }
-    // Base (superior) to apex (inferior).
+    // Base (superior) to apex (inferior); drop levels whose groove jumps more than 12 mm in x from the median of
+    // their neighbours (a dent of another structure), the groove being continuous.
     pts.sort_by(|a, b| b[2].total_cmp(&a[2]));
+    let xs: Vec<f64> = pts.iter().map(|p| p[0]).collect();
+    let keep: Vec<bool> = (0..pts.len())
+        .map(|i| {
+            let mut nb: Vec<f64> = xs[i.saturating_sub(4)..(i + 5).min(xs.len())].to_vec();
+            nb.sort_by(f64::total_cmp);
+            (xs[i] - nb[nb.len() / 2]).abs() <= 12.0
+        })
+        .collect();
+    let pts: Vec<Vec3> = pts.iter().zip(&keep).filter(|(_, k)| **k).map(|(p, _)| *p).collect();
+    if pts.len() < 4 {
+        warnings.push("LAD: the groove was not continuous over enough levels".into());
+        return None;
+    }
     let curve = resample(&pts, 20, 0.0, 1.0)?;
     let targets = resample(&pts, config.lad_points, 1.0 / 3.0, 2.0 / 3.0)?;
     Some(TargetCurve {

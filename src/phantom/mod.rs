@@ -1,12 +1,32 @@
 //! The synthetic phantom: a procedural adult thorax and upper abdomen with exact ground truth.
 //!
-//! (Interface pinned on main; the generator is being written on the `phantom` branch.)
+//! [`generate`] builds, from a seed, a head-first supine chest CT from the neck to about L2: an elliptical body with
+//! skin, subcutaneous fat and muscle; lungs, diaphragm domes, a tilted ellipsoidal heart, aorta, trachea and main
+//! bronchi, oesophagus, liver and gallbladder; vertebrae C6-L2 (cortical shell, trabecular core, discs, canal and
+//! cord, pedicles, laminae, transverse and spinous processes); twelve pairs of ribs with cortical shells, each
+//! articulating at its own vertebra and sweeping down and forward; costal cartilages (1-7 to the sternum, 8-10 to
+//! the cartilage above); sternum, clavicles, scapulae; an optional table; Gaussian noise. The label map is exact
+//! (HU are point samples at voxel centres, labels are the same tests), and [`GroundTruth`] holds the rib and
+//! intercostal-space curves, the LIMA and LAD paths, the heart ellipsoid and the vertebral levels the model was
+//! built from. [`write_series`] stores it as a CT DICOM series plus `truth/ground_truth.json` and
+//! `truth/labels.nii.gz`.
+//!
+//! What it deliberately is not: a substitute for real CTs. Shapes are smooth closed forms (no lung vessels, no
+//! partial-volume blur, no beam hardening or streaks, no arms, no kidneys, spleen, stomach or bowel); the seed only
+//! varies body size, level spacing, rib slope, fat thickness and noise. It exists so that every later stage has a
+//! case with exactly known answers; agreement on it is necessary, never sufficient.
 
 use ndarray::Array3;
 use serde::{Deserialize, Serialize};
 
 use crate::labels::Side;
-use crate::volume::{Vec3, Volume};
+use crate::volume::{Geometry, Vec3, Volume};
+
+mod anatomy;
+mod dicom;
+mod raster;
+
+pub use dicom::{write_series, PhantomError, WrittenPhantom};
 
 /// Format version of `truth/ground_truth.json`.
 pub const TRUTH_FORMAT_VERSION: u32 = 1;
@@ -60,11 +80,18 @@ pub struct GroundTruth {
     pub lima: Vec<Vec3>,
     /// LAD along the anterior interventricular groove, base to apex, LPS mm.
     pub lad: Vec<Vec3>,
-    /// Heart ellipsoid: centre and semi-axes (LPS-aligned), mm.
+    /// Heart ellipsoid: centre and semi-axes, mm (along `heart_axes`).
     pub heart_centre: Vec3,
     pub heart_semi_axes: Vec3,
     /// z (LPS, mm) of the centre of each thoracic vertebra T1..T12.
     pub vertebra_z: Vec<f64>,
+    /// Unit directions of `heart_semi_axes` (long axis base-to-apex first). The heart is tilted, so these are
+    /// not the LPS axes; `heart_semi_axes[a]` is the semi-axis along `heart_axes[a]`.
+    #[serde(default)]
+    pub heart_axes: [Vec3; 3],
+    /// Costal cartilage centrelines, rib end to sternal (1-7) or to the cartilage above (8-10), LPS mm.
+    #[serde(default)]
+    pub cartilages: Vec<TruthRib>,
 }
 
 /// A generated phantom: the HU volume that the DICOM series stores, its label map, and the ground truth.
@@ -74,4 +101,72 @@ pub struct Phantom {
     /// Label map on `volume.geometry`, project label values (`crate::labels`).
     pub labels: Array3<u8>,
     pub truth: GroundTruth,
+}
+
+/// Grid of the phantom: axial slices, identity axes, k = 0 the most inferior slice, about 400 mm from the neck down.
+fn phantom_geometry(spec: &PhantomSpec, z_top: f64) -> Geometry {
+    let n = spec.matrix.max(1);
+    let nk = ((400.0 / spec.slice_mm).round() as usize).max(1);
+    let half = (n as f64 - 1.0) * 0.5 * spec.pixel_mm;
+    Geometry {
+        dims: [n, n, nk],
+        spacing: [spec.pixel_mm, spec.pixel_mm, spec.slice_mm],
+        origin: [-half, 10.0 - half, z_top - (nk as f64 - 1.0) * spec.slice_mm],
+        axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+    }
+}
+
+/// Generate the phantom for `spec`. Deterministic: the same spec gives the same volume, labels and truth.
+pub fn generate(spec: &PhantomSpec) -> Phantom {
+    let model = anatomy::Model::new(spec);
+    let geometry = phantom_geometry(spec, model.z_top);
+    let (hu, labels) = raster::rasterise(&model, &geometry, spec.seed);
+    let shape = geometry.shape();
+    let hu = Array3::from_shape_vec(shape, hu).expect("raster size matches the geometry");
+    let labels = Array3::from_shape_vec(shape, labels).expect("raster size matches the geometry");
+    let truth = ground_truth(spec, &model);
+    Phantom { volume: Volume { geometry, hu }, labels, truth }
+}
+
+fn ground_truth(spec: &PhantomSpec, m: &anatomy::Model) -> GroundTruth {
+    let ribs = m
+        .ribs
+        .iter()
+        .map(|r| {
+            let rev: Vec<Vec3> = r.dense.iter().rev().copied().collect();
+            TruthRib { side: r.side, number: r.number, centreline: anatomy::resample(&rev, 2.0) }
+        })
+        .collect();
+    let mut ics = vec![];
+    for side in Side::BOTH {
+        for k in 1..=11u8 {
+            let find = |n: u8| m.ribs.iter().find(|r| r.side == side && r.number == n).expect("all ribs built");
+            let (r1, r2) = (find(k), find(k + 1));
+            let lo = r1.phi_e.max(r2.phi_e);
+            let hi = r1.phi_a.min(r2.phi_a);
+            let mid = |phi: f64| anatomy::lerp3(m.rib_point(r1, phi), m.rib_point(r2, phi), 0.5);
+            let probe: Vec<Vec3> = (0..=200).map(|i| mid(lo + (hi - lo) * i as f64 / 200.0)).collect();
+            let n = ((anatomy::polyline_length(&probe) / 2.0).round() as usize).max(2);
+            let mid_curve = (0..=n).map(|i| mid(lo + (hi - lo) * i as f64 / n as f64)).collect();
+            ics.push(TruthIcs { side, number: k, mid_curve });
+        }
+    }
+    let cartilages = m
+        .cartilages
+        .iter()
+        .map(|(side, k, p)| TruthRib { side: *side, number: *k, centreline: anatomy::resample(p, 2.0) })
+        .collect();
+    GroundTruth {
+        format_version: TRUTH_FORMAT_VERSION,
+        spec: spec.clone(),
+        ribs,
+        ics,
+        lima: m.lima.clone(),
+        lad: m.lad.clone(),
+        heart_centre: m.heart.c,
+        heart_semi_axes: m.heart.semi,
+        vertebra_z: m.verts[2..14].iter().map(|v| v.z).collect(),
+        heart_axes: m.heart.axes,
+        cartilages,
+    }
 }

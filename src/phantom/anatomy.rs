@@ -134,7 +134,6 @@ pub(super) struct Tube {
     pub pts: Vec<Vec3>,
     pub rh: Vec<f64>,
     pub rt: Vec<f64>,
-    pub t: Vec<Vec3>,
     pub n: Vec<Vec3>,
     pub b: Vec<Vec3>,
 }
@@ -153,7 +152,7 @@ impl Tube {
         let pts = resample(centre, 0.7);
         let total = polyline_length(&pts);
         let np = pts.len();
-        let (mut rh, mut rt, mut t, mut n, mut b) = (vec![], vec![], vec![], vec![], vec![]);
+        let (mut rh, mut rt, mut n, mut b) = (vec![], vec![], vec![], vec![]);
         let mut s = 0.0;
         for i in 0..np {
             if i > 0 {
@@ -169,11 +168,10 @@ impl Tube {
                 bb = [1.0, 0.0, 0.0];
             }
             let bb = unit(bb);
-            t.push(d);
             b.push(bb);
             n.push(cross(d, bb));
         }
-        Tube { label, hu_shell, hu_core, shell_mm, margin_mm, pts, rh, rt, t, n, b }
+        Tube { label, hu_shell, hu_core, shell_mm, margin_mm, pts, rh, rt, n, b }
     }
 
     /// Largest half-extent of the cross-section plus the margin.
@@ -276,7 +274,7 @@ pub(super) struct Model {
 }
 
 /// Anterior-end x (mm, before scaling) of ribs 1-10 and the anterior-end angle of the floating ribs 11-12.
-const RIB_END_X: [f64; 10] = [38.0, 50.0, 58.0, 66.0, 74.0, 82.0, 90.0, 98.0, 104.0, 110.0];
+const RIB_END_X: [f64; 10] = [38.0, 50.0, 58.0, 66.0, 74.0, 82.0, 90.0, 96.0, 100.0, 102.0];
 /// Drop from the head to the anterior end, in level spacings.
 const RIB_DROP: [f64; 12] = [1.9, 2.6, 2.9, 3.0, 3.05, 3.15, 3.3, 3.4, 3.5, 3.6, 2.5, 1.3];
 /// Sternal end of cartilage k minus its rib end (z, mm): upper cartilages run down to the sternum, lower ones up.
@@ -286,7 +284,7 @@ impl Model {
     pub fn new(spec: &PhantomSpec) -> Model {
         let mut rng = ChaCha8Rng::seed_from_u64(spec.seed ^ 0x5048_414e_544f_4d31);
         let s = rng.random_range(0.9..1.1);
-        let h = 24.0 * rng.random_range(0.93..1.07);
+        let h = 24.0 * rng.random_range(0.95..1.05);
         let slope = rng.random_range(0.92..1.08);
         let fat_mm = rng.random_range(9.0..15.0) * s;
         let noise_sigma = rng.random_range(10.0..14.0);
@@ -299,7 +297,7 @@ impl Model {
             if n <= 0 {
                 0.75 * h
             } else {
-                h * (0.92 + 0.16 * (n - 1) as f64 / 13.0)
+                h * (0.95 + 0.1 * (n - 1) as f64 / 13.0)
             }
         };
         let mut z = 2.0 * 0.75 * h; // C6
@@ -313,14 +311,7 @@ impl Model {
             } else {
                 ((13.0 + 9.0 * f) * s, (10.5 + 6.0 * f) * s, 4.5 + 5.0 * f)
             };
-            verts.push(Vertebra {
-                label: (44 - n) as u8,
-                z,
-                half_h: 0.5 * (level(n) - disc),
-                rx,
-                ry,
-                y: y_cf - ry,
-            });
+            verts.push(Vertebra { label: (44 - n) as u8, z, half_h: 0.5 * (level(n) - disc), rx, ry, y: y_cf - ry });
         }
         let vert = |n: i32| verts[(n + 1) as usize].clone();
 
@@ -468,12 +459,29 @@ impl Model {
     /// Body lateral semi-axis at z.
     pub fn body_a(&self, z: f64) -> f64 {
         let l = -z / self.h;
-        self.s * table(&[(-2.2, 58.0), (-1.3, 66.0), (0.2, 140.0), (1.5, 152.0), (4.0, 160.0), (9.0, 160.0), (13.5, 150.0)], l)
+        self.s
+            * table(
+                &[(-2.2, 58.0), (-1.3, 66.0), (0.2, 140.0), (1.5, 152.0), (4.0, 160.0), (9.0, 160.0), (13.5, 150.0)],
+                l,
+            )
     }
     /// Body antero-posterior semi-axis at z (before the back is flattened on the table).
     pub fn body_b(&self, z: f64) -> f64 {
         let l = -z / self.h;
-        self.s * table(&[(-2.2, 60.0), (-1.3, 64.0), (0.2, 90.0), (1.5, 97.0), (4.0, 110.0), (8.0, 114.0), (10.0, 112.0), (13.5, 108.0)], l)
+        self.s
+            * table(
+                &[
+                    (-2.2, 60.0),
+                    (-1.3, 64.0),
+                    (0.2, 90.0),
+                    (1.5, 97.0),
+                    (4.0, 110.0),
+                    (8.0, 114.0),
+                    (10.0, 112.0),
+                    (13.5, 108.0),
+                ],
+                l,
+            )
     }
     /// Body ellipse centre y: the ellipse reaches 8 mm past the back plane, which clips it flat.
     pub fn body_yc(&self, z: f64) -> f64 {
@@ -540,7 +548,7 @@ impl Model {
             let (a_e, _, _) = self.cage(z_e);
             (RIB_END_X[(k - 1) as usize] * self.s / a_e).clamp(0.05, 0.98).asin()
         } else if k == 11 {
-            70f64.to_radians()
+            80f64.to_radians()
         } else {
             112f64.to_radians()
         };
@@ -607,10 +615,13 @@ impl Model {
         let (a, b, yc) = self.cage(self.z_dome_right - 40.0);
         let w = smoothstep(-25.0, 25.0, x);
         let dome = self.z_dome_right + (self.z_dome_left - self.z_dome_right) * w;
-        let qx = (x.abs() - 0.45 * a) / (0.6 * a);
+        // Flat medially (the central tendon, a shallow saddle under the heart), falling laterally and
+        // posteriorly into the costophrenic recesses.
+        let qx = (x.abs() - 0.45 * a).max(0.0) / (0.55 * a);
         let qy = (y - (yc - 0.05 * b)) / b;
         let post = ((y - yc) / b).max(0.0);
-        dome - 4.0 * self.h * (qx * qx + qy * qy) - 0.5 * self.h * post * post
+        let saddle = 10.0 * (-(x / 40.0).powi(2)).exp();
+        dome - saddle - 4.0 * self.h * (qx * qx + qy * qy) - 0.5 * self.h * post * post
     }
 
     /// Mediastinum half-width (lungs stay out of |x| < this) at z.
@@ -624,13 +635,13 @@ impl Model {
         let h = self.h;
         let vz = |m: &Model, n: i32| m.verts[(n + 1) as usize].z;
         // Heart: long axis from the base (right, posterior, superior) to the apex (left, anterior, inferior).
-        let el = 35f64.to_radians();
-        let az = 45f64.to_radians();
+        let el = 30f64.to_radians();
+        let az = 50f64.to_radians();
         let u = unit([el.cos() * az.sin(), -el.cos() * az.cos(), -el.sin()]);
         let ant = [0.0, -1.0, 0.0];
         let v = unit(sub(ant, scale(u, dot(ant, u))));
         let w = cross(u, v);
-        let semi = [60.0 * s, 46.0 * s, 42.0 * s];
+        let semi = [56.0 * s, 34.0 * s, 44.0 * s];
         let mut heart = Ellipsoid { c: [18.0 * s, 0.0, 0.0], semi, axes: [u, v, w] };
         // Rest it on the diaphragm and against the anterior chest wall.
         let mut zc = self.z_dome_left + 0.5 * h;
@@ -646,11 +657,11 @@ impl Model {
         self.heart = heart.clone();
 
         // LAD: anterior interventricular groove, base to apex, on the ellipsoid surface.
-        let psi: f64 = 0.35;
+        let psi: f64 = 0.6;
         let side = if dot(w, [1.0, 0.0, 0.0]) >= 0.0 { 1.0 } else { -1.0 };
         self.lad = (0..=40)
             .map(|i| {
-                let t = -0.72 + (0.985 + 0.72) * i as f64 / 40.0;
+                let t = -0.6 + (0.985 + 0.6) * i as f64 / 40.0;
                 let r = (1.0 - t * t).sqrt();
                 let mut p = add(heart.c, scale(u, semi[0] * t));
                 p = add(p, scale(v, semi[1] * r * psi.cos()));
@@ -671,9 +682,9 @@ impl Model {
         };
         let ctrl = [
             [base[0] - 8.0 * s, base[1], base[2]],
-            [-12.0 * s, self.sternum_y(vz(self, 4)) + 40.0 * s, vz(self, 4) - 0.3 * h],
-            [2.0 * s, 0.5 * (self.sternum_y(vz(self, 3)) + v4.y) + 10.0, vz(self, 3) - 0.2 * h],
-            [x_desc(self, 4), y_desc(self, 4) - 6.0, vz(self, 4) - 0.1 * h],
+            [-12.0 * s, self.sternum_y(vz(self, 5)) + 40.0 * s, vz(self, 5) - 0.2 * h],
+            [2.0 * s, 0.5 * (self.sternum_y(vz(self, 4)) + v4.y) + 10.0, vz(self, 4) + 0.1 * h],
+            [x_desc(self, 4), y_desc(self, 4) - 6.0, vz(self, 5) + 0.3 * h],
             [x_desc(self, 7), y_desc(self, 7) - 8.0, vz(self, 7)],
             [x_desc(self, 11) - 6.0, y_desc(self, 11) - 12.0, vz(self, 11)],
             [6.0 * s, y_desc(self, 14) - 18.0, vz(self, 14) - 30.0],
@@ -688,11 +699,16 @@ impl Model {
         // Trachea and main bronchi (air with a soft wall), oesophagus.
         let y_tr = self.verts[4].y - self.verts[4].ry - 20.0 * s;
         let z_car = vz(self, 5) + 0.3 * h;
-        let trachea = catmull_rom(&[[0.0, y_tr + 6.0, self.z_top + 8.0], [0.0, y_tr, vz(self, 2)], [0.0, y_tr, z_car]], 0.5);
+        let trachea =
+            catmull_rom(&[[0.0, y_tr + 6.0, self.z_top + 8.0], [0.0, y_tr, vz(self, 2)], [0.0, y_tr, z_car]], 0.5);
         self.soft_tubes.push(Tube::new(labels::BODY, 40, -1000, 2.2, 3.0, &trachea, move |_, _| (9.0 * s, 9.0 * s)));
         for (sg, dx, dz, rr) in [(-1.0, 38.0, 26.0, 6.8), (1.0, 46.0, 36.0, 6.0)] {
             let p = catmull_rom(
-                &[[0.0, y_tr, z_car + 4.0], [sg * 12.0 * s, y_tr + 3.0, z_car - 8.0], [sg * dx * s, y_tr + 10.0, z_car - dz]],
+                &[
+                    [0.0, y_tr, z_car + 4.0],
+                    [sg * 12.0 * s, y_tr + 3.0, z_car - 8.0],
+                    [sg * dx * s, y_tr + 10.0, z_car - dz],
+                ],
                 0.5,
             );
             self.soft_tubes.push(Tube::new(labels::BODY, 40, -1000, 2.0, 2.0, &p, move |_, _| (rr * s, rr * s)));
@@ -711,11 +727,15 @@ impl Model {
         // Liver under the right dome; gallbladder under its inferior surface.
         let (_, b, yc) = self.cage(self.z_dome_right - 60.0);
         let id = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-        self.liver =
-            Ellipsoid { c: [-45.0 * s, yc - 0.1 * b, self.z_dome_right - 58.0], semi: [105.0 * s, 0.95 * b, 85.0], axes: id };
+        self.liver = Ellipsoid {
+            c: [-45.0 * s, yc - 0.1 * b, self.z_dome_right - 58.0],
+            semi: [105.0 * s, 0.95 * b, 85.0],
+            axes: id,
+        };
         let gz = self.liver.c[2] - 0.62 * self.liver.semi[2];
         let (_, bg, ycg) = self.cage(gz);
-        self.gallbladder = Ellipsoid { c: [-42.0 * s, ycg - 0.62 * bg, gz], semi: [14.0 * s, 15.0 * s, 32.0], axes: id };
+        self.gallbladder =
+            Ellipsoid { c: [-42.0 * s, ycg - 0.62 * bg, gz], semi: [14.0 * s, 15.0 * s, 32.0], axes: id };
     }
 
     fn build_lima(&mut self) {

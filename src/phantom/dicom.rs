@@ -108,7 +108,11 @@ pub fn write_series(phantom: &Phantom, dir: &Path) -> Result<WrittenPhantom, Pha
         let s = |v: &str| PrimitiveValue::from(v);
         let obj = InMemDicomObject::from_element_iter([
             DataElement::new(tags::SPECIFIC_CHARACTER_SET, VR::CS, s("ISO_IR 100")),
-            DataElement::new(tags::IMAGE_TYPE, VR::CS, PrimitiveValue::Strs(C::from_vec(vec!["DERIVED".into(), "SECONDARY".into(), "AXIAL".into()]))),
+            DataElement::new(
+                tags::IMAGE_TYPE,
+                VR::CS,
+                PrimitiveValue::Strs(C::from_vec(vec!["DERIVED".into(), "SECONDARY".into(), "AXIAL".into()])),
+            ),
             DataElement::new(tags::SOP_CLASS_UID, VR::UI, s(uids::CT_IMAGE_STORAGE)),
             DataElement::new(tags::SOP_INSTANCE_UID, VR::UI, s(&sop)),
             DataElement::new(tags::STUDY_DATE, VR::DA, s("20260101")),
@@ -195,5 +199,12 @@ pub fn write_series(phantom: &Phantom, dir: &Path) -> Result<WrittenPhantom, Pha
     let nii = crate::nifti::encode_nii_gz(g, lab, "portplan phantom labels");
     write_atomic(&labels_nii, &nii)?;
 
-    Ok(WrittenPhantom { dicom_dir, files, truth_json, labels_nii, study_instance_uid: study, series_instance_uid: series })
+    Ok(WrittenPhantom {
+        dicom_dir,
+        files,
+        truth_json,
+        labels_nii,
+        study_instance_uid: study,
+        series_instance_uid: series,
+    })
 }

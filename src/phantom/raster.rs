@@ -90,9 +90,7 @@ fn stamp_tube(tube: &Tube, id: u16, z: f64, g: &SliceGrid, buf: &mut [Stamp]) {
                 if (rho2 as f32) < cell.rho2 {
                     let inside = rho2 <= 1.0;
                     let (ih, it) = (rh - tube.shell_mm, rt - tube.shell_mm);
-                    let core = ih > 0.3
-                        && it > 0.3
-                        && (dn / it).powi(2) + (db / ih).powi(2) + (dt / it).powi(2) <= 1.0;
+                    let core = ih > 0.3 && it > 0.3 && (dn / it).powi(2) + (db / ih).powi(2) + (dt / it).powi(2) <= 1.0;
                     *cell = Stamp {
                         rho2: rho2 as f32,
                         tube: id + 1,
@@ -111,14 +109,7 @@ pub(super) fn rasterise(m: &Model, geom: &Geometry, seed: u64) -> (Vec<i16>, Vec
     let plane = ni * nj;
     let mut hu = vec![0i16; plane * nk];
     let mut lab = vec![0u8; plane * nk];
-    let grid = SliceGrid {
-        ox: geom.origin[0],
-        oy: geom.origin[1],
-        di: geom.spacing[0],
-        dj: geom.spacing[1],
-        ni,
-        nj,
-    };
+    let grid = SliceGrid { ox: geom.origin[0], oy: geom.origin[1], di: geom.spacing[0], dj: geom.spacing[1], ni, nj };
     hu.par_chunks_mut(plane).zip(lab.par_chunks_mut(plane)).enumerate().for_each(|(k, (hs, ls))| {
         let z = geom.origin[2] + k as f64 * geom.spacing[2];
         slice(m, &grid, z, hs, ls);
@@ -161,7 +152,8 @@ fn slice(m: &Model, g: &SliceGrid, z: f64, hs: &mut [i16], ls: &mut [u8]) {
     let (ba, bb, byc) = (m.body_a(z), m.body_b(z), m.body_yc(z));
     let fat = m.fat_mm;
     let (ca, cb, cyc) = m.cage(z);
-    let (la, lb) = (ca - m.lung_inset, cb - m.lung_inset);
+    // A little more inset antero-posteriorly: room for the internal mammary vessels behind the cartilages.
+    let (la, lb) = (ca - m.lung_inset, cb - m.lung_inset - 3.0);
     let w_med = m.mediastinum_half_width(z);
     let st_hw = m.sternum_half_width(z);
     let st_ht = m.sternum_half_thick(z);
@@ -186,27 +178,35 @@ fn slice(m: &Model, g: &SliceGrid, z: f64, hs: &mut [i16], ls: &mut [u8]) {
         for i in 0..g.ni {
             let x = g.ox + i as f64 * g.di;
             let idx = j * g.ni + i;
-            let (h, l) = voxel(m, x, y, z, &bone[idx], &soft[idx], &Ctx {
-                ba,
-                bb,
-                byc,
-                fat,
-                ca,
-                cb,
-                cyc,
-                la,
-                lb,
-                w_med,
-                st_hw,
-                st_ht,
-                st_y,
-                in_scap,
-                phi_med,
-                phi_lat,
-                vi,
-                in_body_z,
-                y_canal,
-            });
+            let (h, l) = voxel(
+                m,
+                x,
+                y,
+                z,
+                &bone[idx],
+                &soft[idx],
+                &Ctx {
+                    ba,
+                    bb,
+                    byc,
+                    fat,
+                    ca,
+                    cb,
+                    cyc,
+                    la,
+                    lb,
+                    w_med,
+                    st_hw,
+                    st_ht,
+                    st_y,
+                    in_scap,
+                    phi_med,
+                    phi_lat,
+                    vi,
+                    in_body_z,
+                    y_canal,
+                },
+            );
             hs[idx] = h;
             ls[idx] = l;
         }
@@ -326,15 +326,15 @@ fn voxel(m: &Model, x: f64, y: f64, z: f64, bone: &Stamp, soft: &Stamp, c: &Ctx)
     if y > m.y_back - c.fat || ell(x, y - c.byc, c.ba - c.fat, c.bb - c.fat) > 1.0 {
         return (-100, labels::BODY);
     }
-    // Aorta, airways, oesophagus.
-    if soft.tube > 0 && soft.inside {
-        let t = &m.soft_tubes[(soft.tube - 1) as usize];
-        return (soft.hu, t.label);
-    }
+    // Heart (the aortic root inside it counts as heart), then aorta, airways, oesophagus.
     let p = [x, y, z];
     let qh = m.heart.q(p);
     if qh <= 1.0 {
         return (40, labels::HEART);
+    }
+    if soft.tube > 0 && soft.inside {
+        let t = &m.soft_tubes[(soft.tube - 1) as usize];
+        return (soft.hu, t.label);
     }
     let in_cavity = ell(x, y - c.cyc, c.la, c.lb) <= 1.0;
     if !in_cavity {
@@ -343,12 +343,22 @@ fn voxel(m: &Model, x: f64, y: f64, z: f64, bone: &Stamp, soft: &Stamp, c: &Ctx)
     let zd = m.diaphragm_z(x, y);
     if z > zd {
         // Thorax: lung unless mediastinal.
-        let mediastinal = qh <= (1.0f64 + 4.0 / 46.0).powi(2)
+        let mediastinal = qh <= (1.0f64 + 4.0 / 36.0).powi(2)
             || soft.tube > 0
             || x.abs() < c.w_med
             || (x.abs() < v.rx + 6.0 && y > v.y - v.ry);
         if mediastinal {
             return (-80, labels::BODY);
+        }
+        // Lung apices: an ellipsoidal cap over each lung.
+        let z_cap0 = m.z_apex - 3.0 - 75.0;
+        if z > z_cap0 {
+            let q = ((x.abs() - 46.0 * s) / (52.0 * s)).powi(2)
+                + ((y - (m.y_cf - 25.0 * s)) / (60.0 * s)).powi(2)
+                + ((z - z_cap0) / 75.0).powi(2);
+            if q > 1.0 {
+                return (40, labels::BODY);
+            }
         }
         let hu = -850.0 + 20.0 * ((y - c.cyc) / c.cb);
         return (hu.round() as i16, if x > 0.0 { labels::LUNG_LEFT } else { labels::LUNG_RIGHT });
@@ -359,7 +369,8 @@ fn voxel(m: &Model, x: f64, y: f64, z: f64, bone: &Stamp, soft: &Stamp, c: &Ctx)
     if m.gallbladder.q(p) <= 1.0 {
         return (10, labels::GALLBLADDER);
     }
-    if m.liver.q(p) <= 1.0 {
+    // The liver's left lobe reaches across the midline only anteriorly.
+    if m.liver.q(p) <= 1.0 && x <= 15.0 * s - 0.7 * (y - m.liver.c[1]) {
         return (60, labels::LIVER);
     }
     (32, labels::BODY)

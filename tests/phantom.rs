@@ -94,15 +94,13 @@ fn phantom_default_grid_and_speed() {
     assert!(p.labels.iter().any(|&l| l == labels::lumbar_vertebra(2)));
 }
 
-#[test]
-fn phantom_vertebral_levels() {
-    let t = &default_phantom().truth;
+fn check_vertebral_levels(p: &Phantom) {
+    let t = &p.truth;
     assert_eq!(t.vertebra_z.len(), 12);
     for w in t.vertebra_z.windows(2) {
         let d = w[0] - w[1];
         assert!((21.0..=27.0).contains(&d), "level spacing {d}");
     }
-    let p = default_phantom();
     for n in 1..=12u8 {
         let z = t.vertebra_z[(n - 1) as usize];
         // The vertebral body centre is about 60-90 mm in front of the back, on the midline.
@@ -111,9 +109,7 @@ fn phantom_vertebral_levels() {
     }
 }
 
-#[test]
-fn phantom_all_ribs_present_with_plausible_size() {
-    let p = default_phantom();
+fn check_all_ribs_present_with_plausible_size(p: &Phantom) {
     let mut count: HashMap<u8, usize> = HashMap::new();
     for &l in p.labels.iter() {
         *count.entry(l).or_default() += 1;
@@ -142,9 +138,11 @@ fn phantom_all_ribs_present_with_plausible_size() {
         labels::BODY,
         labels::LUNG_LEFT,
         labels::LUNG_RIGHT,
-        labels::TABLE,
     ] {
         assert!(count.get(&l).copied().unwrap_or(0) > 500, "label {l} missing or tiny");
+    }
+    if p.truth.spec.table {
+        assert!(count.get(&labels::TABLE).copied().unwrap_or(0) > 500, "no table");
     }
     for n in 1..=12 {
         assert!(count.get(&labels::thoracic_vertebra(n)).copied().unwrap_or(0) > 1000, "T{n}");
@@ -191,16 +189,12 @@ fn contacts(p: &Phantom, group: impl Fn(u8) -> Option<u32>) -> Vec<(u8, u8)> {
     found
 }
 
-#[test]
-fn phantom_ribs_do_not_touch_each_other() {
-    let p = default_phantom();
+fn check_ribs_do_not_touch_each_other(p: &Phantom) {
     let c = contacts(p, |l| labels::rib_of_label(l).map(|_| l as u32));
     assert!(c.is_empty(), "touching rib labels: {c:?}");
 }
 
-#[test]
-fn phantom_scapulae_and_clavicles_do_not_touch_ribs() {
-    let p = default_phantom();
+fn check_scapulae_and_clavicles_do_not_touch_ribs(p: &Phantom) {
     let c = contacts(p, |l| match l {
         92..=115 => Some(0),
         labels::SCAPULA_LEFT | labels::SCAPULA_RIGHT | labels::CLAVICLE_LEFT | labels::CLAVICLE_RIGHT => Some(l as u32),
@@ -209,9 +203,7 @@ fn phantom_scapulae_and_clavicles_do_not_touch_ribs() {
     assert!(c.is_empty(), "scapula/clavicle touching a rib: {c:?}");
 }
 
-#[test]
-fn phantom_rib_heads_sit_at_their_vertebrae_and_ribs_descend_anteriorly() {
-    let p = default_phantom();
+fn check_rib_heads_sit_at_their_vertebrae_and_ribs_descend_anteriorly(p: &Phantom) {
     let t = &p.truth;
     for r in &t.ribs {
         let head = *r.centreline.last().unwrap();
@@ -231,7 +223,14 @@ fn phantom_rib_heads_sit_at_their_vertebrae_and_ribs_descend_anteriorly() {
         assert!(near.contains(&labels::thoracic_vertebra(r.number)), "rib {} head not beside T{}", r.number, r.number);
         assert!(front[2] < head[2] - 20.0, "rib {} does not descend: {} -> {}", r.number, head[2], front[2]);
         if r.number <= 10 {
-            assert!(front[1] < head[1] - 80.0, "rib {} anterior end not anterior", r.number);
+            // The thoracic inlet (rib 1) is shallow, ribs 8-10 end anterolaterally at the costal margin; the
+            // others reach well forward.
+            let depth = match r.number {
+                1 => 50.0,
+                8..=10 => 65.0,
+                _ => 80.0,
+            };
+            assert!(front[1] < head[1] - depth, "rib {} anterior end not anterior: {front:?} vs {head:?}", r.number);
         }
         // Ordered, ~2 mm spacing.
         for w in r.centreline.windows(2) {
@@ -251,9 +250,7 @@ fn phantom_rib_heads_sit_at_their_vertebrae_and_ribs_descend_anteriorly() {
     assert!(drop(8) > drop(2));
 }
 
-#[test]
-fn phantom_ics_lie_between_their_ribs() {
-    let p = default_phantom();
+fn check_ics_lie_between_their_ribs(p: &Phantom) {
     let t = &p.truth;
     assert_eq!(t.ics.len(), 22);
     for ics in &t.ics {
@@ -266,7 +263,12 @@ fn phantom_ics_lie_between_their_ribs() {
             assert!(m[2] < u[2] && m[2] > l[2], "ICS {} point {m:?} not between ribs", ics.number);
             let near = labels_near(p, m, 1);
             for lab in [labels::rib(ics.side, ics.number), labels::rib(ics.side, ics.number + 1)] {
-                assert!(!near.contains(&lab), "{} ICS {} point {m:?} inside rib mask", ics.side.name(), ics.number);
+                assert!(
+                    !near.contains(&lab),
+                    "{} ICS {} point {m:?} inside rib mask {lab}; upper {u:?} lower {l:?}",
+                    ics.side.name(),
+                    ics.number
+                );
             }
         }
         // Anterior to posterior.
@@ -274,9 +276,7 @@ fn phantom_ics_lie_between_their_ribs() {
     }
 }
 
-#[test]
-fn phantom_lima_beside_the_sternum_inside_the_chest_wall() {
-    let p = default_phantom();
+fn check_lima_beside_the_sternum_inside_the_chest_wall(p: &Phantom) {
     let t = &p.truth;
     assert!(t.lima.len() >= 20);
     let g = &p.volume.geometry;
@@ -306,9 +306,7 @@ fn phantom_lima_beside_the_sternum_inside_the_chest_wall() {
     }
 }
 
-#[test]
-fn phantom_lad_on_the_heart_surface() {
-    let p = default_phantom();
+fn check_lad_on_the_heart_surface(p: &Phantom) {
     let t = &p.truth;
     assert!(t.lad.len() >= 20);
     let (c, s, a) = (t.heart_centre, t.heart_semi_axes, t.heart_axes);
@@ -329,9 +327,7 @@ fn phantom_lad_on_the_heart_surface() {
     assert_eq!(label_at(p, c), Some(labels::HEART));
 }
 
-#[test]
-fn phantom_hu_values_are_sane() {
-    let p = default_phantom();
+fn check_hu_values_are_sane(p: &Phantom) {
     let mut sum: HashMap<u8, (f64, usize)> = HashMap::new();
     for (h, l) in p.volume.hu.iter().zip(p.labels.iter()) {
         let e = sum.entry(*l).or_default();
@@ -464,4 +460,80 @@ fn phantom_write_error_names_the_path() {
     std::fs::write(&blocker, b"x").unwrap();
     let err = write_series(p, &blocker.join("sub")).unwrap_err();
     assert!(err.to_string().contains("file"), "{err}");
+}
+
+#[test]
+fn phantom_vertebral_levels() {
+    check_vertebral_levels(default_phantom());
+}
+
+#[test]
+fn phantom_all_ribs_present_with_plausible_size() {
+    check_all_ribs_present_with_plausible_size(default_phantom());
+}
+
+#[test]
+fn phantom_ribs_do_not_touch_each_other() {
+    check_ribs_do_not_touch_each_other(default_phantom());
+}
+
+#[test]
+fn phantom_scapulae_and_clavicles_do_not_touch_ribs() {
+    check_scapulae_and_clavicles_do_not_touch_ribs(default_phantom());
+}
+
+#[test]
+fn phantom_rib_heads_sit_at_their_vertebrae_and_ribs_descend_anteriorly() {
+    check_rib_heads_sit_at_their_vertebrae_and_ribs_descend_anteriorly(default_phantom());
+}
+
+#[test]
+fn phantom_ics_lie_between_their_ribs() {
+    check_ics_lie_between_their_ribs(default_phantom());
+}
+
+#[test]
+fn phantom_lima_beside_the_sternum_inside_the_chest_wall() {
+    check_lima_beside_the_sternum_inside_the_chest_wall(default_phantom());
+}
+
+#[test]
+fn phantom_lad_on_the_heart_surface() {
+    check_lad_on_the_heart_surface(default_phantom());
+}
+
+#[test]
+fn phantom_hu_values_are_sane() {
+    check_hu_values_are_sane(default_phantom());
+}
+
+/// The anatomy invariants hold for other seeds too (body size, level spacing, rib slope and fat all vary), and
+/// without the table.
+#[test]
+fn phantom_invariants_hold_for_other_seeds() {
+    for seed in [2, 3, 4, 5] {
+        let p = generate(&PhantomSpec { seed, table: seed % 2 == 0, ..PhantomSpec::default() });
+        assert_eq!(p.labels.iter().any(|&l| l == labels::TABLE), seed % 2 == 0);
+        check_vertebral_levels(&p);
+        check_all_ribs_present_with_plausible_size(&p);
+        check_ribs_do_not_touch_each_other(&p);
+        check_scapulae_and_clavicles_do_not_touch_ribs(&p);
+        check_rib_heads_sit_at_their_vertebrae_and_ribs_descend_anteriorly(&p);
+        check_ics_lie_between_their_ribs(&p);
+        check_lima_beside_the_sternum_inside_the_chest_wall(&p);
+        check_lad_on_the_heart_surface(&p);
+        check_hu_values_are_sane(&p);
+    }
+}
+
+/// Other grids (coarser pixels, thicker slices, a smaller matrix) generate without trouble.
+#[test]
+fn phantom_other_grids() {
+    let p = generate(&PhantomSpec { seed: 9, table: true, pixel_mm: 2.5, slice_mm: 5.0, matrix: 160 });
+    assert_eq!(p.volume.geometry.dims, [160, 160, 80]);
+    for side in Side::BOTH {
+        for n in 1..=12 {
+            assert!(p.labels.iter().any(|&l| l == labels::rib(side, n)));
+        }
+    }
 }

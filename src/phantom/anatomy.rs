@@ -276,7 +276,7 @@ pub(super) struct Model {
 /// Anterior-end x (mm, before scaling) of ribs 1-10 and the anterior-end angle of the floating ribs 11-12.
 const RIB_END_X: [f64; 10] = [38.0, 50.0, 58.0, 66.0, 74.0, 82.0, 90.0, 96.0, 100.0, 102.0];
 /// Drop from the head to the anterior end, in level spacings.
-const RIB_DROP: [f64; 12] = [1.9, 2.6, 2.9, 3.0, 3.05, 3.15, 3.3, 3.4, 3.5, 3.6, 2.5, 1.3];
+const RIB_DROP: [f64; 12] = [1.9, 2.6, 2.9, 3.0, 3.05, 3.15, 3.3, 3.4, 3.5, 3.6, 2.7, 1.3];
 /// Sternal end of cartilage k minus its rib end (z, mm): upper cartilages run down to the sternum, lower ones up.
 const CARTILAGE_RISE: [f64; 7] = [-5.0, -3.0, 0.0, 3.0, 8.0, 16.0, 25.0];
 
@@ -376,7 +376,7 @@ impl Model {
             let (rh0, rt0) = match r.number {
                 1 => (3.6, 6.5),
                 2 => (5.0, 3.5),
-                11 => (5.0, 3.0),
+                11 => (4.6, 3.0),
                 12 => (4.5, 2.8),
                 _ => (6.0, 3.1),
             };

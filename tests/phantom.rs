@@ -253,16 +253,34 @@ fn check_rib_heads_sit_at_their_vertebrae_and_ribs_descend_anteriorly(p: &Phanto
 fn check_ics_lie_between_their_ribs(p: &Phantom) {
     let t = &p.truth;
     assert_eq!(t.ics.len(), 22);
+    // The costal curve of rib n: its cartilage (sternal end first) then its bony centreline.
+    let costal = |side: Side, n: u8| -> Vec<Vec3> {
+        let mut c: Vec<Vec3> = t
+            .cartilages
+            .iter()
+            .find(|c| c.side == side && c.number == n)
+            .map(|c| c.centreline.iter().rev().copied().collect())
+            .unwrap_or_default();
+        c.extend_from_slice(rib(t, side, n));
+        c
+    };
     for ics in &t.ics {
-        let upper = rib(t, ics.side, ics.number);
-        let lower = rib(t, ics.side, ics.number + 1);
+        let upper = &costal(ics.side, ics.number)[..];
+        let lower = &costal(ics.side, ics.number + 1)[..];
+        assert!(ics.bony_from < ics.mid_curve.len());
+        if ics.number <= 6 {
+            assert!(ics.bony_from > 0, "ICS {} does not reach the cartilages", ics.number);
+            // It starts close to the sternum.
+            assert!(ics.mid_curve[0][0].abs() < 40.0, "ICS {} starts at {:?}", ics.number, ics.mid_curve[0]);
+        }
         assert!(ics.mid_curve.len() >= 10, "ICS {} too short", ics.number);
         for &m in &ics.mid_curve {
             let u = nearest(upper, m);
             let l = nearest(lower, m);
             assert!(m[2] < u[2] && m[2] > l[2], "ICS {} point {m:?} not between ribs", ics.number);
+            assert_ne!(label_at(p, m), Some(labels::COSTAL_CARTILAGE), "ICS {} point {m:?} in cartilage", ics.number);
             let near = labels_near(p, m, 1);
-            for lab in [labels::rib(ics.side, ics.number), labels::rib(ics.side, ics.number + 1)] {
+            for lab in [labels::rib(ics.side, ics.number), labels::rib(ics.side, ics.number + 1), labels::STERNUM] {
                 assert!(
                     !near.contains(&lab),
                     "{} ICS {} point {m:?} inside rib mask {lab}; upper {u:?} lower {l:?}",

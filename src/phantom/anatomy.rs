@@ -205,6 +205,10 @@ pub(super) struct Rib {
     /// Anterior end of the bony rib.
     pub phi_e: f64,
     pub z_e: f64,
+    /// Far end of the costal cartilage (sternal end for ribs 1-7, junction with the cartilage above for 8-10;
+    /// equal to the bony end for the floating ribs). The cartilage runs on the cage linearly in (phi, z).
+    pub phi_s: f64,
+    pub z_s: f64,
     /// Dense centreline, head (vertebral end) first.
     pub dense: Vec<Vec3>,
 }
@@ -401,24 +405,23 @@ impl Model {
             let sg = side.sign();
             let mut paths: Vec<Vec<Vec3>> = vec![];
             for k in 1..=10u8 {
-                let r = m.ribs.iter().find(|r| r.side == side && r.number == k).unwrap().clone();
-                let end = *r.dense.last().unwrap();
-                let path = if k <= 7 {
+                let ri = m.ribs.iter().position(|r| r.side == side && r.number == k).expect("rib built");
+                let r = m.ribs[ri].clone();
+                let (phi_s, z_s) = if k <= 7 {
                     let zs = notch_z[(k - 1) as usize];
                     let xs = m.sternum_half_width(zs) - 1.5;
                     let (a, _, _) = m.cage(zs);
-                    let phis = (xs / a).clamp(0.0, 0.99).asin();
-                    m.cage_path(sg, r.phi_e, r.z_e, phis, zs)
+                    ((xs / a).clamp(0.0, 0.99).asin(), zs)
                 } else {
                     // Join the cartilage above about 40% of the way from its rib end, just below it.
                     let above = &paths[(k - 2) as usize];
                     let target = above[(above.len() as f64 * 0.42) as usize];
                     let (a, _, _) = m.cage(target[2]);
-                    let phit = (target[0].abs() / a).clamp(0.0, 0.99).asin();
-                    m.cage_path(sg, r.phi_e, r.z_e, phit, target[2] - 3.5)
+                    ((target[0].abs() / a).clamp(0.0, 0.99).asin(), target[2] - 3.5)
                 };
-                let _ = end;
-                paths.push(path);
+                m.ribs[ri].phi_s = phi_s;
+                m.ribs[ri].z_s = z_s;
+                paths.push(m.cage_path(sg, r.phi_e, r.z_e, phi_s, z_s));
             }
             for (k, p) in paths.iter().enumerate() {
                 let k = k as u8 + 1;
@@ -535,6 +538,15 @@ impl Model {
         self.cage_point(r.side.sign(), phi, r.z_a - (r.z_a - r.z_e) * g)
     }
 
+    /// The costal curve of a rib at `phi`: its bony part (phi >= phi_e), else its costal cartilage.
+    pub fn costal_point(&self, r: &Rib, phi: f64) -> Vec3 {
+        if phi >= r.phi_e || r.phi_s >= r.phi_e {
+            return self.rib_point(r, phi);
+        }
+        let t = ((r.phi_e - phi) / (r.phi_e - r.phi_s)).clamp(0.0, 1.0);
+        self.cage_point(r.side.sign(), phi, r.z_e + (r.z_s - r.z_e) * t)
+    }
+
     fn build_rib(&self, side: Side, k: u8, slope: f64) -> Rib {
         let sg = side.sign();
         let v = &self.verts[(k as i32 + 1) as usize];
@@ -552,7 +564,7 @@ impl Model {
         } else {
             112f64.to_radians()
         };
-        let mut r = Rib { side, number: k, phi_a, z_a, phi_e, z_e, dense: vec![] };
+        let mut r = Rib { side, number: k, phi_a, z_a, phi_e, z_e, phi_s: phi_e, z_s: z_e, dense: vec![] };
         // Posterior part: head -> tubercle -> angle (Hermite), tangent-continuous into the cage part.
         let head = [sg * (v.rx * 0.87 + 6.5), self.y_cf - 0.5 * v.ry, z_h];
         let tub_x = (v.rx + 22.0 * self.s).min(x_ang - 8.0);

@@ -67,6 +67,11 @@ pub struct TruthIcs {
     pub number: u8,
     /// Mid-curve between the two rib centrelines, anterior to posterior, LPS mm.
     pub mid_curve: Vec<Vec3>,
+    /// Index of the first `mid_curve` point where both bounding ribs are bone. Before it (the sternal end) one or
+    /// both bounds are costal cartilage: ICS 1-6 start 3 mm from the sternal border, between the cartilages;
+    /// ICS 7-11 start 10 mm behind the more lateral bony rib end (`bony_from` = 0). All end at the nearer posterior rib angle.
+    #[serde(default)]
+    pub bony_from: usize,
 }
 
 /// Everything the phantom knows exactly.
@@ -142,13 +147,29 @@ fn ground_truth(spec: &PhantomSpec, m: &anatomy::Model) -> GroundTruth {
         for k in 1..=11u8 {
             let find = |n: u8| m.ribs.iter().find(|r| r.side == side && r.number == n).expect("all ribs built");
             let (r1, r2) = (find(k), find(k + 1));
-            let lo = r1.phi_e.max(r2.phi_e);
+            // Corresponding points are those at the same cage angle phi; the curve runs from where both costal
+            // curves (rib + cartilage) exist, kept 3 mm clear of the sternum, to the nearer posterior angle.
+            let mid = |phi: f64| anatomy::lerp3(m.costal_point(r1, phi), m.costal_point(r2, phi), 0.5);
+            // ICS 1-6 run medially between the cartilages to 3 mm from the sternal border. Below, the lower
+            // cartilages converge on the one above and the space closes, so ICS 7-11 start where both ribs are
+            // bone, 10 mm behind the more lateral rib end (the lower cartilage rises steeply from it).
+            let mut lo = if k <= 6 {
+                r1.phi_s.max(r2.phi_s)
+            } else {
+                let e = r1.phi_e.max(r2.phi_e);
+                e + 10.0 / m.cage(m.rib_point(r2, e)[2]).0
+            };
+            while lo < 1.5 && mid(lo)[0].abs() < m.sternum_half_width(mid(lo)[2]) + 3.0 {
+                lo += 0.002;
+            }
+            let bony = r1.phi_e.max(r2.phi_e);
             let hi = r1.phi_a.min(r2.phi_a);
-            let mid = |phi: f64| anatomy::lerp3(m.rib_point(r1, phi), m.rib_point(r2, phi), 0.5);
-            let probe: Vec<Vec3> = (0..=200).map(|i| mid(lo + (hi - lo) * i as f64 / 200.0)).collect();
+            let probe: Vec<Vec3> = (0..=400).map(|i| mid(lo + (hi - lo) * i as f64 / 400.0)).collect();
             let n = ((anatomy::polyline_length(&probe) / 2.0).round() as usize).max(2);
-            let mid_curve = (0..=n).map(|i| mid(lo + (hi - lo) * i as f64 / n as f64)).collect();
-            ics.push(TruthIcs { side, number: k, mid_curve });
+            let phis: Vec<f64> = (0..=n).map(|i| lo + (hi - lo) * i as f64 / n as f64).collect();
+            let bony_from = phis.iter().position(|&p| p >= bony).unwrap_or(0);
+            let mid_curve = phis.iter().map(|&p| mid(p)).collect();
+            ics.push(TruthIcs { side, number: k, mid_curve, bony_from });
         }
     }
     let cartilages = m

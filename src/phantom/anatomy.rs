@@ -785,3 +785,46 @@ impl Model {
             .collect();
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn phantom_resample_keeps_ends_and_spacing() {
+        let p: Vec<Vec3> = (0..=100).map(|i| [i as f64 * 0.37, (i as f64 * 0.1).sin() * 5.0, 0.0]).collect();
+        let r = resample(&p, 2.0);
+        assert_eq!(r[0], p[0]);
+        assert_eq!(*r.last().unwrap(), p[100]);
+        let d: Vec<f64> = r.windows(2).map(|w| norm(sub(w[1], w[0]))).collect();
+        let mean = d.iter().sum::<f64>() / d.len() as f64;
+        assert!((mean - 2.0).abs() < 0.1 && d.iter().all(|&x| (x - mean).abs() < 0.1), "{d:?}");
+    }
+
+    #[test]
+    fn phantom_catmull_rom_interpolates_its_control_points() {
+        let ctrl = [[0.0, 0.0, 0.0], [10.0, 5.0, 0.0], [20.0, 0.0, 3.0]];
+        let c = catmull_rom(&ctrl, 0.5);
+        for q in ctrl {
+            assert!(c.iter().any(|p| norm(sub(*p, q)) < 1e-9));
+        }
+    }
+
+    #[test]
+    fn phantom_ribs_lie_on_the_cage_and_fall_forward() {
+        let m = Model::new(&PhantomSpec::default());
+        for r in &m.ribs {
+            for phi in [r.phi_a, 0.5 * (r.phi_a + r.phi_e), r.phi_e] {
+                let p = m.rib_point(r, phi);
+                let (a, b, yc) = m.cage(p[2]);
+                let q = (p[0] / a).powi(2) + ((p[1] - yc) / b).powi(2);
+                assert!((q - 1.0).abs() < 1e-9);
+            }
+            assert!(m.rib_point(r, r.phi_e)[2] < m.rib_point(r, r.phi_a)[2]);
+            // The costal curve is continuous at the costochondral junction.
+            let a = m.costal_point(r, r.phi_e + 1e-9);
+            let b = m.costal_point(r, r.phi_e - 1e-9);
+            assert!(norm(sub(a, b)) < 1e-6);
+        }
+    }
+}

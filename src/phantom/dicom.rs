@@ -208,3 +208,29 @@ pub fn write_series(phantom: &Phantom, dir: &Path) -> Result<WrittenPhantom, Pha
         series_instance_uid: series,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn phantom_uids_are_valid_and_deterministic() {
+        let a = uid(1, "series");
+        assert_eq!(a, uid(1, "series"));
+        assert_ne!(a, uid(2, "series"));
+        assert_ne!(a, uid(1, "study"));
+        assert!(a.len() <= 64);
+        let digits = a.strip_prefix("2.25.").unwrap();
+        assert!(digits.chars().all(|c| c.is_ascii_digit()) && !digits.starts_with('0'));
+    }
+
+    #[test]
+    fn phantom_decimal_strings() {
+        assert_eq!(ds(1.5), "1.5");
+        assert_eq!(ds(2.0), "2");
+        assert_eq!(ds(-191.25), "-191.25");
+        assert_eq!(ds(-0.0), "0");
+        assert_eq!(ds(0.0), "0");
+        assert!(ds(-1234.5678).len() <= 16);
+    }
+}

@@ -555,3 +555,15 @@ fn phantom_other_grids() {
         }
     }
 }
+
+/// Rewriting into the same directory leaves no stale slices of a longer earlier series.
+#[test]
+fn phantom_rewrite_replaces_the_series() {
+    let dir = tempfile::tempdir().unwrap();
+    write_series(default_phantom(), dir.path()).unwrap();
+    let small = generate(&PhantomSpec { seed: 3, table: false, pixel_mm: 3.0, slice_mm: 8.0, matrix: 128 });
+    let w = write_series(&small, dir.path()).unwrap();
+    let n = std::fs::read_dir(&w.dicom_dir).unwrap().count();
+    assert_eq!(n, small.volume.geometry.dims[2]);
+    assert_eq!(n, w.files.len());
+}

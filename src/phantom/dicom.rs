@@ -98,6 +98,14 @@ pub fn write_series(phantom: &Phantom, dir: &Path) -> Result<WrittenPhantom, Pha
     let plane = ni * nj;
 
     let files: Vec<PathBuf> = (1..=nk).map(|inst| dicom_dir.join(format!("IMG{inst:04}.dcm"))).collect();
+    // Slices of an earlier, longer series in the same directory would join this one in any reader: remove them.
+    for entry in std::fs::read_dir(&dicom_dir).map_err(io_err(&dicom_dir))? {
+        let path = entry.map_err(io_err(&dicom_dir))?.path();
+        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
+        if name.starts_with("IMG") && name.ends_with(".dcm") && !files.contains(&path) {
+            std::fs::remove_file(&path).map_err(io_err(&path))?;
+        }
+    }
     files.par_iter().enumerate().try_for_each(|(n, path)| -> Result<(), PhantomError> {
         let instance = n + 1;
         let k = nk - instance; // instance 1 is the most superior slice

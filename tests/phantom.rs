@@ -138,6 +138,10 @@ fn check_all_ribs_present_with_plausible_size(p: &Phantom) {
         labels::BODY,
         labels::LUNG_LEFT,
         labels::LUNG_RIGHT,
+        portplan::phantom::SPLEEN,
+        portplan::phantom::STOMACH,
+        portplan::phantom::KIDNEY_LEFT,
+        portplan::phantom::KIDNEY_RIGHT,
     ] {
         assert!(count.get(&l).copied().unwrap_or(0) > 500, "label {l} missing or tiny");
     }

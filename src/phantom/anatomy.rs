@@ -222,6 +222,11 @@ pub(super) struct Ellipsoid {
 }
 
 impl Ellipsoid {
+    /// Unit sphere at the origin (a placeholder until the model sets it).
+    pub fn sphere() -> Ellipsoid {
+        Ellipsoid { c: [0.0; 3], semi: [1.0; 3], axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] }
+    }
+
     /// Sum of squared normalised coordinates: < 1 inside, 1 on the surface.
     pub fn q(&self, p: Vec3) -> f64 {
         let d = sub(p, self.c);
@@ -264,6 +269,10 @@ pub(super) struct Model {
     pub heart: Ellipsoid,
     pub liver: Ellipsoid,
     pub gallbladder: Ellipsoid,
+    pub spleen: Ellipsoid,
+    pub stomach: Ellipsoid,
+    /// Right, left.
+    pub kidneys: [Ellipsoid; 2],
     pub z_dome_right: f64,
     pub z_dome_left: f64,
     pub z_jugular: f64,
@@ -342,11 +351,10 @@ impl Model {
             soft_tubes: vec![],
             heart: Ellipsoid { c: [0.0; 3], semi: [1.0; 3], axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] },
             liver: Ellipsoid { c: [0.0; 3], semi: [1.0; 3], axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] },
-            gallbladder: Ellipsoid {
-                c: [0.0; 3],
-                semi: [1.0; 3],
-                axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
-            },
+            gallbladder: Ellipsoid::sphere(),
+            spleen: Ellipsoid::sphere(),
+            stomach: Ellipsoid::sphere(),
+            kidneys: [Ellipsoid::sphere(), Ellipsoid::sphere()],
             z_dome_right: vert(9).z + 0.2 * h,
             z_dome_left: vert(9).z - 0.3 * h,
             z_jugular: 0.0,
@@ -748,6 +756,25 @@ impl Model {
         let (_, bg, ycg) = self.cage(gz);
         self.gallbladder =
             Ellipsoid { c: [-42.0 * s, ycg - 0.62 * bg, gz], semi: [14.0 * s, 15.0 * s, 32.0], axes: id };
+
+        // Spleen (posterolateral under the left dome), stomach (in front of it), kidneys (beside T12-L2).
+        let zl = self.z_dome_left;
+        let (al, bl, ycl) = self.cage(zl - 50.0);
+        self.spleen =
+            Ellipsoid { c: [0.62 * al, ycl + 0.5 * bl, zl - 48.0], semi: [24.0 * s, 48.0 * s, 50.0], axes: id };
+        self.stomach =
+            Ellipsoid { c: [0.38 * al, ycl - 0.3 * bl, zl - 55.0], semi: [42.0 * s, 38.0 * s, 55.0], axes: id };
+        let vk = self.verts[14].clone(); // L1
+        let tilt = 15f64.to_radians();
+        self.kidneys = [-1.0, 1.0].map(|sg: f64| {
+            let z = vk.z + if sg < 0.0 { -12.0 } else { 4.0 };
+            let ax = unit([sg * tilt.sin(), 0.0, tilt.cos()]);
+            Ellipsoid {
+                c: [sg * (vk.rx + 42.0 * s), self.y_cf + 2.0 * s, z],
+                semi: [55.0, 26.0 * s, 22.0 * s],
+                axes: [ax, [0.0, 1.0, 0.0], cross([0.0, 1.0, 0.0], ax)],
+            }
+        });
     }
 
     fn build_lima(&mut self) {

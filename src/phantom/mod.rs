@@ -2,19 +2,19 @@
 //!
 //! [`generate`] builds, from a seed, a head-first supine chest CT from the neck to about L2: an elliptical body with
 //! skin, subcutaneous fat and muscle; lungs, diaphragm domes, a tilted ellipsoidal heart, aorta, trachea and main
-//! bronchi, oesophagus, liver and gallbladder; vertebrae C6-L2 (cortical shell, trabecular core, discs, canal and
-//! cord, pedicles, laminae, transverse and spinous processes); twelve pairs of ribs with cortical shells, each
-//! articulating at its own vertebra and sweeping down and forward; costal cartilages (1-7 to the sternum, 8-10 to
-//! the cartilage above); sternum, clavicles, scapulae; an optional table; Gaussian noise. The label map is exact
-//! (HU are point samples at voxel centres, labels are the same tests), and [`GroundTruth`] holds the rib and
-//! intercostal-space curves, the LIMA and LAD paths, the heart ellipsoid and the vertebral levels the model was
-//! built from. [`write_series`] stores it as a CT DICOM series plus `truth/ground_truth.json` and
-//! `truth/labels.nii.gz`.
+//! bronchi, oesophagus, liver, gallbladder, spleen, stomach (with an air cap) and kidneys; vertebrae C6-L2
+//! (cortical shell, trabecular core, discs, canal and cord, pedicles, laminae, transverse and spinous processes);
+//! twelve pairs of ribs with cortical shells, each articulating at its own vertebra and sweeping down and forward;
+//! costal cartilages (1-7 to the sternum, 8-10 to the cartilage above); sternum, clavicles, scapulae; an optional
+//! table; Gaussian noise. The label map is exact (HU are point samples at voxel centres, labels are the same
+//! tests), and [`GroundTruth`] holds the rib, cartilage and intercostal-space curves, the LIMA and LAD paths, the
+//! heart ellipsoid and the vertebral levels the model was built from. [`write_series`] stores it as a CT DICOM
+//! series plus `truth/ground_truth.json` and `truth/labels.nii.gz`.
 //!
 //! What it deliberately is not: a substitute for real CTs. Shapes are smooth closed forms (no lung vessels, no
-//! partial-volume blur, no beam hardening or streaks, no arms, no kidneys, spleen, stomach or bowel); the seed only
-//! varies body size, level spacing, rib slope, fat thickness and noise. It exists so that every later stage has a
-//! case with exactly known answers; agreement on it is necessary, never sufficient.
+//! partial-volume blur, no beam hardening or streaks, no arms, pancreas or bowel); the seed only varies body size,
+//! level spacing, rib slope, fat thickness and noise. It exists so that every later stage has a case with exactly
+//! known answers; agreement on it is necessary, never sufficient.
 
 use ndarray::Array3;
 use serde::{Deserialize, Serialize};
@@ -27,6 +27,12 @@ mod dicom;
 mod raster;
 
 pub use dicom::{write_series, PhantomError, WrittenPhantom};
+
+/// Labels this module writes that `crate::labels` has no constant for yet (TotalSegmentator `total` numbers).
+pub const SPLEEN: u8 = 1;
+pub const KIDNEY_RIGHT: u8 = 2;
+pub const KIDNEY_LEFT: u8 = 3;
+pub const STOMACH: u8 = 6;
 
 /// Format version of `truth/ground_truth.json`.
 pub const TRUTH_FORMAT_VERSION: u32 = 1;

@@ -326,6 +326,14 @@ fn voxel(m: &Model, x: f64, y: f64, z: f64, bone: &Stamp, soft: &Stamp, c: &Ctx)
     if y > m.y_back - c.fat || ell(x, y - c.byc, c.ba - c.fat, c.bb - c.fat) > 1.0 {
         return (-100, labels::BODY);
     }
+    // Kidneys sit behind the abdominal cavity, against the posterior muscles.
+    if z < m.diaphragm_z(x, y) - 5.0 {
+        for (n, kd) in m.kidneys.iter().enumerate() {
+            if kd.q([x, y, z]) <= 1.0 {
+                return (35, if n == 0 { super::KIDNEY_RIGHT } else { super::KIDNEY_LEFT });
+            }
+        }
+    }
     // Heart (the aortic root inside it counts as heart), then aorta, airways, oesophagus.
     let p = [x, y, z];
     let qh = m.heart.q(p);
@@ -372,6 +380,26 @@ fn voxel(m: &Model, x: f64, y: f64, z: f64, bone: &Stamp, soft: &Stamp, c: &Ctx)
     // The liver's left lobe reaches across the midline only anteriorly.
     if m.liver.q(p) <= 1.0 && x <= 15.0 * s - 0.7 * (y - m.liver.c[1]) {
         return (60, labels::LIVER);
+    }
+    if m.spleen.q(p) <= 1.0 {
+        return (48, super::SPLEEN);
+    }
+    let qs = m.stomach.q(p);
+    if qs <= 1.0 {
+        // Wall, fluid, and an air cap anteriorly (the patient is supine).
+        let st = &m.stomach;
+        let wall = qs > (1.0f64 - 4.0 / st.semi[1]).powi(2);
+        let air = y < st.c[1] - 0.45 * st.semi[1];
+        return (
+            if wall {
+                40
+            } else if air {
+                -1000
+            } else {
+                12
+            },
+            super::STOMACH,
+        );
     }
     (32, labels::BODY)
 }

@@ -65,6 +65,28 @@ pub enum Command {
         #[arg(long)]
         targets: Option<PathBuf>,
     },
+    /// Write the synthetic phantom (a CT DICOM series with exact ground truth) to DIR/dicom and DIR/truth.
+    Phantom {
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Seed: varies body size, rib spacing and noise.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Leave out the patient table.
+        #[arg(long)]
+        no_table: bool,
+    },
+    /// The demo: the phantom, then every stage on it, into OUT (phantom in OUT/phantom).
+    Demo {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Recompute every stage.
+        #[arg(long)]
+        force: bool,
+    },
     /// Every stage, DICOM to report.
     Run {
         #[command(flatten)]
@@ -145,6 +167,41 @@ pub fn run(cli: Cli) -> Result<()> {
             runner(args, cli.quiet)
                 .ingest(&args.dir, &ingest_config(args))
                 .with_context(|| format!("ingest of {} failed", args.dir.display()))?;
+            Ok(())
+        }
+        Command::Phantom { out, seed, no_table } => {
+            let spec = crate::phantom::PhantomSpec { seed: *seed, table: !no_table, ..Default::default() };
+            let ph = crate::phantom::generate(&spec);
+            let w = crate::phantom::write_series(&ph, out).context("writing the phantom failed")?;
+            if !cli.quiet {
+                eprintln!(
+                    "phantom (seed {seed}): {} slices in {}, ground truth in {}",
+                    w.files.len(),
+                    w.dicom_dir.display(),
+                    w.truth_json.display()
+                );
+            }
+            Ok(())
+        }
+        Command::Demo { out, seed, force } => {
+            let ph_dir = out.join("phantom");
+            let spec = crate::phantom::PhantomSpec { seed: *seed, ..Default::default() };
+            // The phantom is deterministic: write it only when absent (or forced), so a rerun does no work.
+            if *force || !ph_dir.join("truth/ground_truth.json").exists() {
+                let ph = crate::phantom::generate(&spec);
+                crate::phantom::write_series(&ph, &ph_dir).context("writing the phantom failed")?;
+                if !cli.quiet {
+                    eprintln!("demo: phantom (seed {seed}) written to {}", ph_dir.display());
+                }
+            }
+            let stage = StageArgs { dir: ph_dir.join("dicom"), out: out.clone(), force: *force, series: None };
+            let proc_ = Procedure::default_cabg();
+            runner(&stage, cli.quiet)
+                .fit(&stage.dir, &ingest_config(&stage), &proc_, &FitOptions::default())
+                .context("the demo failed")?;
+            if !cli.quiet {
+                eprintln!("demo: done; see {}/segment/qc.png and {}/fit/qc.png", out.display(), out.display());
+            }
             Ok(())
         }
         Command::Segment { stage, procedure: p } => {

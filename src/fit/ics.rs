@@ -219,7 +219,19 @@ fn clavicle_mid_x(grid: &Grid, side: Side) -> Option<f64> {
 /// The MCL, AAL and MAL on each side, over the levels the ribs span.
 pub fn reference_lines(grid: &Grid, ribs: &RibsReport, body: &BodySurface, warnings: &mut Vec<String>) -> Vec<ReferenceLine> {
     let g = grid.g;
-    let zs: Vec<f64> = ribs.ribs.iter().filter(|r| r.number.is_some()).flat_map(|r| [r.bbox[0][2], r.bbox[1][2]]).collect();
+    // The lines are drawn over the chest wall the ports can use: from rib 2 down to rib 10 where those are
+    // numbered (above, the shoulders and clavicles make "lateral-most" meaningless), else every numbered rib.
+    let mid_ribs: Vec<f64> = ribs
+        .ribs
+        .iter()
+        .filter(|r| r.number.is_some_and(|n| (2..=10).contains(&n)))
+        .flat_map(|r| [r.bbox[0][2], r.bbox[1][2]])
+        .collect();
+    let zs: Vec<f64> = if mid_ribs.len() >= 4 {
+        mid_ribs
+    } else {
+        ribs.ribs.iter().filter(|r| r.number.is_some()).flat_map(|r| [r.bbox[0][2], r.bbox[1][2]]).collect()
+    };
     if zs.is_empty() {
         warnings.push("no numbered rib: reference lines not computed".into());
         return vec![];
@@ -269,6 +281,7 @@ pub fn reference_lines(grid: &Grid, ribs: &RibsReport, body: &BodySurface, warni
             mal.push(mal_p);
         }
         for (name, pts) in [("MCL", mcl), ("AAL", aal), ("MAL", mal)] {
+            let pts = smooth_line(&pts);
             if pts.len() >= 2 {
                 out.push(ReferenceLine { side, name: name.into(), points: pts });
             } else {
@@ -277,6 +290,23 @@ pub fn reference_lines(grid: &Grid, ribs: &RibsReport, body: &BodySurface, warni
         }
     }
     out
+}
+
+/// Running median (5 levels) of x and y along a line: a reference line is straight and vertical on the skin, the
+/// per-level estimates are not.
+fn smooth_line(pts: &[Vec3]) -> Vec<Vec3> {
+    let med = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    (0..pts.len())
+        .map(|i| {
+            let w = &pts[i.saturating_sub(2)..(i + 3).min(pts.len())];
+            let mut xs: Vec<f64> = w.iter().map(|p| p[0]).collect();
+            let mut ys: Vec<f64> = w.iter().map(|p| p[1]).collect();
+            [med(&mut xs), med(&mut ys), pts[i][2]]
+        })
+        .collect()
 }
 
 fn first_inside(grid: &Grid, from: Vec3, dir: Vec3, max_mm: f64) -> Option<Vec3> {
@@ -371,7 +401,12 @@ fn fit_one(
     let mut pts = Vec::new();
     let mut passed_lateral_max = false;
     let mut best_lat = f64::NEG_INFINITY;
-    for p in &ics.mid_curve {
+    // Walk from the anterior (sternal) end, whichever way the segment stage ordered the curve.
+    let mut mid = ics.mid_curve.clone();
+    if mid.len() >= 2 && mid[0][1] > mid[mid.len() - 1][1] {
+        mid.reverse();
+    }
+    for p in &mid {
         if let Some(b) = sternal_border(grid, sternum, p[2], side) {
             if (p[0] - b) * side.sign() < config.sternal_margin_mm {
                 continue;

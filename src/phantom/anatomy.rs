@@ -275,6 +275,8 @@ pub(super) struct Model {
     pub kidneys: [Ellipsoid; 2],
     pub z_dome_right: f64,
     pub z_dome_left: f64,
+    /// The cage ellipse the diaphragm is shaped on (at the domes, 40 mm down).
+    pub diaphragm_cage: (f64, f64, f64),
     pub z_jugular: f64,
     pub z_angle: f64,
     pub z_xiphi: f64,
@@ -357,6 +359,7 @@ impl Model {
             kidneys: [Ellipsoid::sphere(), Ellipsoid::sphere()],
             z_dome_right: vert(9).z + 0.2 * h,
             z_dome_left: vert(9).z - 0.3 * h,
+            diaphragm_cage: (1.0, 1.0, 0.0),
             z_jugular: 0.0,
             z_angle: 0.0,
             z_xiphi: 0.0,
@@ -462,6 +465,7 @@ impl Model {
         m.bone_tubes.extend(cart_tubes);
         m.bone_tubes.extend(clav_tubes);
 
+        m.diaphragm_cage = m.cage(m.z_dome_right - 40.0);
         m.build_organs();
         m.build_lima();
         m
@@ -632,7 +636,7 @@ impl Model {
 
     /// z of the diaphragm surface under (x, y).
     pub fn diaphragm_z(&self, x: f64, y: f64) -> f64 {
-        let (a, b, yc) = self.cage(self.z_dome_right - 40.0);
+        let (a, b, yc) = self.diaphragm_cage;
         let w = smoothstep(-25.0, 25.0, x);
         let dome = self.z_dome_right + (self.z_dome_left - self.z_dome_right) * w;
         // Flat medially (the central tendon, a shallow saddle under the heart), falling laterally and

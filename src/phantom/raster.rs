@@ -327,7 +327,8 @@ fn voxel(m: &Model, x: f64, y: f64, z: f64, bone: &Stamp, soft: &Stamp, c: &Ctx)
         return (-100, labels::BODY);
     }
     // Kidneys sit behind the abdominal cavity, against the posterior muscles.
-    if z < m.diaphragm_z(x, y) - 5.0 {
+    let zd = m.diaphragm_z(x, y);
+    if z < zd - 5.0 {
         for (n, kd) in m.kidneys.iter().enumerate() {
             if kd.q([x, y, z]) <= 1.0 {
                 return (35, if n == 0 { super::KIDNEY_RIGHT } else { super::KIDNEY_LEFT });
@@ -348,7 +349,6 @@ fn voxel(m: &Model, x: f64, y: f64, z: f64, bone: &Stamp, soft: &Stamp, c: &Ctx)
     if !in_cavity {
         return (40, labels::BODY);
     }
-    let zd = m.diaphragm_z(x, y);
     if z > zd {
         // Thorax: lung unless mediastinal.
         let mediastinal = qh <= (1.0f64 + 4.0 / 36.0).powi(2)

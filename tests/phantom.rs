@@ -207,6 +207,24 @@ fn check_scapulae_and_clavicles_do_not_touch_ribs(p: &Phantom) {
     assert!(c.is_empty(), "scapula/clavicle touching a rib: {c:?}");
 }
 
+/// A rib may touch its own vertebra (the costovertebral and costotransverse joints), never another one.
+fn check_ribs_touch_only_their_own_vertebra(p: &Phantom) {
+    let c = contacts(p, |l| match l {
+        92..=115 => Some(labels::rib_of_label(l).map(|(_, n)| n as u32).unwrap()),
+        32..=43 => Some(44 - l as u32),
+        26..=31 | 44..=50 => Some(100 + l as u32),
+        _ => None,
+    });
+    let wrong: Vec<_> =
+        c.iter().filter(|(a, b)| labels::rib_of_label(*b).is_some() && !(32..=43).contains(a)).collect();
+    assert!(wrong.is_empty(), "ribs touching a non-thoracic vertebra: {wrong:?}");
+    for &(v, r) in &c {
+        if let (Some((_, n)), true) = (labels::rib_of_label(r), (32..=43).contains(&v)) {
+            assert_eq!(labels::thoracic_vertebra(n), v, "rib {r} touches vertebra {v}");
+        }
+    }
+}
+
 fn check_rib_heads_sit_at_their_vertebrae_and_ribs_descend_anteriorly(p: &Phantom) {
     let t = &p.truth;
     for r in &t.ribs {
@@ -539,6 +557,7 @@ fn phantom_invariants_hold_for_other_seeds() {
         check_vertebral_levels(&p);
         check_all_ribs_present_with_plausible_size(&p);
         check_ribs_do_not_touch_each_other(&p);
+        check_ribs_touch_only_their_own_vertebra(&p);
         check_scapulae_and_clavicles_do_not_touch_ribs(&p);
         check_rib_heads_sit_at_their_vertebrae_and_ribs_descend_anteriorly(&p);
         check_ics_lie_between_their_ribs(&p);
@@ -570,4 +589,9 @@ fn phantom_rewrite_replaces_the_series() {
     let n = std::fs::read_dir(&w.dicom_dir).unwrap().count();
     assert_eq!(n, small.volume.geometry.dims[2]);
     assert_eq!(n, w.files.len());
+}
+
+#[test]
+fn phantom_ribs_touch_only_their_own_vertebra() {
+    check_ribs_touch_only_their_own_vertebra(default_phantom());
 }

@@ -94,7 +94,19 @@ pub fn write_series(phantom: &Phantom, dir: &Path) -> Result<WrittenPhantom, Pha
     let patient_name = format!("PHANTOM^SEED{seed}");
     let patient_id = format!("PORTPLAN-PHANTOM-{seed}");
     let description = format!("portplan synthetic thorax phantom, seed {seed}");
-    let hu = phantom.volume.hu.as_slice().expect("volume arrays are in standard C order");
+    let shape = g.shape();
+    if phantom.volume.hu.shape() != shape || phantom.labels.shape() != shape {
+        return Err(PhantomError::Dicom {
+            path: dir.to_path_buf(),
+            message: format!(
+                "volume {:?} / labels {:?} do not match the geometry's shape {shape:?}",
+                phantom.volume.hu.shape(),
+                phantom.labels.shape()
+            ),
+        });
+    }
+    let hu = phantom.volume.hu.as_standard_layout();
+    let hu = hu.as_slice().expect("standard layout is contiguous");
     let plane = ni * nj;
 
     let files: Vec<PathBuf> = (1..=nk).map(|inst| dicom_dir.join(format!("IMG{inst:04}.dcm"))).collect();
@@ -203,7 +215,8 @@ pub fn write_series(phantom: &Phantom, dir: &Path) -> Result<WrittenPhantom, Pha
     write_atomic(&truth_json, &json)?;
 
     let labels_nii = truth_dir.join("labels.nii.gz");
-    let lab = phantom.labels.as_slice().expect("label arrays are in standard C order");
+    let lab = phantom.labels.as_standard_layout();
+    let lab = lab.as_slice().expect("standard layout is contiguous");
     let nii = crate::nifti::encode_nii_gz(g, lab, "portplan phantom labels");
     write_atomic(&labels_nii, &nii)?;
 

@@ -169,8 +169,7 @@ fn slice(m: &Model, g: &SliceGrid, z: f64, hs: &mut [i16], ls: &mut [u8]) {
             vi = n;
         }
     }
-    let v = &m.verts[vi];
-    let in_body_z = (z - v.z).abs() <= v.half_h;
+    let in_body_z = (z - m.verts[vi].z).abs() <= m.verts[vi].half_h;
     let y_canal = m.y_cf + m.canal_r;
 
     for j in 0..g.nj {
@@ -211,7 +210,6 @@ fn slice(m: &Model, g: &SliceGrid, z: f64, hs: &mut [i16], ls: &mut [u8]) {
             ls[idx] = l;
         }
     }
-    let _ = v;
 }
 
 struct Ctx {

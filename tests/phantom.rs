@@ -595,3 +595,12 @@ fn phantom_rewrite_replaces_the_series() {
 fn phantom_ribs_touch_only_their_own_vertebra() {
     check_ribs_touch_only_their_own_vertebra(default_phantom());
 }
+
+/// Nonsense grid values are clamped rather than exhausting memory or panicking.
+#[test]
+fn phantom_degenerate_spec_is_clamped() {
+    let p = generate(&PhantomSpec { seed: 1, table: false, pixel_mm: f64::NAN, slice_mm: 1e6, matrix: 0 });
+    assert_eq!(p.volume.geometry.dims[0], 16);
+    assert_eq!(p.truth.spec.slice_mm, 20.0);
+    assert_eq!(p.truth.spec.pixel_mm, PhantomSpec::default().pixel_mm);
+}

@@ -128,7 +128,19 @@ fn phantom_geometry(spec: &PhantomSpec, z_top: f64) -> Geometry {
 }
 
 /// Generate the phantom for `spec`. Deterministic: the same spec gives the same volume, labels and truth.
+///
+/// Out-of-range grid values are clamped (pixels 0.2-10 mm, slices 0.2-20 mm, matrix 16-2048; NaN takes the
+/// default); `truth.spec` records the spec actually used.
 pub fn generate(spec: &PhantomSpec) -> Phantom {
+    let d = PhantomSpec::default();
+    let clamp = |v: f64, lo: f64, hi: f64, dflt: f64| if v.is_nan() { dflt } else { v.clamp(lo, hi) };
+    let spec = &PhantomSpec {
+        seed: spec.seed,
+        table: spec.table,
+        pixel_mm: clamp(spec.pixel_mm, 0.2, 10.0, d.pixel_mm),
+        slice_mm: clamp(spec.slice_mm, 0.2, 20.0, d.slice_mm),
+        matrix: spec.matrix.clamp(16, 2048),
+    };
     let model = anatomy::Model::new(spec);
     let geometry = phantom_geometry(spec, model.z_top);
     let (hu, labels) = raster::rasterise(&model, &geometry, spec.seed);

@@ -18,6 +18,7 @@ pub fn exit_code(err: &anyhow::Error) -> i32 {
             || cause.downcast_ref::<toml::de::Error>().is_some()
             || cause.downcast_ref::<crate::procedure::ProcedureError>().is_some()
             || cause.downcast_ref::<crate::fit::FitError>().is_some()
+            || cause.downcast_ref::<crate::fit::markups::MarkupsError>().is_some()
         {
             return EXIT_INPUT;
         }

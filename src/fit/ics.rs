@@ -10,8 +10,9 @@
 //!   centroid at that level) between the MCL and MAL points.
 //! - **ICS curve**: the segment stage's mid-curve between rib k and rib k+1 centrelines, clipped medially at the
 //!   sternal border plus a margin (u = 0) and laterally where it crosses the MAL (u = 1), fitted with a cubic B-spline
-//!   by normalised arc length. The outward normal at u is `t x s` (tangent x the rib-k+1-to-rib-k direction), turned
-//!   to point away from the body's centroid; the width is the distance from the curve along `+-s` to the first voxel
+//!   by normalised arc length, then centred in the space (each point moved along the rib-to-rib direction to half-way
+//!   between the rib edges, twice, refitting each time). The outward normal at u is `t x s` (tangent x the rib-k+1-to-rib-k direction), turned
+//!   to the side where the line through the point leaves the body sooner; the width is the distance from the curve along `+-s` to the first voxel
 //!   of rib k and rib k+1; the skin point is where the ray along the normal leaves the body.
 //! - A port's position along its ICS is described relative to the line crossings: "2.0 cm medial to the AAL".
 
@@ -217,14 +218,19 @@ fn clavicle_mid_x(grid: &Grid, side: Side) -> Option<f64> {
 }
 
 /// The MCL, AAL and MAL on each side, over the levels the ribs span.
-pub fn reference_lines(grid: &Grid, ribs: &RibsReport, body: &BodySurface, warnings: &mut Vec<String>) -> Vec<ReferenceLine> {
+pub fn reference_lines(
+    grid: &Grid,
+    ribs: &RibsReport,
+    body: &BodySurface,
+    warnings: &mut Vec<String>,
+) -> Vec<ReferenceLine> {
     let g = grid.g;
-    // The lines are drawn over the chest wall the ports can use: from rib 2 down to rib 10 where those are
-    // numbered (above, the shoulders and clavicles make "lateral-most" meaningless), else every numbered rib.
+    // The lines are drawn over the chest wall below rib 1 (above, the shoulders and clavicles make "lateral-most"
+    // meaningless) where ribs 2 and lower are numbered, else over every numbered rib.
     let mid_ribs: Vec<f64> = ribs
         .ribs
         .iter()
-        .filter(|r| r.number.is_some_and(|n| (2..=10).contains(&n)))
+        .filter(|r| r.number.is_some_and(|n| n >= 2))
         .flat_map(|r| [r.bbox[0][2], r.bbox[1][2]])
         .collect();
     let zs: Vec<f64> = if mid_ribs.len() >= 4 {
@@ -236,7 +242,8 @@ pub fn reference_lines(grid: &Grid, ribs: &RibsReport, body: &BodySurface, warni
         warnings.push("no numbered rib: reference lines not computed".into());
         return vec![];
     }
-    let (zlo, zhi) = (zs.iter().cloned().fold(f64::INFINITY, f64::min), zs.iter().cloned().fold(f64::NEG_INFINITY, f64::max));
+    let (zlo, zhi) =
+        (zs.iter().cloned().fold(f64::INFINITY, f64::min), zs.iter().cloned().fold(f64::NEG_INFINITY, f64::max));
     let mut levels = Vec::new();
     for ring in &body.rings {
         if ring.z < zlo || ring.z > zhi {
@@ -345,17 +352,40 @@ pub fn sternal_border(grid: &Grid, extents: &[Option<(f64, f64)>], z: f64, side:
     extents[k as usize].map(|(lo, hi)| if side == Side::Left { hi } else { lo })
 }
 
-/// Distance from `p` along `dir` to the first voxel labelled `label`, up to `max_mm`.
-fn distance_to_label(grid: &Grid, p: Vec3, dir: Vec3, label: u8, max_mm: f64) -> Option<f64> {
+/// Distance from `p` along `dir` to the first voxel with one of the `wanted` labels, up to `max_mm`.
+fn distance_to_label(grid: &Grid, p: Vec3, dir: Vec3, wanted: &[u8], max_mm: f64) -> Option<f64> {
     let step = 0.25 * grid.g.spacing[0].min(grid.g.spacing[1]);
     let mut t = 0.0;
     while t <= max_mm {
-        if grid.label(add(p, scale(dir, t))) == label {
+        if wanted.contains(&grid.label(add(p, scale(dir, t)))) {
             return Some(t);
         }
         t += step;
     }
     None
+}
+
+/// Half-way between the edges of the bounding ribs (or their cartilages) along `s_dir` (pointing to the upper rib);
+/// a point inside a bounding rib is first walked out of it. Unchanged when an edge is not found within 40 mm.
+fn centre_in_space(grid: &Grid, p: Vec3, s_dir: Vec3, upper: u8, lower: u8) -> Vec3 {
+    let mut p = p;
+    let step = 0.25 * grid.g.spacing[0].min(grid.g.spacing[1]);
+    for _ in 0..80 {
+        let l = grid.label(p);
+        if l == upper {
+            p = add(p, scale(s_dir, -step));
+        } else if l == lower {
+            p = add(p, scale(s_dir, step));
+        } else {
+            break;
+        }
+    }
+    let up = distance_to_label(grid, p, s_dir, &[upper, labels::COSTAL_CARTILAGE], 40.0);
+    let down = distance_to_label(grid, p, scale(s_dir, -1.0), &[lower, labels::COSTAL_CARTILAGE], 40.0);
+    match (up, down) {
+        (Some(a), Some(b)) => add(p, scale(s_dir, 0.5 * (a - b))),
+        _ => p,
+    }
 }
 
 /// Fit every ICS the segmentation provides.
@@ -430,12 +460,80 @@ fn fit_one(
         pts.push(*p);
     }
     if pts.len() < 4 {
-        return Err(format!("only {} mid-curve point(s) between the sternal border and the mid-axillary line", pts.len()));
+        return Err(format!(
+            "only {} mid-curve point(s) between the sternal border and the mid-axillary line",
+            pts.len()
+        ));
     }
-    let spline = Spline::fit(&pts, config.ics_control_points).map_err(|e| e.to_string())?;
-    let length_mm = spline.length();
     let upper_label = labels::rib(side, ics.number);
     let lower_label = labels::rib(side, ics.number + 1);
+    let mut spline = Spline::fit(&pts, config.ics_control_points).map_err(|e| e.to_string())?;
+    // Centre the curve in the space: move each point along the rib-to-rib direction to half-way between the rib
+    // edges (out of a rib first, if the mid-curve between centrelines clipped one), then refit; twice.
+    for _ in 0..2 {
+        let centred: Vec<Vec3> = (0..=40)
+            .map(|s| {
+                let u = s as f64 / 40.0;
+                let p = spline.point(u);
+                let t = spline.tangent(u);
+                match (closest_on_polyline(upper, p), closest_on_polyline(lower, p)) {
+                    (Some((qu, _)), Some((ql, _))) => {
+                        let sd = sub(qu, ql);
+                        let sd = unit(sub(sd, scale(t, dot(sd, t))));
+                        centre_in_space(grid, p, sd, upper_label, lower_label)
+                    }
+                    _ => p,
+                }
+            })
+            .collect();
+        spline = Spline::fit(&centred, config.ics_control_points).map_err(|e| e.to_string())?;
+    }
+    // Where smoothing still clips a bounding rib (typically at the sternal end, where the space narrows between
+    // cartilages), keep the longest stretch that is clear of both ribs and refit to it.
+    let clear_of_ribs = |sp: &Spline| {
+        (0..=200).all(|s| {
+            let l = grid.label(sp.point(s as f64 / 200.0));
+            l != upper_label && l != lower_label
+        })
+    };
+    for _ in 0..4 {
+        let clear: Vec<bool> = (0..=200)
+            .map(|s| {
+                let l = grid.label(spline.point(s as f64 / 200.0));
+                l != upper_label && l != lower_label
+            })
+            .collect();
+        if clear.iter().all(|c| *c) {
+            break;
+        }
+        let (mut best, mut start) = ((0usize, 0usize), None);
+        for (i, &c) in clear.iter().chain(std::iter::once(&false)).enumerate() {
+            match (c, start) {
+                (true, None) => start = Some(i),
+                (false, Some(s0)) => {
+                    if i - s0 > best.1 - best.0 {
+                        best = (s0, i);
+                    }
+                    start = None;
+                }
+                _ => {}
+            }
+        }
+        if best.1 - best.0 < 10 {
+            return Err("the curve between the rib centrelines runs through the ribs".into());
+        }
+        let kept: Vec<Vec3> = (best.0..best.1).map(|s| spline.point(s as f64 / 200.0)).collect();
+        spline = Spline::fit(&kept, config.ics_control_points).map_err(|e| e.to_string())?;
+    }
+    if !clear_of_ribs(&spline) {
+        return Err("no smooth curve clear of both ribs was found between them".into());
+    }
+    let length_mm = spline.length();
+    if length_mm < 20.0 {
+        return Err(format!(
+            "only {length_mm:.0} mm between the sternal border and the mid-axillary line: no port locus"
+        ));
+    }
     let n = config.ics_samples.max(2);
     let mut samples = Vec::with_capacity(n);
     for s in 0..n {
@@ -448,13 +546,15 @@ fn fit_one(
         // Make the superior direction perpendicular to the tangent.
         s_dir = unit(sub(s_dir, scale(t, dot(s_dir, t))));
         let mut nrm = unit(cross(t, s_dir));
-        let c2 = ring_centre(body, p[2]);
-        let centre = [c2[0], c2[1], p[2]];
-        if dot(nrm, sub(p, centre)) < 0.0 {
+        // Outward is the side on which the line through the point leaves the body sooner (the other way crosses
+        // the thorax); this holds at the apex too, where the wall faces up rather than away from the body's axis.
+        let exit = |d: Vec3| skin_along(grid, p, d, 400.0).map(|q| dist(q, p)).unwrap_or(0.0);
+        if exit(scale(nrm, -1.0)) < exit(nrm) {
             nrm = scale(nrm, -1.0);
         }
-        let up = distance_to_label(grid, p, s_dir, upper_label, 40.0);
-        let down = distance_to_label(grid, p, scale(s_dir, -1.0), lower_label, 40.0);
+        // The space is bounded by the ribs and, towards the sternum, by their costal cartilages.
+        let up = distance_to_label(grid, p, s_dir, &[upper_label, labels::COSTAL_CARTILAGE], 40.0);
+        let down = distance_to_label(grid, p, scale(s_dir, -1.0), &[lower_label, labels::COSTAL_CARTILAGE], 40.0);
         let width_mm = match (up, down) {
             (Some(a), Some(b)) => Some(a + b),
             _ => None,
@@ -518,7 +618,8 @@ mod tests {
 
     #[test]
     fn reference_line_interpolates_in_z() {
-        let l = ReferenceLine { side: Side::Left, name: "AAL".into(), points: vec![[0.0, 0.0, 0.0], [10.0, 0.0, 10.0]] };
+        let l =
+            ReferenceLine { side: Side::Left, name: "AAL".into(), points: vec![[0.0, 0.0, 0.0], [10.0, 0.0, 10.0]] };
         assert_eq!(l.at(5.0), Some([5.0, 0.0, 5.0]));
         assert_eq!(l.at(-3.0), Some([0.0, 0.0, 0.0]));
         assert_eq!(l.at(30.0), Some([10.0, 0.0, 10.0]));

@@ -136,6 +136,52 @@ pub struct Grid<'a> {
     pub g: &'a Geometry,
     pub labels: &'a Array3<u8>,
     pub hu: &'a Array3<i16>,
+    /// The filled body (1 inside the skin, internal air included), when computed; else the labels decide.
+    pub body: Option<&'a Array3<u8>>,
+}
+
+/// The filled body: per axial slice, everything not reachable from the slice border through background or table
+/// voxels. Internal air (trachea, bowel gas) that the label map leaves at 0 is inside.
+pub fn filled_body(labels: &Array3<u8>) -> Array3<u8> {
+    use rayon::prelude::*;
+    let (nk, nj, ni) = labels.dim();
+    let mut out = Array3::<u8>::from_elem((nk, nj, ni), 1);
+    let src = labels.as_slice().expect("contiguous");
+    out.as_slice_mut().expect("contiguous").par_chunks_mut(nj * ni).enumerate().for_each(|(k, dst)| {
+        let sl = &src[k * nj * ni..(k + 1) * nj * ni];
+        let open = |l: u8| l == crate::labels::BACKGROUND || l == crate::labels::TABLE;
+        let mut stack = Vec::new();
+        for j in 0..nj {
+            for i in [0, ni - 1] {
+                stack.push(j * ni + i);
+            }
+        }
+        for i in 0..ni {
+            for j in [0, nj - 1] {
+                stack.push(j * ni + i);
+            }
+        }
+        while let Some(p) = stack.pop() {
+            if dst[p] == 0 || !open(sl[p]) {
+                continue;
+            }
+            dst[p] = 0;
+            let (j, i) = (p / ni, p % ni);
+            if i > 0 {
+                stack.push(p - 1);
+            }
+            if i + 1 < ni {
+                stack.push(p + 1);
+            }
+            if j > 0 {
+                stack.push(p - ni);
+            }
+            if j + 1 < nj {
+                stack.push(p + ni);
+            }
+        }
+    });
+    out
 }
 
 impl Grid<'_> {
@@ -162,16 +208,23 @@ impl Grid<'_> {
         self.index(p).map(|[i, j, k]| self.hu[[k, j, i]]).unwrap_or(-1024)
     }
 
-    /// Inside the patient (any label but background and table).
+    /// Inside the patient: in the filled body when it was computed, else any label but background and table.
     pub fn inside_body(&self, p: Vec3) -> bool {
-        let l = self.label(p);
-        l != crate::labels::BACKGROUND && l != crate::labels::TABLE
+        match (self.body, self.index(p)) {
+            (Some(b), Some([i, j, k])) => b[[k, j, i]] != 0,
+            (Some(_), None) => false,
+            (None, _) => {
+                let l = self.label(p);
+                l != crate::labels::BACKGROUND && l != crate::labels::TABLE
+            }
+        }
     }
 }
 
 /// Run the stage.
 pub fn run(input: &FitInput, config: &FitConfig, progress: &indicatif::ProgressBar) -> Result<Anatomy, FitError> {
-    let grid = Grid { g: &input.volume.geometry, labels: input.labels, hu: &input.volume.hu };
+    let body_mask = filled_body(input.labels);
+    let grid = Grid { g: &input.volume.geometry, labels: input.labels, hu: &input.volume.hu, body: Some(&body_mask) };
     let mut warnings = Vec::new();
     progress.set_length(5);
     progress.set_message("body surface");
@@ -200,10 +253,22 @@ pub fn run(input: &FitInput, config: &FitConfig, progress: &indicatif::ProgressB
         None => targets::lima(&grid, &ics, config, &mut warnings),
     };
     let heart = targets::heart(&grid, &mut warnings);
-    let lad = match from_markups.1 {
+    let mut lad = match from_markups.1 {
         Some(c) => Some(c),
-        None => heart.as_ref().and_then(|h| targets::lad(&grid, h, config, &mut warnings)),
+        None => heart.as_ref().and_then(|h| {
+            let mut c = targets::lad(&grid, h, config, &mut warnings)?;
+            targets::snap_to_anterior_surface(&mut c.curve, h);
+            Some(c)
+        }),
     };
+    // The LAD lies on the heart: its target points (from the estimate or from a surgeon's curve alike) are put on
+    // the heart's anterior surface, the same rule for both so that an exported curve re-imports exactly.
+    if let (Some(c), Some(h)) = (lad.as_mut(), heart.as_ref()) {
+        if let Some(mut t) = targets::resample_targets(&c.curve, config.lad_points, 1.0 / 3.0, 2.0 / 3.0) {
+            targets::snap_to_anterior_surface(&mut t, h);
+            c.targets = t;
+        }
+    }
     progress.inc(1);
     progress.set_message("abdomen");
     let abdomen = input.abdomen.as_ref().map(|m| abdomen::model(&grid, input.ribs, &body, m, &mut warnings));

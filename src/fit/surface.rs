@@ -99,9 +99,8 @@ pub fn body_surface(grid: &Grid, step_mm: f64) -> BodySurface {
         let (mut sx, mut sy, mut n) = (0.0, 0.0, 0usize);
         for j in 0..nj {
             for i in 0..ni {
-                let l = grid.labels[[k, j, i]];
-                if l != crate::labels::BACKGROUND && l != crate::labels::TABLE {
-                    let p = g.index_to_lps([i as f64, j as f64, k as f64]);
+                let p = g.index_to_lps([i as f64, j as f64, k as f64]);
+                if grid.inside_body(p) {
                     sx += p[0];
                     sy += p[1];
                     n += 1;

@@ -11,9 +11,11 @@
 //! - **LAD**: along the anterior interventricular groove: per axial level, the deepest dent of the heart's anterior
 //!   outline (between the right ventricle in front and the left ventricle on the left), or the centroid of coronary
 //!   calcification (> 130 HU) beside it; smoothed from base to apex; its middle third is sampled at `lad_points`
-//!   points.
+//!   points. Where no groove shows on at least 5 levels (a smooth heart), the groove is placed geometrically: 30
+//!   degrees left of anterior about the heart's long axis, on its surface.
 //!
-//! A surgeon's corrected curves (`--targets`, 3D Slicer markups named LIMA / LAD) replace either estimate.
+//! A surgeon's corrected curves (`--targets`, 3D Slicer markups named LIMA / LAD) replace either estimate. LAD
+//! target points, from either source, are put on the heart's anterior surface when a heart was found.
 
 use nalgebra::{Matrix3, SymmetricEigen, Vector3};
 use serde::{Deserialize, Serialize};
@@ -84,6 +86,7 @@ pub fn from_markups(
         let prov = Provenance::Markups(path.into());
         if which == 1 {
             let targets = resample(&it.points_lps, config.lima_points, 0.0, 1.0).unwrap_or_default();
+            // (Automatic curves derive their targets the same way, so an exported curve re-imports exactly.)
             lima = Some(TargetCurve { name: "LIMA".into(), curve: it.points_lps.clone(), targets, provenance: prov });
         } else {
             let targets = resample(&it.points_lps, config.lad_points, 1.0 / 3.0, 2.0 / 3.0).unwrap_or_default();
@@ -131,7 +134,8 @@ pub fn lima(grid: &Grid, ics: &[IcsCurve], config: &FitConfig, warnings: &mut Ve
         let x = border + config.lima_offset_mm;
         // Walk posteriorly from in front of the body.
         let step = 0.5 * grid.g.spacing[1];
-        let y0 = grid.g.index_to_lps([0.0, 0.0, 0.0])[1].min(grid.g.index_to_lps([0.0, (grid.g.dims[1] - 1) as f64, 0.0])[1]);
+        let y0 = grid.g.index_to_lps([0.0, 0.0, 0.0])[1]
+            .min(grid.g.index_to_lps([0.0, (grid.g.dims[1] - 1) as f64, 0.0])[1]);
         let mut y = y0;
         let mut skin: Option<f64> = None;
         let mut bone_end: Option<f64> = None;
@@ -161,10 +165,11 @@ pub fn lima(grid: &Grid, ics: &[IcsCurve], config: &FitConfig, warnings: &mut Ve
         }
         let inner = match (bone_end, lung) {
             (Some(b), _) => Some(b + config.lima_depth_mm),
-            (None, Some(l)) => Some(l - 1.0),
+            (None, Some(l)) => Some(l - 3.0),
             _ => None,
         };
-        if let Some(yi) = inner {
+        // Never in the lung: the vessel runs on the endothoracic fascia, in front of the pleura.
+        if let Some(yi) = inner.filter(|&yi| !is_lung(grid.label([x, yi, z]))) {
             pts.push([x, yi, z]);
         }
     }
@@ -172,8 +177,9 @@ pub fn lima(grid: &Grid, ics: &[IcsCurve], config: &FitConfig, warnings: &mut Ve
         warnings.push("LIMA: the inner chest wall was not found beside the sternum".into());
         return None;
     }
-    let targets = resample(&pts, config.lima_points, 0.0, 1.0)?;
+    // The targets are taken from the exported curve, exactly as they are from a re-imported one.
     let curve = resample(&pts, 20, 0.0, 1.0)?;
+    let targets = resample(&curve, config.lima_points, 0.0, 1.0)?;
     Some(TargetCurve {
         name: "LIMA".into(),
         curve,
@@ -280,7 +286,7 @@ fn anterior_surface(grid: &Grid, h: &HeartModel) -> Vec<Vec3> {
     let set: std::collections::HashSet<[usize; 3]> = h.mask.iter().copied().collect();
     let g = grid.g;
     let mut out = Vec::new();
-    let step_z = 5.0;
+    let step_z = 2.5;
     let mut z = h.bbox[0][2];
     while z <= h.bbox[1][2] {
         let mut x = h.bbox[0][0];
@@ -293,7 +299,7 @@ fn anterior_surface(grid: &Grid, h: &HeartModel) -> Vec<Vec3> {
                 }
                 y += 0.5 * g.spacing[1];
             }
-            x += 5.0;
+            x += 2.5;
         }
         z += step_z;
     }
@@ -600,9 +606,13 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
         for i in 0..ni {
             let Some(ai) = a[i] else { continue };
             let side_max = |r: std::ops::Range<isize>| -> Option<f64> {
-                r.filter(|&c| c >= 0 && (c as usize) < ni).filter_map(|c| a[c as usize]).fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))))
+                r.filter(|&c| c >= 0 && (c as usize) < ni)
+                    .filter_map(|c| a[c as usize])
+                    .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))))
             };
-            let (Some(l), Some(r)) = (side_max(i as isize - win..i as isize), side_max(i as isize + 1..i as isize + 1 + win)) else {
+            let (Some(l), Some(r)) =
+                (side_max(i as isize - win..i as isize), side_max(i as isize + 1..i as isize + 1 + win))
+            else {
                 continue;
             };
             let depth = l.min(r) - ai;
@@ -637,9 +647,8 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
             pts.push(p);
         }
     }
-    if pts.len() < 4 {
-        warnings.push(format!("LAD: the anterior interventricular groove was found on only {} level(s)", pts.len()));
-        return None;
+    if pts.len() < 5 {
+        return lad_on_axis(grid, h, config, warnings);
     }
     // Base (superior) to apex (inferior); drop levels whose groove jumps more than 12 mm in x from the median of
     // their neighbours (a dent of another structure), the groove being continuous.
@@ -653,12 +662,12 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
         })
         .collect();
     let pts: Vec<Vec3> = pts.iter().zip(&keep).filter(|(_, k)| **k).map(|(p, _)| *p).collect();
-    if pts.len() < 4 {
-        warnings.push("LAD: the groove was not continuous over enough levels".into());
-        return None;
+    if pts.len() < 5 {
+        // A smooth heart (no fat in the groove, or a model): place the groove geometrically.
+        return lad_on_axis(grid, h, config, warnings);
     }
     let curve = resample(&pts, 20, 0.0, 1.0)?;
-    let targets = resample(&pts, config.lad_points, 1.0 / 3.0, 2.0 / 3.0)?;
+    let targets = resample(&curve, config.lad_points, 1.0 / 3.0, 2.0 / 3.0)?;
     Some(TargetCurve {
         name: "LAD".into(),
         curve,
@@ -669,6 +678,82 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
             h.source,
             used_calcium,
             pts.len()
+        )),
+    })
+}
+
+/// `n` target points on the part [from, to] of a curve (the same rule for automatic and imported curves).
+pub fn resample_targets(curve: &[Vec3], n: usize, from: f64, to: f64) -> Option<Vec<Vec3>> {
+    resample(curve, n, from, to)
+}
+
+/// Move automatic LAD targets onto the heart's anterior surface (1 mm in front of the nearest surface sample at
+/// the same height), undoing what smoothing across levels moved off it.
+pub fn snap_to_anterior_surface(targets: &mut [Vec3], h: &HeartModel) {
+    for t in targets.iter_mut() {
+        let best = h
+            .anterior_surface
+            .iter()
+            .filter(|q| (q[2] - t[2]).abs() <= 2.5)
+            .min_by(|a, b| ((a[0] - t[0]).abs()).total_cmp(&(b[0] - t[0]).abs()));
+        if let Some(q) = best {
+            *t = [q[0], q[1] - 1.0, q[2]];
+        }
+    }
+}
+
+/// The LAD where no groove shows: along the heart's long axis (principal axis, turned towards the apex), on the
+/// epicardial surface in the anterior direction turned 30 degrees to the patient's left (where the groove lies
+/// between the right ventricle in front and the left ventricle), from 20 % to 98 % of the axis.
+fn lad_on_axis(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<String>) -> Option<TargetCurve> {
+    let set: std::collections::HashSet<[usize; 3]> = h.mask.iter().copied().collect();
+    let g = grid.g;
+    let a = h.long_axis;
+    let (mut tmin, mut tmax) = (f64::INFINITY, f64::NEG_INFINITY);
+    for &[i, j, k] in &h.mask {
+        let t = dot(sub(g.index_to_lps([i as f64, j as f64, k as f64]), h.centroid), a);
+        tmin = tmin.min(t);
+        tmax = tmax.max(t);
+    }
+    let ant = unit(sub([0.0, -1.0, 0.0], scale(a, dot([0.0, -1.0, 0.0], a))));
+    let mut left = crate::volume::cross(a, ant);
+    if dot(left, [1.0, 0.0, 0.0]) < 0.0 {
+        left = scale(left, -1.0);
+    }
+    let ang = 30f64.to_radians();
+    let dir = unit(add(scale(ant, ang.cos()), scale(left, ang.sin())));
+    let mut pts = Vec::new();
+    for s in 0..=24 {
+        let t = tmin + (tmax - tmin) * (0.2 + 0.78 * s as f64 / 24.0);
+        let o = add(h.centroid, scale(a, t));
+        let mut r = 0.0;
+        let mut last = None;
+        while r < 120.0 {
+            let p = add(o, scale(dir, r));
+            if in_mask(&set, g, p) {
+                last = Some(p);
+            }
+            r += 0.5 * g.spacing[0];
+        }
+        if let Some(p) = last {
+            pts.push(add(p, scale(dir, 1.0)));
+        }
+    }
+    if pts.len() < 4 {
+        warnings.push("LAD: the anterior surface of the heart was not found".into());
+        return None;
+    }
+    warnings
+        .push("LAD: no interventricular groove visible; placed geometrically on the heart's anterior surface".into());
+    let curve = resample(&pts, 20, 0.0, 1.0)?;
+    let targets = resample(&curve, config.lad_points, 1.0 / 3.0, 2.0 / 3.0)?;
+    Some(TargetCurve {
+        name: "LAD".into(),
+        curve,
+        targets,
+        provenance: Provenance::Automatic(format!(
+            "geometric estimate: 30 degrees left of anterior about the heart's long axis ({}); no groove was visible",
+            h.source
         )),
     })
 }

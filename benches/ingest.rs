@@ -8,7 +8,6 @@ use portplan::ingest::IngestConfig;
 use portplan::pipeline::{Runner, Verbosity};
 
 #[path = "../tests/common/mod.rs"]
-#[allow(dead_code)]
 mod common;
 
 fn bench(c: &mut Criterion) {

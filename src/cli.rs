@@ -65,6 +65,15 @@ pub enum Command {
         #[arg(long)]
         targets: Option<PathBuf>,
     },
+    /// Anatomy -> ports and arm set-up: ranked ICS pairs, the verified plan (OUT/plan/plan.json, ports.mrk.json).
+    Plan {
+        #[command(flatten)]
+        stage: StageArgs,
+        #[arg(long)]
+        procedure: Option<PathBuf>,
+        #[arg(long)]
+        targets: Option<PathBuf>,
+    },
     /// Every stage, DICOM to report.
     Run {
         #[command(flatten)]
@@ -154,7 +163,14 @@ pub fn run(cli: Cli) -> Result<()> {
                 .with_context(|| format!("segment of {} failed", stage.dir.display()))?;
             Ok(())
         }
-        Command::Fit { stage, procedure: p, targets } | Command::Run { stage, procedure: p, targets } => {
+        Command::Plan { stage, procedure: p, targets } | Command::Run { stage, procedure: p, targets } => {
+            let proc_ = procedure(p)?;
+            runner(stage, cli.quiet)
+                .plan(&stage.dir, &ingest_config(stage), &proc_, &FitOptions { targets: targets.clone() })
+                .with_context(|| format!("plan of {} failed", stage.dir.display()))?;
+            Ok(())
+        }
+        Command::Fit { stage, procedure: p, targets } => {
             let proc_ = procedure(p)?;
             runner(stage, cli.quiet)
                 .fit(&stage.dir, &ingest_config(stage), &proc_, &FitOptions { targets: targets.clone() })

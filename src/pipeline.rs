@@ -25,6 +25,7 @@ use sha2::{Digest, Sha256};
 
 use crate::fit::{self, Anatomy};
 use crate::ingest::{self, IngestConfig, StudyMeta};
+use crate::plan::{self, Plan, PlanError};
 use crate::procedure::{Procedure, ProcedureKind};
 use crate::segment::{self, RibsReport};
 use crate::volume::{Geometry, Volume};
@@ -429,7 +430,13 @@ fn json_value<T: Serialize>(v: &T) -> Result<serde_json::Value> {
 }
 
 impl Runner {
-    fn load_cached<T>(&self, stage: &str, version: u32, key: &str, load: impl FnOnce(&Path) -> Result<T>) -> Option<Stage<T>> {
+    fn load_cached<T>(
+        &self,
+        stage: &str,
+        version: u32,
+        key: &str,
+        load: impl FnOnce(&Path) -> Result<T>,
+    ) -> Option<Stage<T>> {
         if self.force {
             return None;
         }
@@ -525,7 +532,8 @@ impl Runner {
         let (ing, seg) = self.segment(dir, ingest_cfg, procedure)?;
         let targets = match &options.targets {
             Some(p) => {
-                let text = fs::read_to_string(p).with_context(|| format!("{}: cannot read the targets file", p.display()))?;
+                let text =
+                    fs::read_to_string(p).with_context(|| format!("{}: cannot read the targets file", p.display()))?;
                 let items = fit::markups::parse(&p.display().to_string(), &text)?;
                 Some((p.display().to_string(), items, text))
             }
@@ -557,7 +565,10 @@ impl Runner {
         let t_run = t0.elapsed().as_secs_f64();
         let mut w = StageWriter::create(&self.out, "fit")?;
         w.write("anatomy.json", &serde_json::to_vec_pretty(&anatomy)?)?;
-        w.write("anatomy.mrk.json", &serde_json::to_vec_pretty(&fit::markups::to_markups(&fit::export_items(&anatomy)))?)?;
+        w.write(
+            "anatomy.mrk.json",
+            &serde_json::to_vec_pretty(&fit::markups::to_markups(&fit::export_items(&anatomy)))?,
+        )?;
         w.write("qc.png", &crate::render::png_bytes(&fit::qc::picture(&ing.value.volume, &anatomy)))?;
         let mut timings = BTreeMap::new();
         timings.insert("fit".into(), t_run);
@@ -590,6 +601,113 @@ impl Runner {
             if anatomy.lad.is_some() { "yes" } else { "no" }
         ));
         Ok((ing, seg, Stage { value: anatomy, manifest, reused: false }))
+    }
+}
+
+/// Resolves the procedure's robot: the model and the TOML text it came from (hashed into the plan's cache key).
+pub fn plan_robot(procedure: &Procedure, cfg: &plan::PlanConfig) -> Result<plan::cabg::RobotInput> {
+    let base = procedure.base_dir.clone().unwrap_or_else(|| PathBuf::from("."));
+    let origin = format!("procedure {}", procedure.name);
+    let model = cfg.robot.resolve(&base, &origin).map_err(PlanError::Robot)?;
+    let (origin, toml) = match (&cfg.robot.file, &cfg.robot.inline) {
+        (Some(f), _) => {
+            let p = base.join(f);
+            (p.display().to_string(), fs::read_to_string(&p).with_context(|| format!("{}: cannot read", p.display()))?)
+        }
+        (None, Some(inline)) => (origin, toml::to_string(inline)?),
+        (None, None) => (origin, String::new()),
+    };
+    // The collision override is part of the model too.
+    let toml = match &cfg.robot.collision {
+        Some(o) => format!("{toml}\n# override\n{}", serde_json::to_string(o)?),
+        None => toml,
+    };
+    Ok(plan::cabg::RobotInput { model, origin, toml })
+}
+
+/// Every stage up to plan, as [`Runner::plan`] returns them.
+pub type PlanStages = (Stage<IngestArtifact>, Stage<SegmentArtifact>, Stage<Anatomy>, Stage<Plan>);
+
+impl Runner {
+    /// Run (or reuse) plan, computing fit (and everything before it) first if needed.
+    pub fn plan(
+        &self,
+        dir: &Path,
+        ingest_cfg: &IngestConfig,
+        procedure: &Procedure,
+        options: &FitOptions,
+    ) -> Result<PlanStages> {
+        if procedure.kind == ProcedureKind::Abdominal {
+            return Err(PlanError::AbdominalNotHere.into());
+        }
+        let cfg = procedure.plan.clone().ok_or(PlanError::NoPlanSection)?;
+        let (ing, seg, fit) = self.fit(dir, ingest_cfg, procedure, options)?;
+        let robot = plan_robot(procedure, &cfg)?;
+        let key_cfg = serde_json::json!({
+            "plan": cfg,
+            "procedure": procedure.name,
+            "robot_sha256": hash_parts(&[robot.toml.as_bytes()]),
+        });
+        let key = stage_key("plan", plan::PLAN_FORMAT_VERSION, &key_cfg, std::slice::from_ref(&fit.manifest.key));
+        if let Some(s) = self.load_cached("plan", plan::PLAN_FORMAT_VERSION, &key, |d| {
+            Ok(serde_json::from_slice::<Plan>(&fs::read(d.join("plan.json"))?)?)
+        }) {
+            return Ok((ing, seg, fit, s));
+        }
+        let t0 = Instant::now();
+        let result = plan::cabg::plan(&fit.value, &robot, &cfg, &procedure.name)?;
+        let t_run = t0.elapsed().as_secs_f64();
+        let mut w = StageWriter::create(&self.out, "plan")?;
+        w.write("plan.json", &serde_json::to_vec_pretty(&result)?)?;
+        w.write(
+            "ports.mrk.json",
+            &serde_json::to_vec_pretty(&fit::markups::to_markups(&plan::cabg::port_markups(&result)))?,
+        )?;
+        let mut timings = BTreeMap::new();
+        timings.insert("optimise_and_verify".into(), t_run);
+        timings.insert("total".into(), t0.elapsed().as_secs_f64());
+        let best = result.best.map(|b| &result.pairs[b]);
+        let manifest = w.commit(Manifest {
+            stage: "plan".into(),
+            format_version: plan::PLAN_FORMAT_VERSION,
+            tool_version: TOOL_VERSION.into(),
+            key,
+            upstream_keys: vec![fit.manifest.key.clone()],
+            config: key_cfg,
+            files: vec![],
+            timings_s: timings,
+            warnings: result.warnings.clone(),
+            metadata: serde_json::json!({
+                "pairs": result.pairs.len(),
+                "feasible_pairs": result.pairs.iter().filter(|p| p.feasible).count(),
+                "best": best.map(|b| format!("right ICS {}, left ICS {}", b.right_ics, b.left_ics)),
+                "verified": result.verification.as_ref().map(|v| v.passed),
+                "starts": result.solver.n_starts,
+                "feasible_starts": result.solver.n_feasible_starts,
+            }),
+        })?;
+        for wmsg in &result.warnings {
+            self.say(&format!("warning: {wmsg}"));
+        }
+        let summary = match best {
+            Some(b) => format!(
+                "best pair right ICS {} / left ICS {} (U = {:.4}, clearance {:.1} mm), verification {}",
+                b.right_ics,
+                b.left_ics,
+                b.solution.as_ref().map(|s| s.objective).unwrap_or(f64::NAN),
+                b.solution.as_ref().map(|s| s.terms.clearance_mm).unwrap_or(f64::NAN),
+                if result.verification.as_ref().is_some_and(|v| v.passed) { "passed" } else { "FAILED" }
+            ),
+            None => "no feasible pair".into(),
+        };
+        self.say(&format!(
+            "plan: computed in {:.2} s: {} pairs, {}/{} starts feasible; {summary}",
+            t_run,
+            result.pairs.len(),
+            result.solver.n_feasible_starts,
+            result.solver.n_starts
+        ));
+        Ok((ing, seg, fit, Stage { value: result, manifest, reused: false }))
     }
 }
 

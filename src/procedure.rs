@@ -4,12 +4,13 @@
 //! (plus the upstream keys) into the stage's cache key, so editing one section reruns that stage and those after
 //! it. Unknown keys inside a known section are errors (a typo must not silently fall back to a default).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
 use crate::fit::abdomen::BodyMeasurements;
 use crate::fit::FitConfig;
+use crate::plan::PlanConfig;
 use crate::segment::SegmentConfig;
 
 /// The built-in CABG procedure (`pipelines/cabg.toml`), used when no `--procedure` is given.
@@ -41,6 +42,16 @@ pub struct Procedure {
     /// Body measurements (abdominal procedures).
     #[serde(default)]
     pub abdomen: Option<BodyMeasurements>,
+    /// The `[plan]` section as written; for a CABG procedure its typed form is [`Procedure::plan`].
+    #[serde(default, rename = "plan", skip_serializing)]
+    pub plan_table: Option<toml::Table>,
+    /// The CABG planner's settings (`[plan]`, typed, unknown keys are errors; defaults when the section is absent).
+    /// `None` for abdominal procedures, whose `[plan]` section belongs to `plan::abdominal`.
+    #[serde(skip)]
+    pub plan: Option<PlanConfig>,
+    /// Directory that relative paths in the file (robot models) are resolved against.
+    #[serde(skip)]
+    pub base_dir: Option<PathBuf>,
     /// Later stages' sections, kept verbatim for them.
     #[serde(flatten)]
     pub rest: toml::Table,
@@ -53,6 +64,8 @@ pub enum ProcedureError {
     Io { path: String, source: std::io::Error },
     #[error("{path}: {source}")]
     Toml { path: String, source: toml::de::Error },
+    #[error("{path}: [plan]: {source}")]
+    Plan { path: String, source: toml::de::Error },
     #[error("{path}: an abdominal procedure needs an [abdomen] section with the body measurements")]
     MissingAbdomen { path: String },
 }
@@ -60,9 +73,18 @@ pub enum ProcedureError {
 impl Procedure {
     /// Parse TOML text (`path` only names it in errors).
     pub fn parse(path: &str, text: &str) -> Result<Procedure, ProcedureError> {
-        let p: Procedure = toml::from_str(text).map_err(|source| ProcedureError::Toml { path: path.into(), source })?;
+        let mut p: Procedure =
+            toml::from_str(text).map_err(|source| ProcedureError::Toml { path: path.into(), source })?;
         if p.kind == ProcedureKind::Abdominal && p.abdomen.is_none() {
             return Err(ProcedureError::MissingAbdomen { path: path.into() });
+        }
+        if p.kind == ProcedureKind::Cabg {
+            let table = p.plan_table.clone().unwrap_or_default();
+            p.plan = Some(
+                toml::Value::Table(table)
+                    .try_into()
+                    .map_err(|source| ProcedureError::Plan { path: path.into(), source })?,
+            );
         }
         Ok(p)
     }
@@ -71,12 +93,17 @@ impl Procedure {
     pub fn load(path: &Path) -> Result<Procedure, ProcedureError> {
         let p = path.display().to_string();
         let text = std::fs::read_to_string(path).map_err(|source| ProcedureError::Io { path: p.clone(), source })?;
-        Self::parse(&p, &text)
+        let mut proc_ = Self::parse(&p, &text)?;
+        proc_.base_dir =
+            path.parent().map(|d| if d.as_os_str().is_empty() { PathBuf::from(".") } else { d.to_path_buf() });
+        Ok(proc_)
     }
 
     /// The built-in CABG procedure.
     pub fn default_cabg() -> Procedure {
-        Self::parse("pipelines/cabg.toml (built in)", DEFAULT_CABG).expect("the built-in procedure parses")
+        let mut p = Self::parse("pipelines/cabg.toml (built in)", DEFAULT_CABG).expect("the built-in procedure parses");
+        p.base_dir = Some(PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/pipelines")));
+        p
     }
 }
 
@@ -100,6 +127,9 @@ mod tests {
         let bad = "name = \"x\"\nkind = \"cabg\"\n[fit]\nlima_ofset_mm = 3.0\n";
         let e = Procedure::parse("pipelines/bad.toml", bad).unwrap_err().to_string();
         assert!(e.contains("pipelines/bad.toml") && e.contains("lima_ofset_mm"), "{e}");
+        let bad = "name = \"x\"\nkind = \"cabg\"\n[plan]\nrestart = 3\n";
+        let e = Procedure::parse("pipelines/bad.toml", bad).unwrap_err().to_string();
+        assert!(e.contains("[plan]") && e.contains("restart"), "{e}");
         let e = Procedure::parse("p.toml", "name = \"x\"\nkind = \"abdominal\"\n").unwrap_err().to_string();
         assert!(e.contains("[abdomen]"), "{e}");
     }

@@ -1,0 +1,1459 @@
+//! The CABG planner (Azimian et al. 2010, Sections V-VI).
+//!
+//! # Problem, per candidate pair (right instrument in left ICS i, left instrument in left ICS j)
+//! Variables `x = [u_r, u_l, Q_r, Q_l]` (10): the curve parameters of the two ports on their ICS curves (RCM =
+//! `IcsCurve::point(u)`, at the depth of the rib centrelines; inward normal `-IcsCurve::normal(u)`) and the base
+//! quaternions `(w, x, y, z)`, used normalised everywhere, with `|Q|^2 - 1 = 0` as the equality constraints (eq. 19).
+//!
+//! Objective (eqs. 12-16), minimised, all terms dimensionless and every weight non-negative:
+//! `U = w1 M' - w2 C' + w3 A + w4 B` where
+//! * `M' = CGCI / (3 (gamma_fp + gamma_fo))`: the mean over both arms of eq. 7 (FPGCI and FOGCI the means of the
+//!   Frobenius condition numbers over the targets), divided by its isotropic (smallest possible) value, so `M' >= 1`
+//!   and lower is better (hence `+w1`);
+//! * `C' = C_s / C_ref`: the inter-arm clearance (eq. 9) as a smooth minimum over the targets
+//!   (`C_s = -tau ln sum exp(-d_k / tau) <= min_k d_k`) divided by `clearance_reference_mm`; higher is better (hence
+//!   `-w2`);
+//! * `A = mean_k (alpha_k - alpha_0)^2` over the targets, `B = mean_{k, arm} (beta - beta_0(k))^2` with
+//!   `beta_0 = 45 deg` at LAD targets and `-20 deg` at LIMA targets, in rad^2.
+//!
+//! Kinematic indices use the insertion joint in units of the characteristic length `L` (`insertion_unit_mm`,
+//! default the robot model's `characteristic_length`, 100 mm for the da Vinci file: the RCM-to-tip distance in the
+//! workspace). With `L = 1 mm` (the formulas taken literally in mm) kfo is ~100, dominated by the mm/rad mismatch of
+//! the Jacobian's columns, so M' would measure the unit, not the arm; with `L` the size of the lever arm the revolute
+//! and prismatic columns are commensurate and `M' = 1` means isotropy. Condition numbers are capped at 1000 in the
+//! objective (a singular configuration then still gives a finite, bad value).
+//!
+//! Constraints `h <= 0` (each target-wise family aggregated by a smooth maximum, log-sum-exp with temperature
+//! `tau`, `LSE >= max`, so a point feasible for the optimiser is feasible for the hard maximum; the bias is at most
+//! `tau ln N`):
+//! 0-1. joint limits, per arm: `LSE_k(-m_k)` with `m_k` the worst joint margin at target k divided by that joint's
+//!    range (eq. 17); when the target lies beyond the instrument's reach, `(distance - reach) / insertion range`;
+//! 2-3. deflection, per arm: `LSE_k(delta_k - Omega)`, rad (eq. 18);
+//! 4. inter-arm clearance: `LSE_k(C_min - d_k)`, mm;
+//! 5-6. body, per arm: `LSE(body_margin + body_buffer - (radial skin clearance - radius))` over points sampled along
+//!    every capsule axis and every sphere centre, all targets, mm (samples outside the scanned z range are counted,
+//!    not constrained);
+//! 7-8. table, per arm: `LSE(table_margin - (distance to the table slab - radius))` over the same samples, mm; the
+//!    table is the slab `|x - x_mid| <= table_half_width_mm`, `y >= posterior_y_mm` (an arm may pass below the
+//!    table top beyond the table's edge).
+//!
+//! The instrument's requested approach at a target is the direction from the ports' midpoint to the target tilted
+//! towards the tissue (`-y`, the anterior chest wall, for the LIMA; `+y`, the heart, for the LAD) by
+//! `approach_tilt_*`, as in the robot module's benchmark scene.
+
+use std::cell::RefCell;
+use std::f64::consts::PI;
+
+use nalgebra::{Point3, Quaternion, Unit, UnitQuaternion, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use super::*;
+use crate::fit::{Anatomy, BodySurface, IcsCurve};
+use crate::labels::Side;
+use crate::optim::sqp::{self, Nlp, NlpDims, SqpOptions};
+use crate::robot::collision::{self, PosedGeometry};
+use crate::robot::dh::JointKind;
+use crate::robot::eval::ArmTargetEval;
+use crate::robot::ik::{self, IkError, IkTarget};
+use crate::robot::indices::{cgci, manipulation_angle};
+use crate::robot::{EvalSettings, PairEvaluator, PortPose, RobotModel, Target};
+
+/// Variables, equality and inequality constraints per pair.
+pub const N_VAR: usize = 10;
+pub const N_EQ: usize = 2;
+pub const N_IN: usize = 9;
+
+/// Names of the inequality constraints, in order.
+pub const CONSTRAINT_NAMES: [&str; N_IN] = [
+    "joint_limits_right",
+    "joint_limits_left",
+    "deflection_right",
+    "deflection_left",
+    "inter_arm_clearance",
+    "body_right",
+    "body_left",
+    "table_right",
+    "table_left",
+];
+
+const CONSTRAINT_UNITS: [&str; N_IN] = [
+    "-(worst joint margin / joint range)",
+    "-(worst joint margin / joint range)",
+    "deflection - Omega, rad",
+    "deflection - Omega, rad",
+    "C_min - inter-arm distance, mm",
+    "body margin + buffer - skin clearance, mm",
+    "body margin + buffer - skin clearance, mm",
+    "table margin - distance to the table slab, mm",
+    "table margin - distance to the table slab, mm",
+];
+
+/// Condition numbers are capped at this in the objective.
+pub const KAPPA_CAP: f64 = 1000.0;
+
+/// Streaming log-sum-exp smooth maximum with temperature `tau`: `m + tau ln sum exp((v - m) / tau)`.
+#[derive(Debug, Clone, Copy)]
+pub struct SmoothMax {
+    pub tau: f64,
+    max: f64,
+    sum: f64,
+}
+
+impl SmoothMax {
+    pub fn new(tau: f64) -> Self {
+        SmoothMax { tau, max: f64::NEG_INFINITY, sum: 0.0 }
+    }
+
+    #[inline]
+    pub fn push(&mut self, v: f64) {
+        if v > self.max {
+            self.sum = self.sum * ((self.max - v) / self.tau).exp() + 1.0;
+            self.max = v;
+        } else {
+            self.sum += ((v - self.max) / self.tau).exp();
+        }
+    }
+
+    /// The smooth maximum (`-inf` when empty).
+    pub fn value(&self) -> f64 {
+        if self.sum == 0.0 {
+            return f64::NEG_INFINITY;
+        }
+        self.max + self.tau * self.sum.ln()
+    }
+
+    /// The hard maximum.
+    pub fn hard(&self) -> f64 {
+        self.max
+    }
+}
+
+/// What is fixed for the whole plan: robot, targets, body, settings.
+#[derive(Debug)]
+pub struct Problem<'a> {
+    pub model: RobotModel,
+    pub settings: EvalSettings,
+    pub targets: Vec<(Point3<f64>, TargetKind)>,
+    pub centroid: Point3<f64>,
+    pub body: &'a BodySurface,
+    pub cfg: PlanConfig,
+    omega: f64,
+    alpha0: f64,
+    beta_lad: f64,
+    beta_lima: f64,
+    cgci_iso: f64,
+    /// Midline of the table (mean x of the skin rings' centres), mm.
+    pub table_centre_x: f64,
+    /// (sin, cos) of the skin rings' ray angles.
+    ray_dirs: Vec<(f64, f64)>,
+    reach_mm: f64,
+    insertion_range_mm: f64,
+}
+
+/// One candidate pair.
+#[derive(Debug, Clone, Copy)]
+pub struct PairScene<'a> {
+    pub problem: &'a Problem<'a>,
+    pub right: &'a IcsCurve,
+    pub left: &'a IcsCurve,
+}
+
+/// Per-target scratch of one evaluation.
+#[derive(Debug, Clone, Copy)]
+pub struct TargetWork {
+    pub right: ArmTargetEval,
+    pub left: ArmTargetEval,
+    pub approach: Vector3<f64>,
+    pub distance_mm: f64,
+    pub manipulation_rad: f64,
+    pub body_right: (f64, usize),
+    pub body_left: (f64, usize),
+    pub table_right: f64,
+    pub table_left: f64,
+}
+
+/// The values of one evaluation.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Values {
+    pub f: f64,
+    pub eq: [f64; N_EQ],
+    pub ineq: [f64; N_IN],
+    pub hard: [f64; N_IN],
+    pub cgci: f64,
+    pub cgci_right: f64,
+    pub cgci_left: f64,
+    pub fp: [f64; 2],
+    pub fo: [f64; 2],
+    pub clearance_mm: f64,
+    pub clearance_smooth_mm: f64,
+    pub manip_sq: f64,
+    pub elev_sq: f64,
+}
+
+fn v3(p: [f64; 3]) -> Vector3<f64> {
+    Vector3::new(p[0], p[1], p[2])
+}
+
+impl<'a> Problem<'a> {
+    /// Builds the problem; the LIMA and LAD targets come from `anatomy`.
+    pub fn new(anatomy: &'a Anatomy, model: RobotModel, cfg: &PlanConfig) -> Result<Self, PlanError> {
+        let lima = anatomy.lima.as_ref().ok_or(PlanError::MissingTargets("LIMA"))?;
+        let lad = anatomy.lad.as_ref().ok_or(PlanError::MissingTargets("LAD"))?;
+        let mut targets = Vec::new();
+        targets.extend(lima.targets.iter().map(|p| (Point3::from(v3(*p)), TargetKind::Lima)));
+        targets.extend(lad.targets.iter().map(|p| (Point3::from(v3(*p)), TargetKind::Lad)));
+        Self::from_parts(targets, &anatomy.body, model, cfg)
+    }
+
+    /// Builds the problem from explicit targets (tests, benchmarks).
+    pub fn from_parts(
+        targets: Vec<(Point3<f64>, TargetKind)>,
+        body: &'a BodySurface,
+        model: RobotModel,
+        cfg: &PlanConfig,
+    ) -> Result<Self, PlanError> {
+        validate(cfg)?;
+        if model.dof() < 6 {
+            return Err(PlanError::Config {
+                field: "robot",
+                value: format!("{} ({} joints)", model.name, model.dof()),
+                reason: "kfp/kfo need a 6-joint instrument arm",
+            });
+        }
+        if targets.is_empty() {
+            return Err(PlanError::MissingTargets("LIMA/LAD"));
+        }
+        let centroid = Point3::from(targets.iter().map(|t| t.0.coords).sum::<Vector3<f64>>() / targets.len() as f64);
+        let unit = cfg.insertion_unit_mm.unwrap_or(model.characteristic_length_mm);
+        let settings = EvalSettings {
+            up: Vector3::new(0.0, -1.0, 0.0),
+            gamma_fp: cfg.gamma_fp,
+            gamma_fo: cfg.gamma_fo,
+            insertion_unit_mm: unit,
+        };
+        let ins = model.joints.iter().find(|j| j.kind == JointKind::Prismatic);
+        let insertion_range_mm = ins.map(|j| j.max - j.min).unwrap_or(1.0).max(1e-6);
+        let reach_mm = ik::max_reach(&model);
+        Ok(Problem {
+            settings,
+            targets,
+            centroid,
+            body,
+            omega: cfg.max_deflection_deg.to_radians(),
+            alpha0: cfg.manipulation_angle_deg.to_radians(),
+            beta_lad: cfg.elevation_lad_deg.to_radians(),
+            beta_lima: cfg.elevation_lima_deg.to_radians(),
+            cgci_iso: 3.0 * (cfg.gamma_fp + cfg.gamma_fo),
+            ray_dirs: {
+                let n = body.rings.first().map(|r| r.radius_mm.len()).unwrap_or(0);
+                (0..n).map(|k| (std::f64::consts::TAU * k as f64 / n as f64).sin_cos()).collect()
+            },
+            table_centre_x: if body.rings.is_empty() {
+                0.0
+            } else {
+                body.rings.iter().map(|r| r.centre[0]).sum::<f64>() / body.rings.len() as f64
+            },
+            reach_mm,
+            insertion_range_mm,
+            model,
+            cfg: cfg.clone(),
+        })
+    }
+
+    /// Signed distance from `p` to the table: the slab `|x - x_mid| <= table_half_width_mm`, `y >= y_table` (the
+    /// table top and everything under it), in the axial plane; negative inside.
+    pub fn table_distance(&self, p: &Point3<f64>) -> f64 {
+        let dx = (p.x - self.table_centre_x).abs() - self.cfg.table_half_width_mm;
+        let dy = self.body.posterior_y_mm - p.y;
+        if dx <= 0.0 && dy <= 0.0 {
+            dx.max(dy)
+        } else {
+            (dx.max(0.0).powi(2) + dy.max(0.0).powi(2)).sqrt()
+        }
+    }
+
+    /// Exact distance from segment `a-b` to the table slab: the minimum over the segment of a convex region's
+    /// distance is attained at an end, at the point nearest a corner, or where the segment crosses a side's line.
+    pub fn segment_table_distance(&self, a: &Point3<f64>, b: &Point3<f64>) -> f64 {
+        let d = b - a;
+        let (yt, hw, cx) = (self.body.posterior_y_mm, self.cfg.table_half_width_mm, self.table_centre_x);
+        let mut best = self.table_distance(a).min(self.table_distance(b));
+        let mut at = |t: f64| {
+            if t.is_finite() && (0.0..=1.0).contains(&t) {
+                best = best.min(self.table_distance(&(a + d * t)));
+            }
+        };
+        let l2 = d.x * d.x + d.y * d.y;
+        for corner_x in [cx - hw, cx + hw] {
+            if l2 > 0.0 {
+                at(((corner_x - a.x) * d.x + (yt - a.y) * d.y) / l2);
+            }
+            at((corner_x - a.x) / d.x);
+        }
+        at((yt - a.y) / d.y);
+        best
+    }
+
+    /// Signed distance from `p` to the skin in the axial plane at `p.z` (> 0 outside), mm: the exact distance to
+    /// the skin polygon interpolated between the two rings around `p.z` when within 150 mm of the skin (radially),
+    /// else the radial distance; `None` more than `body_extend_mm` beyond the scanned z range.
+    pub fn skin_distance(&self, p: &Point3<f64>) -> Option<f64> {
+        let (z0, z1) = self.body.z_range()?;
+        let ext = self.cfg.body_extend_mm;
+        if p.z < z0 - ext || p.z > z1 + ext {
+            return None;
+        }
+        // Beyond the scan the end rings continue as prisms (`body_extend_mm`).
+        let p = &Point3::new(p.x, p.y, p.z.clamp(z0, z1));
+        let rc = self.body.radial_clearance([p.x, p.y, p.z])?;
+        if rc.abs() > 150.0 {
+            return Some(rc);
+        }
+        let rings = &self.body.rings;
+        let i = rings.partition_point(|r| r.z <= p.z).clamp(1, rings.len().max(2) - 1).min(rings.len() - 1);
+        let (r0, r1) = if rings.len() == 1 { (&rings[0], &rings[0]) } else { (&rings[i - 1], &rings[i]) };
+        let t = if r1.z > r0.z { ((p.z - r0.z) / (r1.z - r0.z)).clamp(0.0, 1.0) } else { 0.0 };
+        let n = r0.radius_mm.len().min(r1.radius_mm.len());
+        let c = [r0.centre[0] * (1.0 - t) + r1.centre[0] * t, r0.centre[1] * (1.0 - t) + r1.centre[1] * t];
+        let vert = |k: usize| {
+            let k = k % n;
+            let (s, co) = self.ray_dirs[k];
+            let r = r0.radius_mm[k] * (1.0 - t) + r1.radius_mm[k] * t;
+            (c[0] + r * co, c[1] + r * s)
+        };
+        let mut d2 = f64::INFINITY;
+        let mut prev = vert(0);
+        for k in 1..=n {
+            let cur = vert(k);
+            let (ex, ey) = (cur.0 - prev.0, cur.1 - prev.1);
+            let l2 = ex * ex + ey * ey;
+            let u = if l2 > 0.0 { (((p.x - prev.0) * ex + (p.y - prev.1) * ey) / l2).clamp(0.0, 1.0) } else { 0.0 };
+            let (qx, qy) = (prev.0 + ex * u - p.x, prev.1 + ey * u - p.y);
+            d2 = d2.min(qx * qx + qy * qy);
+            prev = cur;
+        }
+        Some(d2.sqrt().copysign(rc))
+    }
+
+    /// Preferred elevation at a target.
+    pub fn beta0(&self, kind: TargetKind) -> f64 {
+        match kind {
+            TargetKind::Lad => self.beta_lad,
+            TargetKind::Lima => self.beta_lima,
+        }
+    }
+
+    /// Requested approach at target `p` for ports with midpoint `mid`.
+    pub fn approach(&self, p: &Point3<f64>, kind: TargetKind, mid: &Point3<f64>) -> Vector3<f64> {
+        let d = (p - mid).normalize();
+        let tissue = match kind {
+            TargetKind::Lima => Vector3::new(0.0, -self.cfg.approach_tilt_lima, 0.0),
+            TargetKind::Lad => Vector3::new(0.0, self.cfg.approach_tilt_lad, 0.0),
+        };
+        (d + tissue).normalize()
+    }
+}
+
+fn validate(cfg: &PlanConfig) -> Result<(), PlanError> {
+    let bad = |field: &'static str, value: f64, reason: &'static str| {
+        Err(PlanError::Config { field, value: value.to_string(), reason })
+    };
+    for (f, v) in [
+        ("w_cgci", cfg.w_cgci),
+        ("w_clearance", cfg.w_clearance),
+        ("w_manipulation", cfg.w_manipulation),
+        ("w_elevation", cfg.w_elevation),
+    ] {
+        if !(v >= 0.0 && v.is_finite()) {
+            return bad(f, v, "weights must be finite and non-negative");
+        }
+    }
+    for (f, v) in [
+        ("gamma_fp", cfg.gamma_fp),
+        ("gamma_fo", cfg.gamma_fo),
+        ("clearance_reference_mm", cfg.clearance_reference_mm),
+        ("smooth_margin", cfg.smooth_margin),
+        ("smooth_angle_rad", cfg.smooth_angle_rad),
+        ("smooth_mm", cfg.smooth_mm),
+    ] {
+        if !(v > 0.0 && v.is_finite()) {
+            return bad(f, v, "must be positive");
+        }
+    }
+    if !(cfg.max_deflection_deg > 0.0 && cfg.max_deflection_deg <= 90.0) {
+        return bad("max_deflection_deg", cfg.max_deflection_deg, "Omega must be in (0, 90] deg");
+    }
+    if cfg.restarts == 0 {
+        return bad("restarts", 0.0, "at least one start per pair");
+    }
+    if cfg.body_samples_per_capsule < 2 {
+        return bad("body_samples_per_capsule", cfg.body_samples_per_capsule as f64, "at least the two ends");
+    }
+    if let Some(u) = cfg.insertion_unit_mm {
+        if !(u > 0.0 && u.is_finite()) {
+            return bad("insertion_unit_mm", u, "must be positive");
+        }
+    }
+    Ok(())
+}
+
+/// Normalised quaternion from `x[i..i + 4]` (w, x, y, z); identity when the slice is (near) zero.
+pub fn quat(x: &[f64]) -> UnitQuaternion<f64> {
+    let q = Quaternion::new(x[0], x[1], x[2], x[3]);
+    if q.norm() < 1e-12 {
+        return UnitQuaternion::identity();
+    }
+    UnitQuaternion::from_quaternion(q)
+}
+
+impl<'a> PairScene<'a> {
+    /// The two ports for `x` (right, left).
+    pub fn ports(&self, x: &[f64]) -> (PortPose, PortPose) {
+        let mk = |c: &IcsCurve, u: f64, q: &[f64]| {
+            let u = u.clamp(0.0, 1.0);
+            PortPose {
+                position_mm: Point3::from(v3(c.point(u))),
+                orientation: quat(q),
+                inward_normal: -v3(c.normal(u)),
+            }
+        };
+        (mk(self.right, x[0], &x[2..6]), mk(self.left, x[1], &x[6..10]))
+    }
+
+    /// Body and table margins of one posed arm: (smallest skin clearance, samples outside the scan, table margin).
+    fn body_arm(&self, g: &PosedGeometry, body: &mut SmoothMax, table: &mut SmoothMax) -> ((f64, usize), f64) {
+        let p = self.problem;
+        let need = p.cfg.body_margin_mm + p.cfg.body_buffer_mm;
+        let n = p.cfg.body_samples_per_capsule;
+        let mut min_clear = f64::INFINITY;
+        let mut unchecked = 0;
+        let mut table_min = f64::INFINITY;
+        let mut check = |pt: &Point3<f64>, r: f64, min_clear: &mut f64, unchecked: &mut usize| match p.skin_distance(pt)
+        {
+            Some(rc) => {
+                let m = rc - r;
+                *min_clear = min_clear.min(m);
+                body.push(need - m);
+            }
+            None => *unchecked += 1,
+        };
+        let mut tab = |d: f64, table_min: &mut f64| {
+            *table_min = table_min.min(d);
+            table.push(p.cfg.table_margin_mm - d);
+        };
+        for c in g.capsules() {
+            for s in 0..n {
+                let t = s as f64 / (n - 1) as f64;
+                let pt = c.a + (c.b - c.a) * t;
+                check(&pt, c.radius, &mut min_clear, &mut unchecked);
+            }
+            tab(p.segment_table_distance(&c.a, &c.b) - c.radius, &mut table_min);
+        }
+        for s in g.spheres() {
+            check(&s.center, s.radius, &mut min_clear, &mut unchecked);
+            tab(p.table_distance(&s.center) - s.radius, &mut table_min);
+        }
+        ((min_clear, unchecked), table_min)
+    }
+
+    /// Evaluates everything at `x`, filling `work` (one entry per target).
+    pub fn evaluate(&self, x: &[f64], work: &mut Vec<TargetWork>) -> Values {
+        let p = self.problem;
+        let cfg = &p.cfg;
+        let (pr, pl) = self.ports(x);
+        let (rpose, lpose) = (pr.pose(), pl.pose());
+        let mid = nalgebra::center(&pr.position_mm, &pl.position_mm);
+        let mut lim = [SmoothMax::new(cfg.smooth_margin), SmoothMax::new(cfg.smooth_margin)];
+        let mut defl = [SmoothMax::new(cfg.smooth_angle_rad), SmoothMax::new(cfg.smooth_angle_rad)];
+        let mut clear = SmoothMax::new(cfg.smooth_mm);
+        let mut soft_c = SmoothMax::new(cfg.smooth_mm);
+        let mut body = [SmoothMax::new(cfg.smooth_mm), SmoothMax::new(cfg.smooth_mm)];
+        let mut table = [SmoothMax::new(cfg.smooth_mm), SmoothMax::new(cfg.smooth_mm)];
+        let mut gr = PosedGeometry::default();
+        let mut gl = PosedGeometry::default();
+        let (mut fp, mut fo) = ([0.0; 2], [0.0; 2]);
+        let (mut manip_sq, mut elev_sq) = (0.0, 0.0);
+        work.clear();
+        let nt = p.targets.len() as f64;
+        for (pos, kind) in &p.targets {
+            let approach = p.approach(pos, *kind, &mid);
+            let t = Target { position_mm: *pos, approach, kind: *kind };
+            let er = PairEvaluator::evaluate_arm(&p.model, &pr, &rpose, &t, &p.settings, &mut gr);
+            let el = PairEvaluator::evaluate_arm(&p.model, &pl, &lpose, &t, &p.settings, &mut gl);
+            let beta0 = p.beta0(*kind);
+            let mut tw = TargetWork {
+                right: er,
+                left: el,
+                approach,
+                distance_mm: f64::NAN,
+                manipulation_rad: f64::NAN,
+                body_right: (f64::NAN, 0),
+                body_left: (f64::NAN, 0),
+                table_right: f64::NAN,
+                table_left: f64::NAN,
+            };
+            for (a, e) in [(0usize, &er), (1usize, &el)] {
+                if e.solved {
+                    lim[a].push(-e.limits.worst_margin_normalised);
+                    defl[a].push(e.deflection_rad - p.omega);
+                    fp[a] += e.kfp.min(KAPPA_CAP);
+                    fo[a] += e.kfo.min(KAPPA_CAP);
+                    elev_sq += (e.elevation_rad - beta0).powi(2);
+                } else {
+                    let port = if a == 0 { &pr } else { &pl };
+                    let dist = (pos - port.position_mm).norm();
+                    let over = match e.error {
+                        Some(IkError::Unreachable { .. }) => (dist - p.reach_mm) / p.insertion_range_mm,
+                        _ => 0.0,
+                    };
+                    lim[a].push(over.max(0.0) + 1e-3);
+                    defl[a].push(PI - p.omega);
+                    fp[a] += KAPPA_CAP;
+                    fo[a] += KAPPA_CAP;
+                    elev_sq += PI * PI;
+                }
+            }
+            if er.solved && el.solved {
+                let d = collision::min_distance(&gr, &gl);
+                let m = manipulation_angle(&er.shaft, &el.shaft);
+                tw.distance_mm = d;
+                tw.manipulation_rad = m;
+                clear.push(cfg.min_clearance_mm - d);
+                soft_c.push(-d);
+                manip_sq += (m - p.alpha0).powi(2);
+            } else {
+                clear.push(cfg.min_clearance_mm + 100.0);
+                soft_c.push(100.0);
+                manip_sq += PI * PI;
+            }
+            if er.solved {
+                let (bc, tm) = self.body_arm(&gr, &mut body[0], &mut table[0]);
+                tw.body_right = bc;
+                tw.table_right = tm;
+            }
+            if el.solved {
+                let (bc, tm) = self.body_arm(&gl, &mut body[1], &mut table[1]);
+                tw.body_left = bc;
+                tw.table_left = tm;
+            }
+            work.push(tw);
+        }
+        let mut v = Values::default();
+        for a in 0..2 {
+            fp[a] /= nt;
+            fo[a] /= nt;
+        }
+        v.fp = fp;
+        v.fo = fo;
+        v.cgci_right = cgci(fp[0], fo[0], cfg.gamma_fp, cfg.gamma_fo);
+        v.cgci_left = cgci(fp[1], fo[1], cfg.gamma_fp, cfg.gamma_fo);
+        v.cgci = 0.5 * (v.cgci_right + v.cgci_left);
+        v.clearance_mm = -soft_c.hard();
+        v.clearance_smooth_mm = -soft_c.value();
+        v.manip_sq = manip_sq / nt;
+        v.elev_sq = elev_sq / (2.0 * nt);
+        v.f = cfg.w_cgci * v.cgci / p.cgci_iso - cfg.w_clearance * v.clearance_smooth_mm / cfg.clearance_reference_mm
+            + cfg.w_manipulation * v.manip_sq
+            + cfg.w_elevation * v.elev_sq;
+        let qn = |s: &[f64]| s.iter().map(|c| c * c).sum::<f64>() - 1.0;
+        v.eq = [qn(&x[2..6]), qn(&x[6..10])];
+        let aggs = [&lim[0], &lim[1], &defl[0], &defl[1], &clear, &body[0], &body[1], &table[0], &table[1]];
+        for (i, a) in aggs.iter().enumerate() {
+            // An empty family (e.g. every body sample outside the scan) constrains nothing.
+            let (s, h) = if a.sum == 0.0 { (-1.0, -1.0) } else { (a.value(), a.hard()) };
+            v.ineq[i] = s;
+            v.hard[i] = h;
+        }
+        v
+    }
+
+    /// Seeded start `index` of this pair: u uniform in [0, 1]; each base orientation aims the home shaft at the
+    /// targets' centroid, turned by a uniform roll about it and tilted by up to `start_tilt_deg` about a random axis.
+    pub fn start(&self, seed: u64, stream: u64) -> Vec<f64> {
+        let p = self.problem;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(stream);
+        let mut x = vec![0.0; N_VAR];
+        x[0] = rng.random_range(0.0..1.0);
+        x[1] = rng.random_range(0.0..1.0);
+        for (a, c) in [(0usize, self.right), (1usize, self.left)] {
+            let u = x[a];
+            let pos = Point3::from(v3(c.point(u)));
+            let roll = rng.random_range(-PI..PI);
+            let aim = PortPose::aimed_at(&p.model, pos, p.centroid, -v3(c.normal(u)), roll);
+            let axis =
+                Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0f64));
+            let ang = rng.random_range(0.0..1.0) * p.cfg.start_tilt_deg.to_radians();
+            let tilt = match Unit::try_new(axis, 1e-9) {
+                Some(ax) => UnitQuaternion::from_axis_angle(&ax, ang),
+                None => UnitQuaternion::identity(),
+            };
+            let q = tilt * aim.orientation;
+            let qc = q.quaternion();
+            let o = 2 + 4 * a;
+            x[o..o + 4].copy_from_slice(&[qc.w, qc.i, qc.j, qc.k]);
+        }
+        x
+    }
+}
+
+/// Cached state of [`PairNlp`]: one value evaluation and one derivative evaluation.
+#[derive(Debug)]
+struct Cache {
+    work: Vec<TargetWork>,
+    x: [f64; N_VAR],
+    vals: Option<Values>,
+    jx: [f64; N_VAR],
+    jvalid: bool,
+    grad: [f64; N_VAR],
+    jeq: [f64; N_EQ * N_VAR],
+    jin: [f64; N_IN * N_VAR],
+}
+
+/// The NLP of one pair for [`sqp::solve`]: objective and constraints come from one evaluation (cached by `x`), and
+/// the gradient and Jacobians from one finite-difference sweep (central, second-order one-sided at the bounds of u).
+#[derive(Debug)]
+pub struct PairNlp<'a> {
+    pub scene: PairScene<'a>,
+    cache: RefCell<Cache>,
+}
+
+const FD_STEP: f64 = 6.0554544523933395e-6; // cbrt(eps)
+
+impl<'a> PairNlp<'a> {
+    pub fn new(scene: PairScene<'a>) -> Self {
+        let cap = scene.problem.targets.len();
+        PairNlp {
+            scene,
+            cache: RefCell::new(Cache {
+                work: Vec::with_capacity(cap),
+                x: [f64::NAN; N_VAR],
+                vals: None,
+                jx: [f64::NAN; N_VAR],
+                jvalid: false,
+                grad: [0.0; N_VAR],
+                jeq: [0.0; N_EQ * N_VAR],
+                jin: [0.0; N_IN * N_VAR],
+            }),
+        }
+    }
+
+    /// Values at `x` (cached).
+    pub fn values(&self, x: &[f64]) -> Values {
+        let mut c = self.cache.borrow_mut();
+        if let Some(v) = c.vals {
+            if c.x[..] == x[..] {
+                return v;
+            }
+        }
+        let v = self.scene.evaluate(x, &mut c.work);
+        c.x.copy_from_slice(x);
+        c.vals = Some(v);
+        v
+    }
+
+    fn derivatives(&self, x: &[f64]) {
+        {
+            let c = self.cache.borrow();
+            if c.jvalid && c.jx[..] == x[..] {
+                return;
+            }
+        }
+        let f0 = self.values(x);
+        let mut grad = [0.0; N_VAR];
+        let mut jeq = [0.0; N_EQ * N_VAR];
+        let mut jin = [0.0; N_IN * N_VAR];
+        let mut xs = [0.0; N_VAR];
+        xs.copy_from_slice(x);
+        let (lo, hi) = bounds();
+        for k in 0..N_VAR {
+            let h = FD_STEP * x[k].abs().max(1.0);
+            // (offset 1, offset 2, combine) for central / forward / backward stencils.
+            let (s1, s2, kind) = if x[k] - h < lo[k] {
+                (h, 2.0 * h, 1)
+            } else if x[k] + h > hi[k] {
+                (-h, -2.0 * h, 2)
+            } else {
+                (h, -h, 0)
+            };
+            xs[k] = x[k] + s1;
+            let v1 = self.values(&xs);
+            xs[k] = x[k] + s2;
+            let v2 = self.values(&xs);
+            xs[k] = x[k];
+            let d = |a0: f64, a1: f64, a2: f64| match kind {
+                0 => (a1 - a2) / (2.0 * h),
+                1 => (-3.0 * a0 + 4.0 * a1 - a2) / (2.0 * h),
+                _ => (3.0 * a0 - 4.0 * a1 + a2) / (2.0 * h),
+            };
+            grad[k] = d(f0.f, v1.f, v2.f);
+            for i in 0..N_EQ {
+                jeq[i * N_VAR + k] = d(f0.eq[i], v1.eq[i], v2.eq[i]);
+            }
+            for i in 0..N_IN {
+                jin[i * N_VAR + k] = d(f0.ineq[i], v1.ineq[i], v2.ineq[i]);
+            }
+        }
+        let mut c = self.cache.borrow_mut();
+        c.jx.copy_from_slice(x);
+        c.jvalid = true;
+        c.grad = grad;
+        c.jeq = jeq;
+        c.jin = jin;
+    }
+}
+
+/// Variable bounds: u in [0, 1], quaternion components in [-2, 2].
+pub fn bounds() -> ([f64; N_VAR], [f64; N_VAR]) {
+    let mut lo = [-2.0; N_VAR];
+    let mut hi = [2.0; N_VAR];
+    lo[0] = 0.0;
+    lo[1] = 0.0;
+    hi[0] = 1.0;
+    hi[1] = 1.0;
+    (lo, hi)
+}
+
+impl Nlp for PairNlp<'_> {
+    fn dims(&self) -> NlpDims {
+        NlpDims { n: N_VAR, n_eq: N_EQ, n_in: N_IN }
+    }
+    fn bounds(&self, lo: &mut [f64], hi: &mut [f64]) {
+        let (l, h) = bounds();
+        lo.copy_from_slice(&l);
+        hi.copy_from_slice(&h);
+    }
+    fn objective(&self, x: &[f64]) -> f64 {
+        self.values(x).f
+    }
+    fn constraints(&self, x: &[f64], eq: &mut [f64], ineq: &mut [f64]) {
+        let v = self.values(x);
+        eq.copy_from_slice(&v.eq);
+        ineq.copy_from_slice(&v.ineq);
+    }
+    fn gradient(&self, x: &[f64], grad: &mut [f64]) -> bool {
+        self.derivatives(x);
+        grad.copy_from_slice(&self.cache.borrow().grad);
+        true
+    }
+    fn jacobian(&self, x: &[f64], jac_eq: &mut [f64], jac_in: &mut [f64]) -> bool {
+        self.derivatives(x);
+        let c = self.cache.borrow();
+        jac_eq.copy_from_slice(&c.jeq);
+        jac_in.copy_from_slice(&c.jin);
+        true
+    }
+}
+
+/// Tolerance on `| |Q| - 1 |` for a plan to count as feasible.
+pub const QUAT_TOL: f64 = 1e-6;
+
+/// Whether hard values and the quaternion norms are feasible; the worst violation and its constraint name.
+pub fn hard_feasibility(v: &Values, x: &[f64], tol: f64) -> (bool, f64, String) {
+    let mut worst = f64::NEG_INFINITY;
+    let mut name = String::new();
+    for (i, h) in v.hard.iter().enumerate() {
+        if *h > worst {
+            worst = *h;
+            name = CONSTRAINT_NAMES[i].to_string();
+        }
+    }
+    for (i, o) in [2usize, 6].iter().enumerate() {
+        let n = x[*o..*o + 4].iter().map(|c| c * c).sum::<f64>().sqrt();
+        if (n - 1.0).abs() - QUAT_TOL > worst {
+            worst = (n - 1.0).abs() - QUAT_TOL;
+            name = format!("unit_quaternion_{}", if i == 0 { "right" } else { "left" });
+        }
+    }
+    let ok = worst <= tol && v.f.is_finite();
+    (ok, worst.max(0.0), name)
+}
+
+fn sqp_options(cfg: &PlanConfig) -> SqpOptions {
+    SqpOptions {
+        max_iterations: cfg.max_iterations,
+        tol_feasibility: cfg.tol_feasibility,
+        tol_stationarity: cfg.tol_stationarity,
+        tol_complementarity: cfg.tol_stationarity,
+        ..SqpOptions::default()
+    }
+}
+
+/// The stream of start `start` of pair `pair`.
+pub fn stream_of(pair: usize, start: usize) -> u64 {
+    (pair as u64) << 32 | start as u64
+}
+
+/// Everything [`plan`] needs besides the anatomy.
+#[derive(Debug, Clone)]
+pub struct RobotInput {
+    pub model: RobotModel,
+    pub origin: String,
+    pub toml: String,
+}
+
+/// One start's raw result.
+#[derive(Debug, Clone)]
+struct RunOut {
+    restart: Restart,
+    evals: (usize, usize),
+}
+
+/// Plans a CABG procedure on `anatomy`: every candidate pair, ranked, the winner verified.
+pub fn plan(anatomy: &Anatomy, robot: &RobotInput, cfg: &PlanConfig, procedure: &str) -> Result<Plan, PlanError> {
+    let problem = Problem::new(anatomy, robot.model.clone(), cfg)?;
+    let mut warnings = Vec::new();
+    let fitted: Vec<u8> = anatomy.ics.iter().filter(|c| c.side == Side::Left).map(|c| c.number).collect();
+    let mut pairs_ics = Vec::new();
+    let mut missing = Vec::new();
+    for &i in &cfg.right_ics {
+        for &j in &cfg.left_ics {
+            match (anatomy.ics(Side::Left, i), anatomy.ics(Side::Left, j)) {
+                (Some(r), Some(l)) if i < j => pairs_ics.push((i, j, r, l)),
+                (r, l) => {
+                    for (k, c) in [(i, r.is_none()), (j, l.is_none())] {
+                        if c && !missing.contains(&k) {
+                            missing.push(k);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    if !missing.is_empty() {
+        warnings.push(format!("left ICS {missing:?} not fitted: pairs using them are not planned"));
+    }
+    if pairs_ics.is_empty() {
+        return Err(PlanError::NoCandidates { missing, fitted });
+    }
+    let scenes: Vec<PairScene> =
+        pairs_ics.iter().map(|&(_, _, r, l)| PairScene { problem: &problem, right: r, left: l }).collect();
+    let opts = sqp_options(cfg);
+    let jobs: Vec<(usize, usize)> = (0..scenes.len()).flat_map(|p| (0..cfg.restarts).map(move |s| (p, s))).collect();
+    let runs: Vec<RunOut> = jobs
+        .par_iter()
+        .map(|&(p, s)| {
+            let scene = scenes[p];
+            let stream = stream_of(p, s);
+            let x0 = scene.start(cfg.seed, stream);
+            let nlp = PairNlp::new(scene);
+            let res = sqp::solve(&nlp, &x0, &opts);
+            let (x, status, iterations, evals) = match &res {
+                Ok(r) => (
+                    r.x.clone(),
+                    format!("{:?}", r.status),
+                    r.iterations,
+                    (r.evaluations.objective, r.evaluations.constraints),
+                ),
+                Err(e) => (x0.clone(), format!("error: {e}"), 0, (0, 0)),
+            };
+            let v = scene.evaluate(&x, &mut Vec::with_capacity(problem.targets.len()));
+            let (feasible, max_violation, _) = hard_feasibility(&v, &x, cfg.tol_feasibility);
+            RunOut {
+                restart: Restart {
+                    index: s,
+                    seed: cfg.seed,
+                    stream,
+                    x0,
+                    x,
+                    status,
+                    iterations,
+                    objective: v.f,
+                    max_violation,
+                    feasible,
+                },
+                evals,
+            }
+        })
+        .collect();
+    let mut pairs = Vec::new();
+    let mut solver = SolverRecord {
+        name: "portplan::optim::sqp (damped BFGS, clarabel QP subproblems, l1 merit, elastic mode)".into(),
+        options: opts.clone(),
+        n_starts: runs.len(),
+        n_feasible_starts: 0,
+        total_iterations: 0,
+        total_objective_evaluations: 0,
+        total_constraint_evaluations: 0,
+    };
+    for (pi, scene) in scenes.iter().enumerate() {
+        let restarts: Vec<Restart> =
+            runs.iter().filter(|r| r.restart.stream >> 32 == pi as u64).map(|r| r.restart.clone()).collect();
+        for r in runs.iter().filter(|r| r.restart.stream >> 32 == pi as u64) {
+            solver.total_iterations += r.restart.iterations;
+            solver.total_objective_evaluations += r.evals.0;
+            solver.total_constraint_evaluations += r.evals.1;
+        }
+        let feas: Vec<&Restart> = restarts.iter().filter(|r| r.feasible).collect();
+        solver.n_feasible_starts += feas.len();
+        let chosen = feas
+            .iter()
+            .copied()
+            .min_by(|a, b| a.objective.total_cmp(&b.objective))
+            .or_else(|| restarts.iter().min_by(|a, b| a.max_violation.total_cmp(&b.max_violation)));
+        let solution = chosen.map(|r| solution(scene, &r.x, cfg.tol_feasibility));
+        let spread = (!feas.is_empty()).then(|| {
+            let objs: Vec<f64> = feas.iter().map(|r| r.objective).collect();
+            let n = objs.len() as f64;
+            let mean = objs.iter().sum::<f64>() / n;
+            let best = objs.iter().copied().fold(f64::INFINITY, f64::min);
+            let range = |i: usize| {
+                let v = feas.iter().map(|r| r.x[i]);
+                [v.clone().fold(f64::INFINITY, f64::min), v.fold(f64::NEG_INFINITY, f64::max)]
+            };
+            Spread {
+                objective_min: best,
+                objective_max: objs.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+                objective_std: (objs.iter().map(|o| (o - mean).powi(2)).sum::<f64>() / n).sqrt(),
+                u_right_range: range(0),
+                u_left_range: range(1),
+                n_at_best: objs.iter().filter(|o| **o - best <= 1e-3).count(),
+            }
+        });
+        let violated = if feas.is_empty() {
+            chosen.map(|r| {
+                let v = scene.evaluate(&r.x, &mut Vec::new());
+                let (_, worst, name) = hard_feasibility(&v, &r.x, cfg.tol_feasibility);
+                let unit = CONSTRAINT_NAMES.iter().position(|n| *n == name).map(|i| CONSTRAINT_UNITS[i]).unwrap_or("");
+                format!("{name} violated by {worst:.4} ({unit}) at the least-violating of {} starts", restarts.len())
+            })
+        } else {
+            None
+        };
+        pairs.push(PairResult {
+            right_ics: pairs_ics[pi].0,
+            left_ics: pairs_ics[pi].1,
+            rank: None,
+            feasible: !feas.is_empty(),
+            overall_index: None,
+            violated,
+            solution,
+            n_feasible_starts: feas.len(),
+            restarts,
+            spread,
+        });
+    }
+    // Rank: feasible pairs by objective, then infeasible ones by violation (stable order otherwise).
+    pairs.sort_by(|a, b| match (a.feasible, b.feasible) {
+        (true, false) => std::cmp::Ordering::Less,
+        (false, true) => std::cmp::Ordering::Greater,
+        (true, true) => objective_of(a).total_cmp(&objective_of(b)),
+        (false, false) => std::cmp::Ordering::Equal,
+    });
+    let feasible_objs: Vec<f64> = pairs.iter().filter(|p| p.feasible).map(objective_of).collect();
+    let (ubest, uworst) = (
+        feasible_objs.iter().copied().fold(f64::INFINITY, f64::min),
+        feasible_objs.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+    );
+    for (k, p) in pairs.iter_mut().enumerate() {
+        if p.feasible {
+            p.rank = Some(k + 1);
+            let u = objective_of(p);
+            p.overall_index = Some(if uworst > ubest { (uworst - u) / (uworst - ubest) } else { 1.0 });
+        }
+    }
+    let best = pairs.first().filter(|p| p.feasible).map(|_| 0);
+    let verification = best.and_then(|b| pairs[b].solution.as_ref()).map(|s| verify(&problem, s));
+    if best.is_none() {
+        warnings.push("no candidate pair has a feasible solution".into());
+    }
+    if let Some(s) = best.and_then(|b| pairs[b].solution.as_ref()) {
+        let unchecked: usize = s.targets.iter().map(|t| t.right.unchecked_samples + t.left.unchecked_samples).sum();
+        if unchecked > 0 {
+            warnings.push(format!(
+                "{unchecked} arm sample point(s) of the chosen plan lie outside the scanned body range and were not checked against the skin"
+            ));
+        }
+    }
+    Ok(Plan {
+        format_version: PLAN_FORMAT_VERSION,
+        procedure: procedure.to_string(),
+        config: cfg.clone(),
+        seed: cfg.seed,
+        robot: robot_record(&problem, robot),
+        targets: problem
+            .targets
+            .iter()
+            .map(|(p, k)| TargetRecord {
+                kind: *k,
+                position_mm: [p.x, p.y, p.z],
+                elevation_preferred_rad: problem.beta0(*k),
+            })
+            .collect(),
+        pairs,
+        best,
+        verification,
+        solver,
+        objective_definition: OBJECTIVE_DEFINITION.into(),
+        warnings,
+    })
+}
+
+/// The objective's definition as recorded in plan.json.
+pub const OBJECTIVE_DEFINITION: &str = "U = w_cgci * CGCI / (3 (gamma_fp + gamma_fo)) - w_clearance * C_s / \
+clearance_reference_mm + w_manipulation * mean_k (alpha_k - alpha_0)^2 + w_elevation * mean_{k,arm} (beta - \
+beta_0(k))^2, minimised; CGCI = mean over both arms of gamma_fp FPGCI + gamma_fo FOGCI (means over the targets of \
+the Frobenius condition numbers, insertion in units of insertion_unit_mm, capped at 1000); C_s = smooth minimum \
+(-smooth_mm ln sum exp(-d_k / smooth_mm)) of the inter-arm distances d_k (eq. 8), mm; angles in rad. Constraints \
+h <= 0 aggregate targets by log-sum-exp smooth maxima (>= the hard maximum).";
+
+fn objective_of(p: &PairResult) -> f64 {
+    p.solution.as_ref().map(|s| s.objective).unwrap_or(f64::INFINITY)
+}
+
+fn robot_record(p: &Problem, r: &RobotInput) -> RobotRecord {
+    let m = &p.model;
+    RobotRecord {
+        name: m.name.clone(),
+        description: m.description.clone(),
+        source: m.source.clone(),
+        origin: r.origin.clone(),
+        toml_sha256: crate::pipeline::hash_parts(&[r.toml.as_bytes()]),
+        toml: r.toml.clone(),
+        joints: m
+            .joints
+            .iter()
+            .map(|j| JointRecord {
+                name: j.name.clone(),
+                role: format!("{:?}", j.role),
+                prismatic: j.kind == JointKind::Prismatic,
+                min: j.min,
+                max: j.max,
+            })
+            .collect(),
+        collision: m.collision.clone(),
+        insertion_unit_mm: p.settings.insertion_unit_mm,
+    }
+}
+
+fn arr(p: &Point3<f64>) -> [f64; 3] {
+    [p.x, p.y, p.z]
+}
+
+fn arm_result(
+    model: &RobotModel,
+    e: &ArmTargetEval,
+    approach: &Vector3<f64>,
+    body: (f64, usize),
+    table: f64,
+) -> ArmResult {
+    let n = model.dof();
+    ArmResult {
+        solved: e.solved,
+        within_limits: e.solved && e.error.is_none(),
+        q: e.q.as_slice()[..n].to_vec(),
+        approach: [approach.x, approach.y, approach.z],
+        worst_joint: model.joints.get(e.limits.worst_joint).map(|j| j.name.clone()).unwrap_or_default(),
+        worst_margin_normalised: e.limits.worst_margin_normalised,
+        kfp: e.kfp,
+        kfo: e.kfo,
+        elevation_rad: e.elevation_rad,
+        elevation_deg: e.elevation_rad.to_degrees(),
+        deflection_rad: e.deflection_rad,
+        deflection_deg: e.deflection_rad.to_degrees(),
+        body_clearance_mm: body.0.is_finite().then_some(body.0),
+        unchecked_samples: body.1,
+        table_clearance_mm: table,
+        tip_error_mm: e.tip_error_mm,
+    }
+}
+
+/// Signed distance along `c` from its crossing with `line` to `u`, mm (+ = lateral).
+pub fn from_line(c: &IcsCurve, line: &str, u: f64) -> Option<f64> {
+    c.crossings.iter().find(|x| x.line == line && x.miss_mm < 15.0).map(|x| (u - x.u) * c.length_mm)
+}
+
+fn guideline(arm: &str, from_aal: Option<f64>, from_mcl: Option<f64>, active: &str) -> String {
+    let why = if active.is_empty() {
+        "no constraint is active there: the objective's trade-off (dexterity, clearance, angles) puts it there"
+            .to_string()
+    } else {
+        format!("constraints active at the optimum: {active}")
+    };
+    match (arm, from_aal, from_mcl) {
+        ("right", Some(a), _) if a.abs() <= 10.0 => "on the anterior axillary line, as the guideline recommends".into(),
+        ("right", Some(a), _) => format!(
+            "{:.1} cm {} the anterior axillary line, where the guideline puts the right port; {why}",
+            a.abs() / 10.0,
+            if a < 0.0 { "medial to" } else { "lateral to" }
+        ),
+        ("left", Some(a), Some(m)) if a <= 10.0 && m >= -10.0 => {
+            "between the nipple (midclavicular) line and the anterior axillary line, as the guideline recommends".into()
+        }
+        ("left", Some(a), _) if a > 10.0 => format!(
+            "{:.1} cm lateral to the anterior axillary line, outside the guideline's nipple-line-to-AAL range; {why}",
+            a / 10.0
+        ),
+        ("left", _, Some(m)) if m < -10.0 => format!(
+            "{:.1} cm medial to the nipple line, outside the guideline's nipple-line-to-AAL range; {why}",
+            -m / 10.0
+        ),
+        _ => format!("the ICS curve does not cross the guideline's reference lines here; {why}"),
+    }
+}
+
+/// The full record of a solution at `x`.
+pub fn solution(scene: &PairScene, x: &[f64], tol: f64) -> Solution {
+    let p = scene.problem;
+    let cfg = &p.cfg;
+    let mut work = Vec::with_capacity(p.targets.len());
+    let v = scene.evaluate(x, &mut work);
+    let (feasible, _, _) = hard_feasibility(&v, x, tol);
+    let (pr, pl) = scene.ports(x);
+    let constraints: Vec<ConstraintRecord> = (0..N_IN)
+        .map(|i| ConstraintRecord {
+            name: CONSTRAINT_NAMES[i].into(),
+            unit: CONSTRAINT_UNITS[i].into(),
+            smooth: v.ineq[i],
+            hard: v.hard[i],
+            margin: -v.hard[i],
+            satisfied: v.hard[i] <= tol,
+        })
+        .chain((0..N_EQ).map(|i| {
+            let o = 2 + 4 * i;
+            let dev = (x[o..o + 4].iter().map(|c| c * c).sum::<f64>().sqrt() - 1.0).abs();
+            ConstraintRecord {
+                name: format!("unit_quaternion_{}", if i == 0 { "right" } else { "left" }),
+                unit: "| |Q| - 1 | (equality)".into(),
+                smooth: v.eq[i],
+                hard: dev,
+                margin: QUAT_TOL - dev,
+                satisfied: dev <= QUAT_TOL,
+            }
+        }))
+        .collect();
+    let active: Vec<String> = constraints
+        .iter()
+        .take(N_IN)
+        .filter(|c| c.margin < 0.02 * if c.unit.contains("mm") { 100.0 } else { 1.0 })
+        .map(|c| format!("{} (margin {:.3})", c.name, c.margin))
+        .collect();
+    let active = active.join(", ");
+    let ports = [("right", scene.right, &pr, x[0]), ("left", scene.left, &pl, x[1])]
+        .into_iter()
+        .map(|(arm, c, port, u)| {
+            let u = u.clamp(0.0, 1.0);
+            let q = port.orientation.quaternion();
+            let aal = from_line(c, "AAL", u);
+            let mcl = from_line(c, "MCL", u);
+            PortRecord {
+                arm: arm.into(),
+                ics: c.number,
+                u,
+                position_mm: arr(&port.position_mm),
+                orientation_wxyz: [q.w, q.i, q.j, q.k],
+                inward_normal: [port.inward_normal.x, port.inward_normal.y, port.inward_normal.z],
+                skin_point_mm: c.sample_near(u).skin_point,
+                description: c.describe(u),
+                from_aal_mm: aal,
+                from_mcl_mm: mcl,
+                guideline: guideline(arm, aal, mcl, &active),
+            }
+        })
+        .collect();
+    let targets = work
+        .iter()
+        .zip(&p.targets)
+        .map(|(w, (_, kind))| TargetResult {
+            kind: *kind,
+            right: arm_result(&p.model, &w.right, &w.approach, w.body_right, w.table_right),
+            left: arm_result(&p.model, &w.left, &w.approach, w.body_left, w.table_left),
+            manipulation_angle_rad: w.manipulation_rad,
+            manipulation_angle_deg: w.manipulation_rad.to_degrees(),
+            inter_arm_distance_mm: w.distance_mm,
+        })
+        .collect();
+    let m_norm = v.cgci / p.cgci_iso;
+    let c_norm = v.clearance_smooth_mm / cfg.clearance_reference_mm;
+    Solution {
+        x: x.to_vec(),
+        objective: v.f,
+        terms: ObjectiveTerms {
+            cgci: v.cgci,
+            m_normalised: m_norm,
+            clearance_mm: v.clearance_mm,
+            clearance_smooth_mm: v.clearance_smooth_mm,
+            c_normalised: c_norm,
+            manipulation_sq_dev: v.manip_sq,
+            elevation_sq_dev: v.elev_sq,
+            u1: cfg.w_cgci * m_norm,
+            u2: -cfg.w_clearance * c_norm,
+            u3: cfg.w_manipulation * v.manip_sq,
+            u4: cfg.w_elevation * v.elev_sq,
+        },
+        ports,
+        targets,
+        indices: Indices {
+            fpgci_right: v.fp[0],
+            fogci_right: v.fo[0],
+            fpgci_left: v.fp[1],
+            fogci_left: v.fo[1],
+            cgci_right: v.cgci_right,
+            cgci_left: v.cgci_left,
+            cgci: v.cgci,
+            clearance_mm: v.clearance_mm,
+        },
+        constraints,
+        feasible,
+    }
+}
+
+/// Skin points of the body model, LPS mm: every ray of every ring, plus copies of the first and last rings every
+/// 10 mm up to `extend_mm` beyond the scan (the prisms the planner assumes there).
+pub fn skin_points(body: &BodySurface, extend_mm: f64) -> Vec<Point3<f64>> {
+    let mut out = Vec::new();
+    let mut ring = |r: &crate::fit::surface::SkinRing, z: f64| {
+        let n = r.radius_mm.len();
+        for (i, rad) in r.radius_mm.iter().enumerate() {
+            let a = std::f64::consts::TAU * i as f64 / n as f64;
+            out.push(Point3::new(r.centre[0] + rad * a.cos(), r.centre[1] + rad * a.sin(), z));
+        }
+    };
+    for r in &body.rings {
+        ring(r, r.z);
+    }
+    let steps = (extend_mm / 10.0).ceil() as usize;
+    if let (Some(first), Some(last)) = (body.rings.first(), body.rings.last()) {
+        for k in 1..=steps {
+            let dz = (k as f64 * 10.0).min(extend_mm);
+            ring(first, first.z - dz);
+            ring(last, last.z + dz);
+        }
+    }
+    out
+}
+
+/// Point-in-polygon (even-odd ray casting) against the ring nearest `p` in z; `None` more than `extend_mm` beyond
+/// the rings' z range.
+pub fn inside_body_polygon(body: &BodySurface, p: &Point3<f64>, extend_mm: f64) -> Option<bool> {
+    let (z0, z1) = body.z_range()?;
+    if p.z < z0 - extend_mm || p.z > z1 + extend_mm {
+        return None;
+    }
+    let ring = body.rings.iter().min_by(|a, b| (a.z - p.z).abs().total_cmp(&(b.z - p.z).abs()))?;
+    let n = ring.radius_mm.len();
+    let pt = |i: usize| {
+        let a = std::f64::consts::TAU * (i % n) as f64 / n as f64;
+        (ring.centre[0] + ring.radius_mm[i % n] * a.cos(), ring.centre[1] + ring.radius_mm[i % n] * a.sin())
+    };
+    let mut inside = false;
+    for i in 0..n {
+        let (xi, yi) = pt(i);
+        let (xj, yj) = pt(i + 1);
+        if (yi > p.y) != (yj > p.y) && p.x < (xj - xi) * (p.y - yi) / (yj - yi) + xi {
+            inside = !inside;
+        }
+    }
+    Some(inside)
+}
+
+/// Exact distance from a segment to the table slab (see [`Problem::table_distance`]), by dense sampling refined
+/// with golden-section search on the (convex) distance along the segment.
+pub fn table_distance_capsule(problem: &Problem, a: &Point3<f64>, b: &Point3<f64>) -> f64 {
+    let f = |t: f64| problem.table_distance(&(a + (b - a) * t));
+    let (mut lo, mut hi) = (0.0f64, 1.0f64);
+    let g = 0.5 * (5f64.sqrt() - 1.0);
+    for _ in 0..60 {
+        let (m1, m2) = (hi - g * (hi - lo), lo + g * (hi - lo));
+        if f(m1) < f(m2) {
+            hi = m2;
+        } else {
+            lo = m1;
+        }
+    }
+    f(0.5 * (lo + hi)).min(f(0.0)).min(f(1.0))
+}
+
+/// Re-checks a solution without the optimiser's functions: IK within limits ([`ik::solve`], which enforces
+/// them) with every joint compared to its limits again, FK back to the target, the shaft direction from FK (wrist
+/// centre minus RCM) against Omega, the inter-arm distance through parry3d, the skin clearance by brute force over
+/// every skin point plus a point-in-polygon test of points along every capsule axis, the table, unit quaternions.
+pub fn verify(problem: &Problem, s: &Solution) -> Verification {
+    let m = &problem.model;
+    let cfg = &problem.cfg;
+    let ports: Vec<PortPose> = s
+        .ports
+        .iter()
+        .map(|p| {
+            let [w, i, j, k] = p.orientation_wxyz;
+            PortPose {
+                position_mm: Point3::from(v3(p.position_mm)),
+                orientation: UnitQuaternion::from_quaternion(Quaternion::new(w, i, j, k)),
+                inward_normal: v3(p.inward_normal),
+            }
+        })
+        .collect();
+    let skin = skin_points(problem.body, cfg.body_extend_mm);
+    let mut checks = Vec::new();
+    let mut worst_q = (f64::INFINITY, String::new());
+    let mut worst_tip: f64 = 0.0;
+    let mut worst_defl: f64 = f64::NEG_INFINITY;
+    let mut worst_clear = (f64::INFINITY, String::new());
+    let mut worst_body = (f64::INFINITY, String::new());
+    let mut worst_table = f64::INFINITY;
+    let mut inside_hits = 0usize;
+    let mut ik_failures = Vec::new();
+    let mut q_diff: f64 = 0.0;
+    let omega = cfg.max_deflection_deg.to_radians();
+    // The optimiser accepts constraint values up to `tol_feasibility` (in each constraint's unit); so does this.
+    let tol = cfg.tol_feasibility;
+    for (ti, ((pos, kind), tr)) in problem.targets.iter().zip(&s.targets).enumerate() {
+        let mid = nalgebra::center(&ports[0].position_mm, &ports[1].position_mm);
+        let approach = problem.approach(pos, *kind, &mid);
+        let mut geoms = Vec::new();
+        for (a, port) in ports.iter().enumerate() {
+            let arm = if a == 0 { "right" } else { "left" };
+            let pose = port.pose();
+            let local = IkTarget {
+                position: pose.inverse_transform_point(pos),
+                approach: Some(pose.inverse_transform_vector(&approach)),
+            };
+            // ik::solve enforces the limits exactly; a plan within `tol` of a limit is re-solved unchecked and judged
+            // on its margins below.
+            let sol = match ik::solve(m, &local) {
+                Ok(sol) => sol,
+                Err(e) => match ik::solve_unchecked(m, &local) {
+                    Ok(sol) => sol,
+                    Err(_) => {
+                        ik_failures.push(format!("{arm} arm, target {ti}: {e}"));
+                        continue;
+                    }
+                },
+            };
+            let recorded = if a == 0 { &tr.right.q } else { &tr.left.q };
+            for (i, j) in m.joints.iter().enumerate() {
+                let qi = sol.q[i];
+                let margin = (qi - j.min).min(j.max - qi) / (j.max - j.min);
+                if margin < worst_q.0 {
+                    worst_q = (margin, format!("{arm} arm {} at target {ti}", j.name));
+                }
+                if let Some(r) = recorded.get(i) {
+                    q_diff = q_diff.max((r - qi).abs());
+                }
+            }
+            let tip = pose * m.chain().tip(&sol.q);
+            worst_tip = worst_tip.max((tip.translation.vector - pos.coords).norm());
+            let rot = tip.rotation.matrix();
+            let jaw = rot.column(m.approach_axis).into_owned();
+            let wrist = tip.translation.vector - jaw * m.home.jaw_mm;
+            let shaft = (wrist - port.position_mm.coords).normalize();
+            let defl = shaft.dot(&port.inward_normal).clamp(-1.0, 1.0).acos();
+            worst_defl = worst_defl.max(defl);
+            let g = PosedGeometry::pose(m, &pose, &sol.q);
+            let d = collision::distance_to_points(&g, &skin);
+            if d < worst_body.0 {
+                worst_body = (d, format!("{arm} arm at target {ti}"));
+            }
+            for c in g.capsules() {
+                for k in 0..=10 {
+                    let pt = c.a + (c.b - c.a) * (k as f64 / 10.0);
+                    if inside_body_polygon(problem.body, &pt, cfg.body_extend_mm) == Some(true) {
+                        inside_hits += 1;
+                    }
+                }
+                worst_table = worst_table.min(table_distance_capsule(problem, &c.a, &c.b) - c.radius);
+            }
+            for sp in g.spheres() {
+                if inside_body_polygon(problem.body, &sp.center, cfg.body_extend_mm) == Some(true) {
+                    inside_hits += 1;
+                }
+                worst_table = worst_table.min(table_distance_capsule(problem, &sp.center, &sp.center) - sp.radius);
+            }
+            geoms.push(g);
+        }
+        if geoms.len() == 2 {
+            let d = collision::min_distance_parry(&geoms[0], &geoms[1]);
+            if d < worst_clear.0 {
+                worst_clear = (d, format!("target {ti}"));
+            }
+        }
+    }
+    let push = |checks: &mut Vec<Check>, name: &str, passed: bool, worst: f64, limit: f64, detail: String| {
+        checks.push(Check { name: name.into(), passed, worst, limit, detail })
+    };
+    push(
+        &mut checks,
+        "ik_within_limits",
+        ik_failures.is_empty() && worst_q.0 >= -tol,
+        worst_q.0,
+        0.0,
+        if ik_failures.is_empty() {
+            format!("smallest joint margin / range: {} ({})", worst_q.0, worst_q.1)
+        } else {
+            ik_failures.join("; ")
+        },
+    );
+    push(&mut checks, "fk_reaches_targets", worst_tip < 1e-6, worst_tip, 1e-6, "largest |FK(q) - target|, mm".into());
+    push(
+        &mut checks,
+        "joint_values_match_plan",
+        q_diff < 1e-6,
+        q_diff,
+        1e-6,
+        "largest difference between recomputed and recorded joint values".into(),
+    );
+    push(
+        &mut checks,
+        "deflection",
+        worst_defl <= omega + tol,
+        worst_defl,
+        omega,
+        format!("largest shaft deflection from the inward normal, rad ({:.2} deg)", worst_defl.to_degrees()),
+    );
+    push(
+        &mut checks,
+        "inter_arm_clearance_parry3d",
+        worst_clear.0 >= cfg.min_clearance_mm - tol,
+        worst_clear.0,
+        cfg.min_clearance_mm,
+        format!("smallest arm-arm distance (parry3d), mm, at {}", worst_clear.1),
+    );
+    push(
+        &mut checks,
+        "body_clearance_brute_force",
+        worst_body.0 >= cfg.body_margin_mm - tol && inside_hits == 0,
+        worst_body.0,
+        cfg.body_margin_mm,
+        format!(
+            "smallest distance from the arms to {} skin points, mm ({}); {inside_hits} capsule axis point(s) inside the skin polygon",
+            skin.len(),
+            worst_body.1
+        ),
+    );
+    push(
+        &mut checks,
+        "above_table",
+        worst_table >= cfg.table_margin_mm - tol,
+        worst_table,
+        cfg.table_margin_mm,
+        "smallest distance from the arms to the table slab (negative = into it), mm".into(),
+    );
+    let norm_dev = |q: &[f64]| (q.iter().map(|c| c * c).sum::<f64>().sqrt() - 1.0).abs();
+    let qdev = norm_dev(&s.x[2..6]).max(norm_dev(&s.x[6..10]));
+    push(&mut checks, "unit_quaternions", qdev <= QUAT_TOL, qdev, QUAT_TOL, "| |Q| - 1 | of the optimiser's x".into());
+    Verification { passed: checks.iter().all(|c| c.passed), checks }
+}
+
+/// The chosen ports as named points for 3D Slicer: one fiducial per instrument port (RCM) and, when known, its skin
+/// entry point.
+pub fn port_markups(plan: &Plan) -> Vec<crate::fit::markups::NamedPoints> {
+    let mut out = Vec::new();
+    let Some(sol) = plan.best.and_then(|b| plan.pairs[b].solution.as_ref()) else { return out };
+    for p in &sol.ports {
+        out.push(crate::fit::markups::NamedPoints {
+            name: format!("{} instrument port ({})", p.arm, p.description),
+            kind: "Fiducial".into(),
+            points_lps: vec![p.position_mm],
+        });
+        if let Some(s) = p.skin_point_mm {
+            out.push(crate::fit::markups::NamedPoints {
+                name: format!("{} instrument skin incision", p.arm),
+                kind: "Fiducial".into(),
+                points_lps: vec![s],
+            });
+        }
+    }
+    out
+}

@@ -1,0 +1,417 @@
+//! plan: choose the ports and arm set-up from the fitted anatomy.
+//!
+//! For CABG ([`cabg`], after Azimian et al., ICRA 2010, Sections V-VI): every candidate pair of left intercostal
+//! spaces (the robot's right instrument in an upper space, its left instrument in a lower one) is optimised over
+//! the two curve parameters and the two base quaternions (10 variables) with the crate's SQP
+//! ([`crate::optim::sqp`], damped BFGS, clarabel QP subproblems, the paper's method) from seeded random starts;
+//! pairs are ranked by a normalised overall index and the winner is re-checked by code that does not use the
+//! optimiser's functions ([`cabg::verify`]). The abdominal planner (Song et al., NSGA-II) lives in `plan::abdominal`
+//! (another branch); here an abdominal procedure gives [`PlanError::AbdominalNotHere`].
+//!
+//! What it does not do: choose the endoscope port, plan the set-up (passive) joints, model the arms' motion between
+//! targets (only the target configurations are checked), or check collisions outside the scanned body range (the
+//! skin model ends there; such parts are reported, not assumed safe).
+//!
+//! The output, `OUT/plan/plan.json`, is a [`Plan`] (schema version [`PLAN_FORMAT_VERSION`]); its fields are
+//! documented on the types below. Units: mm and radians; `_deg` fields are copies for people. Coordinates: LPS.
+
+pub mod cabg;
+
+use serde::{Deserialize, Serialize};
+
+use crate::robot::model::{CollisionSpec, RobotRef};
+use crate::robot::TargetKind;
+
+/// Format version of `plan.json`; bump when the schema changes.
+pub const PLAN_FORMAT_VERSION: u32 = 1;
+
+/// The `[plan]` section of a CABG procedure file. Every field is documented in `pipelines/cabg.toml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlanConfig {
+    /// Seed of the random starts (ChaCha8, one stream per pair and start).
+    pub seed: u64,
+    /// Random starts per candidate pair.
+    pub restarts: usize,
+    /// Candidate ICS of the robot's right instrument (upper spaces), left hemithorax.
+    pub right_ics: Vec<u8>,
+    /// Candidate ICS of the robot's left instrument (lower spaces).
+    pub left_ics: Vec<u8>,
+    /// The instrument arm (both arms use it).
+    pub robot: RobotRef,
+    /// Unit of the insertion joint in kfp/kfo, mm (the characteristic length; `None` = the model's
+    /// `characteristic_length`).
+    pub insertion_unit_mm: Option<f64>,
+    /// Weights of eq. 7 (CGCI = gamma_fp FPGCI + gamma_fo FOGCI).
+    pub gamma_fp: f64,
+    pub gamma_fo: f64,
+    /// Objective weights w1..w4 (eqs. 13-16), non-negative.
+    pub w_cgci: f64,
+    pub w_clearance: f64,
+    pub w_manipulation: f64,
+    pub w_elevation: f64,
+    /// C is divided by this to make it dimensionless, mm.
+    pub clearance_reference_mm: f64,
+    /// Preferred manipulation angle alpha_0, deg.
+    pub manipulation_angle_deg: f64,
+    /// Preferred elevation beta_0 at the LAD (anastomosis) and LIMA (harvest) targets, deg.
+    pub elevation_lad_deg: f64,
+    pub elevation_lima_deg: f64,
+    /// Omega of eq. 18, deg.
+    pub max_deflection_deg: f64,
+    /// Minimum inter-arm clearance at every target, mm.
+    pub min_clearance_mm: f64,
+    /// Arms must stay this far outside the skin, mm.
+    pub body_margin_mm: f64,
+    /// Extra margin the optimiser keeps from the skin on top of `body_margin_mm`, mm: it covers the gap between the
+    /// radial skin distance it uses (an over-estimate of the Euclidean one) and the brute-force distance the
+    /// verification measures.
+    pub body_buffer_mm: f64,
+    /// Beyond the scanned z range the end skin rings are extended as prisms this far (the neck and shoulders, the
+    /// abdomen continue), mm; arm points further out are not checked against the body.
+    pub body_extend_mm: f64,
+    /// ... and this far from the table, mm.
+    pub table_margin_mm: f64,
+    /// Half the table's width, mm (the table is centred on the body's midline).
+    pub table_half_width_mm: f64,
+    /// Points sampled along each capsule axis for the body constraint.
+    pub body_samples_per_capsule: usize,
+    /// Instrument approach at a target: from the ports' midpoint to the target, tilted by this fraction towards the
+    /// tissue (anterior chest wall for the LIMA, the heart for the LAD).
+    pub approach_tilt_lima: f64,
+    pub approach_tilt_lad: f64,
+    /// Temperatures of the smooth max (log-sum-exp) aggregating targets: normalised joint margin, rad, mm.
+    pub smooth_margin: f64,
+    pub smooth_angle_rad: f64,
+    pub smooth_mm: f64,
+    /// Largest random tilt of a start orientation away from aiming at the targets' centroid, deg.
+    pub start_tilt_deg: f64,
+    /// SQP iterations per start.
+    pub max_iterations: usize,
+    /// SQP feasibility tolerance (constraint values are in the units above), and stationarity tolerance.
+    pub tol_feasibility: f64,
+    pub tol_stationarity: f64,
+}
+
+impl Default for PlanConfig {
+    fn default() -> Self {
+        PlanConfig {
+            seed: 2010,
+            restarts: 8,
+            right_ics: vec![2, 3, 4],
+            left_ics: vec![5, 6, 7],
+            robot: RobotRef { file: Some("robots/azimian_davinci.toml".into()), inline: None, collision: None },
+            insertion_unit_mm: None,
+            gamma_fp: 1.0,
+            gamma_fo: 1.0,
+            w_cgci: 1.0,
+            w_clearance: 1.0,
+            w_manipulation: 1.0,
+            w_elevation: 1.0,
+            clearance_reference_mm: 100.0,
+            manipulation_angle_deg: 60.0,
+            elevation_lad_deg: 45.0,
+            elevation_lima_deg: -20.0,
+            max_deflection_deg: 60.0,
+            min_clearance_mm: 20.0,
+            body_margin_mm: 0.0,
+            body_buffer_mm: 5.0,
+            body_extend_mm: 150.0,
+            table_margin_mm: 0.0,
+            table_half_width_mm: 260.0,
+            body_samples_per_capsule: 6,
+            approach_tilt_lima: 0.3,
+            approach_tilt_lad: 0.4,
+            smooth_margin: 0.002,
+            smooth_angle_rad: 0.005,
+            smooth_mm: 0.5,
+            start_tilt_deg: 20.0,
+            max_iterations: 60,
+            tol_feasibility: 1e-6,
+            tol_stationarity: 1e-4,
+        }
+    }
+}
+
+/// Errors of the plan stage.
+#[derive(Debug, thiserror::Error)]
+pub enum PlanError {
+    #[error("the abdominal planner (Song et al., NSGA-II) lives in plan::abdominal, which this build does not have")]
+    AbdominalNotHere,
+    #[error("the procedure has no [plan] section for a CABG plan")]
+    NoPlanSection,
+    #[error("the fit stage found no {0} target curve: a CABG plan needs the LIMA and the LAD")]
+    MissingTargets(&'static str),
+    #[error("no candidate pair: left ICS {missing:?} not fitted (fitted left ICS: {fitted:?})")]
+    NoCandidates { missing: Vec<u8>, fitted: Vec<u8> },
+    #[error("robot model: {0}")]
+    Robot(#[from] crate::robot::ModelError),
+    #[error("invalid [plan] setting {field} = {value}: {reason}")]
+    Config { field: &'static str, value: String, reason: &'static str },
+    #[error("SQP: {0}")]
+    Sqp(#[from] crate::optim::sqp::SqpError),
+}
+
+/// `plan.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Plan {
+    pub format_version: u32,
+    pub procedure: String,
+    /// The `[plan]` section used (everything needed to rerun it).
+    pub config: PlanConfig,
+    pub seed: u64,
+    pub robot: RobotRecord,
+    /// The targets, in the order of every per-target list below.
+    pub targets: Vec<TargetRecord>,
+    /// Every candidate pair: feasible pairs first, best (lowest objective) first, then infeasible ones.
+    pub pairs: Vec<PairResult>,
+    /// Index into `pairs` of the chosen pair (always 0 when present), `None` when no pair is feasible.
+    pub best: Option<usize>,
+    /// The independent re-check of the chosen plan.
+    pub verification: Option<Verification>,
+    pub solver: SolverRecord,
+    /// Sign conventions and normalisations of the objective, in words.
+    pub objective_definition: String,
+    pub warnings: Vec<String>,
+}
+
+/// The robot model used, with everything needed to rebuild it.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RobotRecord {
+    pub name: String,
+    pub description: String,
+    pub source: String,
+    /// Where it was loaded from.
+    pub origin: String,
+    /// SHA-256 of the robot TOML text (also in the cache key).
+    pub toml_sha256: String,
+    /// The robot TOML as read.
+    pub toml: String,
+    pub joints: Vec<JointRecord>,
+    /// Collision geometry after the procedure's overrides.
+    pub collision: CollisionSpec,
+    /// The characteristic length used for kfp/kfo, mm.
+    pub insertion_unit_mm: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct JointRecord {
+    pub name: String,
+    pub role: String,
+    pub prismatic: bool,
+    /// Limits, rad or mm.
+    pub min: f64,
+    pub max: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TargetRecord {
+    pub kind: TargetKind,
+    pub position_mm: [f64; 3],
+    /// Preferred elevation here, rad.
+    pub elevation_preferred_rad: f64,
+}
+
+/// The solver and its settings.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SolverRecord {
+    pub name: String,
+    pub options: crate::optim::sqp::SqpOptions,
+    pub n_starts: usize,
+    pub n_feasible_starts: usize,
+    pub total_iterations: usize,
+    pub total_objective_evaluations: usize,
+    pub total_constraint_evaluations: usize,
+}
+
+/// One candidate pair.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PairResult {
+    /// ICS of the robot's right and left instruments (patient's left side).
+    pub right_ics: u8,
+    pub left_ics: u8,
+    /// 1 = best; `None` for infeasible pairs.
+    pub rank: Option<usize>,
+    pub feasible: bool,
+    /// Normalised overall index in [0, 1] over the feasible pairs: `(U_worst - U) / (U_worst - U_best)`
+    /// (1 = best; 1 when only one pair is feasible); `None` when infeasible.
+    pub overall_index: Option<f64>,
+    /// For an infeasible pair: the most violated constraint of its least-violating start, with its value.
+    pub violated: Option<String>,
+    /// The best feasible start (or, when none is feasible, the least violating one).
+    pub solution: Option<Solution>,
+    pub restarts: Vec<Restart>,
+    pub n_feasible_starts: usize,
+    /// Over the feasible starts: objective min/max/std and the range of u_r, u_l (how repeatable the optimum is).
+    pub spread: Option<Spread>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Spread {
+    pub objective_min: f64,
+    pub objective_max: f64,
+    pub objective_std: f64,
+    pub u_right_range: [f64; 2],
+    pub u_left_range: [f64; 2],
+    /// Feasible starts whose objective is within 1e-3 (absolute) of the best.
+    pub n_at_best: usize,
+}
+
+/// One SQP start.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Restart {
+    pub index: usize,
+    /// ChaCha8 seed and stream that drew `x0`.
+    pub seed: u64,
+    pub stream: u64,
+    pub x0: Vec<f64>,
+    pub x: Vec<f64>,
+    /// SQP status (`Converged`, `MaxIterations`, ...), or the error text.
+    pub status: String,
+    pub iterations: usize,
+    pub objective: f64,
+    /// Largest violation of the hard (not smoothed) constraints at `x`, in each constraint's unit.
+    pub max_violation: f64,
+    pub feasible: bool,
+}
+
+/// A solution: variables, ports, joint values, indices and constraints.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Solution {
+    /// `[u_r, u_l, Q_r (w, x, y, z), Q_l (w, x, y, z)]` as the optimiser left them (quaternions within the
+    /// equality tolerance of unit norm; everything below uses them normalised).
+    pub x: Vec<f64>,
+    pub objective: f64,
+    pub terms: ObjectiveTerms,
+    /// Right instrument's port, then the left's.
+    pub ports: Vec<PortRecord>,
+    pub targets: Vec<TargetResult>,
+    pub indices: Indices,
+    pub constraints: Vec<ConstraintRecord>,
+    pub feasible: bool,
+}
+
+/// The objective `U = w1 M' - w2 C' + w3 A + w4 B` and its parts.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ObjectiveTerms {
+    /// CGCI (mean of both arms, eq. 7) and M' = CGCI / its isotropic value 3 (gamma_fp + gamma_fo).
+    pub cgci: f64,
+    pub m_normalised: f64,
+    /// C (eq. 9, hard minimum), its smooth minimum used in the objective, and C' = smooth C / reference.
+    pub clearance_mm: f64,
+    pub clearance_smooth_mm: f64,
+    pub c_normalised: f64,
+    /// A = mean over targets of (alpha - alpha_0)^2, rad^2.
+    pub manipulation_sq_dev: f64,
+    /// B = mean over targets and arms of (beta - beta_0)^2, rad^2.
+    pub elevation_sq_dev: f64,
+    /// w1 M', -w2 C', w3 A, w4 B (their sum is the objective).
+    pub u1: f64,
+    pub u2: f64,
+    pub u3: f64,
+    pub u4: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PortRecord {
+    /// "right" or "left" (the robot's instrument).
+    pub arm: String,
+    pub ics: u8,
+    pub u: f64,
+    /// RCM (the ICS curve point at u), LPS mm.
+    pub position_mm: [f64; 3],
+    /// Base (port frame) orientation, unit quaternion (w, x, y, z), port frame to LPS.
+    pub orientation_wxyz: [f64; 4],
+    pub inward_normal: [f64; 3],
+    /// Where the port's line leaves the skin, if known.
+    pub skin_point_mm: Option<[f64; 3]>,
+    /// "left 3rd ICS, 1.5 cm medial to the anterior axillary line".
+    pub description: String,
+    /// Signed distance along the ICS from the guideline line (AAL), mm (+ = lateral); `None` when not crossed.
+    pub from_aal_mm: Option<f64>,
+    pub from_mcl_mm: Option<f64>,
+    /// How the port relates to the surgical guideline (right port on the AAL; left port between the nipple line
+    /// (MCL) and the AAL).
+    pub guideline: String,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TargetResult {
+    pub kind: TargetKind,
+    pub right: ArmResult,
+    pub left: ArmResult,
+    pub manipulation_angle_rad: f64,
+    pub manipulation_angle_deg: f64,
+    /// Eq. 8, mm (signed).
+    pub inter_arm_distance_mm: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ArmResult {
+    /// Whether IK found joint values at all.
+    pub solved: bool,
+    pub within_limits: bool,
+    /// Joint values (rad, mm for the insertion).
+    pub q: Vec<f64>,
+    /// Requested approach (unit, LPS).
+    pub approach: [f64; 3],
+    pub worst_joint: String,
+    pub worst_margin_normalised: f64,
+    pub kfp: f64,
+    pub kfo: f64,
+    pub elevation_rad: f64,
+    pub elevation_deg: f64,
+    pub deflection_rad: f64,
+    pub deflection_deg: f64,
+    /// Smallest (radial) skin clearance of the arm's primitives, mm; `None` when no sample was in the scanned range.
+    pub body_clearance_mm: Option<f64>,
+    /// Samples outside the scanned z range (not checked against the body).
+    pub unchecked_samples: usize,
+    /// Table top minus the lowest point of the arm, mm.
+    pub table_clearance_mm: f64,
+    pub tip_error_mm: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Indices {
+    pub fpgci_right: f64,
+    pub fogci_right: f64,
+    pub fpgci_left: f64,
+    pub fogci_left: f64,
+    pub cgci_right: f64,
+    pub cgci_left: f64,
+    pub cgci: f64,
+    pub clearance_mm: f64,
+}
+
+/// One constraint `h <= 0`: the smoothed value the optimiser saw and the hard value (max over targets).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ConstraintRecord {
+    pub name: String,
+    /// What `h` measures and in which unit.
+    pub unit: String,
+    /// The optimiser's (smooth-max) value; >= `hard`.
+    pub smooth: f64,
+    /// The hard value (max over targets/samples); feasible when <= tolerance.
+    pub hard: f64,
+    /// `-hard`: how far inside the feasible region.
+    pub margin: f64,
+    pub satisfied: bool,
+}
+
+/// The independent re-check of a plan.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Verification {
+    pub passed: bool,
+    pub checks: Vec<Check>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Check {
+    pub name: String,
+    pub passed: bool,
+    /// The worst value found and the limit it is compared with.
+    pub worst: f64,
+    pub limit: f64,
+    pub detail: String,
+}

@@ -274,8 +274,9 @@ impl<'a> Problem<'a> {
         }
     }
 
-    /// Exact distance from segment `a-b` to the table slab: the minimum over the segment of a convex region's
-    /// distance is attained at an end, at the point nearest a corner, or where the segment crosses a side's line.
+    /// Exact signed distance from segment `a-b` to the table slab: outside, the minimum of a convex region's
+    /// distance along a segment is at an end, at the point nearest a corner, or where the segment crosses a side's
+    /// line; inside, where the two depth branches cross or at the midline fold.
     pub fn segment_table_distance(&self, a: &Point3<f64>, b: &Point3<f64>) -> f64 {
         let d = b - a;
         let (yt, hw, cx) = (self.body.posterior_y_mm, self.cfg.table_half_width_mm, self.table_centre_x);
@@ -293,6 +294,12 @@ impl<'a> Problem<'a> {
             at((corner_x - a.x) / d.x);
         }
         at((yt - a.y) / d.y);
+        // Inside, the signed distance is max(dx, dy) with dx folded at the midline: its minimum along the segment
+        // is where the two branches cross or at the fold.
+        for sg in [1.0, -1.0] {
+            at((yt - a.y - sg * (a.x - cx) + hw) / (sg * d.x + d.y));
+        }
+        at((cx - a.x) / d.x);
         best
     }
 

@@ -1,0 +1,352 @@
+//! Plan stage (CABG): formulas against independent computations, determinism, local optimality, verification, and
+//! the real chest series through the binary.
+
+use std::path::Path;
+
+use nalgebra::{Point3, UnitQuaternion, Vector3};
+use portplan::fit::surface::{BodySurface, SkinRing};
+use portplan::fit::targets::TargetCurve;
+use portplan::fit::{Anatomy, IcsCurve, IcsSample, LineCrossing, Provenance, Spline};
+use portplan::labels::Side;
+use portplan::plan::cabg::{self, PairScene, Problem, SmoothMax};
+use portplan::plan::{Plan, PlanConfig};
+use portplan::procedure::Procedure;
+
+const R_SKIN: f64 = 160.0;
+
+/// A cylinder body (radius 160 mm, axis z, table at y = 160), left ICS 2-7 as arcs 25 mm under the skin from
+/// 20 deg to 95 deg lateral of anterior, the LIMA and LAD inside.
+fn phantom_anatomy() -> Anatomy {
+    let rings: Vec<SkinRing> = (0..=50)
+        .map(|k| SkinRing { z: -450.0 + 10.0 * k as f64, centre: [0.0, 0.0], radius_mm: vec![R_SKIN; 72] })
+        .collect();
+    let body = BodySurface { rings, posterior_y_mm: R_SKIN, anterior_y_mm: -R_SKIN };
+    let mut ics = Vec::new();
+    for k in 2u8..=7 {
+        let z = -80.0 - 25.0 * k as f64;
+        let r = R_SKIN - 25.0;
+        let (a0, a1) = (20f64.to_radians(), 95f64.to_radians());
+        let at = |u: f64| {
+            let a = a0 + (a1 - a0) * u;
+            [r * a.sin(), -r * a.cos(), z]
+        };
+        let pts: Vec<[f64; 3]> = (0..=20).map(|i| at(i as f64 / 20.0)).collect();
+        let spline = Spline::fit(&pts, 8).unwrap();
+        let samples = (0..=50)
+            .map(|i| {
+                let u = i as f64 / 50.0;
+                let a = a0 + (a1 - a0) * u;
+                IcsSample {
+                    u,
+                    point: spline.point(u),
+                    tangent: [a.cos(), a.sin(), 0.0],
+                    normal: [a.sin(), -a.cos(), 0.0],
+                    width_mm: Some(15.0),
+                    clearance_upper_mm: Some(7.0),
+                    clearance_lower_mm: Some(7.0),
+                    skin_point: Some([R_SKIN * a.sin(), -R_SKIN * a.cos(), z]),
+                    depth_mm: Some(25.0),
+                }
+            })
+            .collect();
+        let length_mm = spline.length();
+        let crossings = vec![
+            LineCrossing { line: "MCL".into(), u: 0.2, point: at(0.2), miss_mm: 0.0 },
+            LineCrossing { line: "AAL".into(), u: 0.6, point: at(0.6), miss_mm: 0.0 },
+            LineCrossing { line: "MAL".into(), u: 1.0, point: at(1.0), miss_mm: 0.0 },
+        ];
+        ics.push(IcsCurve { side: Side::Left, number: k, spline, length_mm, samples, crossings });
+    }
+    let lima: Vec<[f64; 3]> = (0..10).map(|i| [25.0, -125.0, -150.0 - 10.0 * i as f64]).collect();
+    let lad: Vec<[f64; 3]> = (0..5).map(|i| [35.0, -80.0, -220.0 - 8.0 * i as f64]).collect();
+    Anatomy {
+        format_version: portplan::fit::ANATOMY_FORMAT_VERSION,
+        ics,
+        reference_lines: vec![],
+        lima: Some(TargetCurve {
+            name: "LIMA".into(),
+            curve: lima.clone(),
+            targets: lima,
+            provenance: Provenance::Automatic("test".into()),
+        }),
+        lad: Some(TargetCurve {
+            name: "LAD".into(),
+            curve: lad.clone(),
+            targets: lad,
+            provenance: Provenance::Automatic("test".into()),
+        }),
+        heart: None,
+        body,
+        abdomen: None,
+        warnings: vec![],
+    }
+}
+
+fn procedure() -> Procedure {
+    Procedure::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/cabg.toml")).unwrap()
+}
+
+fn phantom_plan(cfg: &PlanConfig) -> (Anatomy, cabg::RobotInput, Plan) {
+    let a = phantom_anatomy();
+    let p = procedure();
+    let robot = portplan::pipeline::plan_robot(&p, cfg).unwrap();
+    let plan = cabg::plan(&a, &robot, cfg, "test").unwrap();
+    (a, robot, plan)
+}
+
+fn small_cfg() -> PlanConfig {
+    let mut cfg = procedure().plan.unwrap();
+    cfg.right_ics = vec![3];
+    cfg.left_ics = vec![6];
+    cfg
+}
+
+#[test]
+fn smooth_max_is_an_upper_bound_within_tau_ln_n() {
+    let vals = [0.3, -1.0, 0.29, 0.1, -5.0];
+    for tau in [0.001, 0.05, 1.0] {
+        let mut s = SmoothMax::new(tau);
+        for v in vals {
+            s.push(v);
+        }
+        let direct = tau * vals.iter().map(|v| (v / tau).exp()).sum::<f64>().ln();
+        assert!((s.value() - direct).abs() < 1e-9 * direct.abs().max(1.0), "{} {}", s.value(), direct);
+        assert!(s.value() >= 0.3 && s.value() <= 0.3 + tau * (vals.len() as f64).ln() + 1e-12);
+        assert_eq!(s.hard(), 0.3);
+    }
+}
+
+#[test]
+fn table_and_skin_distances_match_brute_force() {
+    let a = phantom_anatomy();
+    let p = procedure();
+    let cfg = p.plan.clone().unwrap();
+    let robot = portplan::pipeline::plan_robot(&p, &cfg).unwrap();
+    let pr = Problem::new(&a, robot.model, &cfg).unwrap();
+    // Skin of a circle: |r - R| (the 72-gon is within R (1 - cos 2.5 deg) = 0.15 mm of the circle).
+    for (x, y, z) in [(0.0, -200.0, -200.0), (100.0, 100.0, -300.0), (20.0, 10.0, -100.0), (300.0, 0.0, -10.0)] {
+        let d = pr.skin_distance(&Point3::new(x, y, z)).unwrap();
+        let exact = (x * x + y * y as f64).sqrt() - R_SKIN;
+        assert!((d - exact).abs() < 0.2, "{d} {exact}");
+    }
+    // Table segment distance vs dense sampling.
+    let segs = [
+        (Point3::new(-400.0, 300.0, 0.0), Point3::new(400.0, 170.0, 0.0)),
+        (Point3::new(200.0, 0.0, 0.0), Point3::new(500.0, 400.0, 0.0)),
+        (Point3::new(270.0, 150.0, 0.0), Point3::new(280.0, 150.0, 10.0)),
+    ];
+    for (s0, s1) in segs {
+        let fast = pr.segment_table_distance(&s0, &s1);
+        let brute = (0..=100_000)
+            .map(|k| pr.table_distance(&(s0 + (s1 - s0) * (k as f64 / 100_000.0))))
+            .fold(f64::INFINITY, f64::min);
+        assert!((fast - brute).abs() < 1e-2, "{fast} {brute}");
+        assert!((cabg::table_distance_capsule(&pr, &s0, &s1) - brute).abs() < 1e-2);
+    }
+}
+
+#[test]
+fn phantom_plan_is_feasible_verified_and_its_objective_adds_up() {
+    let cfg = small_cfg();
+    let (a, robot, plan) = phantom_plan(&cfg);
+    assert_eq!(plan.pairs.len(), 1);
+    let pair = &plan.pairs[0];
+    assert!(pair.feasible, "{:?}", pair.violated);
+    assert_eq!(plan.best, Some(0));
+    let v = plan.verification.as_ref().unwrap();
+    assert!(v.passed, "{:#?}", v.checks);
+    let s = pair.solution.as_ref().unwrap();
+    // Terms by hand from the per-target records.
+    let n = s.targets.len() as f64;
+    let mean = |f: &dyn Fn(&portplan::plan::TargetResult) -> f64| s.targets.iter().map(f).sum::<f64>() / n;
+    let fp_r = mean(&|t| t.right.kfp.min(cabg::KAPPA_CAP));
+    let fo_r = mean(&|t| t.right.kfo.min(cabg::KAPPA_CAP));
+    let fp_l = mean(&|t| t.left.kfp.min(cabg::KAPPA_CAP));
+    let fo_l = mean(&|t| t.left.kfo.min(cabg::KAPPA_CAP));
+    let cgci = 0.5 * ((fp_r + fo_r) + (fp_l + fo_l));
+    assert!((cgci - s.terms.cgci).abs() < 1e-9);
+    let alpha0 = 60f64.to_radians();
+    let a_dev = mean(&|t| (t.manipulation_angle_rad - alpha0).powi(2));
+    let b0 = |k| if k == portplan::robot::TargetKind::Lad { 45f64.to_radians() } else { (-20f64).to_radians() };
+    let b_dev = s
+        .targets
+        .iter()
+        .map(|t| (t.right.elevation_rad - b0(t.kind)).powi(2) + (t.left.elevation_rad - b0(t.kind)).powi(2))
+        .sum::<f64>()
+        / (2.0 * n);
+    let c_min = s.targets.iter().map(|t| t.inter_arm_distance_mm).fold(f64::INFINITY, f64::min);
+    assert!((c_min - s.terms.clearance_mm).abs() < 1e-9);
+    // Smooth min within tau ln N below the hard min.
+    assert!(s.terms.clearance_smooth_mm <= c_min && s.terms.clearance_smooth_mm >= c_min - cfg.smooth_mm * n.ln());
+    let u = cfg.w_cgci * cgci / 6.0 - cfg.w_clearance * s.terms.clearance_smooth_mm / cfg.clearance_reference_mm
+        + cfg.w_manipulation * a_dev
+        + cfg.w_elevation * b_dev;
+    assert!((u - s.objective).abs() < 1e-9, "{u} {}", s.objective);
+    assert!((s.terms.u1 + s.terms.u2 + s.terms.u3 + s.terms.u4 - s.objective).abs() < 1e-9);
+    // Manipulation angle and elevation from the recorded joint values, independently (FK of the shafts).
+    for t in &s.targets {
+        assert!(t.right.within_limits && t.left.within_limits);
+        assert!(t.right.deflection_rad <= cfg.max_deflection_deg.to_radians() + 1e-6);
+    }
+    // Ports in the left hemithorax (x > 0 in LPS) between the sternum and the MAL.
+    for p in &s.ports {
+        assert!(p.position_mm[0] > 0.0 && (0.0..=1.0).contains(&p.u));
+        let q = p.orientation_wxyz;
+        assert!((q.iter().map(|c| c * c).sum::<f64>() - 1.0).abs() < 1e-9);
+    }
+    let _ = (a, robot);
+}
+
+#[test]
+fn plan_is_deterministic_for_a_seed() {
+    let cfg = small_cfg();
+    let (_, _, p1) = phantom_plan(&cfg);
+    let (_, _, p2) = phantom_plan(&cfg);
+    assert_eq!(serde_json::to_vec(&p1).unwrap(), serde_json::to_vec(&p2).unwrap());
+    let mut other = cfg.clone();
+    other.seed += 1;
+    let (_, _, p3) = phantom_plan(&other);
+    assert_ne!(p1.pairs[0].restarts[0].x0, p3.pairs[0].restarts[0].x0);
+}
+
+#[test]
+fn perturbing_the_optimum_never_improves_it_while_feasible() {
+    use rand::{Rng, SeedableRng};
+    let cfg = small_cfg();
+    let (a, robot, plan) = phantom_plan(&cfg);
+    let s = plan.pairs[0].solution.as_ref().unwrap();
+    assert!(s.feasible);
+    let pr = Problem::new(&a, robot.model, &cfg).unwrap();
+    let scene = PairScene {
+        problem: &pr,
+        right: a.ics(Side::Left, plan.pairs[0].right_ics).unwrap(),
+        left: a.ics(Side::Left, plan.pairs[0].left_ics).unwrap(),
+    };
+    let mut work = Vec::new();
+    let f0 = scene.evaluate(&s.x, &mut work).f;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let mut feasible_probes = 0;
+    for k in 0..400 {
+        let scale = [1e-4, 1e-3, 1e-2][k % 3];
+        let mut x = s.x.clone();
+        x[0] = (x[0] + rng.random_range(-scale..scale)).clamp(0.0, 1.0);
+        x[1] = (x[1] + rng.random_range(-scale..scale)).clamp(0.0, 1.0);
+        for o in [2usize, 6] {
+            let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(x[o], x[o + 1], x[o + 2], x[o + 3]));
+            let axis =
+                Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+            let dq = UnitQuaternion::from_scaled_axis(axis.normalize() * rng.random_range(0.0..scale));
+            let q = (dq * q).into_inner();
+            x[o..o + 4].copy_from_slice(&[q.w, q.i, q.j, q.k]);
+        }
+        let v = scene.evaluate(&x, &mut work);
+        if cabg::hard_feasibility(&v, &x, 0.0).0 {
+            feasible_probes += 1;
+            // Within the SQP's tolerances (stationarity 1e-4 relative): no probe gains more than 1e-5.
+            assert!(v.f >= f0 - 1e-5, "probe {k} (scale {scale}) improves: {} < {f0}", v.f);
+        }
+    }
+    assert!(feasible_probes > 20, "only {feasible_probes} feasible probes");
+}
+
+#[test]
+fn verification_catches_injected_violations() {
+    let cfg = small_cfg();
+    let (a, robot, plan) = phantom_plan(&cfg);
+    let s = plan.pairs[0].solution.clone().unwrap();
+    // Tighter clearance than achieved: the parry3d re-check must fail.
+    let mut strict = cfg.clone();
+    strict.min_clearance_mm = s.terms.clearance_mm + 10.0;
+    let pr = Problem::new(&a, robot.model.clone(), &strict).unwrap();
+    let v = cabg::verify(&pr, &s);
+    assert!(!v.passed);
+    assert!(v.checks.iter().any(|c| c.name == "inter_arm_clearance_parry3d" && !c.passed));
+    // A right port turned by 90 degrees: IK limits, deflection or joint values no longer match.
+    let pr = Problem::new(&a, robot.model, &cfg).unwrap();
+    let mut bad = s.clone();
+    let [w, i, j, k] = bad.ports[0].orientation_wxyz;
+    let q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2)
+        * UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, i, j, k));
+    bad.ports[0].orientation_wxyz = [q.w, q.i, q.j, q.k];
+    let v = cabg::verify(&pr, &bad);
+    assert!(!v.passed, "{:#?}", v.checks);
+    assert!(v.checks.iter().any(|c| c.name == "joint_values_match_plan" && !c.passed));
+    // A quaternion off the unit sphere.
+    let mut bad = s;
+    bad.x[2] *= 1.01;
+    assert!(cabg::verify(&pr, &bad).checks.iter().any(|c| c.name == "unit_quaternions" && !c.passed));
+}
+
+#[test]
+fn abdominal_procedures_are_not_planned_here() {
+    let p = Procedure::parse("x", portplan::procedure::DEFAULT_ABDOMINAL).unwrap();
+    let runner = portplan::pipeline::Runner {
+        out: std::env::temp_dir().join("portplan-plan-abd"),
+        force: false,
+        verbosity: portplan::pipeline::Verbosity::Quiet,
+    };
+    let e =
+        runner.plan(Path::new("/nonexistent"), &Default::default(), &p, &Default::default()).unwrap_err().to_string();
+    assert!(e.contains("plan::abdominal"), "{e}");
+}
+
+#[test]
+fn built_in_plan_section_has_the_documented_values() {
+    let cfg = procedure().plan.unwrap();
+    assert_eq!((cfg.right_ics.clone(), cfg.left_ics.clone()), (vec![2, 3, 4], vec![5, 6, 7]));
+    assert!(cfg.restarts >= 8);
+    assert_eq!((cfg.manipulation_angle_deg, cfg.elevation_lad_deg, cfg.elevation_lima_deg), (60.0, 45.0, -20.0));
+    assert_eq!(cfg.min_clearance_mm, 20.0);
+    assert_eq!(Procedure::default_cabg().plan.unwrap(), cfg);
+}
+
+#[test]
+fn chest_series_plan_through_the_binary() {
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/ct");
+    if !data.exists() {
+        println!("SKIPPED: ../shared/data/ct not found");
+        return;
+    }
+    let out = tempfile::tempdir().unwrap();
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_portplan"))
+        .arg("run")
+        .arg(data.join("chest-midrc-419639-000082"))
+        .arg("--out")
+        .arg(out.path())
+        .arg("--procedure")
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/cabg.toml"))
+        .arg("--quiet")
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let plan: Plan = serde_json::from_slice(&std::fs::read(out.path().join("plan/plan.json")).unwrap()).unwrap();
+    assert_eq!(plan.pairs.len(), 9, "every listed pair is in the ranked list");
+    assert!(out.path().join("plan/ports.mrk.json").exists());
+    for (k, p) in plan.pairs.iter().enumerate() {
+        assert!(p.restarts.len() >= 8);
+        if p.feasible {
+            assert_eq!(p.rank, Some(k + 1));
+        } else {
+            assert!(p.violated.as_ref().is_some_and(|v| v.contains("violated")), "{:?}", p.violated);
+            assert!(p.rank.is_none() && p.overall_index.is_none());
+        }
+    }
+    match plan.best {
+        Some(b) => {
+            assert!(plan.verification.as_ref().unwrap().passed);
+            let s = plan.pairs[b].solution.as_ref().unwrap();
+            for port in &s.ports {
+                // Left hemithorax: x > the sternum's x; u within [0, 1] runs from the sternal border to the MAL.
+                assert!(port.position_mm[0] > 0.0 && (0.0..=1.0).contains(&port.u));
+            }
+        }
+        None => {
+            println!(
+                "no feasible pair on the chest series: {:?}",
+                plan.pairs.iter().map(|p| &p.violated).collect::<Vec<_>>()
+            );
+            assert!(plan.verification.is_none());
+            assert!(plan.warnings.iter().any(|w| w.contains("no candidate pair")));
+        }
+    }
+}

@@ -350,3 +350,50 @@ fn chest_series_plan_through_the_binary() {
         }
     }
 }
+
+#[test]
+fn windowed_skin_distance_matches_all_edges_on_an_irregular_body() {
+    use rand::{Rng, SeedableRng};
+    // An ellipse 170 x 120 mm with +-8 mm bumps, the same at every level.
+    let radius: Vec<f64> = (0..72)
+        .map(|k| {
+            let a = std::f64::consts::TAU * k as f64 / 72.0;
+            let (ea, eb) = (170.0, 120.0);
+            ea * eb / ((eb * a.cos()).powi(2) + (ea * a.sin()).powi(2)).sqrt() + 8.0 * (5.0 * a).sin()
+        })
+        .collect();
+    let mut a = phantom_anatomy();
+    for r in &mut a.body.rings {
+        r.radius_mm = radius.clone();
+    }
+    let p = procedure();
+    let cfg = p.plan.clone().unwrap();
+    let robot = portplan::pipeline::plan_robot(&p, &cfg).unwrap();
+    let pr = Problem::new(&a, robot.model, &cfg).unwrap();
+    let poly: Vec<(f64, f64)> = (0..72)
+        .map(|k| {
+            let t = std::f64::consts::TAU * k as f64 / 72.0;
+            (radius[k] * t.cos(), radius[k] * t.sin())
+        })
+        .collect();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let mut checked = 0;
+    for _ in 0..3000 {
+        let pt = Point3::new(rng.random_range(-330.0..330.0), rng.random_range(-280.0..280.0), -200.0);
+        let rc = a.body.radial_clearance([pt.x, pt.y, pt.z]).unwrap();
+        if rc.abs() > 150.0 {
+            continue;
+        }
+        let mut d2 = f64::INFINITY;
+        for k in 0..72 {
+            let (p0, p1) = (poly[k], poly[(k + 1) % 72]);
+            let (ex, ey) = (p1.0 - p0.0, p1.1 - p0.1);
+            let u = (((pt.x - p0.0) * ex + (pt.y - p0.1) * ey) / (ex * ex + ey * ey)).clamp(0.0, 1.0);
+            d2 = d2.min((p0.0 + ex * u - pt.x).powi(2) + (p0.1 + ey * u - pt.y).powi(2));
+        }
+        let d = pr.skin_distance(&pt).unwrap();
+        assert!((d.abs() - d2.sqrt()).abs() < 1e-9, "{pt:?}: {d} vs {}", d2.sqrt());
+        checked += 1;
+    }
+    assert!(checked > 500);
+}

@@ -90,6 +90,9 @@ const CONSTRAINT_UNITS: [&str; N_IN] = [
     "table margin - distance to the table slab, mm",
 ];
 
+/// Half-width, in rays, of the window of skin-polygon edges [`Problem::skin_distance`] searches (8 rays = 40 deg).
+pub const SKIN_WINDOW: usize = 8;
+
 /// Condition numbers are capped at this in the objective.
 pub const KAPPA_CAP: f64 = 1000.0;
 
@@ -330,9 +333,15 @@ impl<'a> Problem<'a> {
             let r = r0.radius_mm[k] * (1.0 - t) + r1.radius_mm[k] * t;
             (c[0] + r * co, c[1] + r * s)
         };
+        // Outside, only the edges within +-SKIN_WINDOW rays of p's own direction: the nearest skin point of a point
+        // within 150 mm of a chest-sized ring lies there (tested against all edges in tests/plan.rs).
+        let ang = (p.y - c[1]).atan2(p.x - c[0]).rem_euclid(std::f64::consts::TAU);
+        let k0 = (ang / std::f64::consts::TAU * n as f64).floor() as usize + n;
+        // Inside the skin (rare at a feasible plan) every edge is searched.
+        let w = if rc < 0.0 { n / 2 } else { SKIN_WINDOW.min(n / 2) };
         let mut d2 = f64::INFINITY;
-        let mut prev = vert(0);
-        for k in 1..=n {
+        let mut prev = vert(k0 - w);
+        for k in (k0 - w + 1)..=(k0 + w + 1) {
             let cur = vert(k);
             let (ex, ey) = (cur.0 - prev.0, cur.1 - prev.1);
             let l2 = ex * ex + ey * ey;

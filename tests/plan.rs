@@ -126,7 +126,7 @@ fn table_and_skin_distances_match_brute_force() {
     // Skin of a circle: |r - R| (the 72-gon is within R (1 - cos 2.5 deg) = 0.15 mm of the circle).
     for (x, y, z) in [(0.0, -200.0, -200.0), (100.0, 100.0, -300.0), (20.0, 10.0, -100.0), (300.0, 0.0, -10.0)] {
         let d = pr.skin_distance(&Point3::new(x, y, z)).unwrap();
-        let exact = (x * x + y * y as f64).sqrt() - R_SKIN;
+        let exact = (x * x + y * y).sqrt() - R_SKIN;
         assert!((d - exact).abs() < 0.2, "{d} {exact}");
     }
     // Table segment distance vs dense sampling.

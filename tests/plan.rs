@@ -156,6 +156,15 @@ fn phantom_plan_is_feasible_verified_and_its_objective_adds_up() {
     let v = plan.verification.as_ref().unwrap();
     assert!(v.passed, "{:#?}", v.checks);
     let s = pair.solution.as_ref().unwrap();
+    println!(
+        "phantom: {}/{} starts feasible, U = {:.4} ({:?}), clearance {:.1} mm, ports {:?}",
+        pair.n_feasible_starts,
+        pair.restarts.len(),
+        s.objective,
+        s.terms,
+        s.terms.clearance_mm,
+        s.ports.iter().map(|p| (p.u, p.description.clone(), p.guideline.clone())).collect::<Vec<_>>()
+    );
     // Terms by hand from the per-target records.
     let n = s.targets.len() as f64;
     let mean = |f: &dyn Fn(&portplan::plan::TargetResult) -> f64| s.targets.iter().map(f).sum::<f64>() / n;

@@ -10,6 +10,7 @@ pub mod labels;
 pub mod nifti;
 pub mod optim;
 pub mod phantom;
+pub mod plan;
 pub mod pipeline;
 pub mod robot;
 pub mod segment;

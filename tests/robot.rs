@@ -199,7 +199,7 @@ mod robot {
         assert!((a.to_homogeneous() - b.to_homogeneous()).abs().max() < 1e-9);
         // Eq. 7: the RCM is offset by L4 = d5 sqrt2/2 along +y4 (and d5 sqrt2/2 downwards).
         let rcm = m.rcm_in_active_base_mm;
-        let l4 = 300.0 * std::f64::consts::FRAC_1_SQRT_2;
+        let l4 = 435.0; // d5 = 435 sqrt2 (plan::abdominal, "Link lengths")
         assert!((rcm - Vector3::new(0.0, l4, -l4)).norm() < 1e-9, "{rcm:?}");
     }
 

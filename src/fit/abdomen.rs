@@ -131,7 +131,11 @@ pub fn paper_to_lps(p: [f64; 3]) -> Vec3 {
 pub fn song_model(m: &BodyMeasurements) -> AbdomenModel {
     let u = [m.p_mm + 0.382 * m.h_mm, 0.0, m.c_mm];
     let t = [m.p_mm + m.n_mm, -m.w_mm / 4.0, 80.0];
-    let ap = [t[0] + 2.0 * m.s_mm / 3.0, -m.q_mm / 3.0, 0.0];
+    // Eq. 5 prints AP_x = T_x + 2S/3; the text defines McBurney's point as 2/3 of the way from the umbilicus to the
+    // right ASIS (which AP_y = -Q/3 = 2/3 of -Q/2 follows), i.e. AP_x = U_x + 2S/3, in the right *lower* abdomen.
+    // T_x would put it 69 mm cephalad of the umbilicus, and only U_x puts Table 4's ten Pareto solutions inside
+    // Table 3's port areas (plan::abdominal, "Link lengths"). We use U_x.
+    let ap = [u[0] + 2.0 * m.s_mm / 3.0, -m.q_mm / 3.0, 0.0];
     let to = paper_to_lps;
     let file = |name: &str, v: f64| Measurement { name: name.into(), value_mm: v, source: "procedure file".into() };
     // Table 3: left arm x in [Tx, APx], y in [0, W/3]; right arm x in [Tx, APx], y in [-W/2, -W/4].
@@ -323,8 +327,15 @@ mod tests {
         assert!((m.umbilicus[2] + 1207.4).abs() < 1e-9 && (m.umbilicus[1] + 200.0).abs() < 1e-9);
         // T = (P + N, -W/4, 80) = (1098, -90, 80) -> LPS (-90, -80, -1098): on the patient's right.
         assert_eq!(m.gallbladder_centre, [-90.0, -80.0, -1098.0]);
-        // AP = (Tx + 2S/3, -Q/3, 0) = (1138, -106.67, 0).
-        assert!((m.mcburney[2] + 1138.0).abs() < 1e-9 && (m.mcburney[0] + 320.0 / 3.0).abs() < 1e-9);
+        // AP = (Ux + 2S/3, -Q/3, 0) = (1247.4, -106.67, 0): 2/3 of the way from the umbilicus (x = 1207.4, y = 0)
+        // towards the right ASIS (x = Ux + S, y = -Q/2), below the umbilicus (eq. 5 misprints Tx, see song_model).
+        assert!((m.mcburney[2] + 1247.4).abs() < 1e-9 && (m.mcburney[0] + 320.0 / 3.0).abs() < 1e-9);
+        let asis = [m.umbilicus[0] - 160.0, m.umbilicus[2] - 60.0];
+        let two_thirds = [m.umbilicus[0] + 2.0 / 3.0 * (asis[0] - m.umbilicus[0]), m.umbilicus[2] + 2.0 / 3.0 * (asis[1] - m.umbilicus[2])];
+        assert!((m.mcburney[0] - two_thirds[0]).abs() < 1e-9 && (m.mcburney[2] - two_thirds[1]).abs() < 1e-9);
+        assert!(m.mcburney[2] < m.umbilicus[2], "McBurney's point lies caudal of the umbilicus");
+        // Table 3's port areas then span x in [Tx, APx] = [1098, 1247.4] (LPS z in [-1247.4, -1098]).
+        assert!((m.port_area_right[1][0] + 1247.4).abs() < 1e-9 && (m.port_area_right[1][1] + 1098.0).abs() < 1e-9);
         // The umbilicus lies on the pneumoperitoneum ellipsoid (eq. 3 with x = Ux, y = 0, z = c).
         assert!((m.pneumoperitoneum.level(m.umbilicus) - 1.0).abs() < 1e-12);
         // The gallbladder centre is inside its own ellipsoid; a point 26 mm along its 25 mm axis is outside.

@@ -460,9 +460,11 @@ impl Geometry {
         for i in -n(g.semi_axes[0])..=n(g.semi_axes[0]) {
             for j in -n(g.semi_axes[1])..=n(g.semi_axes[1]) {
                 for k in -n(g.semi_axes[2])..=n(g.semi_axes[2]) {
-                    let p = [g.centre[0] + i as f64 * h, g.centre[1] + j as f64 * h, g.centre[2] + k as f64 * h];
-                    if g.level(p) <= 1.0 + 1e-12 {
-                        samples.push(frame.to_robot(p));
+                    // Membership on the local offsets, so that boundary points do not depend on round-off.
+                    let o = [i as f64 * h, j as f64 * h, k as f64 * h];
+                    let level: f64 = (0..3).map(|a| (o[a] / g.semi_axes[a]).powi(2)).sum();
+                    if level <= 1.0 + 1e-9 {
+                        samples.push(frame.to_robot([g.centre[0] + o[0], g.centre[1] + o[1], g.centre[2] + o[2]]));
                     }
                 }
             }
@@ -478,9 +480,13 @@ impl Geometry {
                     if up > c.height_mm {
                         continue;
                     }
-                    let p = [c.base_centre[0] + i as f64 * h, c.base_centre[1] - up, c.base_centre[2] + k as f64 * h];
-                    if c.contains(p) {
-                        samples.push(frame.to_robot(p));
+                    let (ox, oz) = (i as f64 * h, k as f64 * h);
+                    if ox * ox + oz * oz <= c.radius_mm * c.radius_mm * (1.0 + 1e-9) {
+                        samples.push(frame.to_robot([
+                            c.base_centre[0] + ox,
+                            c.base_centre[1] - up,
+                            c.base_centre[2] + oz,
+                        ]));
                     }
                 }
             }

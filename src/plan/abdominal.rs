@@ -864,18 +864,6 @@ pub struct AbdominalPlan {
     pub warnings: Vec<String>,
 }
 
-fn objective_range(front: &[FrontMember]) -> ([f64; 2], [f64; 2]) {
-    let mut lo = [f64::INFINITY; 2];
-    let mut hi = [f64::NEG_INFINITY; 2];
-    for m in front {
-        for k in 0..2 {
-            lo[k] = lo[k].min(m.objectives[k]);
-            hi[k] = hi[k].max(m.objectives[k]);
-        }
-    }
-    (lo, hi)
-}
-
 fn deg6(x: &[f64; 6]) -> [f64; 6] {
     x.map(|v| v.to_degrees())
 }
@@ -1097,33 +1085,25 @@ pub fn plan(model: &AbdomenModel, robot: &RobotModel, cfg: &AbdominalConfig) -> 
             let (o1, o2) = (o(&s1), o(&s2));
             let dominates_both =
                 |f: [f64; 2]| [o1, o2].iter().all(|b| f[0] <= b.0 && f[1] <= b.1 && (f[0] < b.0 || f[1] < b.1));
-            // Scheme III: the chosen plan if it beats I and II in both objectives, else the front member that does,
-            // nearest to the chosen one on the normalised front (the paper also picked its Scheme III by hand).
-            let (lo, hi) = objective_range(&front);
-            let nd = |a: [f64; 2], b: [f64; 2]| {
-                (0..2).map(|m| ((a[m] - b[m]) / (hi[m] - lo[m]).max(1e-12)).powi(2)).sum::<f64>()
-            };
-            let chosen_f = front[chosen_index].objectives;
-            let (x3, how) = if dominates_both(chosen_f) {
+            // Scheme III: the chosen plan if it beats I and II in both objectives, else the knee of the part of the
+            // front that does (the paper, too, picked its Scheme III from the front "after comprehensive
+            // consideration").
+            let better: Vec<usize> = (0..front.len()).filter(|&k| dominates_both(front[k].objectives)).collect();
+            let (x3, how) = if better.contains(&chosen_index) {
                 (chosen_x, "fully optimised: the chosen plan".to_string())
+            } else if better.is_empty() {
+                (chosen_x, "fully optimised: the chosen plan (no front member beats Schemes I and II in both)".into())
             } else {
-                match front
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, m)| dominates_both(m.objectives))
-                    .min_by(|a, b| nd(a.1.objectives, chosen_f).total_cmp(&nd(b.1.objectives, chosen_f)))
-                {
-                    Some((i, m)) => (
-                        m.x_rad,
-                        format!(
-                            "fully optimised: front member {i}, the one nearest the chosen plan (member                              {chosen_index}) among those better than Schemes I and II in both objectives"
-                        ),
+                let sub: Vec<Vec<f64>> = better.iter().map(|&k| front[k].objectives.to_vec()).collect();
+                let k = better[nsga2::knee_point(&sub)?];
+                (
+                    front[k].x_rad,
+                    format!(
+                        "fully optimised: front member {k}, the knee of the {} front members better than Schemes I \
+                         and II in both objectives (the chosen plan, member {chosen_index}, is not)",
+                        better.len()
                     ),
-                    None => (
-                        chosen_x,
-                        "fully optimised: the chosen plan (no front member beats Schemes I and II in both)".into(),
-                    ),
-                }
+                )
             };
             let s3 = setup(&geo, robot, x3, "Scheme III", &how);
             let ours = Improvements::from(o1, o2, o(&s3));

@@ -337,8 +337,9 @@ pub struct ArmEval {
     pub gamma_max: f64,
 }
 
-/// The precomputed problem.
-#[derive(Debug, Clone)]
+/// The precomputed problem (serialisable, so that other implementations can solve the very same problem:
+/// `bench/pymoo_song.py` reads it).
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Geometry {
     pub a2: f64,
     pub a3: f64,

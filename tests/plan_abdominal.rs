@@ -471,13 +471,3 @@ fn ct_frame_model_gives_the_translated_plan() {
         "the CT-frame port, moved back, is on Song's wall"
     );
 }
-
-#[test]
-#[ignore]
-fn dump_front() {
-    let p = default_plan();
-    for (i, m) in p.front.iter().enumerate() {
-        println!("{i} {:.4} {:.3}", m.objectives[0], m.objectives[1]);
-    }
-    println!("chosen {} {:?}", p.chosen_index, p.schemes.as_ref().unwrap().scheme_iii.description);
-}

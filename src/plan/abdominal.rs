@@ -59,7 +59,24 @@
 //!   areas" (Section II-C-3): link 4 heads away from the midpoint of the two area centres through the port, or the
 //!   feasible heading closest to that. **Scheme II**: the same ports, the headings (the one remaining degree of
 //!   freedom per arm once the port is fixed) chosen to minimise GDI subject to every constraint (a fine scan).
-//!   **Scheme III**: the chosen plan from the front.
+//!   **Scheme III**: the chosen plan if it beats Schemes I and II in both objectives, else the knee of the part of the
+//!   front that does (the paper, too, picked its Scheme III from the front by judgement). Schemes I and II also join
+//!   NSGA-II's first generation ([`AbdominalConfig::seed_with_schemes`]): the feasible set is tiny (1 in 400 000
+//!   uniform samples of Table 2's box), and without them the front misses its low-CI end.
+//! * **Hypervolume**: exact 2-D, in (GDI, CI in degrees) units, w.r.t. [`AbdominalConfig::hv_reference`]
+//!   (default `(-3, 20 deg)`, worse than every scheme in the paper).
+//!
+//! # What we found against the paper (typical patient, defaults, seed 1)
+//! * Table 4's ten solutions evaluated with our reconstruction satisfy the rectangles, spacings and link-4 rules, but
+//!   put the right port 1-6 mm outside the pneumoperitoneum's outline and 46-49 mm from the nearest gallbladder
+//!   sample; their CI is 62-72 degrees (paper: 2.4-7.2) and GDI -8.3 to -9.4 (paper: -4.4 to -4.7). So the link
+//!   lengths reproduce the paper's feasibility, not its port positions: the paper's ports are not recoverable from
+//!   its text.
+//! * Schemes I / II / III: GDI -7.270 / -7.273 / -8.102, CI 10.83 / 10.83 / 4.36 deg: GDI -11.4 % against both,
+//!   CI -59.8 % (paper: -7.96 %, -3.77 %, -69.39 %). Our II barely improves on I: with the port fixed each arm has
+//!   one free heading, and Table 2's ranges leave only a narrow band of it.
+//! * GDI is dominated by the right arm (about -12 vs -4 for the left): tcv grows as the port nears the targets, and
+//!   Song's gallbladder sits right under the right port area.
 //!
 //! # Deliberately not here
 //! Collision checks beyond the link-4 midpoint rule (the paper's non-collision constraint is exactly that rule), the
@@ -228,7 +245,7 @@ impl AbdominalConfig {
     /// Checks the numbers.
     pub fn validate(&self) -> Result<(), AbdominalError> {
         let bad = |field: &str, reason: String| Err(AbdominalError::Config { field: field.into(), reason });
-        if self.population < 4 || self.population % 2 != 0 {
+        if self.population < 4 || !self.population.is_multiple_of(2) {
             return bad("population", format!("{} must be even and >= 4", self.population));
         }
         if !(self.port_spacing_min_mm >= 0.0 && self.port_spacing_min_mm < self.port_spacing_max_mm) {

@@ -5,8 +5,8 @@
 //! the two curve parameters and the two base quaternions (10 variables) with the crate's SQP
 //! ([`crate::optim::sqp`], damped BFGS, clarabel QP subproblems, the paper's method) from seeded random starts;
 //! pairs are ranked by a normalised overall index and the winner is re-checked by code that does not use the
-//! optimiser's functions ([`cabg::verify`]). The abdominal planner (Song et al., NSGA-II) lives in `plan::abdominal`
-//! (another branch); here an abdominal procedure gives [`PlanError::AbdominalNotHere`].
+//! optimiser's functions ([`cabg::verify`]). The abdominal planner (Song et al. 2020, NSGA-II over the six passive
+//! joint angles, GDI and CI, Pareto front, Schemes I-III) is [`abdominal`].
 //!
 //! What it does not do: choose the endoscope port, plan the set-up (passive) joints, model the arms' motion between
 //! targets (only the target configurations are checked), or check collisions outside the scanned body range (the
@@ -15,6 +15,7 @@
 //! The output, `OUT/plan/plan.json`, is a [`Plan`] (schema version [`PLAN_FORMAT_VERSION`]); its fields are
 //! documented on the types below. Units: mm and radians; `_deg` fields are copies for people. Coordinates: LPS.
 
+pub mod abdominal;
 pub mod cabg;
 
 use serde::{Deserialize, Serialize};

@@ -1,9 +1,6 @@
 //! Developer tool for the segment stage: `cargo run --release --example segment_dev -- <series dir> <out prefix>`
-//! loads a DICOM series (temporary loader until ingest lands), optionally dumps the raw volume for inspection
+//! loads a DICOM series (through `portplan::ingest::load_dir`), optionally dumps the raw volume for inspection
 //! (`--dump`), runs `segment::run`, and writes `<prefix>_qc.png`, `<prefix>_labels.nii.gz` and `<prefix>_ribs.json`.
-
-#[path = "../tests/support/dicom_loader.rs"]
-mod dicom_loader;
 
 use std::path::Path;
 use std::time::Instant;
@@ -13,7 +10,7 @@ fn main() -> anyhow::Result<()> {
     let dir = Path::new(&args[1]);
     let prefix = &args[2];
     let t0 = Instant::now();
-    let vol = dicom_loader::load_dir(dir)?;
+    let vol = portplan::ingest::load_dir(dir)?;
     eprintln!("loaded {:?} spacing {:?} in {:.2?}", vol.geometry.dims, vol.geometry.spacing, t0.elapsed());
     if args.iter().any(|a| a == "--dump") {
         let bytes: Vec<u8> = vol.hu.iter().flat_map(|v| v.to_le_bytes()).collect();
@@ -24,7 +21,17 @@ fn main() -> anyhow::Result<()> {
         }
     }
     let t1 = Instant::now();
-    let seg = portplan::segment::run(&vol, &Default::default(), &indicatif::ProgressBar::hidden())?;
+    let mut cfg = portplan::segment::SegmentConfig::default();
+    if let Ok(v) = std::env::var("SEG_WEAK") {
+        cfg.bone_weak_hu = v.parse()?;
+    }
+    if let Ok(v) = std::env::var("SEG_STRONG") {
+        cfg.bone_strong_hu = v.parse()?;
+    }
+    if std::env::var_os("SEG_UNANCHORED").is_some() {
+        cfg.number_unanchored = true;
+    }
+    let seg = portplan::segment::run(&vol, &cfg, &indicatif::ProgressBar::hidden())?;
     eprintln!("segment in {:.2?}", t1.elapsed());
     seg.qc.save(format!("{prefix}_qc.png"))?;
     let flat: Vec<u8> = seg.labels.iter().copied().collect();

@@ -5,6 +5,7 @@
 
 pub mod cli;
 pub mod error;
+pub mod fit;
 pub mod ingest;
 pub mod labels;
 pub mod nifti;
@@ -12,4 +13,3 @@ pub mod phantom;
 pub mod pipeline;
 pub mod segment;
 pub mod volume;
-pub mod fit;

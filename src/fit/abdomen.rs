@@ -174,7 +174,10 @@ fn pelvis(grid: &Grid, side: Side, mid_x: f64, z_below: f64) -> Option<(Vec3, Ve
             continue;
         }
         let l = grid.labels[[k, j, i]];
-        if labels::rib_of_label(l).is_some() || labels::is_spine(l) || !grid.inside_body(g.index_to_lps([i as f64, j as f64, k as f64])) {
+        if labels::rib_of_label(l).is_some()
+            || labels::is_spine(l)
+            || !grid.inside_body(g.index_to_lps([i as f64, j as f64, k as f64]))
+        {
             continue;
         }
         let p = g.index_to_lps([i as f64, j as f64, k as f64]);
@@ -220,14 +223,24 @@ fn anterior_skin_y(grid: &Grid, x: f64, z: f64, y_front: f64) -> Option<f64> {
 }
 
 /// The model for a CT: landmarks from the scan where it shows them, the rest from the procedure file.
-pub fn model(grid: &Grid, ribs: &RibsReport, body: &BodySurface, m: &BodyMeasurements, warnings: &mut Vec<String>) -> AbdomenModel {
+pub fn model(
+    grid: &Grid,
+    ribs: &RibsReport,
+    body: &BodySurface,
+    m: &BodyMeasurements,
+    warnings: &mut Vec<String>,
+) -> AbdomenModel {
     let ct = |name: &str, v: f64| Measurement { name: name.into(), value_mm: v, source: "CT".into() };
     let file = |name: &str, v: f64| Measurement { name: name.into(), value_mm: v, source: "procedure file".into() };
     let r12r = rib12_low(ribs, Side::Right);
     let r12l = rib12_low(ribs, Side::Left);
     let mid_x = {
         let xs: Vec<f64> = body.rings.iter().map(|r| r.centre[0]).collect();
-        if xs.is_empty() { 0.0 } else { xs.iter().sum::<f64>() / xs.len() as f64 }
+        if xs.is_empty() {
+            0.0
+        } else {
+            xs.iter().sum::<f64>() / xs.len() as f64
+        }
     };
     let z_r12 = match (r12r, r12l) {
         (Some(a), Some(b)) => Some(0.5 * (a[2] + b[2])),
@@ -235,13 +248,17 @@ pub fn model(grid: &Grid, ribs: &RibsReport, body: &BodySurface, m: &BodyMeasure
         _ => None,
     };
     let Some(z_r12) = z_r12 else {
-        warnings.push("abdomen: no 12th rib in the scan; Song's model built from the procedure file's measurements only".into());
+        warnings.push(
+            "abdomen: no 12th rib in the scan; Song's model built from the procedure file's measurements only".into(),
+        );
         return song_model(m);
     };
     let pr = pelvis(grid, Side::Right, mid_x, z_r12 - 40.0);
     let pl = pelvis(grid, Side::Left, mid_x, z_r12 - 40.0);
     let (Some((crest_r, asis_r)), Some((crest_l, _asis_l))) = (pr, pl) else {
-        warnings.push("abdomen: iliac crests not found in the scan; Song's model built from the procedure file only".into());
+        warnings.push(
+            "abdomen: iliac crests not found in the scan; Song's model built from the procedure file only".into(),
+        );
         return song_model(m);
     };
     let z_crest = 0.5 * (crest_r[2] + crest_l[2]);
@@ -256,8 +273,11 @@ pub fn model(grid: &Grid, ribs: &RibsReport, body: &BodySurface, m: &BodyMeasure
     }
     let mut umb: Option<(f64, f64, f64)> = None; // (z, y, depth)
     for i in 0..prof.len() {
-        let around: Vec<f64> =
-            prof.iter().filter(|(z, _)| (z - prof[i].0).abs() > 10.0 && (z - prof[i].0).abs() < 30.0).map(|p| p.1).collect();
+        let around: Vec<f64> = prof
+            .iter()
+            .filter(|(z, _)| (z - prof[i].0).abs() > 10.0 && (z - prof[i].0).abs() < 30.0)
+            .map(|p| p.1)
+            .collect();
         if around.len() < 4 {
             continue;
         }
@@ -269,7 +289,10 @@ pub fn model(grid: &Grid, ribs: &RibsReport, body: &BodySurface, m: &BodyMeasure
     let umbilicus = match umb {
         Some((z, y, _)) => [mid_x, y, z],
         None => {
-            warnings.push("abdomen: no umbilical dimple found on the anterior skin; umbilicus placed at the iliac-crest level".into());
+            warnings.push(
+                "abdomen: no umbilical dimple found on the anterior skin; umbilicus placed at the iliac-crest level"
+                    .into(),
+            );
             let y = anterior_skin_y(grid, mid_x, z_crest, body.anterior_y_mm - 10.0).unwrap_or(body.anterior_y_mm);
             [mid_x, y, z_crest]
         }
@@ -284,7 +307,8 @@ pub fn model(grid: &Grid, ribs: &RibsReport, body: &BodySurface, m: &BodyMeasure
     let c = back_y - umbilicus[1];
     // The paper's z = 0 plane is the back; heights above it are distances in -y from back_y.
     let t = [mid_x - w / 4.0, back_y - 80.0, r12r.map(|p| p[2]).unwrap_or(z_r12)];
-    let ap_xz = [umbilicus[0] + 2.0 / 3.0 * (asis_r[0] - umbilicus[0]), umbilicus[2] + 2.0 / 3.0 * (asis_r[2] - umbilicus[2])];
+    let ap_xz =
+        [umbilicus[0] + 2.0 / 3.0 * (asis_r[0] - umbilicus[0]), umbilicus[2] + 2.0 / 3.0 * (asis_r[2] - umbilicus[2])];
     let ap = [ap_xz[0], back_y, ap_xz[1]];
     let s_ct = ((asis_r[0] - umbilicus[0]).powi(2) + (asis_r[2] - umbilicus[2]).powi(2)).sqrt();
     let q_ct = (crest_l[0] - crest_r[0]).abs();
@@ -336,7 +360,8 @@ mod tests {
 
     #[test]
     fn frame_map_is_a_rotation() {
-        let (ex, ey, ez) = (paper_to_lps([1.0, 0.0, 0.0]), paper_to_lps([0.0, 1.0, 0.0]), paper_to_lps([0.0, 0.0, 1.0]));
+        let (ex, ey, ez) =
+            (paper_to_lps([1.0, 0.0, 0.0]), paper_to_lps([0.0, 1.0, 0.0]), paper_to_lps([0.0, 0.0, 1.0]));
         assert_eq!(crate::volume::cross(ex, ey), ez);
     }
 }

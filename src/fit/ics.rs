@@ -217,14 +217,21 @@ fn clavicle_mid_x(grid: &Grid, side: Side) -> Option<f64> {
 }
 
 /// The MCL, AAL and MAL on each side, over the levels the ribs span.
-pub fn reference_lines(grid: &Grid, ribs: &RibsReport, body: &BodySurface, warnings: &mut Vec<String>) -> Vec<ReferenceLine> {
+pub fn reference_lines(
+    grid: &Grid,
+    ribs: &RibsReport,
+    body: &BodySurface,
+    warnings: &mut Vec<String>,
+) -> Vec<ReferenceLine> {
     let g = grid.g;
-    let zs: Vec<f64> = ribs.ribs.iter().filter(|r| r.number.is_some()).flat_map(|r| [r.bbox[0][2], r.bbox[1][2]]).collect();
+    let zs: Vec<f64> =
+        ribs.ribs.iter().filter(|r| r.number.is_some()).flat_map(|r| [r.bbox[0][2], r.bbox[1][2]]).collect();
     if zs.is_empty() {
         warnings.push("no numbered rib: reference lines not computed".into());
         return vec![];
     }
-    let (zlo, zhi) = (zs.iter().cloned().fold(f64::INFINITY, f64::min), zs.iter().cloned().fold(f64::NEG_INFINITY, f64::max));
+    let (zlo, zhi) =
+        (zs.iter().cloned().fold(f64::INFINITY, f64::min), zs.iter().cloned().fold(f64::NEG_INFINITY, f64::max));
     let mut levels = Vec::new();
     for ring in &body.rings {
         if ring.z < zlo || ring.z > zhi {
@@ -395,7 +402,10 @@ fn fit_one(
         pts.push(*p);
     }
     if pts.len() < 4 {
-        return Err(format!("only {} mid-curve point(s) between the sternal border and the mid-axillary line", pts.len()));
+        return Err(format!(
+            "only {} mid-curve point(s) between the sternal border and the mid-axillary line",
+            pts.len()
+        ));
     }
     let spline = Spline::fit(&pts, config.ics_control_points).map_err(|e| e.to_string())?;
     let length_mm = spline.length();
@@ -483,7 +493,8 @@ mod tests {
 
     #[test]
     fn reference_line_interpolates_in_z() {
-        let l = ReferenceLine { side: Side::Left, name: "AAL".into(), points: vec![[0.0, 0.0, 0.0], [10.0, 0.0, 10.0]] };
+        let l =
+            ReferenceLine { side: Side::Left, name: "AAL".into(), points: vec![[0.0, 0.0, 0.0], [10.0, 0.0, 10.0]] };
         assert_eq!(l.at(5.0), Some([5.0, 0.0, 5.0]));
         assert_eq!(l.at(-3.0), Some([0.0, 0.0, 0.0]));
         assert_eq!(l.at(30.0), Some([10.0, 0.0, 10.0]));

@@ -81,7 +81,11 @@ pub fn to_markups(items: &[NamedPoints]) -> MarkupsFile {
                     .points_lps
                     .iter()
                     .enumerate()
-                    .map(|(n, p)| ControlPoint { id: (n + 1).to_string(), label: format!("{}-{}", it.name, n + 1), position: *p })
+                    .map(|(n, p)| ControlPoint {
+                        id: (n + 1).to_string(),
+                        label: format!("{}-{}", it.name, n + 1),
+                        position: *p,
+                    })
                     .collect(),
             })
             .collect(),
@@ -117,7 +121,11 @@ mod tests {
 
     #[test]
     fn round_trip_and_ras_conversion() {
-        let items = vec![NamedPoints { name: "LIMA".into(), kind: "Curve".into(), points_lps: vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]] }];
+        let items = vec![NamedPoints {
+            name: "LIMA".into(),
+            kind: "Curve".into(),
+            points_lps: vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]],
+        }];
         let json = serde_json::to_string(&to_markups(&items)).unwrap();
         assert!(json.contains("\"coordinateSystem\":\"LPS\"") && json.contains("\"controlPoints\""));
         assert_eq!(parse("x", &json).unwrap(), items);

@@ -133,7 +133,8 @@ pub fn lima(grid: &Grid, ics: &[IcsCurve], config: &FitConfig, warnings: &mut Ve
         let x = border + config.lima_offset_mm;
         // Walk posteriorly from in front of the body.
         let step = 0.5 * grid.g.spacing[1];
-        let y0 = grid.g.index_to_lps([0.0, 0.0, 0.0])[1].min(grid.g.index_to_lps([0.0, (grid.g.dims[1] - 1) as f64, 0.0])[1]);
+        let y0 = grid.g.index_to_lps([0.0, 0.0, 0.0])[1]
+            .min(grid.g.index_to_lps([0.0, (grid.g.dims[1] - 1) as f64, 0.0])[1]);
         let mut y = y0;
         let mut skin: Option<f64> = None;
         let mut bone_end: Option<f64> = None;

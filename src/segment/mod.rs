@@ -32,7 +32,7 @@ pub struct SegmentConfig {
 
 impl Default for SegmentConfig {
     fn default() -> Self {
-        SegmentConfig { bone_strong_hu: 200, bone_weak_hu: 130, number_unanchored: true }
+        SegmentConfig { bone_strong_hu: 200, bone_weak_hu: 160, number_unanchored: false }
     }
 }
 
@@ -198,6 +198,16 @@ pub fn run(
     let mut info = ribs::describe(&objs, &cls, &f, &sp, &axis, objs.n);
     let vox = g.voxel_volume_mm3();
     classify(&mut info, &objs, vox);
+    // Scapulae lie beside the upper ribs: nothing a hand's breadth below the lowest rib's top is a scapula (the iliac
+    // wings look alike to the shape test).
+    let rib_tops: Vec<f64> = info.iter().filter(|o| o.kind == Kind::Rib).map(|o| o.bbox_lps[1][2]).collect();
+    if let Some(top) = rib_tops.iter().copied().reduce(f64::max) {
+        for o in info.iter_mut() {
+            if o.kind == Kind::Scapula && o.centroid_z < top - 220.0 {
+                o.kind = Kind::Other;
+            }
+        }
+    }
     let slope = ribs::rib_slope(&info);
     if dbg {
         for o in info.iter().filter(|o| o.kind != Kind::Rib && o.count as f64 * vox > 2000.0) {
@@ -224,13 +234,16 @@ pub fn run(
     };
     let mut numbered: Vec<(usize, Side, Option<u8>, f64, String)> = Vec::new();
     let mut side_levels: Vec<(Side, Vec<(u8, f64)>, f64)> = Vec::new();
-    for side in Side::BOTH {
-        let cands = ribs::candidates(&info, side, slope, rp.zone_half_width + 12.0);
+    let all_cands: Vec<Vec<ribs::Cand>> =
+        Side::BOTH.iter().map(|&s| ribs::candidates(&info, s, slope, rp.zone_half_width + 12.0)).collect();
+    for (si, side) in Side::BOTH.into_iter().enumerate() {
+        let cands = all_cands[si].clone();
+        let other: Vec<f64> = all_cands[1 - si].iter().map(|c| c.level).collect();
         if cands.is_empty() {
             warnings.push(format!("no {} ribs found", side.name()));
             continue;
         }
-        let (ord, gap) = ribs::ordinals(&cands);
+        let (ord, gap) = ribs::ordinals(&cands, &other);
         let top = &cands[0];
         let bot = cands.last().unwrap();
         // Rib 1 is proven either by free field above the highest rib, or by the highest rib's anterior end meeting the
@@ -440,6 +453,7 @@ pub fn run(
         }
     });
     drop(cls);
+    fill_rib_marrow(&mut lab, d);
     tick("drop");
 
     // Report.
@@ -506,6 +520,49 @@ pub fn run(
     Ok(Segmentation { labels: labels_arr, report, qc })
 }
 
+/// Fill the marrow of every rib, slice by slice: holes enclosed by one rib label in an axial slice (a rib cut
+/// obliquely shows as a ring whose fatty marrow no bone threshold keeps) take that label. Works in each rib's small
+/// in-slice bounding box.
+fn fill_rib_marrow(lab: &mut [u8], d: Dims) {
+    let n = d.slice_len();
+    lab.par_chunks_mut(n).for_each(|s| {
+        let mut bb: std::collections::BTreeMap<u8, [usize; 4]> = Default::default();
+        for (p, &v) in s.iter().enumerate() {
+            if labels::rib_of_label(v).is_some() {
+                let (i, j) = (p % d.ni, p / d.ni);
+                let e = bb.entry(v).or_insert([i, i, j, j]);
+                e[0] = e[0].min(i);
+                e[1] = e[1].max(i);
+                e[2] = e[2].min(j);
+                e[3] = e[3].max(j);
+            }
+        }
+        for (v, [i0, i1, j0, j1]) in bb {
+            let (w, h) = (i1 - i0 + 3, j1 - j0 + 3);
+            let mut m = vec![false; w * h];
+            for y in 0..h - 2 {
+                for x in 0..w - 2 {
+                    m[(y + 1) * w + x + 1] = s[(j0 + y) * d.ni + i0 + x] == v;
+                }
+            }
+            let before = m.clone();
+            morph::fill_holes_2d(&mut m, w, h, usize::MAX);
+            for y in 0..h - 2 {
+                for x in 0..w - 2 {
+                    let q = (j0 + y) * d.ni + i0 + x;
+                    let p = (y + 1) * w + x + 1;
+                    if m[p]
+                        && !before[p]
+                        && matches!(s[q], labels::BODY | labels::BACKGROUND | labels::LUNG_LEFT | labels::LUNG_RIGHT)
+                    {
+                        s[q] = v;
+                    }
+                }
+            }
+        }
+    });
+}
+
 /// Decide what each object is from its shape and position.
 fn classify(info: &mut [ribs::ObjInfo], objs: &ribs::Objects, vox: f64) {
     for o in info.iter_mut() {
@@ -519,7 +576,7 @@ fn classify(info: &mut [ribs::ObjInfo], objs: &ribs::Objects, vox: f64) {
             Kind::Sternum
         } else if objs.clavicles.contains(&o.id) {
             Kind::Clavicle
-        } else if ribs::rib_like(o, vox) && o.seeded_or_free() {
+        } else if ribs::rib_like(o, vox) {
             Kind::Rib
         } else if ml >= 15.0 && o.mean_dx.abs() >= 50.0 && o.mean_dp >= -20.0 {
             Kind::Scapula

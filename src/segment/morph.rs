@@ -98,29 +98,78 @@ pub fn fill_holes_2d(mask: &mut [bool], ni: usize, nj: usize, max_hole: usize) {
     }
 }
 
-/// 2D binary erosion (`erode`) or dilation by a (2r+1)x(2r+1) square, separable.
+/// 2D binary erosion (`erode`) or dilation by a (2r+1)x(2r+1) square, separable with running counts (O(1) per
+/// pixel). Outside the image counts as background.
 pub fn square_morph_2d(mask: &[bool], ni: usize, nj: usize, r: usize, erode: bool) -> Vec<bool> {
+    let w = 2 * r + 1;
+    let pass = |get: &dyn Fn(usize) -> bool, n: usize, out: &mut dyn FnMut(usize, bool)| {
+        // Window [x - r, x + r]; count of foreground inside the image.
+        let mut c = 0usize;
+        for x in 0..r.min(n) {
+            c += get(x) as usize;
+        }
+        for x in 0..n {
+            if x + r < n {
+                c += get(x + r) as usize;
+            }
+            if x > r {
+                c -= get(x - r - 1) as usize;
+            }
+            out(x, if erode { c == w } else { c > 0 });
+        }
+    };
     let mut tmp = vec![false; ni * nj];
-    let mut out = vec![false; ni * nj];
-    let r = r as isize;
     for j in 0..nj {
         let row = &mask[j * ni..(j + 1) * ni];
-        // Running count of foreground pixels in the window.
-        let cnt = |a: isize, b: isize| -> (usize, usize) {
-            let (lo, hi) = (a.max(0) as usize, (b.min(ni as isize - 1)) as usize);
-            (row[lo..=hi].iter().filter(|&&v| v).count(), (b - a + 1) as usize)
-        };
-        for i in 0..ni as isize {
-            let (c, w) = cnt(i - r, i + r);
-            tmp[j * ni + i as usize] = if erode { c == w } else { c > 0 };
+        let t = &mut tmp[j * ni..(j + 1) * ni];
+        pass(&|x| row[x], ni, &mut |x, v| t[x] = v);
+    }
+    let mut out = vec![false; ni * nj];
+    for i in 0..ni {
+        pass(&|y| tmp[y * ni + i], nj, &mut |y, v| out[y * ni + i] = v);
+    }
+    out
+}
+
+/// Local enclosure fill: a pixel is set when it is set in `mask` or when `mask` has a set pixel within `li` pixels
+/// to its left and to its right and within `lj` pixels above and below it (fills marrow cavities and small holes
+/// without labelling the background).
+pub fn enclosed_fill_2d(mask: &[bool], ni: usize, nj: usize, li: usize, lj: usize) -> Vec<bool> {
+    // Distance (in pixels, capped) to the last set pixel in each direction.
+    let cap = u16::MAX;
+    let mut l = vec![cap; ni * nj];
+    let mut r = vec![cap; ni * nj];
+    for j in 0..nj {
+        let mut dl = cap;
+        for i in 0..ni {
+            let p = j * ni + i;
+            dl = if mask[p] { 0 } else { dl.saturating_add(1) };
+            l[p] = dl;
+        }
+        let mut dr = cap;
+        for i in (0..ni).rev() {
+            let p = j * ni + i;
+            dr = if mask[p] { 0 } else { dr.saturating_add(1) };
+            r[p] = dr;
         }
     }
-    for i in 0..ni {
-        for j in 0..nj as isize {
-            let (lo, hi) = ((j - r).max(0) as usize, ((j + r).min(nj as isize - 1)) as usize);
-            let w = (2 * r + 1) as usize;
-            let c = (lo..=hi).filter(|&y| tmp[y * ni + i]).count();
-            out[j as usize * ni + i] = if erode { c == w } else { c > 0 };
+    let mut out: Vec<bool> = (0..ni * nj).map(|p| mask[p] || (l[p] as usize <= li && r[p] as usize <= li)).collect();
+    let (mut du, mut dd) = (vec![cap; ni], vec![cap; ni]);
+    let mut up = vec![cap; ni * nj];
+    for j in 0..nj {
+        for i in 0..ni {
+            let p = j * ni + i;
+            du[i] = if mask[p] { 0 } else { du[i].saturating_add(1) };
+            up[p] = du[i];
+        }
+    }
+    for j in (0..nj).rev() {
+        for i in 0..ni {
+            let p = j * ni + i;
+            dd[i] = if mask[p] { 0 } else { dd[i].saturating_add(1) };
+            if !mask[p] {
+                out[p] = out[p] && up[p] as usize <= lj && dd[i] as usize <= lj;
+            }
         }
     }
     out
@@ -335,6 +384,24 @@ mod tests {
             }
         }
         assert!(edt_2d(&[false; 4], 2, 2, 1.0, 1.0)[0].is_infinite());
+    }
+
+    #[test]
+    fn enclosed_fill_fills_rings_not_gaps() {
+        let (ni, nj) = (9, 9);
+        let mut m = vec![false; ni * nj];
+        // A ring around (2,2) and two bars with a gap between them at (6, 2..=6).
+        for (i, j) in [(1, 1), (2, 1), (3, 1), (1, 2), (3, 2), (1, 3), (2, 3), (3, 3)] {
+            m[j * ni + i] = true;
+        }
+        for j in 2..=6 {
+            m[j * ni + 5] = true;
+            m[j * ni + 7] = true;
+        }
+        let f = enclosed_fill_2d(&m, ni, nj, 2, 2);
+        assert!(f[2 * ni + 2], "ring centre filled");
+        assert!(!f[4 * ni + 6], "a gap open above and below is not a hole");
+        assert!(!f[0], "outside untouched");
     }
 
     #[test]

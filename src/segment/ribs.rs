@@ -80,15 +80,20 @@ impl Default for RibParams {
 pub fn mark_zone(cls: &mut [u8], f: &Frame, sp: &SpineTrace, p: &RibParams) {
     let n = f.d.slice_len();
     cls.par_chunks_mut(n).enumerate().for_each(|(k, c)| {
+        // Columns with |dx| < half width.
+        let hw = p.zone_half_width / f.di;
+        let i0 = (sp.xs[k] - hw).ceil().max(0.0) as usize;
+        let i1 = ((sp.xs[k] + hw).floor() as isize).min(f.d.ni as isize - 1);
+        if i1 < i0 as isize {
+            return;
+        }
         for j in 0..f.d.nj {
             let dp = f.dp(sp, j, k);
             if dp < p.zone_front || dp > p.zone_back {
                 continue;
             }
-            for i in 0..f.d.ni {
-                if f.dx(sp, i, k).abs() < p.zone_half_width {
-                    c[j * f.d.ni + i] |= ZONE;
-                }
+            for v in &mut c[j * f.d.ni + i0..=j * f.d.ni + i1 as usize] {
+                *v |= ZONE;
             }
         }
     });
@@ -317,6 +322,9 @@ pub struct ObjInfo {
     /// Voxel-index bounding box [min, max] as (i, j, k).
     pub bbox_idx: [[usize; 3]; 2],
     pub centroid_z: f64,
+    /// Mean z (LPS, mm) of the voxels within 5 mm of the object's most medial point: the rib head's height when the
+    /// rib reaches the spine.
+    pub medial_z: f64,
     /// Centreline points with their angle (deg, 0 = posterior, 180 = anterior), ordered anterior to posterior.
     pub centreline: Vec<(f64, Vec3)>,
     pub arc_mm: f64,
@@ -382,6 +390,23 @@ pub fn describe(objs: &Objects, cls: &[u8], f: &Frame, sp: &SpineTrace, ax: &Axi
                 e.3 += k as f64;
             }
             let c = l.len() as f64;
+            // The head: the most medial voxels among the posterior ones (the anterior end is medial too).
+            let mut pmin = f64::INFINITY;
+            for &q in l {
+                let (i, j, k) = d.ijk(q as usize);
+                if f.dp(sp, j, k) > -15.0 {
+                    pmin = pmin.min(f.dx(sp, i, k).abs());
+                }
+            }
+            let (mut mz, mut mn) = (0.0, 0usize);
+            for &q in l {
+                let (i, j, k) = d.ijk(q as usize);
+                if f.dp(sp, j, k) > -15.0 && f.dx(sp, i, k).abs() < pmin + 5.0 {
+                    mz += k as f64;
+                    mn += 1;
+                }
+            }
+            let medial_z = if mn > 0 { f.lps(0.0, 0.0, mz / mn as f64)[2] } else { f64::NAN };
             let mut cl: Vec<(f64, Vec3)> = Vec::new();
             for b in (0..=nb).rev() {
                 let e = bins[b];
@@ -405,6 +430,7 @@ pub fn describe(objs: &Objects, cls: &[u8], f: &Frame, sp: &SpineTrace, ax: &Axi
                 bbox_lps: bb,
                 bbox_idx: [bmin, bmax],
                 centroid_z: f.lps(0.0, 0.0, sz / c)[2],
+                medial_z,
                 centreline: cl,
                 arc_mm: arc,
                 kind: Kind::Other,
@@ -472,9 +498,13 @@ pub fn rib_slope(objs: &[ObjInfo]) -> f64 {
     s[s.len() / 2].clamp(0.15, 1.2)
 }
 
-/// Level key of an object: the height it has at its vertebral end, brought to a common angle of 20 degrees with
-/// the measured rib slope (for a rib whose posterior part is out of the field, an extrapolation).
-pub fn level_of(o: &ObjInfo, slope: f64) -> f64 {
+/// Level key of an object: the height of its head (its most medial voxels) when it reaches the spine; otherwise the
+/// height of its vertebral end brought to a common angle of 20 degrees with the measured rib slope (an
+/// extrapolation, for a rib whose posterior part is out of the field).
+pub fn level_of(o: &ObjInfo, slope: f64, reaches_spine: bool) -> f64 {
+    if reaches_spine && o.medial_z.is_finite() {
+        return o.medial_z;
+    }
     let tmin = o.centreline.last().map(|p| p.0).unwrap_or(0.0);
     let v: Vec<f64> =
         o.centreline.iter().filter(|(t, _)| *t <= tmin + 9.0).map(|(t, p)| p[2] + slope * (t - 20.0)).collect();
@@ -488,12 +518,16 @@ pub fn candidates(objs: &[ObjInfo], side: Side, slope: f64, fov_dx_spine: f64) -
         .iter()
         .enumerate()
         .filter(|(_, o)| o.kind == Kind::Rib && o.side == side)
-        .map(|(n, o)| Cand {
+        .map(|(n, o)| {
+            let reach = o.min_abs_dx < fov_dx_spine && o.centreline.last().map(|p| p.0 < 40.0).unwrap_or(false);
+            (n, o, reach)
+        })
+        .map(|(n, o, reach)| Cand {
             members: vec![n],
-            level: level_of(o, slope),
+            level: level_of(o, slope, reach),
             z_top: o.bbox_lps[1][2],
             z_bottom: o.bbox_lps[0][2],
-            reaches_spine: o.min_abs_dx < fov_dx_spine && o.centreline.last().map(|p| p.0 < 40.0).unwrap_or(false),
+            reaches_spine: reach,
             theta_min: o.centreline.last().unwrap().0,
             theta_max: o.centreline.first().unwrap().0,
             z_anterior: o.centreline.first().unwrap().1[2],
@@ -554,25 +588,33 @@ pub enum Anchor {
     Unverified,
 }
 
-/// Ordinal positions (0-based, gaps counted) of the candidates, from their level gaps.
-pub fn ordinals(c: &[Cand]) -> (Vec<i32>, f64) {
+/// Ordinal positions (0-based, gaps counted) of the candidates, from their level gaps: a gap counts as a missing
+/// rib only when it exceeds 1.75 times the local spacing (the median of up to three gaps above it, or of all gaps),
+/// because the vertebrae, and so the rib spacing, grow towards the lumbar spine, and only when the other side shows a
+/// rib inside the gap (`other`: the other side's levels; both sides rarely lose the same rib, while a long gap on
+/// both sides is a tall vertebra).
+pub fn ordinals(c: &[Cand], other: &[f64]) -> (Vec<i32>, f64) {
     if c.is_empty() {
         return (vec![], 0.0);
     }
-    let mut gaps: Vec<f64> = c.windows(2).map(|w| w[0].level - w[1].level).collect();
-    gaps.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    let g = if gaps.is_empty() { 24.0 } else { gaps[gaps.len() / 2].clamp(12.0, 40.0) };
+    let gaps: Vec<f64> = c.windows(2).map(|w| w[0].level - w[1].level).collect();
+    let median = |v: &[f64]| -> f64 {
+        let mut v = v.to_vec();
+        v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        v[v.len() / 2]
+    };
+    let g = if gaps.is_empty() { 24.0 } else { median(&gaps).clamp(12.0, 40.0) };
     let mut ord = vec![0i32];
-    for w in c.windows(2) {
-        let steps = ((w[0].level - w[1].level) / g).round().max(1.0) as i32;
+    for (n, gap) in gaps.iter().enumerate() {
+        let local = if n >= 2 { median(&gaps[n.saturating_sub(3)..n]).clamp(12.0, 40.0) } else { g };
+        let (hi, lo) = (c[n].level - 0.5 * local, c[n + 1].level + 0.5 * local);
+        let seen_other = other.iter().any(|&l| l < hi && l > lo);
+        let steps = if *gap > 1.75 * local && (seen_other || other.is_empty()) {
+            (gap / local).round().max(2.0) as i32
+        } else {
+            1
+        };
         ord.push(ord.last().unwrap() + steps);
     }
     (ord, g)
-}
-
-impl ObjInfo {
-    /// Seeded objects and free fragments may both be ribs (a rib cut by the field of view has no seed).
-    pub fn seeded_or_free(&self) -> bool {
-        true
-    }
 }

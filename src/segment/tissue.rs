@@ -32,37 +32,78 @@ pub fn near_lung(cls: &mut [u8], d: Dims, di: f64, dj: f64, radius: f64, frac: f
             c.iter_mut().for_each(|v| *v |= NEAR);
             return;
         }
-        let m: Vec<bool> = c.iter().map(|&v| v & LUNG != 0).collect();
-        let dist = morph::edt_2d(&m, d.ni, d.nj, di as f32, dj as f32);
-        for (v, &dd) in c.iter_mut().zip(&dist) {
-            if (dd as f64) <= radius {
-                *v |= NEAR;
+        // Crop to the lung's bounding box padded by the radius.
+        let (mut i0, mut i1, mut j0, mut j1) = (d.ni, 0, d.nj, 0);
+        for (p, &v) in c.iter().enumerate() {
+            if v & LUNG != 0 {
+                let (i, j) = (p % d.ni, p / d.ni);
+                i0 = i0.min(i);
+                i1 = i1.max(i);
+                j0 = j0.min(j);
+                j1 = j1.max(j);
+            }
+        }
+        let (pi, pj) = ((radius / di).ceil() as usize + 1, (radius / dj).ceil() as usize + 1);
+        let (i0, i1, j0, j1) =
+            (i0.saturating_sub(pi), (i1 + pi).min(d.ni - 1), j0.saturating_sub(pj), (j1 + pj).min(d.nj - 1));
+        let (w, hgt) = (i1 - i0 + 1, j1 - j0 + 1);
+        let mut m = vec![false; w * hgt];
+        for y in 0..hgt {
+            for x in 0..w {
+                m[y * w + x] = c[(j0 + y) * d.ni + i0 + x] & LUNG != 0;
+            }
+        }
+        let dist = morph::edt_2d(&m, w, hgt, di as f32, dj as f32);
+        for y in 0..hgt {
+            for x in 0..w {
+                if (dist[y * w + x] as f64) <= radius {
+                    c[(j0 + y) * d.ni + i0 + x] |= NEAR;
+                }
             }
         }
     });
 }
 
-/// Body mask per slice into `cls` (sets `BODY`).
+/// Body mask per slice into `cls` (sets `BODY`). Computed on a 2x2-subsampled slice (the outline needs no more
+/// than ~1.5 mm) and written back to every pixel of each 2x2 block.
 pub fn body(hu: &[i16], d: Dims, di: f64, cls: &mut [u8]) {
     let n = d.slice_len();
-    let r = ((3.0 / di).round() as usize).max(1);
+    let (ci, cj) = (d.ni.div_ceil(2), d.nj.div_ceil(2));
+    let r = ((3.0 / (2.0 * di)).round() as usize).max(1);
     cls.par_chunks_mut(n).zip(hu.par_chunks(n)).for_each(|(c, h)| {
-        let t: Vec<bool> = h.iter().map(|&v| v > -400).collect();
-        let opened = morph::square_morph_2d(&morph::square_morph_2d(&t, d.ni, d.nj, r, true), d.ni, d.nj, r, false);
-        let (lab, sizes) = morph::label_2d(&opened, d.ni, d.nj, true);
+        // A coarse pixel is "dense" when most of its block is above -400 HU.
+        let mut t = vec![false; ci * cj];
+        for y in 0..cj {
+            for x in 0..ci {
+                let mut cnt = 0;
+                let mut tot = 0;
+                for (dy, dx) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+                    let (i, j) = (2 * x + dx, 2 * y + dy);
+                    if i < d.ni && j < d.nj {
+                        tot += 1;
+                        cnt += (h[j * d.ni + i] > -400) as usize;
+                    }
+                }
+                t[y * ci + x] = cnt * 2 >= tot;
+            }
+        }
+        let opened = morph::square_morph_2d(&morph::square_morph_2d(&t, ci, cj, r, true), ci, cj, r, false);
+        let (lab, sizes) = morph::label_2d(&opened, ci, cj, true);
         let Some((best, &bs)) = sizes.iter().enumerate().skip(1).max_by_key(|(_, &s)| s) else { return };
-        if bs < 200 {
+        if bs < 50 {
             return;
         }
         let keep: Vec<bool> = lab.iter().map(|&l| l as usize == best).collect();
-        let mut m = morph::square_morph_2d(&keep, d.ni, d.nj, r + 1, false);
+        let mut m = morph::square_morph_2d(&keep, ci, cj, r + 1, false);
         for (p, v) in m.iter_mut().enumerate() {
             *v = (*v && t[p]) || keep[p];
         }
-        morph::fill_holes_2d(&mut m, d.ni, d.nj, usize::MAX);
-        for (p, v) in m.iter().enumerate() {
-            if *v {
-                c[p] |= BODY;
+        morph::fill_holes_2d(&mut m, ci, cj, usize::MAX);
+        for j in 0..d.nj {
+            for i in 0..d.ni {
+                if m[(j / 2) * ci + i / 2] {
+                    c[j * d.ni + i] |= BODY;
+                }
             }
         }
     });
@@ -95,18 +136,20 @@ pub fn lungs(hu: &[i16], d: Dims, voxel_ml: f64, cls: &mut [u8]) -> usize {
     n
 }
 
-/// Bone by hysteresis inside the body, small holes per slice filled (sets `BONE`, and `CORE` on the strong voxels).
+/// Bone by hysteresis inside the body, with marrow filled (sets `BONE`, and `CORE` on the strong voxels). The
+/// fill is local: a non-bone pixel with bone within `fill_mm` on all four in-plane axis directions is bone (rib and
+/// vertebral marrow of the elderly is fatty and falls below any bone threshold).
 pub fn bone(hu: &[i16], d: Dims, di: f64, dj: f64, strong: i16, weak: i16, cls: &mut [u8]) {
     let allowed: Vec<bool> = cls.par_iter().map(|&c| c & BODY != 0).collect();
     let b = morph::hysteresis(hu, d, strong, weak, &allowed);
     drop(allowed);
     let n = d.slice_len();
-    let max_hole = (100.0 / (di * dj)).round() as usize;
+    let (li, lj) = ((4.0 / di).round() as usize, (4.0 / dj).round() as usize);
     cls.par_chunks_mut(n).zip(b.par_chunks(n)).zip(hu.par_chunks(n)).for_each(|((c, bs), h)| {
-        let mut m: Vec<bool> = bs.iter().map(|&v| v == 1).collect();
-        morph::fill_holes_2d(&mut m, d.ni, d.nj, max_hole);
+        let m: Vec<bool> = bs.iter().map(|&v| v == 1).collect();
+        let filled = morph::enclosed_fill_2d(&m, d.ni, d.nj, li, lj);
         for p in 0..n {
-            if m[p] {
+            if filled[p] {
                 c[p] |= BONE;
                 if h[p] >= strong {
                     c[p] |= CORE;

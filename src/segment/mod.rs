@@ -25,6 +25,9 @@ pub struct SegmentConfig {
     pub bone_strong_hu: i16,
     /// Bone hysteresis: weak threshold the core is grown into, HU.
     pub bone_weak_hu: i16,
+    /// Rib voxels below this HU are dropped from the rib labels (after the objects are found with the weaker
+    /// threshold, which keeps thin low-dose bone connected); the marrow fill puts the enclosed ones back.
+    pub rib_trim_hu: i16,
     /// When neither rib 1 nor rib 12 can be proven in the field of view, still number the ribs (from the lowest rib
     /// as 12, with a warning and low confidence) rather than leaving them unnumbered.
     pub number_unanchored: bool,
@@ -32,7 +35,7 @@ pub struct SegmentConfig {
 
 impl Default for SegmentConfig {
     fn default() -> Self {
-        SegmentConfig { bone_strong_hu: 200, bone_weak_hu: 160, number_unanchored: false }
+        SegmentConfig { bone_strong_hu: 200, bone_weak_hu: 130, rib_trim_hu: 160, number_unanchored: false }
     }
 }
 
@@ -407,6 +410,7 @@ pub fn run(
                 } else {
                     let oi = o as usize;
                     match kind_of[oi] {
+                        Kind::Rib if hu[q] < config.rib_trim_hu => labels::BODY,
                         Kind::Rib => {
                             let l = rib_label[oi];
                             if l != labels::OTHER_BONE
@@ -426,6 +430,12 @@ pub fn run(
                             }
                         }
                         Kind::Cartilage => labels::COSTAL_CARTILAGE,
+                        // The clavicle's growth can run on through the acromioclavicular joint: what lies behind
+                        // the vertebral front is acromion and scapula.
+                        Kind::Clavicle if f.dp(&sp, j, k) > 10.0 => match side_of[oi] {
+                            Side::Left => labels::SCAPULA_LEFT,
+                            Side::Right => labels::SCAPULA_RIGHT,
+                        },
                         Kind::Clavicle => match side_of[oi] {
                             Side::Left => labels::CLAVICLE_LEFT,
                             Side::Right => labels::CLAVICLE_RIGHT,
@@ -576,6 +586,8 @@ fn classify(info: &mut [ribs::ObjInfo], objs: &ribs::Objects, vox: f64) {
             Kind::Sternum
         } else if objs.clavicles.contains(&o.id) {
             Kind::Clavicle
+        } else if objs.scapulae.contains(&o.id) {
+            Kind::Scapula
         } else if ribs::rib_like(o, vox) {
             Kind::Rib
         } else if ml >= 15.0 && o.mean_dx.abs() >= 50.0 && o.mean_dp >= -20.0 {

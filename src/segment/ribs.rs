@@ -15,7 +15,7 @@ use rayon::prelude::*;
 
 use super::morph::{self, Dims};
 use super::spine::SpineTrace;
-use super::tissue::{BONE, NEAR, ZONE};
+use super::tissue::{BONE, MEASURED, NEAR, ZONE};
 use crate::labels::Side;
 use crate::volume::{Geometry, Vec3};
 
@@ -101,7 +101,7 @@ pub fn mark_zone(cls: &mut [u8], f: &Frame, sp: &SpineTrace, p: &RibParams) {
 
 /// Multi-source breadth-first growth over voxels where `allowed(idx)` and `obj == 0`, from every voxel already
 /// labelled in `front` (26-connected): competing fronts, each voxel goes to the first to reach it.
-fn grow(obj: &mut [u16], d: Dims, mut front: Vec<u32>, allowed: impl Fn(usize) -> bool + Sync) {
+fn grow(obj: &mut [u16], d: Dims, mut front: Vec<u32>, allowed: impl Fn(usize, u16) -> bool + Sync) {
     let offs = morph::neighbour_offsets(true);
     while !front.is_empty() {
         let mut next = Vec::new();
@@ -114,7 +114,7 @@ fn grow(obj: &mut [u16], d: Dims, mut front: Vec<u32>, allowed: impl Fn(usize) -
                     continue;
                 }
                 let q = d.idx(x as usize, y as usize, z as usize);
-                if obj[q] == 0 && allowed(q) {
+                if obj[q] == 0 && allowed(q, id) {
                     obj[q] = id;
                     next.push(q as u32);
                 }
@@ -135,6 +135,8 @@ pub struct Objects {
     pub sternum: Option<u16>,
     /// Ids of the clavicle objects.
     pub clavicles: Vec<u16>,
+    /// Ids of the scapula objects.
+    pub scapulae: Vec<u16>,
     /// Highest LPS z of the sternum's midline core (the jugular notch), mm.
     pub sternum_top: Option<f64>,
 }
@@ -235,18 +237,61 @@ pub fn find_objects(cls: &[u8], f: &Frame, sp: &SpineTrace, p: &RibParams) -> Ob
             front.extend_from_slice(&c);
         }
     }
-    // Ribs (and clavicles) first, with the sternum and the sternocostal joints as an obstacle, so that a rib keeps
-    // its length up to the sternum and no rib runs along the sternal edge into its neighbours' cartilages; then the
-    // sternum takes what is left of the anterior midline bone.
-    let allowed_rib = |q: usize| {
+    // Scapula seeds: large bone far from the lungs, behind and beside the chest (only where the lungs are large
+    // enough for the distance to mean something, see `tissue::near_lung`).
+    let mut scapulae = Vec::new();
+    {
+        let mut sm = vec![0u8; d.len()];
+        sm.par_chunks_mut(n).enumerate().for_each(|(k, t)| {
+            for j in 0..d.nj {
+                if f.dp(sp, j, k) < -30.0 {
+                    continue;
+                }
+                for i in 0..d.ni {
+                    let q = k * n + j * d.ni + i;
+                    let c = cls[q];
+                    if c & BONE != 0 && c & (NEAR | ZONE) == 0 && obj[q] == 0 && f.dx(sp, i, k).abs() > 40.0 {
+                        t[j * d.ni + i] = 1;
+                    }
+                }
+            }
+        });
+        for c in morph::components_3d(&sm, d, |t| t == 1, true).into_iter().take(2) {
+            if (c.len() as f64) * vox_mm3 < 10_000.0 {
+                break;
+            }
+            id += 1;
+            scapulae.push(id);
+            for &q in &c {
+                obj[q as usize] = id;
+            }
+            front.extend_from_slice(&c);
+        }
+    }
+    // Ribs, clavicles and scapulae grow together (ribs only near the lungs, the others anywhere), with the sternum
+    // and the sternocostal joints as an obstacle, so that a rib keeps its length up to the sternum and no rib runs
+    // along the sternal edge into its neighbours' cartilages; then the sternum takes what is left of the anterior
+    // midline bone.
+    let allowed_rib = |q: usize, oid: u16| {
         let c = cls[q];
-        if c & BONE == 0 || c & ZONE != 0 || c & NEAR == 0 {
+        if c & BONE == 0 || c & ZONE != 0 {
             return false;
         }
         let (i, j, k) = d.ijk(q);
-        !(f.dx(sp, i, k).abs() < 25.0 && f.dp(sp, j, k) < -45.0)
+        if f.dx(sp, i, k).abs() < 25.0 && f.dp(sp, j, k) < -45.0 {
+            return false;
+        }
+        if clavicles.contains(&oid) {
+            return true;
+        }
+        if scapulae.contains(&oid) {
+            // Scapulae own the bone far from the lungs; where the distance was not measured (apex, bases) they
+            // compete with the ribs on equal terms.
+            return c & NEAR == 0 || c & MEASURED == 0;
+        }
+        c & NEAR != 0
     };
-    let allowed_st = |q: usize| {
+    let allowed_st = |q: usize, _: u16| {
         let c = cls[q];
         if c & BONE == 0 || c & ZONE != 0 {
             return false;
@@ -273,7 +318,7 @@ pub fn find_objects(cls: &[u8], f: &Frame, sp: &SpineTrace, p: &RibParams) -> Ob
             }
         }
     }
-    grow(&mut obj, d, front, |q| cls[q] & BONE != 0 && cls[q] & ZONE != 0);
+    grow(&mut obj, d, front, |q, _| cls[q] & BONE != 0 && cls[q] & ZONE != 0);
     // Unreached zone bone is spine; unreached bone elsewhere gets new ids per component.
     for (q, o) in obj.iter_mut().enumerate() {
         if *o == 0 && cls[q] & BONE != 0 && cls[q] & ZONE != 0 {
@@ -293,7 +338,7 @@ pub fn find_objects(cls: &[u8], f: &Frame, sp: &SpineTrace, p: &RibParams) -> Ob
             obj[q as usize] = id;
         }
     }
-    Objects { obj, n: id as usize, sternum, sternum_top, clavicles }
+    Objects { obj, n: id as usize, sternum, sternum_top, clavicles, scapulae }
 }
 
 /// What an object is.
@@ -617,4 +662,56 @@ pub fn ordinals(c: &[Cand], other: &[f64]) -> (Vec<i32>, f64) {
         ord.push(ord.last().unwrap() + steps);
     }
     (ord, g)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cand(level: f64) -> Cand {
+        Cand {
+            members: vec![],
+            level,
+            z_top: level,
+            z_bottom: level - 10.0,
+            reaches_spine: true,
+            theta_min: 20.0,
+            theta_max: 150.0,
+            z_anterior: level - 80.0,
+        }
+    }
+
+    #[test]
+    fn a_long_gap_counts_as_a_missing_rib_only_if_the_other_side_has_one_there() {
+        let c: Vec<Cand> = [0.0, -20.0, -40.0, -60.0, -100.0].iter().map(|&l| cand(l)).collect();
+        let (ord, g) = ordinals(&c, &[1.0, -21.0, -39.0, -61.0, -80.0, -101.0]);
+        assert_eq!(ord, vec![0, 1, 2, 3, 5]);
+        assert!((g - 20.0).abs() < 1e-9);
+        // Both sides show the long gap: a tall vertebra, not a missing rib.
+        let (ord, _) = ordinals(&c, &[1.0, -21.0, -39.0, -61.0, -101.0]);
+        assert_eq!(ord, vec![0, 1, 2, 3, 4]);
+    }
+
+    #[test]
+    fn level_is_head_height_when_the_rib_reaches_the_spine() {
+        let o = ObjInfo {
+            id: 1,
+            count: 100,
+            mean_dx: 60.0,
+            mean_dp: 0.0,
+            min_abs_dx: 30.0,
+            bbox_lps: [[0.0; 3]; 2],
+            bbox_idx: [[0; 3]; 2],
+            centroid_z: -50.0,
+            medial_z: -12.0,
+            centreline: vec![(150.0, [0.0, 0.0, -100.0]), (90.0, [0.0, 0.0, -60.0]), (30.0, [0.0, 0.0, -20.0])],
+            arc_mm: 100.0,
+            kind: Kind::Rib,
+            side: Side::Left,
+            seeded: true,
+        };
+        assert_eq!(level_of(&o, 0.5, true), -12.0);
+        // Extrapolated from the vertebral end (theta 30 -> 20 with 0.5 mm/deg): -20 + 0.5 * 10.
+        assert!((level_of(&o, 0.5, false) - (-15.0)).abs() < 1e-9);
+    }
 }

@@ -19,6 +19,8 @@ pub const ZONE: u8 = 8;
 pub const CORE: u8 = 16;
 /// Close enough to the lung to be rib (or the slice has too little lung to tell).
 pub const NEAR: u8 = 32;
+/// The slice has enough lung for `NEAR` to be a distance test.
+pub const MEASURED: u8 = 64;
 
 /// Set `NEAR` on voxels within `radius` mm (in-plane) of the lung in slices whose lung area is at least `frac` of
 /// the largest; in the other slices (lung bases, abdomen, neck) every voxel is `NEAR`. This keeps rib growth off the
@@ -53,6 +55,7 @@ pub fn near_lung(cls: &mut [u8], d: Dims, di: f64, dj: f64, radius: f64, frac: f
                 m[y * w + x] = c[(j0 + y) * d.ni + i0 + x] & LUNG != 0;
             }
         }
+        c.iter_mut().for_each(|v| *v |= MEASURED);
         let dist = morph::edt_2d(&m, w, hgt, di as f32, dj as f32);
         for y in 0..hgt {
             for x in 0..w {

@@ -1,0 +1,232 @@
+//! Integration tests of the segment stage on the shared real CT series (skipped with a SKIPPED line when
+//! `../shared/data/ct` is absent) and on the synthetic phantom.
+//!
+//! What is checked on the real series cannot be an exact answer (there is no hand-drawn truth): the numbering must
+//! start at rib 1, be unique and monotonic, left rib k must sit at the level of right rib k, the scapulae and
+//! clavicles must be found as their own objects (so they were not swallowed by a rib), and no rib may cross the
+//! midline or be the size of a scapula. On the abdominal slab, TotalSegmentator's labels are the reference.
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use portplan::labels::{self, Side};
+use portplan::segment::{self, SegmentConfig, Segmentation};
+use portplan::volume::Volume;
+
+fn load(name: &str) -> Option<Volume> {
+    let dir = common::shared_ct(name)?;
+    Some(portplan::ingest::load_dir(&dir).expect("ingest"))
+}
+
+fn run(vol: &Volume, cfg: &SegmentConfig) -> Segmentation {
+    let t = Instant::now();
+    let seg = segment::run(vol, cfg, &indicatif::ProgressBar::hidden()).expect("segment");
+    eprintln!("segment: {:?} voxels in {:.2?}", vol.geometry.dims, t.elapsed());
+    for w in &seg.report.warnings {
+        eprintln!("  warning: {w}");
+    }
+    seg
+}
+
+/// Height (LPS z) of each numbered rib's vertebral end, per side.
+fn head_z(seg: &Segmentation) -> BTreeMap<(Side, u8), f64> {
+    let mut m = BTreeMap::new();
+    for r in &seg.report.ribs {
+        if let Some(n) = r.number {
+            let prev = m.insert((r.side, n), r.centreline.last().expect("centreline")[2]);
+            assert!(prev.is_none(), "{} rib {n} reported twice", r.side.name());
+        }
+    }
+    m
+}
+
+fn count_labels(seg: &Segmentation) -> BTreeMap<u8, usize> {
+    let mut c = BTreeMap::new();
+    for &v in seg.labels.iter() {
+        *c.entry(v).or_insert(0usize) += 1;
+    }
+    c
+}
+
+/// The checks every real chest series must pass. Returns the number of numbered ribs per side.
+fn check_rib_cage(vol: &Volume, seg: &Segmentation, min_per_side: usize) -> [usize; 2] {
+    let g = &vol.geometry;
+    let vox_ml = g.voxel_volume_mm3() / 1000.0;
+    let heads = head_z(seg);
+    let mut per_side = [0usize; 2];
+    for (si, side) in Side::BOTH.into_iter().enumerate() {
+        let nums: Vec<u8> = heads.keys().filter(|(s, _)| *s == side).map(|(_, n)| *n).collect();
+        eprintln!("{} ribs numbered: {nums:?}", side.name());
+        assert!(nums.contains(&1), "{} rib 1 not identified", side.name());
+        assert!(nums.len() >= min_per_side, "{} side: {} ribs, expected >= {min_per_side}", side.name(), nums.len());
+        assert!(nums.windows(2).all(|w| w[1] == w[0] + 1), "{} numbers not contiguous: {nums:?}", side.name());
+        // Monotonic levels: each rib's vertebral end below the one above it (2 mm slack for rib 1/2 near the top
+        // of the field), and clearly below the one two above.
+        for &n in &nums {
+            let z = heads[&(side, n)];
+            if let Some(&z1) = heads.get(&(side, n + 1)) {
+                assert!(z1 < z + 2.0, "{} rib {} head z {z1:.0} not below rib {n} ({z:.0})", side.name(), n + 1);
+            }
+            if let Some(&z2) = heads.get(&(side, n + 2)) {
+                assert!(z2 < z - 10.0, "{} rib {} head z {z2:.0} not well below rib {n} ({z:.0})", side.name(), n + 2);
+            }
+        }
+        per_side[si] = nums.len();
+    }
+    // Left/right agreement: rib k at the same vertebral level on both sides.
+    for n in 1..=12u8 {
+        if let (Some(l), Some(r)) = (heads.get(&(Side::Left, n)), heads.get(&(Side::Right, n))) {
+            assert!((l - r).abs() < 12.0, "rib {n}: left head z {l:.0} vs right {r:.0}");
+        }
+    }
+    assert!(!seg.report.warnings.iter().any(|w| w.contains("disagree")), "left/right disagreement reported");
+    // Scapulae and clavicles are their own objects, and no rib is the size of one.
+    let counts = count_labels(seg);
+    for (l, name, min_ml) in [
+        (labels::SCAPULA_LEFT, "left scapula", 30.0),
+        (labels::SCAPULA_RIGHT, "right scapula", 30.0),
+        (labels::CLAVICLE_LEFT, "left clavicle", 5.0),
+        (labels::CLAVICLE_RIGHT, "right clavicle", 5.0),
+    ] {
+        let ml = counts.get(&l).copied().unwrap_or(0) as f64 * vox_ml;
+        assert!(ml >= min_ml, "{name}: {ml:.1} ml (expected >= {min_ml})");
+    }
+    for r in seg.report.ribs.iter().filter(|r| r.number.is_some()) {
+        let ml = counts.get(&r.label).copied().unwrap_or(0) as f64 * vox_ml;
+        assert!(ml < 45.0, "{} rib {:?}: {ml:.1} ml, a rib with something attached", r.side.name(), r.number);
+    }
+    // No rib crosses the midline: the midline is the mean x of the spine label.
+    let (mut sx, mut sn) = (0.0, 0usize);
+    let mut wrong = [0usize; 2];
+    let mut total = [0usize; 2];
+    for ((k, j, i), &v) in seg.labels.indexed_iter() {
+        if v == labels::SPINE {
+            sx += g.index_to_lps([i as f64, j as f64, k as f64])[0];
+            sn += 1;
+        }
+    }
+    let mid = sx / sn.max(1) as f64;
+    for ((k, j, i), &v) in seg.labels.indexed_iter() {
+        if let Some((side, _)) = labels::rib_of_label(v) {
+            let x = g.index_to_lps([i as f64, j as f64, k as f64])[0];
+            let s = (side == Side::Right) as usize;
+            total[s] += 1;
+            if (x - mid) * side.sign() < 0.0 {
+                wrong[s] += 1;
+            }
+        }
+    }
+    for s in 0..2 {
+        assert!(wrong[s] * 200 < total[s].max(1), "{} of {} rib voxels on the wrong side", wrong[s], total[s]);
+    }
+    // Every ICS between two numbered ribs has a mid-curve.
+    for r in &seg.report.ics {
+        assert!(r.mid_curve.len() >= 2 && (1..=11).contains(&r.number));
+    }
+    assert!(seg.qc.width() >= 1200);
+    per_side
+}
+
+#[test]
+fn segment_chest_series_ribs_numbered_from_rib_1() {
+    let Some(vol) = load("chest-midrc-419639-000082") else { return };
+    let seg = run(&vol, &SegmentConfig::default());
+    // The series runs from the neck to the 11th/12th ribs.
+    let n = check_rib_cage(&vol, &seg, 11);
+    assert!(n.iter().all(|&x| x <= 12));
+    for r in seg.report.ribs.iter().filter(|r| r.number == Some(1)) {
+        assert!(r.reason.contains("rib 1"), "reason: {}", r.reason);
+        assert!(r.confidence >= 0.7);
+    }
+}
+
+#[test]
+fn segment_wholebody_series_has_twelve_ribs_a_side() {
+    let Some(vol) = load("wholebody-tcga-de-a4ma") else { return };
+    let seg = run(&vol, &SegmentConfig::default());
+    let n = check_rib_cage(&vol, &seg, 12);
+    assert_eq!(n, [12, 12], "the whole rib cage is in the field of view");
+}
+
+/// TotalSegmentator's labels resampled (nearest) onto our grid.
+fn reference_on(vol: &Volume, path: &std::path::Path) -> Vec<u8> {
+    let img = portplan::nifti::read(path).expect("reference");
+    let rg = img.geometry().expect("reference geometry");
+    let g = &vol.geometry;
+    let [ni, nj, nk] = g.dims;
+    let mut out = vec![0u8; ni * nj * nk];
+    for k in 0..nk {
+        for j in 0..nj {
+            for i in 0..ni {
+                let r = rg.lps_to_index(g.index_to_lps([i as f64, j as f64, k as f64]));
+                let (x, y, z) = (r[0].round(), r[1].round(), r[2].round());
+                if x < 0.0 || y < 0.0 || z < 0.0 {
+                    continue;
+                }
+                let (x, y, z) = (x as usize, y as usize, z as usize);
+                if x < rg.dims[0] && y < rg.dims[1] && z < rg.dims[2] {
+                    out[(k * nj + j) * ni + i] = img.data[(z * rg.dims[1] + y) * rg.dims[0] + x] as u8;
+                }
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn segment_abdomen_slab_refuses_unprovable_numbers_and_matches_totalsegmentator_ribs() {
+    let Some(vol) = load("abdomen-totalseg-example") else { return };
+    // Default: ribs 6-12 only, 40 mm of z: neither rib 1 nor the space below rib 12 is in the field, so no number
+    // can be proven and none may be given.
+    let seg = run(&vol, &SegmentConfig::default());
+    assert!(
+        seg.report.warnings.iter().any(|w| w.contains("neither rib 1 nor rib 12")),
+        "expected a warning that the numbers cannot be proven"
+    );
+    assert!(seg.report.ribs.iter().all(|r| r.number.is_none()), "a number was given without proof");
+    assert!(seg.labels.iter().all(|&v| labels::rib_of_label(v).is_none()), "rib label in the map without proof");
+    assert!(seg.report.ribs.len() >= 8, "found only {} rib pieces", seg.report.ribs.len());
+
+    // With the unverified numbering switched on, each rib gets its own label: compare the segmentation with
+    // TotalSegmentator's per rib (matched by overlap) and check that the order agrees up to one common offset.
+    let cfg = SegmentConfig { number_unanchored: true, ..Default::default() };
+    let seg = run(&vol, &cfg);
+    let reference = common::shared_ct("abdomen-totalseg-example").unwrap().join("reference/example_seg_dicom.nii.gz");
+    let ts = reference_on(&vol, &reference);
+    let ours: Vec<u8> = seg.labels.iter().copied().collect();
+    let mut dices = Vec::new();
+    let mut offsets = Vec::new();
+    for l in 92u8..=115 {
+        let n_ts = ts.iter().filter(|&&v| v == l).count();
+        if n_ts < 1000 {
+            continue; // ribs only grazing the slab (a few hundred voxels) are not compared
+        }
+        let mut ov: BTreeMap<u8, usize> = BTreeMap::new();
+        for (a, b) in ts.iter().zip(&ours) {
+            if *a == l && labels::rib_of_label(*b).is_some() {
+                *ov.entry(*b).or_insert(0) += 1;
+            }
+        }
+        let Some((&m, &inter)) = ov.iter().max_by_key(|(_, c)| **c) else {
+            panic!("TotalSegmentator rib {l} not found at all");
+        };
+        let n_us = ours.iter().filter(|&&v| v == m).count();
+        let dice = 2.0 * inter as f64 / (n_ts + n_us) as f64;
+        let (s1, n1) = labels::rib_of_label(l).unwrap();
+        let (s2, n2) = labels::rib_of_label(m).unwrap();
+        eprintln!("TS {} rib {n1}: ours {} rib {n2}, Dice {dice:.3}", s1.name(), s2.name());
+        assert_eq!(s1, s2, "side mismatch");
+        offsets.push(n1 as i32 - n2 as i32);
+        dices.push(dice);
+    }
+    assert!(dices.len() >= 8, "only {} ribs compared", dices.len());
+    let mut sorted = dices.clone();
+    sorted.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let median = sorted[sorted.len() / 2];
+    eprintln!("Dice: median {median:.3}, min {:.3}; TS number - ours: {offsets:?}", sorted[0]);
+    assert!(median >= 0.80, "median rib Dice {median:.3} < 0.80");
+    assert!(sorted[0] >= 0.70, "worst rib Dice {:.3} < 0.70", sorted[0]);
+    assert!(offsets.iter().all(|&o| o == offsets[0]), "rib order differs from TotalSegmentator: {offsets:?}");
+}

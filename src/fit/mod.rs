@@ -19,6 +19,7 @@
 pub mod abdomen;
 pub mod ics;
 pub mod markups;
+pub mod qc;
 pub mod spline;
 pub mod surface;
 pub mod targets;
@@ -40,7 +41,7 @@ pub const ANATOMY_FORMAT_VERSION: u32 = 1;
 
 /// Settings of the fit stage (hashed into the cache key; the procedure file may override them).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct FitConfig {
     /// Control points of each ICS spline.
     pub ics_control_points: usize,
@@ -218,6 +219,30 @@ pub fn run(input: &FitInput, config: &FitConfig, progress: &indicatif::ProgressB
         abdomen,
         warnings,
     })
+}
+
+/// The curves a surgeon may want to see and correct in 3D Slicer: LIMA, LAD (by those names, which `--targets`
+/// reads back), every ICS curve and the reference lines.
+pub fn export_items(a: &Anatomy) -> Vec<markups::NamedPoints> {
+    let mut out = Vec::new();
+    for t in [&a.lima, &a.lad].into_iter().flatten() {
+        out.push(markups::NamedPoints { name: t.name.clone(), kind: "Curve".into(), points_lps: t.curve.clone() });
+    }
+    for c in &a.ics {
+        out.push(markups::NamedPoints {
+            name: format!("{} ICS {}", c.side.name(), c.number),
+            kind: "Curve".into(),
+            points_lps: c.spline.sample(21),
+        });
+    }
+    for l in &a.reference_lines {
+        out.push(markups::NamedPoints {
+            name: format!("{} {}", l.side.name(), l.name),
+            kind: "Curve".into(),
+            points_lps: l.points.clone(),
+        });
+    }
+    out
 }
 
 /// Vector helpers used across the fit modules.

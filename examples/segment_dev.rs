@@ -10,7 +10,19 @@ fn main() -> anyhow::Result<()> {
     let dir = Path::new(&args[1]);
     let prefix = &args[2];
     let t0 = Instant::now();
-    let vol = portplan::ingest::load_dir(dir)?;
+    let vol = if let Some(seed) = args[1].strip_prefix("phantom:") {
+        let ph =
+            portplan::phantom::generate(&portplan::phantom::PhantomSpec { seed: seed.parse()?, ..Default::default() });
+        let flat: Vec<u8> = ph.labels.iter().copied().collect();
+        std::fs::write(
+            format!("{prefix}_truth.nii.gz"),
+            portplan::nifti::encode_nii_gz(&ph.volume.geometry, &flat, "truth"),
+        )?;
+        std::fs::write(format!("{prefix}_truth.json"), serde_json::to_string(&ph.truth)?)?;
+        ph.volume
+    } else {
+        portplan::ingest::load_dir(dir)?
+    };
     eprintln!("loaded {:?} spacing {:?} in {:.2?}", vol.geometry.dims, vol.geometry.spacing, t0.elapsed());
     if args.iter().any(|a| a == "--dump") {
         let bytes: Vec<u8> = vol.hu.iter().flat_map(|v| v.to_le_bytes()).collect();

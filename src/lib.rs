@@ -5,15 +5,15 @@
 
 pub mod cli;
 pub mod error;
+pub mod fit;
 pub mod ingest;
 pub mod labels;
 pub mod nifti;
 pub mod optim;
 pub mod phantom;
 pub mod pipeline;
+pub mod procedure;
+pub mod render;
 pub mod robot;
 pub mod segment;
 pub mod volume;
-pub mod fit;
-pub mod render;
-pub mod procedure;

@@ -304,7 +304,10 @@ pub fn read_labels(path: &std::path::Path) -> Result<(Geometry, ndarray::Array3<
     let off = f32::from_le_bytes([bytes[108], bytes[109], bytes[110], bytes[111]]) as usize;
     let n = geometry.len();
     if bytes.len() < off + n {
-        return Err(fail(path, DecodeFail::Format(format!("{} data bytes, {} needed", bytes.len().saturating_sub(off), n))));
+        return Err(fail(
+            path,
+            DecodeFail::Format(format!("{} data bytes, {} needed", bytes.len().saturating_sub(off), n)),
+        ));
     }
     let arr = ndarray::Array3::from_shape_vec(geometry.shape(), bytes[off..off + n].to_vec())
         .map_err(|e| fail(path, DecodeFail::Format(e.to_string())))?;

@@ -429,7 +429,13 @@ fn json_value<T: Serialize>(v: &T) -> Result<serde_json::Value> {
 }
 
 impl Runner {
-    fn load_cached<T>(&self, stage: &str, version: u32, key: &str, load: impl FnOnce(&Path) -> Result<T>) -> Option<Stage<T>> {
+    fn load_cached<T>(
+        &self,
+        stage: &str,
+        version: u32,
+        key: &str,
+        load: impl FnOnce(&Path) -> Result<T>,
+    ) -> Option<Stage<T>> {
         if self.force {
             return None;
         }
@@ -525,7 +531,8 @@ impl Runner {
         let (ing, seg) = self.segment(dir, ingest_cfg, procedure)?;
         let targets = match &options.targets {
             Some(p) => {
-                let text = fs::read_to_string(p).with_context(|| format!("{}: cannot read the targets file", p.display()))?;
+                let text =
+                    fs::read_to_string(p).with_context(|| format!("{}: cannot read the targets file", p.display()))?;
                 let items = fit::markups::parse(&p.display().to_string(), &text)?;
                 Some((p.display().to_string(), items, text))
             }
@@ -557,7 +564,10 @@ impl Runner {
         let t_run = t0.elapsed().as_secs_f64();
         let mut w = StageWriter::create(&self.out, "fit")?;
         w.write("anatomy.json", &serde_json::to_vec_pretty(&anatomy)?)?;
-        w.write("anatomy.mrk.json", &serde_json::to_vec_pretty(&fit::markups::to_markups(&fit::export_items(&anatomy)))?)?;
+        w.write(
+            "anatomy.mrk.json",
+            &serde_json::to_vec_pretty(&fit::markups::to_markups(&fit::export_items(&anatomy)))?,
+        )?;
         w.write("qc.png", &crate::render::png_bytes(&fit::qc::picture(&ing.value.volume, &anatomy)))?;
         let mut timings = BTreeMap::new();
         timings.insert("fit".into(), t_run);

@@ -52,8 +52,12 @@ impl Projector {
         let s = self.px_mm;
         match self.kind {
             ViewKind::Coronal => (((p[0] - self.min[0]) / s).round() as i32, ((self.max[2] - p[2]) / s).round() as i32),
-            ViewKind::Sagittal => (((p[1] - self.min[1]) / s).round() as i32, ((self.max[2] - p[2]) / s).round() as i32),
-            ViewKind::Axial(_) => (((p[0] - self.min[0]) / s).round() as i32, ((p[1] - self.min[1]) / s).round() as i32),
+            ViewKind::Sagittal => {
+                (((p[1] - self.min[1]) / s).round() as i32, ((self.max[2] - p[2]) / s).round() as i32)
+            }
+            ViewKind::Axial(_) => {
+                (((p[0] - self.min[0]) / s).round() as i32, ((p[1] - self.min[1]) / s).round() as i32)
+            }
         }
     }
 
@@ -197,7 +201,12 @@ pub fn draw(img: &mut RgbImage, f: impl FnOnce(&DrawingArea<BitMapBackend, plott
 }
 
 /// A polyline in pixel coordinates.
-pub fn polyline(area: &DrawingArea<BitMapBackend, plotters::coord::Shift>, pts: &[(i32, i32)], rgb: [u8; 3], width: u32) {
+pub fn polyline(
+    area: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
+    pts: &[(i32, i32)],
+    rgb: [u8; 3],
+    width: u32,
+) {
     if pts.len() < 2 {
         return;
     }
@@ -210,7 +219,13 @@ pub fn dot(area: &DrawingArea<BitMapBackend, plotters::coord::Shift>, p: (i32, i
 }
 
 /// Text with a dark outline so it reads over any background.
-pub fn label(area: &DrawingArea<BitMapBackend, plotters::coord::Shift>, text: &str, p: (i32, i32), size: u32, rgb: [u8; 3]) {
+pub fn label(
+    area: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
+    text: &str,
+    p: (i32, i32),
+    size: u32,
+    rgb: [u8; 3],
+) {
     let shadow = ("sans-serif", size as f64).into_font().color(&BLACK);
     for (dx, dy) in [(-1, 0), (1, 0), (0, -1), (0, 1), (1, 1)] {
         let _ = area.draw(&Text::new(text.to_string(), (p.0 + dx, p.1 + dy), shadow.clone()));
@@ -257,7 +272,12 @@ mod tests {
 
     #[test]
     fn projector_round_trips_and_orientation_is_radiological() {
-        let g = Geometry { dims: [10, 8, 6], spacing: [1.0, 1.0, 2.0], origin: [-5.0, -4.0, 0.0], axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] };
+        let g = Geometry {
+            dims: [10, 8, 6],
+            spacing: [1.0, 1.0, 2.0],
+            origin: [-5.0, -4.0, 0.0],
+            axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        };
         let mut hu = ndarray::Array3::<i16>::from_elem(g.shape(), -1000);
         hu[[5, 2, 9]] = 1000; // superior, anterior, patient-left voxel
         let v = Volume { geometry: g, hu };

@@ -230,3 +230,61 @@ fn segment_abdomen_slab_refuses_unprovable_numbers_and_matches_totalsegmentator_
     assert!(sorted[0] >= 0.70, "worst rib Dice {:.3} < 0.70", sorted[0]);
     assert!(offsets.iter().all(|&o| o == offsets[0]), "rib order differs from TotalSegmentator: {offsets:?}");
 }
+
+/// Distance from `p` to the polyline `l`.
+fn dist_to_polyline(p: [f64; 3], l: &[[f64; 3]]) -> f64 {
+    let mut best = f64::INFINITY;
+    for w in l.windows(2) {
+        let (a, b) = (w[0], w[1]);
+        let ab = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+        let ap = [p[0] - a[0], p[1] - a[1], p[2] - a[2]];
+        let l2 = ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2];
+        let t = if l2 > 0.0 { ((ap[0] * ab[0] + ap[1] * ab[1] + ap[2] * ab[2]) / l2).clamp(0.0, 1.0) } else { 0.0 };
+        let q = [a[0] + t * ab[0] - p[0], a[1] + t * ab[1] - p[1], a[2] + t * ab[2] - p[2]];
+        best = best.min((q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt());
+    }
+    best
+}
+
+/// Per-rib Dice against the phantom's exact labels and mean centreline distance against its truth curves; returns
+/// (worst Dice, worst mean distance).
+fn phantom_scores(seed: u64) -> (f64, f64) {
+    let ph = portplan::phantom::generate(&portplan::phantom::PhantomSpec { seed, ..Default::default() });
+    let seg = run(&ph.volume, &SegmentConfig::default());
+    let mut worst = (1.0f64, 0.0f64);
+    for t in &ph.truth.ribs {
+        let l = labels::rib(t.side, t.number);
+        let (mut a, mut b, mut ab) = (0usize, 0usize, 0usize);
+        for (x, y) in ph.labels.iter().zip(seg.labels.iter()) {
+            a += (*x == l) as usize;
+            b += (*y == l) as usize;
+            ab += (*x == l && *y == l) as usize;
+        }
+        let dice = 2.0 * ab as f64 / (a + b).max(1) as f64;
+        let ours = seg.report.ribs.iter().find(|r| r.side == t.side && r.number == Some(t.number));
+        let md = ours
+            .map(|r| {
+                r.centreline.iter().map(|&p| dist_to_polyline(p, &t.centreline)).sum::<f64>()
+                    / r.centreline.len() as f64
+            })
+            .unwrap_or(f64::INFINITY);
+        eprintln!(
+            "seed {seed} {} rib {:2}: Dice {dice:.3}, centreline mean distance {md:.2} mm",
+            t.side.name(),
+            t.number
+        );
+        worst.0 = worst.0.min(dice);
+        worst.1 = worst.1.max(md);
+    }
+    worst
+}
+
+#[test]
+fn segment_phantom_every_rib_found_and_numbered() {
+    for seed in [1u64, 2, 3] {
+        let (dice, md) = phantom_scores(seed);
+        eprintln!("seed {seed}: worst Dice {dice:.3}, worst centreline mean distance {md:.2} mm");
+        assert!(dice >= 0.90, "seed {seed}: a rib has Dice {dice:.3} < 0.90");
+        assert!(md <= 1.5, "seed {seed}: a rib centreline is {md:.2} mm from the truth on average");
+    }
+}

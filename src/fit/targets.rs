@@ -601,9 +601,13 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
         for i in 0..ni {
             let Some(ai) = a[i] else { continue };
             let side_max = |r: std::ops::Range<isize>| -> Option<f64> {
-                r.filter(|&c| c >= 0 && (c as usize) < ni).filter_map(|c| a[c as usize]).fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))))
+                r.filter(|&c| c >= 0 && (c as usize) < ni)
+                    .filter_map(|c| a[c as usize])
+                    .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))))
             };
-            let (Some(l), Some(r)) = (side_max(i as isize - win..i as isize), side_max(i as isize + 1..i as isize + 1 + win)) else {
+            let (Some(l), Some(r)) =
+                (side_max(i as isize - win..i as isize), side_max(i as isize + 1..i as isize + 1 + win))
+            else {
                 continue;
             };
             let depth = l.min(r) - ai;

@@ -198,7 +198,7 @@ pub fn run(
     progress.inc(1);
     let n_seeds = objs.obj.iter().filter(|&&o| o != SPINE_ID).copied().max().unwrap_or(0) as usize;
     let _ = n_seeds;
-    let mut info = ribs::describe(&objs, &cls, &f, &sp, &axis, objs.n);
+    let mut info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, objs.n);
     let vox = g.voxel_volume_mm3();
     classify(&mut info, &objs, vox);
     // Scapulae lie beside the upper ribs: nothing a hand's breadth below the lowest rib's top is a scapula (the iliac

@@ -61,6 +61,9 @@ pub struct RibParams {
     pub seed_band: f64,
     pub seed_back: f64,
     pub core_half_width: f64,
+    /// Ribs grow into the spine zone only this far behind the vertebral front (heads and necks, not the transverse
+    /// processes behind them).
+    pub rib_head_back: f64,
 }
 
 impl Default for RibParams {
@@ -72,6 +75,7 @@ impl Default for RibParams {
             seed_band: 16.0,
             seed_back: 70.0,
             core_half_width: 15.0,
+            rib_head_back: 36.0,
         }
     }
 }
@@ -318,7 +322,17 @@ pub fn find_objects(cls: &[u8], f: &Frame, sp: &SpineTrace, p: &RibParams) -> Ob
             }
         }
     }
-    grow(&mut obj, d, front, |q, _| cls[q] & BONE != 0 && cls[q] & ZONE != 0);
+    // Ribs enter the zone only in front of the transverse processes (their heads and necks lie there).
+    grow(&mut obj, d, front, |q, oid| {
+        if cls[q] & BONE == 0 || cls[q] & ZONE == 0 {
+            return false;
+        }
+        if oid == SPINE_ID {
+            return true;
+        }
+        let (_, j, k) = d.ijk(q);
+        f.dp(sp, j, k) < p.rib_head_back
+    });
     // Unreached zone bone is spine; unreached bone elsewhere gets new ids per component.
     for (q, o) in obj.iter_mut().enumerate() {
         if *o == 0 && cls[q] & BONE != 0 && cls[q] & ZONE != 0 {
@@ -394,7 +408,18 @@ pub fn theta(f: &Frame, sp: &SpineTrace, ax: &Axis, i: usize, j: usize, k: usize
 }
 
 /// Collect the voxels of each object (bone only) and describe them.
-pub fn describe(objs: &Objects, cls: &[u8], f: &Frame, sp: &SpineTrace, ax: &Axis, n_seeds: usize) -> Vec<ObjInfo> {
+/// The centreline uses only the voxels at or above `trim_hu` (those that keep a rib label): faint cartilage at the
+/// anterior end is part of the object but not of the rib.
+pub fn describe(
+    objs: &Objects,
+    cls: &[u8],
+    hu: &[i16],
+    trim_hu: i16,
+    f: &Frame,
+    sp: &SpineTrace,
+    ax: &Axis,
+    n_seeds: usize,
+) -> Vec<ObjInfo> {
     let d = f.d;
     let mut lists: Vec<Vec<u32>> = vec![Vec::new(); objs.n + 1];
     for (q, &o) in objs.obj.iter().enumerate() {
@@ -425,6 +450,9 @@ pub fn describe(objs: &Objects, cls: &[u8], f: &Frame, sp: &SpineTrace, ax: &Axi
                 for (a, v) in [i, j, k].iter().enumerate() {
                     bmin[a] = bmin[a].min(*v);
                     bmax[a] = bmax[a].max(*v);
+                }
+                if hu[q as usize] < trim_hu {
+                    continue;
                 }
                 let t = theta(f, sp, ax, i, j, k);
                 let b = ((t / 3.0) as usize).min(nb);

@@ -67,24 +67,26 @@ pub fn near_lung(cls: &mut [u8], d: Dims, di: f64, dj: f64, radius: f64, frac: f
     });
 }
 
-/// Body mask per slice into `cls` (sets `BODY`). Computed on a 2x2-subsampled slice (the outline needs no more
-/// than ~1.5 mm) and written back to every pixel of each 2x2 block.
+/// Body mask per slice into `cls` (sets `BODY`). Computed on a 2x2-subsampled slice when the pixels are finer
+/// than 0.9 mm (the outline needs no more than ~1.5 mm) and written back to every pixel of each block.
 pub fn body(hu: &[i16], d: Dims, di: f64, cls: &mut [u8]) {
     let n = d.slice_len();
-    let (ci, cj) = (d.ni.div_ceil(2), d.nj.div_ceil(2));
-    let r = ((3.0 / (2.0 * di)).round() as usize).max(1);
+    let fct = if di < 0.9 { 2 } else { 1 };
+    let (ci, cj) = (d.ni.div_ceil(fct), d.nj.div_ceil(fct));
+    let r = ((3.0 / (fct as f64 * di)).round() as usize).max(1);
     cls.par_chunks_mut(n).zip(hu.par_chunks(n)).for_each(|(c, h)| {
         // A coarse pixel is "dense" when most of its block is above -400 HU.
         let mut t = vec![false; ci * cj];
         for y in 0..cj {
             for x in 0..ci {
-                let mut cnt = 0;
-                let mut tot = 0;
-                for (dy, dx) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
-                    let (i, j) = (2 * x + dx, 2 * y + dy);
-                    if i < d.ni && j < d.nj {
-                        tot += 1;
-                        cnt += (h[j * d.ni + i] > -400) as usize;
+                let (mut cnt, mut tot) = (0, 0);
+                for dy in 0..fct {
+                    for dx in 0..fct {
+                        let (i, j) = (fct * x + dx, fct * y + dy);
+                        if i < d.ni && j < d.nj {
+                            tot += 1;
+                            cnt += (h[j * d.ni + i] > -400) as usize;
+                        }
                     }
                 }
                 t[y * ci + x] = cnt * 2 >= tot;
@@ -97,14 +99,21 @@ pub fn body(hu: &[i16], d: Dims, di: f64, cls: &mut [u8]) {
             return;
         }
         let keep: Vec<bool> = lab.iter().map(|&l| l as usize == best).collect();
-        let mut m = morph::square_morph_2d(&keep, ci, cj, r + 1, false);
+        let mut m = morph::square_morph_2d(&keep, ci, cj, r, false);
         for (p, v) in m.iter_mut().enumerate() {
             *v = (*v && t[p]) || keep[p];
+        }
+        // The restoring dilation may reach across a one-pixel gap onto the table top: keep the body's component.
+        let (lab2, sizes2) = morph::label_2d(&m, ci, cj, true);
+        if let Some((b2, _)) = sizes2.iter().enumerate().skip(1).max_by_key(|(_, &s)| s) {
+            for (v, &l) in m.iter_mut().zip(&lab2) {
+                *v = l as usize == b2;
+            }
         }
         morph::fill_holes_2d(&mut m, ci, cj, usize::MAX);
         for j in 0..d.nj {
             for i in 0..d.ni {
-                if m[(j / 2) * ci + i / 2] {
+                if m[(j / fct) * ci + i / fct] {
                     c[j * d.ni + i] |= BODY;
                 }
             }

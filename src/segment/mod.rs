@@ -415,7 +415,7 @@ pub fn run(
                             let l = rib_label[oi];
                             if l != labels::OTHER_BONE
                                 && ribs::theta(&f, &sp, &axis, i, j, k) > 120.0
-                                && f.dx(&sp, i, k).abs() < 45.0
+                                && f.dx(&sp, i, k).abs() < 35.0
                             {
                                 labels::COSTAL_CARTILAGE
                             } else {
@@ -499,6 +499,7 @@ pub fn run(
         let (_, _, _, conf, reason) = numbered.iter().find(|x| x.0 == members[0]).unwrap();
         let mut cl: Vec<(f64, Vec3)> = members.iter().flat_map(|&m| info[m].centreline.clone()).collect();
         cl.sort_by(|a, b| b.0.partial_cmp(&a.0).unwrap());
+        let cl = longest_run(&cl, 12.0);
         let mut bb = info[members[0]].bbox_lps;
         for &m in members {
             for a in 0..3 {
@@ -528,6 +529,23 @@ pub fn run(
     tick("qc::render");
     progress.inc(1);
     Ok(Segmentation { labels: labels_arr, report, qc })
+}
+
+/// The longest run of consecutive centreline points no more than `gap` mm apart: a stray fragment merged into a
+/// rib (a calcification at the same level) must not bend its centreline.
+fn longest_run(cl: &[(f64, Vec3)], gap: f64) -> Vec<(f64, Vec3)> {
+    let mut best = (0usize, 0usize);
+    let mut start = 0;
+    for n in 1..=cl.len() {
+        let brk = n == cl.len() || crate::volume::norm(ribs::sub(cl[n].1, cl[n - 1].1)) > gap;
+        if brk {
+            if n - start > best.1 - best.0 {
+                best = (start, n);
+            }
+            start = n;
+        }
+    }
+    cl[best.0..best.1].to_vec()
 }
 
 /// Fill the marrow of every rib, slice by slice: holes enclosed by one rib label in an axial slice (a rib cut

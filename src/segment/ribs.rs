@@ -74,7 +74,7 @@ impl Default for RibParams {
             zone_back: 110.0,
             seed_band: 16.0,
             seed_back: 70.0,
-            core_half_width: 15.0,
+            core_half_width: 8.0,
             rib_head_back: 36.0,
         }
     }

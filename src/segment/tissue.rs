@@ -94,7 +94,26 @@ pub fn body(hu: &[i16], d: Dims, di: f64, cls: &mut [u8]) {
         }
         let opened = morph::square_morph_2d(&morph::square_morph_2d(&t, ci, cj, r, true), ci, cj, r, false);
         let (lab, sizes) = morph::label_2d(&opened, ci, cj, true);
-        let Some((best, &bs)) = sizes.iter().enumerate().skip(1).max_by_key(|(_, &s)| s) else { return };
+        // A table (or mattress) is wide and flat; in neck slices it can outsize the neck, so it is never the body.
+        let mut bb = vec![[usize::MAX, 0, usize::MAX, 0]; sizes.len()];
+        for (p, &l) in lab.iter().enumerate() {
+            if l != 0 {
+                let (x, y) = (p % ci, p / ci);
+                let b = &mut bb[l as usize];
+                b[0] = b[0].min(x);
+                b[1] = b[1].max(x);
+                b[2] = b[2].min(y);
+                b[3] = b[3].max(y);
+            }
+        }
+        let flat = |l: usize| {
+            let (w, h) = (bb[l][1] + 1 - bb[l][0], bb[l][3] + 1 - bb[l][2]);
+            w * 2 > ci && h * 10 < w * 3
+        };
+        let Some((best, &bs)) = sizes.iter().enumerate().skip(1).filter(|(l, _)| !flat(*l)).max_by_key(|(_, &s)| s)
+        else {
+            return;
+        };
         if bs < 50 {
             return;
         }

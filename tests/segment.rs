@@ -75,10 +75,19 @@ fn check_rib_cage(vol: &Volume, seg: &Segmentation, min_per_side: usize) -> [usi
         }
         per_side[si] = nums.len();
     }
-    // Left/right agreement: rib k at the same vertebral level on both sides.
+    // Left/right agreement: rib k at the same vertebral level on both sides, within 0.6 of the local rib spacing
+    // (one vertebra; a one-rib shift would be a full spacing).
     for n in 1..=12u8 {
         if let (Some(l), Some(r)) = (heads.get(&(Side::Left, n)), heads.get(&(Side::Right, n))) {
-            assert!((l - r).abs() < 12.0, "rib {n}: left head z {l:.0} vs right {r:.0}");
+            let spacing = [n.saturating_sub(1), n + 1]
+                .iter()
+                .filter_map(|&m| heads.get(&(Side::Left, m)).map(|z| (z - l).abs()))
+                .fold(f64::INFINITY, f64::min)
+                .min(40.0);
+            assert!(
+                (l - r).abs() < 0.6 * spacing,
+                "rib {n}: left head z {l:.0} vs right {r:.0} (spacing {spacing:.0})"
+            );
         }
     }
     assert!(!seg.report.warnings.iter().any(|w| w.contains("disagree")), "left/right disagreement reported");

@@ -499,7 +499,7 @@ pub fn run(
         let (_, _, _, conf, reason) = numbered.iter().find(|x| x.0 == members[0]).unwrap();
         let mut cl: Vec<(f64, Vec3)> = members.iter().flat_map(|&m| info[m].centreline.clone()).collect();
         cl.sort_by(|a, b| b.0.partial_cmp(&a.0).unwrap());
-        let cl = longest_run(&cl, 12.0);
+        let cl = longest_run(&cl, 16.0);
         let mut bb = info[members[0]].bbox_lps;
         for &m in members {
             for a in 0..3 {

@@ -634,6 +634,19 @@ pub fn candidates(objs: &[ObjInfo], side: Side, slope: f64, fov_dx_spine: f64) -
         }
     }
     merged.sort_by(|a, b| b.level.partial_cmp(&a.level).unwrap());
+    // A "rib" isolated more than three rib spacings below (or above) the rest is a transverse process or an iliac
+    // fragment, not a rib.
+    if merged.len() >= 4 {
+        let mut gaps: Vec<f64> = merged.windows(2).map(|w| w[0].level - w[1].level).collect();
+        gaps.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        let g = gaps[gaps.len() / 2].max(12.0);
+        while merged.len() >= 4 && merged[merged.len() - 2].level - merged[merged.len() - 1].level > 3.0 * g {
+            merged.pop();
+        }
+        while merged.len() >= 4 && merged[0].level - merged[1].level > 3.0 * g {
+            merged.remove(0);
+        }
+    }
     if std::env::var_os("PORTPLAN_DEBUG").is_some() {
         for m in &merged {
             eprintln!(

@@ -68,12 +68,12 @@ pub fn near_lung(cls: &mut [u8], d: Dims, di: f64, dj: f64, radius: f64, frac: f
 }
 
 /// Body mask per slice into `cls` (sets `BODY`). Computed on a 2x2-subsampled slice when the pixels are finer
-/// than 0.9 mm (the outline needs no more than ~1.5 mm) and written back to every pixel of each block.
+/// than 1.2 mm (the outline needs no more than ~2 mm) and written back to every pixel of each block.
 pub fn body(hu: &[i16], d: Dims, di: f64, cls: &mut [u8]) {
     let n = d.slice_len();
-    let fct = if di < 0.9 { 2 } else { 1 };
+    let fct = if di < 1.2 { 2 } else { 1 };
     let (ci, cj) = (d.ni.div_ceil(fct), d.nj.div_ceil(fct));
-    let r = ((3.0 / (fct as f64 * di)).round() as usize).max(1);
+    let r = ((4.0 / (fct as f64 * di)).round() as usize).max(1);
     cls.par_chunks_mut(n).zip(hu.par_chunks(n)).for_each(|(c, h)| {
         // A coarse pixel is "dense" when most of its block is above -400 HU.
         let mut t = vec![false; ci * cj];

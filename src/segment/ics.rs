@@ -19,6 +19,9 @@ pub struct IcsPairs {
     pub pairs: Vec<(Vec3, Vec3)>,
 }
 
+/// A numbered rib's centreline with the angle (deg) of each point: (side, number, points anterior to posterior).
+pub type TaggedRib = (Side, u8, Vec<(f64, Vec3)>);
+
 /// The angle (deg) of the most posterior point of an angle-tagged centreline.
 fn posterior_angle(cl: &[(f64, Vec3)]) -> f64 {
     cl.iter().max_by(|a, b| a.1[1].partial_cmp(&b.1[1]).unwrap()).map(|p| p.0).unwrap_or(0.0)
@@ -26,7 +29,7 @@ fn posterior_angle(cl: &[(f64, Vec3)]) -> f64 {
 
 /// Mid-curves of every ICS whose two ribs are both numbered. `ribs` holds (side, number, centreline tagged with
 /// angle, ordered anterior to posterior).
-pub fn mid_curves(ribs: &[(Side, u8, Vec<(f64, Vec3)>)]) -> (Vec<IcsInfo>, Vec<IcsPairs>) {
+pub fn mid_curves(ribs: &[TaggedRib]) -> (Vec<IcsInfo>, Vec<IcsPairs>) {
     let mut out = Vec::new();
     let mut pairs_out = Vec::new();
     for side in Side::BOTH {

@@ -236,6 +236,7 @@ pub fn run(
         (a.min(b), a.max(b))
     };
     let mut numbered: Vec<(usize, Side, Option<u8>, f64, String)> = Vec::new();
+    #[allow(clippy::type_complexity)]
     let mut side_levels: Vec<(Side, Vec<(u8, f64)>, f64)> = Vec::new();
     let all_cands: Vec<Vec<ribs::Cand>> =
         Side::BOTH.iter().map(|&s| ribs::candidates(&info, s, slope, rp.zone_half_width + 12.0)).collect();
@@ -494,7 +495,7 @@ pub fn run(
             }
         }
     }
-    let mut tagged: Vec<(Side, u8, Vec<(f64, Vec3)>)> = Vec::new();
+    let mut tagged: Vec<ics::TaggedRib> = Vec::new();
     for ((side, nn), members) in &by_key {
         let (_, _, _, conf, reason) = numbered.iter().find(|x| x.0 == members[0]).unwrap();
         let mut cl: Vec<(f64, Vec3)> = members.iter().flat_map(|&m| info[m].centreline.clone()).collect();

@@ -25,6 +25,9 @@ pub struct SegmentConfig {
     pub bone_strong_hu: i16,
     /// Bone hysteresis: weak threshold the core is grown into, HU.
     pub bone_weak_hu: i16,
+    /// Rib voxels below this HU are dropped from the rib labels (after the objects are found with the weaker
+    /// threshold, which keeps thin low-dose bone connected); the marrow fill puts the enclosed ones back.
+    pub rib_trim_hu: i16,
     /// When neither rib 1 nor rib 12 can be proven in the field of view, still number the ribs (from the lowest rib
     /// as 12, with a warning and low confidence) rather than leaving them unnumbered.
     pub number_unanchored: bool,
@@ -32,7 +35,7 @@ pub struct SegmentConfig {
 
 impl Default for SegmentConfig {
     fn default() -> Self {
-        SegmentConfig { bone_strong_hu: 200, bone_weak_hu: 130, number_unanchored: true }
+        SegmentConfig { bone_strong_hu: 200, bone_weak_hu: 130, rib_trim_hu: 160, number_unanchored: false }
     }
 }
 
@@ -195,9 +198,19 @@ pub fn run(
     progress.inc(1);
     let n_seeds = objs.obj.iter().filter(|&&o| o != SPINE_ID).copied().max().unwrap_or(0) as usize;
     let _ = n_seeds;
-    let mut info = ribs::describe(&objs, &cls, &f, &sp, &axis, objs.n);
+    let mut info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, objs.n);
     let vox = g.voxel_volume_mm3();
     classify(&mut info, &objs, vox);
+    // Scapulae lie beside the upper ribs: nothing a hand's breadth below the lowest rib's top is a scapula (the iliac
+    // wings look alike to the shape test).
+    let rib_tops: Vec<f64> = info.iter().filter(|o| o.kind == Kind::Rib).map(|o| o.bbox_lps[1][2]).collect();
+    if let Some(top) = rib_tops.iter().copied().reduce(f64::max) {
+        for o in info.iter_mut() {
+            if o.kind == Kind::Scapula && o.centroid_z < top - 220.0 {
+                o.kind = Kind::Other;
+            }
+        }
+    }
     let slope = ribs::rib_slope(&info);
     if dbg {
         for o in info.iter().filter(|o| o.kind != Kind::Rib && o.count as f64 * vox > 2000.0) {
@@ -223,14 +236,18 @@ pub fn run(
         (a.min(b), a.max(b))
     };
     let mut numbered: Vec<(usize, Side, Option<u8>, f64, String)> = Vec::new();
+    #[allow(clippy::type_complexity)]
     let mut side_levels: Vec<(Side, Vec<(u8, f64)>, f64)> = Vec::new();
-    for side in Side::BOTH {
-        let cands = ribs::candidates(&info, side, slope, rp.zone_half_width + 12.0);
+    let all_cands: Vec<Vec<ribs::Cand>> =
+        Side::BOTH.iter().map(|&s| ribs::candidates(&info, s, slope, rp.zone_half_width + 12.0)).collect();
+    for (si, side) in Side::BOTH.into_iter().enumerate() {
+        let cands = all_cands[si].clone();
+        let other: Vec<f64> = all_cands[1 - si].iter().map(|c| c.level).collect();
         if cands.is_empty() {
             warnings.push(format!("no {} ribs found", side.name()));
             continue;
         }
-        let (ord, gap) = ribs::ordinals(&cands);
+        let (ord, gap) = ribs::ordinals(&cands, &other);
         let top = &cands[0];
         let bot = cands.last().unwrap();
         // Rib 1 is proven either by free field above the highest rib, or by the highest rib's anterior end meeting the
@@ -394,11 +411,12 @@ pub fn run(
                 } else {
                     let oi = o as usize;
                     match kind_of[oi] {
+                        Kind::Rib if hu[q] < config.rib_trim_hu => labels::BODY,
                         Kind::Rib => {
                             let l = rib_label[oi];
                             if l != labels::OTHER_BONE
                                 && ribs::theta(&f, &sp, &axis, i, j, k) > 120.0
-                                && f.dx(&sp, i, k).abs() < 45.0
+                                && f.dx(&sp, i, k).abs() < 35.0
                             {
                                 labels::COSTAL_CARTILAGE
                             } else {
@@ -413,6 +431,12 @@ pub fn run(
                             }
                         }
                         Kind::Cartilage => labels::COSTAL_CARTILAGE,
+                        // The clavicle's growth can run on through the acromioclavicular joint: what lies behind
+                        // the vertebral front is acromion and scapula.
+                        Kind::Clavicle if f.dp(&sp, j, k) > 10.0 => match side_of[oi] {
+                            Side::Left => labels::SCAPULA_LEFT,
+                            Side::Right => labels::SCAPULA_RIGHT,
+                        },
                         Kind::Clavicle => match side_of[oi] {
                             Side::Left => labels::CLAVICLE_LEFT,
                             Side::Right => labels::CLAVICLE_RIGHT,
@@ -440,6 +464,7 @@ pub fn run(
         }
     });
     drop(cls);
+    fill_rib_marrow(&mut lab, d);
     tick("drop");
 
     // Report.
@@ -470,11 +495,12 @@ pub fn run(
             }
         }
     }
-    let mut tagged: Vec<(Side, u8, Vec<(f64, Vec3)>)> = Vec::new();
+    let mut tagged: Vec<ics::TaggedRib> = Vec::new();
     for ((side, nn), members) in &by_key {
         let (_, _, _, conf, reason) = numbered.iter().find(|x| x.0 == members[0]).unwrap();
         let mut cl: Vec<(f64, Vec3)> = members.iter().flat_map(|&m| info[m].centreline.clone()).collect();
         cl.sort_by(|a, b| b.0.partial_cmp(&a.0).unwrap());
+        let cl = longest_run(&cl, 16.0);
         let mut bb = info[members[0]].bbox_lps;
         for &m in members {
             for a in 0..3 {
@@ -506,6 +532,66 @@ pub fn run(
     Ok(Segmentation { labels: labels_arr, report, qc })
 }
 
+/// The longest run of consecutive centreline points no more than `gap` mm apart: a stray fragment merged into a
+/// rib (a calcification at the same level) must not bend its centreline.
+fn longest_run(cl: &[(f64, Vec3)], gap: f64) -> Vec<(f64, Vec3)> {
+    let mut best = (0usize, 0usize);
+    let mut start = 0;
+    for n in 1..=cl.len() {
+        let brk = n == cl.len() || crate::volume::norm(ribs::sub(cl[n].1, cl[n - 1].1)) > gap;
+        if brk {
+            if n - start > best.1 - best.0 {
+                best = (start, n);
+            }
+            start = n;
+        }
+    }
+    cl[best.0..best.1].to_vec()
+}
+
+/// Fill the marrow of every rib, slice by slice: holes enclosed by one rib label in an axial slice (a rib cut
+/// obliquely shows as a ring whose fatty marrow no bone threshold keeps) take that label. Works in each rib's small
+/// in-slice bounding box.
+fn fill_rib_marrow(lab: &mut [u8], d: Dims) {
+    let n = d.slice_len();
+    lab.par_chunks_mut(n).for_each(|s| {
+        let mut bb: std::collections::BTreeMap<u8, [usize; 4]> = Default::default();
+        for (p, &v) in s.iter().enumerate() {
+            if labels::rib_of_label(v).is_some() {
+                let (i, j) = (p % d.ni, p / d.ni);
+                let e = bb.entry(v).or_insert([i, i, j, j]);
+                e[0] = e[0].min(i);
+                e[1] = e[1].max(i);
+                e[2] = e[2].min(j);
+                e[3] = e[3].max(j);
+            }
+        }
+        for (v, [i0, i1, j0, j1]) in bb {
+            let (w, h) = (i1 - i0 + 3, j1 - j0 + 3);
+            let mut m = vec![false; w * h];
+            for y in 0..h - 2 {
+                for x in 0..w - 2 {
+                    m[(y + 1) * w + x + 1] = s[(j0 + y) * d.ni + i0 + x] == v;
+                }
+            }
+            let before = m.clone();
+            morph::fill_holes_2d(&mut m, w, h, usize::MAX);
+            for y in 0..h - 2 {
+                for x in 0..w - 2 {
+                    let q = (j0 + y) * d.ni + i0 + x;
+                    let p = (y + 1) * w + x + 1;
+                    if m[p]
+                        && !before[p]
+                        && matches!(s[q], labels::BODY | labels::BACKGROUND | labels::LUNG_LEFT | labels::LUNG_RIGHT)
+                    {
+                        s[q] = v;
+                    }
+                }
+            }
+        }
+    });
+}
+
 /// Decide what each object is from its shape and position.
 fn classify(info: &mut [ribs::ObjInfo], objs: &ribs::Objects, vox: f64) {
     for o in info.iter_mut() {
@@ -519,7 +605,9 @@ fn classify(info: &mut [ribs::ObjInfo], objs: &ribs::Objects, vox: f64) {
             Kind::Sternum
         } else if objs.clavicles.contains(&o.id) {
             Kind::Clavicle
-        } else if ribs::rib_like(o, vox) && o.seeded_or_free() {
+        } else if objs.scapulae.contains(&o.id) {
+            Kind::Scapula
+        } else if ribs::rib_like(o, vox) {
             Kind::Rib
         } else if ml >= 15.0 && o.mean_dx.abs() >= 50.0 && o.mean_dp >= -20.0 {
             Kind::Scapula

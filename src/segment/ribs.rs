@@ -15,7 +15,7 @@ use rayon::prelude::*;
 
 use super::morph::{self, Dims};
 use super::spine::SpineTrace;
-use super::tissue::{BONE, NEAR, ZONE};
+use super::tissue::{BONE, MEASURED, NEAR, ZONE};
 use crate::labels::Side;
 use crate::volume::{Geometry, Vec3};
 
@@ -61,6 +61,9 @@ pub struct RibParams {
     pub seed_band: f64,
     pub seed_back: f64,
     pub core_half_width: f64,
+    /// Ribs grow into the spine zone only this far behind the vertebral front (heads and necks, not the transverse
+    /// processes behind them).
+    pub rib_head_back: f64,
 }
 
 impl Default for RibParams {
@@ -71,7 +74,8 @@ impl Default for RibParams {
             zone_back: 110.0,
             seed_band: 16.0,
             seed_back: 70.0,
-            core_half_width: 15.0,
+            core_half_width: 8.0,
+            rib_head_back: 36.0,
         }
     }
 }
@@ -80,15 +84,20 @@ impl Default for RibParams {
 pub fn mark_zone(cls: &mut [u8], f: &Frame, sp: &SpineTrace, p: &RibParams) {
     let n = f.d.slice_len();
     cls.par_chunks_mut(n).enumerate().for_each(|(k, c)| {
+        // Columns with |dx| < half width.
+        let hw = p.zone_half_width / f.di;
+        let i0 = (sp.xs[k] - hw).ceil().max(0.0) as usize;
+        let i1 = ((sp.xs[k] + hw).floor() as isize).min(f.d.ni as isize - 1);
+        if i1 < i0 as isize {
+            return;
+        }
         for j in 0..f.d.nj {
             let dp = f.dp(sp, j, k);
             if dp < p.zone_front || dp > p.zone_back {
                 continue;
             }
-            for i in 0..f.d.ni {
-                if f.dx(sp, i, k).abs() < p.zone_half_width {
-                    c[j * f.d.ni + i] |= ZONE;
-                }
+            for v in &mut c[j * f.d.ni + i0..=j * f.d.ni + i1 as usize] {
+                *v |= ZONE;
             }
         }
     });
@@ -96,7 +105,7 @@ pub fn mark_zone(cls: &mut [u8], f: &Frame, sp: &SpineTrace, p: &RibParams) {
 
 /// Multi-source breadth-first growth over voxels where `allowed(idx)` and `obj == 0`, from every voxel already
 /// labelled in `front` (26-connected): competing fronts, each voxel goes to the first to reach it.
-fn grow(obj: &mut [u16], d: Dims, mut front: Vec<u32>, allowed: impl Fn(usize) -> bool + Sync) {
+fn grow(obj: &mut [u16], d: Dims, mut front: Vec<u32>, allowed: impl Fn(usize, u16) -> bool + Sync) {
     let offs = morph::neighbour_offsets(true);
     while !front.is_empty() {
         let mut next = Vec::new();
@@ -109,7 +118,7 @@ fn grow(obj: &mut [u16], d: Dims, mut front: Vec<u32>, allowed: impl Fn(usize) -
                     continue;
                 }
                 let q = d.idx(x as usize, y as usize, z as usize);
-                if obj[q] == 0 && allowed(q) {
+                if obj[q] == 0 && allowed(q, id) {
                     obj[q] = id;
                     next.push(q as u32);
                 }
@@ -130,6 +139,8 @@ pub struct Objects {
     pub sternum: Option<u16>,
     /// Ids of the clavicle objects.
     pub clavicles: Vec<u16>,
+    /// Ids of the scapula objects.
+    pub scapulae: Vec<u16>,
     /// Highest LPS z of the sternum's midline core (the jugular notch), mm.
     pub sternum_top: Option<f64>,
 }
@@ -230,18 +241,61 @@ pub fn find_objects(cls: &[u8], f: &Frame, sp: &SpineTrace, p: &RibParams) -> Ob
             front.extend_from_slice(&c);
         }
     }
-    // Ribs (and clavicles) first, with the sternum and the sternocostal joints as an obstacle, so that a rib keeps
-    // its length up to the sternum and no rib runs along the sternal edge into its neighbours' cartilages; then the
-    // sternum takes what is left of the anterior midline bone.
-    let allowed_rib = |q: usize| {
+    // Scapula seeds: large bone far from the lungs, behind and beside the chest (only where the lungs are large
+    // enough for the distance to mean something, see `tissue::near_lung`).
+    let mut scapulae = Vec::new();
+    {
+        let mut sm = vec![0u8; d.len()];
+        sm.par_chunks_mut(n).enumerate().for_each(|(k, t)| {
+            for j in 0..d.nj {
+                if f.dp(sp, j, k) < -30.0 {
+                    continue;
+                }
+                for i in 0..d.ni {
+                    let q = k * n + j * d.ni + i;
+                    let c = cls[q];
+                    if c & BONE != 0 && c & (NEAR | ZONE) == 0 && obj[q] == 0 && f.dx(sp, i, k).abs() > 40.0 {
+                        t[j * d.ni + i] = 1;
+                    }
+                }
+            }
+        });
+        for c in morph::components_3d(&sm, d, |t| t == 1, true).into_iter().take(2) {
+            if (c.len() as f64) * vox_mm3 < 10_000.0 {
+                break;
+            }
+            id += 1;
+            scapulae.push(id);
+            for &q in &c {
+                obj[q as usize] = id;
+            }
+            front.extend_from_slice(&c);
+        }
+    }
+    // Ribs, clavicles and scapulae grow together (ribs only near the lungs, the others anywhere), with the sternum
+    // and the sternocostal joints as an obstacle, so that a rib keeps its length up to the sternum and no rib runs
+    // along the sternal edge into its neighbours' cartilages; then the sternum takes what is left of the anterior
+    // midline bone.
+    let allowed_rib = |q: usize, oid: u16| {
         let c = cls[q];
-        if c & BONE == 0 || c & ZONE != 0 || c & NEAR == 0 {
+        if c & BONE == 0 || c & ZONE != 0 {
             return false;
         }
         let (i, j, k) = d.ijk(q);
-        !(f.dx(sp, i, k).abs() < 25.0 && f.dp(sp, j, k) < -45.0)
+        if f.dx(sp, i, k).abs() < 25.0 && f.dp(sp, j, k) < -45.0 {
+            return false;
+        }
+        if clavicles.contains(&oid) {
+            return true;
+        }
+        if scapulae.contains(&oid) {
+            // Scapulae own the bone far from the lungs; where the distance was not measured (apex, bases) they
+            // compete with the ribs on equal terms.
+            return c & NEAR == 0 || c & MEASURED == 0;
+        }
+        c & NEAR != 0
     };
-    let allowed_st = |q: usize| {
+    let allowed_st = |q: usize, _: u16| {
         let c = cls[q];
         if c & BONE == 0 || c & ZONE != 0 {
             return false;
@@ -268,7 +322,17 @@ pub fn find_objects(cls: &[u8], f: &Frame, sp: &SpineTrace, p: &RibParams) -> Ob
             }
         }
     }
-    grow(&mut obj, d, front, |q| cls[q] & BONE != 0 && cls[q] & ZONE != 0);
+    // Ribs enter the zone only in front of the transverse processes (their heads and necks lie there).
+    grow(&mut obj, d, front, |q, oid| {
+        if cls[q] & BONE == 0 || cls[q] & ZONE == 0 {
+            return false;
+        }
+        if oid == SPINE_ID {
+            return true;
+        }
+        let (_, j, k) = d.ijk(q);
+        f.dp(sp, j, k) < p.rib_head_back
+    });
     // Unreached zone bone is spine; unreached bone elsewhere gets new ids per component.
     for (q, o) in obj.iter_mut().enumerate() {
         if *o == 0 && cls[q] & BONE != 0 && cls[q] & ZONE != 0 {
@@ -288,7 +352,7 @@ pub fn find_objects(cls: &[u8], f: &Frame, sp: &SpineTrace, p: &RibParams) -> Ob
             obj[q as usize] = id;
         }
     }
-    Objects { obj, n: id as usize, sternum, sternum_top, clavicles }
+    Objects { obj, n: id as usize, sternum, sternum_top, clavicles, scapulae }
 }
 
 /// What an object is.
@@ -317,6 +381,9 @@ pub struct ObjInfo {
     /// Voxel-index bounding box [min, max] as (i, j, k).
     pub bbox_idx: [[usize; 3]; 2],
     pub centroid_z: f64,
+    /// Mean z (LPS, mm) of the voxels within 5 mm of the object's most medial point: the rib head's height when the
+    /// rib reaches the spine.
+    pub medial_z: f64,
     /// Centreline points with their angle (deg, 0 = posterior, 180 = anterior), ordered anterior to posterior.
     pub centreline: Vec<(f64, Vec3)>,
     pub arc_mm: f64,
@@ -341,7 +408,18 @@ pub fn theta(f: &Frame, sp: &SpineTrace, ax: &Axis, i: usize, j: usize, k: usize
 }
 
 /// Collect the voxels of each object (bone only) and describe them.
-pub fn describe(objs: &Objects, cls: &[u8], f: &Frame, sp: &SpineTrace, ax: &Axis, n_seeds: usize) -> Vec<ObjInfo> {
+/// The centreline uses only the voxels at or above `trim_hu` (those that keep a rib label): faint cartilage at the
+/// anterior end is part of the object but not of the rib.
+pub fn describe(
+    objs: &Objects,
+    cls: &[u8],
+    hu: &[i16],
+    trim_hu: i16,
+    f: &Frame,
+    sp: &SpineTrace,
+    ax: &Axis,
+    n_seeds: usize,
+) -> Vec<ObjInfo> {
     let d = f.d;
     let mut lists: Vec<Vec<u32>> = vec![Vec::new(); objs.n + 1];
     for (q, &o) in objs.obj.iter().enumerate() {
@@ -373,6 +451,9 @@ pub fn describe(objs: &Objects, cls: &[u8], f: &Frame, sp: &SpineTrace, ax: &Axi
                     bmin[a] = bmin[a].min(*v);
                     bmax[a] = bmax[a].max(*v);
                 }
+                if hu[q as usize] < trim_hu {
+                    continue;
+                }
                 let t = theta(f, sp, ax, i, j, k);
                 let b = ((t / 3.0) as usize).min(nb);
                 let e = &mut bins[b];
@@ -382,6 +463,23 @@ pub fn describe(objs: &Objects, cls: &[u8], f: &Frame, sp: &SpineTrace, ax: &Axi
                 e.3 += k as f64;
             }
             let c = l.len() as f64;
+            // The head: the most medial voxels among the posterior ones (the anterior end is medial too).
+            let mut pmin = f64::INFINITY;
+            for &q in l {
+                let (i, j, k) = d.ijk(q as usize);
+                if f.dp(sp, j, k) > -15.0 {
+                    pmin = pmin.min(f.dx(sp, i, k).abs());
+                }
+            }
+            let (mut mz, mut mn) = (0.0, 0usize);
+            for &q in l {
+                let (i, j, k) = d.ijk(q as usize);
+                if f.dp(sp, j, k) > -15.0 && f.dx(sp, i, k).abs() < pmin + 5.0 {
+                    mz += k as f64;
+                    mn += 1;
+                }
+            }
+            let medial_z = if mn > 0 { f.lps(0.0, 0.0, mz / mn as f64)[2] } else { f64::NAN };
             let mut cl: Vec<(f64, Vec3)> = Vec::new();
             for b in (0..=nb).rev() {
                 let e = bins[b];
@@ -405,6 +503,7 @@ pub fn describe(objs: &Objects, cls: &[u8], f: &Frame, sp: &SpineTrace, ax: &Axi
                 bbox_lps: bb,
                 bbox_idx: [bmin, bmax],
                 centroid_z: f.lps(0.0, 0.0, sz / c)[2],
+                medial_z,
                 centreline: cl,
                 arc_mm: arc,
                 kind: Kind::Other,
@@ -472,9 +571,13 @@ pub fn rib_slope(objs: &[ObjInfo]) -> f64 {
     s[s.len() / 2].clamp(0.15, 1.2)
 }
 
-/// Level key of an object: the height it has at its vertebral end, brought to a common angle of 20 degrees with
-/// the measured rib slope (for a rib whose posterior part is out of the field, an extrapolation).
-pub fn level_of(o: &ObjInfo, slope: f64) -> f64 {
+/// Level key of an object: the height of its head (its most medial voxels) when it reaches the spine; otherwise the
+/// height of its vertebral end brought to a common angle of 20 degrees with the measured rib slope (an
+/// extrapolation, for a rib whose posterior part is out of the field).
+pub fn level_of(o: &ObjInfo, slope: f64, reaches_spine: bool) -> f64 {
+    if reaches_spine && o.medial_z.is_finite() {
+        return o.medial_z;
+    }
     let tmin = o.centreline.last().map(|p| p.0).unwrap_or(0.0);
     let v: Vec<f64> =
         o.centreline.iter().filter(|(t, _)| *t <= tmin + 9.0).map(|(t, p)| p[2] + slope * (t - 20.0)).collect();
@@ -488,12 +591,16 @@ pub fn candidates(objs: &[ObjInfo], side: Side, slope: f64, fov_dx_spine: f64) -
         .iter()
         .enumerate()
         .filter(|(_, o)| o.kind == Kind::Rib && o.side == side)
-        .map(|(n, o)| Cand {
+        .map(|(n, o)| {
+            let reach = o.min_abs_dx < fov_dx_spine && o.centreline.last().map(|p| p.0 < 40.0).unwrap_or(false);
+            (n, o, reach)
+        })
+        .map(|(n, o, reach)| Cand {
             members: vec![n],
-            level: level_of(o, slope),
+            level: level_of(o, slope, reach),
             z_top: o.bbox_lps[1][2],
             z_bottom: o.bbox_lps[0][2],
-            reaches_spine: o.min_abs_dx < fov_dx_spine && o.centreline.last().map(|p| p.0 < 40.0).unwrap_or(false),
+            reaches_spine: reach,
             theta_min: o.centreline.last().unwrap().0,
             theta_max: o.centreline.first().unwrap().0,
             z_anterior: o.centreline.first().unwrap().1[2],
@@ -527,6 +634,19 @@ pub fn candidates(objs: &[ObjInfo], side: Side, slope: f64, fov_dx_spine: f64) -
         }
     }
     merged.sort_by(|a, b| b.level.partial_cmp(&a.level).unwrap());
+    // A "rib" isolated more than three rib spacings below (or above) the rest is a transverse process or an iliac
+    // fragment, not a rib.
+    if merged.len() >= 4 {
+        let mut gaps: Vec<f64> = merged.windows(2).map(|w| w[0].level - w[1].level).collect();
+        gaps.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        let g = gaps[gaps.len() / 2].max(12.0);
+        while merged.len() >= 4 && merged[merged.len() - 2].level - merged[merged.len() - 1].level > 3.0 * g {
+            merged.pop();
+        }
+        while merged.len() >= 4 && merged[0].level - merged[1].level > 3.0 * g {
+            merged.remove(0);
+        }
+    }
     if std::env::var_os("PORTPLAN_DEBUG").is_some() {
         for m in &merged {
             eprintln!(
@@ -554,25 +674,85 @@ pub enum Anchor {
     Unverified,
 }
 
-/// Ordinal positions (0-based, gaps counted) of the candidates, from their level gaps.
-pub fn ordinals(c: &[Cand]) -> (Vec<i32>, f64) {
+/// Ordinal positions (0-based, gaps counted) of the candidates, from their level gaps: a gap counts as a missing
+/// rib only when it exceeds 1.75 times the local spacing (the median of up to three gaps above it, or of all gaps),
+/// because the vertebrae, and so the rib spacing, grow towards the lumbar spine, and only when the other side shows a
+/// rib inside the gap (`other`: the other side's levels; both sides rarely lose the same rib, while a long gap on
+/// both sides is a tall vertebra).
+pub fn ordinals(c: &[Cand], other: &[f64]) -> (Vec<i32>, f64) {
     if c.is_empty() {
         return (vec![], 0.0);
     }
-    let mut gaps: Vec<f64> = c.windows(2).map(|w| w[0].level - w[1].level).collect();
-    gaps.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    let g = if gaps.is_empty() { 24.0 } else { gaps[gaps.len() / 2].clamp(12.0, 40.0) };
+    let gaps: Vec<f64> = c.windows(2).map(|w| w[0].level - w[1].level).collect();
+    let median = |v: &[f64]| -> f64 {
+        let mut v = v.to_vec();
+        v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        v[v.len() / 2]
+    };
+    let g = if gaps.is_empty() { 24.0 } else { median(&gaps).clamp(12.0, 40.0) };
     let mut ord = vec![0i32];
-    for w in c.windows(2) {
-        let steps = ((w[0].level - w[1].level) / g).round().max(1.0) as i32;
+    for (n, gap) in gaps.iter().enumerate() {
+        let local = if n >= 2 { median(&gaps[n.saturating_sub(3)..n]).clamp(12.0, 40.0) } else { g };
+        let (hi, lo) = (c[n].level - 0.5 * local, c[n + 1].level + 0.5 * local);
+        let seen_other = other.iter().any(|&l| l < hi && l > lo);
+        let steps = if *gap > 1.75 * local && (seen_other || other.is_empty()) {
+            (gap / local).round().max(2.0) as i32
+        } else {
+            1
+        };
         ord.push(ord.last().unwrap() + steps);
     }
     (ord, g)
 }
 
-impl ObjInfo {
-    /// Seeded objects and free fragments may both be ribs (a rib cut by the field of view has no seed).
-    pub fn seeded_or_free(&self) -> bool {
-        true
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cand(level: f64) -> Cand {
+        Cand {
+            members: vec![],
+            level,
+            z_top: level,
+            z_bottom: level - 10.0,
+            reaches_spine: true,
+            theta_min: 20.0,
+            theta_max: 150.0,
+            z_anterior: level - 80.0,
+        }
+    }
+
+    #[test]
+    fn a_long_gap_counts_as_a_missing_rib_only_if_the_other_side_has_one_there() {
+        let c: Vec<Cand> = [0.0, -20.0, -40.0, -60.0, -100.0].iter().map(|&l| cand(l)).collect();
+        let (ord, g) = ordinals(&c, &[1.0, -21.0, -39.0, -61.0, -80.0, -101.0]);
+        assert_eq!(ord, vec![0, 1, 2, 3, 5]);
+        assert!((g - 20.0).abs() < 1e-9);
+        // Both sides show the long gap: a tall vertebra, not a missing rib.
+        let (ord, _) = ordinals(&c, &[1.0, -21.0, -39.0, -61.0, -101.0]);
+        assert_eq!(ord, vec![0, 1, 2, 3, 4]);
+    }
+
+    #[test]
+    fn level_is_head_height_when_the_rib_reaches_the_spine() {
+        let o = ObjInfo {
+            id: 1,
+            count: 100,
+            mean_dx: 60.0,
+            mean_dp: 0.0,
+            min_abs_dx: 30.0,
+            bbox_lps: [[0.0; 3]; 2],
+            bbox_idx: [[0; 3]; 2],
+            centroid_z: -50.0,
+            medial_z: -12.0,
+            centreline: vec![(150.0, [0.0, 0.0, -100.0]), (90.0, [0.0, 0.0, -60.0]), (30.0, [0.0, 0.0, -20.0])],
+            arc_mm: 100.0,
+            kind: Kind::Rib,
+            side: Side::Left,
+            seeded: true,
+        };
+        assert_eq!(level_of(&o, 0.5, true), -12.0);
+        // Extrapolated from the vertebral end (theta 30 -> 20 with 0.5 mm/deg): -20 + 0.5 * 10.
+        assert!((level_of(&o, 0.5, false) - (-15.0)).abs() < 1e-9);
     }
 }

@@ -19,6 +19,8 @@ pub const ZONE: u8 = 8;
 pub const CORE: u8 = 16;
 /// Close enough to the lung to be rib (or the slice has too little lung to tell).
 pub const NEAR: u8 = 32;
+/// The slice has enough lung for `NEAR` to be a distance test.
+pub const MEASURED: u8 = 64;
 
 /// Set `NEAR` on voxels within `radius` mm (in-plane) of the lung in slices whose lung area is at least `frac` of
 /// the largest; in the other slices (lung bases, abdomen, neck) every voxel is `NEAR`. This keeps rib growth off the
@@ -32,37 +34,107 @@ pub fn near_lung(cls: &mut [u8], d: Dims, di: f64, dj: f64, radius: f64, frac: f
             c.iter_mut().for_each(|v| *v |= NEAR);
             return;
         }
-        let m: Vec<bool> = c.iter().map(|&v| v & LUNG != 0).collect();
-        let dist = morph::edt_2d(&m, d.ni, d.nj, di as f32, dj as f32);
-        for (v, &dd) in c.iter_mut().zip(&dist) {
-            if (dd as f64) <= radius {
-                *v |= NEAR;
+        // Crop to the lung's bounding box padded by the radius.
+        let (mut i0, mut i1, mut j0, mut j1) = (d.ni, 0, d.nj, 0);
+        for (p, &v) in c.iter().enumerate() {
+            if v & LUNG != 0 {
+                let (i, j) = (p % d.ni, p / d.ni);
+                i0 = i0.min(i);
+                i1 = i1.max(i);
+                j0 = j0.min(j);
+                j1 = j1.max(j);
+            }
+        }
+        let (pi, pj) = ((radius / di).ceil() as usize + 1, (radius / dj).ceil() as usize + 1);
+        let (i0, i1, j0, j1) =
+            (i0.saturating_sub(pi), (i1 + pi).min(d.ni - 1), j0.saturating_sub(pj), (j1 + pj).min(d.nj - 1));
+        let (w, hgt) = (i1 - i0 + 1, j1 - j0 + 1);
+        let mut m = vec![false; w * hgt];
+        for y in 0..hgt {
+            for x in 0..w {
+                m[y * w + x] = c[(j0 + y) * d.ni + i0 + x] & LUNG != 0;
+            }
+        }
+        c.iter_mut().for_each(|v| *v |= MEASURED);
+        let dist = morph::edt_2d(&m, w, hgt, di as f32, dj as f32);
+        for y in 0..hgt {
+            for x in 0..w {
+                if (dist[y * w + x] as f64) <= radius {
+                    c[(j0 + y) * d.ni + i0 + x] |= NEAR;
+                }
             }
         }
     });
 }
 
-/// Body mask per slice into `cls` (sets `BODY`).
+/// Body mask per slice into `cls` (sets `BODY`). Computed on a 2x2-subsampled slice when the pixels are finer
+/// than 1.2 mm (the outline needs no more than ~2 mm) and written back to every pixel of each block.
 pub fn body(hu: &[i16], d: Dims, di: f64, cls: &mut [u8]) {
     let n = d.slice_len();
-    let r = ((3.0 / di).round() as usize).max(1);
+    let fct = if di < 1.2 { 2 } else { 1 };
+    let (ci, cj) = (d.ni.div_ceil(fct), d.nj.div_ceil(fct));
+    let r = ((4.0 / (fct as f64 * di)).round() as usize).max(1);
     cls.par_chunks_mut(n).zip(hu.par_chunks(n)).for_each(|(c, h)| {
-        let t: Vec<bool> = h.iter().map(|&v| v > -400).collect();
-        let opened = morph::square_morph_2d(&morph::square_morph_2d(&t, d.ni, d.nj, r, true), d.ni, d.nj, r, false);
-        let (lab, sizes) = morph::label_2d(&opened, d.ni, d.nj, true);
-        let Some((best, &bs)) = sizes.iter().enumerate().skip(1).max_by_key(|(_, &s)| s) else { return };
-        if bs < 200 {
+        // A coarse pixel is "dense" when most of its block is above -400 HU.
+        let mut t = vec![false; ci * cj];
+        for y in 0..cj {
+            for x in 0..ci {
+                let (mut cnt, mut tot) = (0, 0);
+                for dy in 0..fct {
+                    for dx in 0..fct {
+                        let (i, j) = (fct * x + dx, fct * y + dy);
+                        if i < d.ni && j < d.nj {
+                            tot += 1;
+                            cnt += (h[j * d.ni + i] > -400) as usize;
+                        }
+                    }
+                }
+                t[y * ci + x] = cnt * 2 >= tot;
+            }
+        }
+        let opened = morph::square_morph_2d(&morph::square_morph_2d(&t, ci, cj, r, true), ci, cj, r, false);
+        let (lab, sizes) = morph::label_2d(&opened, ci, cj, true);
+        // A table (or mattress) is wide and flat; in neck slices it can outsize the neck, so it is never the body.
+        let mut bb = vec![[usize::MAX, 0, usize::MAX, 0]; sizes.len()];
+        for (p, &l) in lab.iter().enumerate() {
+            if l != 0 {
+                let (x, y) = (p % ci, p / ci);
+                let b = &mut bb[l as usize];
+                b[0] = b[0].min(x);
+                b[1] = b[1].max(x);
+                b[2] = b[2].min(y);
+                b[3] = b[3].max(y);
+            }
+        }
+        let flat = |l: usize| {
+            let (w, h) = (bb[l][1] + 1 - bb[l][0], bb[l][3] + 1 - bb[l][2]);
+            w * 2 > ci && h * 10 < w * 3
+        };
+        let Some((best, &bs)) = sizes.iter().enumerate().skip(1).filter(|(l, _)| !flat(*l)).max_by_key(|(_, &s)| s)
+        else {
+            return;
+        };
+        if bs < 50 {
             return;
         }
         let keep: Vec<bool> = lab.iter().map(|&l| l as usize == best).collect();
-        let mut m = morph::square_morph_2d(&keep, d.ni, d.nj, r + 1, false);
+        let mut m = morph::square_morph_2d(&keep, ci, cj, r, false);
         for (p, v) in m.iter_mut().enumerate() {
             *v = (*v && t[p]) || keep[p];
         }
-        morph::fill_holes_2d(&mut m, d.ni, d.nj, usize::MAX);
-        for (p, v) in m.iter().enumerate() {
-            if *v {
-                c[p] |= BODY;
+        // The restoring dilation may reach across a one-pixel gap onto the table top: keep the body's component.
+        let (lab2, sizes2) = morph::label_2d(&m, ci, cj, true);
+        if let Some((b2, _)) = sizes2.iter().enumerate().skip(1).max_by_key(|(_, &s)| s) {
+            for (v, &l) in m.iter_mut().zip(&lab2) {
+                *v = l as usize == b2;
+            }
+        }
+        morph::fill_holes_2d(&mut m, ci, cj, usize::MAX);
+        for j in 0..d.nj {
+            for i in 0..d.ni {
+                if m[(j / fct) * ci + i / fct] {
+                    c[j * d.ni + i] |= BODY;
+                }
             }
         }
     });
@@ -95,18 +167,20 @@ pub fn lungs(hu: &[i16], d: Dims, voxel_ml: f64, cls: &mut [u8]) -> usize {
     n
 }
 
-/// Bone by hysteresis inside the body, small holes per slice filled (sets `BONE`, and `CORE` on the strong voxels).
+/// Bone by hysteresis inside the body, with marrow filled (sets `BONE`, and `CORE` on the strong voxels). The
+/// fill is local: a non-bone pixel with bone within `fill_mm` on all four in-plane axis directions is bone (rib and
+/// vertebral marrow of the elderly is fatty and falls below any bone threshold).
 pub fn bone(hu: &[i16], d: Dims, di: f64, dj: f64, strong: i16, weak: i16, cls: &mut [u8]) {
     let allowed: Vec<bool> = cls.par_iter().map(|&c| c & BODY != 0).collect();
     let b = morph::hysteresis(hu, d, strong, weak, &allowed);
     drop(allowed);
     let n = d.slice_len();
-    let max_hole = (100.0 / (di * dj)).round() as usize;
+    let (li, lj) = ((4.0 / di).round() as usize, (4.0 / dj).round() as usize);
     cls.par_chunks_mut(n).zip(b.par_chunks(n)).zip(hu.par_chunks(n)).for_each(|((c, bs), h)| {
-        let mut m: Vec<bool> = bs.iter().map(|&v| v == 1).collect();
-        morph::fill_holes_2d(&mut m, d.ni, d.nj, max_hole);
+        let m: Vec<bool> = bs.iter().map(|&v| v == 1).collect();
+        let filled = morph::enclosed_fill_2d(&m, d.ni, d.nj, li, lj);
         for p in 0..n {
-            if m[p] {
+            if filled[p] {
                 c[p] |= BONE;
                 if h[p] >= strong {
                     c[p] |= CORE;

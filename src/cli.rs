@@ -6,7 +6,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 use crate::ingest::{self, IngestConfig};
-use crate::pipeline::{FitOptions, Runner, Verbosity};
+use crate::pipeline::{self, FitOptions, ReportConfig, Runner, Verbosity};
 use crate::procedure::Procedure;
 
 /// CT-based port placement and arm set-up planning for robot-assisted surgery.
@@ -65,7 +65,19 @@ pub enum Command {
         #[arg(long)]
         targets: Option<PathBuf>,
     },
-    /// Every stage, DICOM to report.
+    /// Every stage up to the report: OUT/report/report.pdf, one PNG per figure, summary.json.
+    Report {
+        #[command(flatten)]
+        stage: StageArgs,
+        #[arg(long)]
+        procedure: Option<PathBuf>,
+        #[arg(long)]
+        targets: Option<PathBuf>,
+        #[command(flatten)]
+        report: ReportArgs,
+    },
+    /// Every stage, DICOM to report. When DIR holds no DICOM itself but its sub-folders do, each sub-folder is a
+    /// study: OUT/<study>/ per study and OUT/summary.csv + summary.md, carrying on past a study that fails.
     Run {
         #[command(flatten)]
         stage: StageArgs,
@@ -73,7 +85,26 @@ pub enum Command {
         procedure: Option<PathBuf>,
         #[arg(long)]
         targets: Option<PathBuf>,
+        #[command(flatten)]
+        report: ReportArgs,
     },
+}
+
+/// Options of the report.
+#[derive(Debug, clap::Args)]
+pub struct ReportArgs {
+    /// Leave the patient's name, ID, age and sex out of the report.
+    #[arg(long)]
+    pub anonymise: bool,
+    /// Creation date written into the PDF (YYYY-MM-DD); default SOURCE_DATE_EPOCH, else the scan date.
+    #[arg(long)]
+    pub date: Option<String>,
+}
+
+impl ReportArgs {
+    fn config(&self) -> ReportConfig {
+        ReportConfig { anonymise: self.anonymise, date: self.date.clone() }
+    }
 }
 
 fn procedure(path: &Option<PathBuf>) -> Result<Procedure> {
@@ -154,7 +185,43 @@ pub fn run(cli: Cli) -> Result<()> {
                 .with_context(|| format!("segment of {} failed", stage.dir.display()))?;
             Ok(())
         }
-        Command::Fit { stage, procedure: p, targets } | Command::Run { stage, procedure: p, targets } => {
+        Command::Report { stage, procedure: p, targets, report } => {
+            let proc_ = procedure(p)?;
+            runner(stage, cli.quiet)
+                .report(
+                    &stage.dir,
+                    &ingest_config(stage),
+                    &proc_,
+                    &FitOptions { targets: targets.clone() },
+                    &report.config(),
+                )
+                .with_context(|| format!("report of {} failed", stage.dir.display()))?;
+            Ok(())
+        }
+        Command::Run { stage, procedure: p, targets, report } => {
+            let proc_ = procedure(p)?;
+            let fit_options = FitOptions { targets: targets.clone() };
+            let r = runner(stage, cli.quiet);
+            if let Some(studies) = pipeline::batch_studies(&stage.dir) {
+                let rows =
+                    pipeline::run_batch(&r, &studies, &ingest_config(stage), &proc_, &fit_options, &report.config())?;
+                let failed: Vec<&str> = rows.iter().filter(|r| !r.ok).map(|r| r.study.as_str()).collect();
+                if !failed.is_empty() {
+                    anyhow::bail!(
+                        "{} of {} studies failed: {} (see {})",
+                        failed.len(),
+                        rows.len(),
+                        failed.join(", "),
+                        stage.out.join("summary.md").display()
+                    );
+                }
+                return Ok(());
+            }
+            r.report(&stage.dir, &ingest_config(stage), &proc_, &fit_options, &report.config())
+                .with_context(|| format!("run of {} failed", stage.dir.display()))?;
+            Ok(())
+        }
+        Command::Fit { stage, procedure: p, targets } => {
             let proc_ = procedure(p)?;
             runner(stage, cli.quiet)
                 .fit(&stage.dir, &ingest_config(stage), &proc_, &FitOptions { targets: targets.clone() })

@@ -17,3 +17,4 @@ pub mod volume;
 pub mod fit;
 pub mod render;
 pub mod procedure;
+pub mod report;

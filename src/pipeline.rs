@@ -26,6 +26,7 @@ use sha2::{Digest, Sha256};
 use crate::fit::{self, Anatomy};
 use crate::ingest::{self, IngestConfig, StudyMeta};
 use crate::procedure::{Procedure, ProcedureKind};
+use crate::report;
 use crate::segment::{self, RibsReport};
 use crate::volume::{Geometry, Volume};
 
@@ -429,7 +430,13 @@ fn json_value<T: Serialize>(v: &T) -> Result<serde_json::Value> {
 }
 
 impl Runner {
-    fn load_cached<T>(&self, stage: &str, version: u32, key: &str, load: impl FnOnce(&Path) -> Result<T>) -> Option<Stage<T>> {
+    fn load_cached<T>(
+        &self,
+        stage: &str,
+        version: u32,
+        key: &str,
+        load: impl FnOnce(&Path) -> Result<T>,
+    ) -> Option<Stage<T>> {
         if self.force {
             return None;
         }
@@ -525,7 +532,8 @@ impl Runner {
         let (ing, seg) = self.segment(dir, ingest_cfg, procedure)?;
         let targets = match &options.targets {
             Some(p) => {
-                let text = fs::read_to_string(p).with_context(|| format!("{}: cannot read the targets file", p.display()))?;
+                let text =
+                    fs::read_to_string(p).with_context(|| format!("{}: cannot read the targets file", p.display()))?;
                 let items = fit::markups::parse(&p.display().to_string(), &text)?;
                 Some((p.display().to_string(), items, text))
             }
@@ -557,7 +565,10 @@ impl Runner {
         let t_run = t0.elapsed().as_secs_f64();
         let mut w = StageWriter::create(&self.out, "fit")?;
         w.write("anatomy.json", &serde_json::to_vec_pretty(&anatomy)?)?;
-        w.write("anatomy.mrk.json", &serde_json::to_vec_pretty(&fit::markups::to_markups(&fit::export_items(&anatomy)))?)?;
+        w.write(
+            "anatomy.mrk.json",
+            &serde_json::to_vec_pretty(&fit::markups::to_markups(&fit::export_items(&anatomy)))?,
+        )?;
         w.write("qc.png", &crate::render::png_bytes(&fit::qc::picture(&ing.value.volume, &anatomy)))?;
         let mut timings = BTreeMap::new();
         timings.insert("fit".into(), t_run);
@@ -591,6 +602,336 @@ impl Runner {
         ));
         Ok((ing, seg, Stage { value: anatomy, manifest, reused: false }))
     }
+}
+
+/// Options of the report stage (from the command line).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ReportConfig {
+    /// Leave out the patient's name, ID, age and sex.
+    pub anonymise: bool,
+    /// The PDF's creation date (`YYYY-MM-DD`); None: `SOURCE_DATE_EPOCH`, else the scan date.
+    pub date: Option<String>,
+}
+
+/// The report date: `--date`, else `SOURCE_DATE_EPOCH`, else the scan date, else 1970-01-01 (with a warning).
+pub fn report_date(
+    config: &ReportConfig,
+    study_date: &str,
+    warnings: &mut Vec<String>,
+) -> Result<report::pdf::PdfDate> {
+    use report::pdf::PdfDate;
+    if let Some(d) = &config.date {
+        return PdfDate::parse(d).ok_or_else(|| report::ReportError::Date(d.clone()).into());
+    }
+    if let Some(e) = std::env::var_os("SOURCE_DATE_EPOCH") {
+        let s = e.to_string_lossy().to_string();
+        let secs: i64 =
+            s.trim().parse().with_context(|| format!("SOURCE_DATE_EPOCH={s:?} is not a number of seconds"))?;
+        return Ok(PdfDate::from_unix(secs));
+    }
+    Ok(PdfDate::from_dicom(study_date).unwrap_or_else(|| {
+        warnings.push(format!("the study date {study_date:?} does not parse; the report is dated 1970-01-01"));
+        PdfDate::from_unix(0)
+    }))
+}
+
+/// The report stage's summary as the runner returns it.
+#[derive(Debug, Clone)]
+pub struct ReportArtifact {
+    pub summary: serde_json::Value,
+    pub dir: PathBuf,
+}
+
+impl Runner {
+    /// Run (or reuse) the report, computing every stage before it if needed. A plan that is missing or failed does
+    /// not stop the report: it says so on page 1.
+    pub fn report(
+        &self,
+        dir: &Path,
+        ingest_cfg: &IngestConfig,
+        procedure: &Procedure,
+        fit_options: &FitOptions,
+        config: &ReportConfig,
+    ) -> Result<Stage<ReportArtifact>> {
+        let (ing, seg, fit) = self.fit(dir, ingest_cfg, procedure, fit_options)?;
+        let plan = self.plan_for_report(dir, ingest_cfg, procedure, fit_options);
+        let mut warnings = Vec::new();
+        let date = report_date(config, &ing.value.meta.study_date, &mut warnings)?;
+        let (plan_status, plan_manifest) = plan;
+        let upstream: Vec<String> =
+            std::iter::once(fit.manifest.key.clone()).chain(plan_manifest.as_ref().map(|m| m.key.clone())).collect();
+        let cfg = serde_json::json!({
+            "anonymise": config.anonymise,
+            "date": date,
+            "procedure": procedure.name,
+            "plan_absent": match &plan_status { report::PlanStatus::Absent(w) => Some(w.clone()), _ => None },
+        });
+        let key = stage_key("report", report::REPORT_FORMAT_VERSION, &cfg, &upstream);
+        if let Some(s) = self.load_cached("report", report::REPORT_FORMAT_VERSION, &key, |d| {
+            Ok(ReportArtifact {
+                summary: serde_json::from_slice(&fs::read(d.join("summary.json"))?)?,
+                dir: d.to_path_buf(),
+            })
+        }) {
+            return Ok(s);
+        }
+        let t0 = Instant::now();
+        let mut stage_warnings = vec![
+            report::StageWarnings { stage: "ingest".into(), warnings: ing.manifest.warnings.clone() },
+            report::StageWarnings { stage: "segment".into(), warnings: seg.manifest.warnings.clone() },
+            report::StageWarnings { stage: "fit".into(), warnings: fit.manifest.warnings.clone() },
+        ];
+        if let Some(m) = &plan_manifest {
+            stage_warnings.push(report::StageWarnings { stage: "plan".into(), warnings: m.warnings.clone() });
+        }
+        if !warnings.is_empty() {
+            stage_warnings.push(report::StageWarnings { stage: "report".into(), warnings: warnings.clone() });
+        }
+        let options = report::ReportOptions {
+            anonymise: config.anonymise,
+            date,
+            procedure_name: procedure.name.clone(),
+            procedure_kind: procedure.kind,
+            procedure_description: procedure.description.clone(),
+            config_key: upstream.last().cloned().unwrap_or_default(),
+            tool_version: TOOL_VERSION.into(),
+        };
+        let input = report::ReportInput {
+            volume: &ing.value.volume,
+            meta: &ing.value.meta,
+            labels: &seg.value.labels,
+            ribs: &seg.value.report,
+            anatomy: &fit.value,
+            plan: &plan_status,
+            warnings: &stage_warnings,
+            options: &options,
+        };
+        let rep = report::build(&input)?;
+        let t_build = t0.elapsed().as_secs_f64();
+        let mut w = StageWriter::create(&self.out, "report")?;
+        w.write("report.pdf", &rep.pdf)?;
+        for (name, img) in &rep.figures {
+            w.write(&format!("{name}.png"), &crate::render::png_bytes(img))?;
+        }
+        w.write("summary.json", &serde_json::to_vec_pretty(&rep.summary)?)?;
+        let mut timings = BTreeMap::new();
+        timings.insert("build".into(), t_build);
+        timings.insert("total".into(), t0.elapsed().as_secs_f64());
+        let manifest = w.commit(Manifest {
+            stage: "report".into(),
+            format_version: report::REPORT_FORMAT_VERSION,
+            tool_version: TOOL_VERSION.into(),
+            key,
+            upstream_keys: upstream,
+            config: cfg,
+            files: vec![],
+            timings_s: timings,
+            warnings,
+            metadata: serde_json::json!({ "pages": rep.summary["pages"], "figures": rep.figures.len() }),
+        })?;
+        self.say(&format!(
+            "report: computed in {:.2} s: {} page(s), {} figure(s) in {}",
+            t0.elapsed().as_secs_f64(),
+            rep.summary["pages"],
+            rep.figures.len(),
+            self.out.join("report").display()
+        ));
+        Ok(Stage {
+            value: ReportArtifact { summary: rep.summary, dir: self.out.join("report") },
+            manifest,
+            reused: false,
+        })
+    }
+
+    /// The plan as the report sees it: present (with its manifest) or absent with the reason in words.
+    fn plan_for_report(
+        &self,
+        _dir: &Path,
+        _ingest_cfg: &IngestConfig,
+        _procedure: &Procedure,
+        _fit_options: &FitOptions,
+    ) -> (report::PlanStatus, Option<Manifest>) {
+        (report::PlanStatus::Absent("the plan stage is not part of this build yet".into()), None)
+    }
+}
+
+/// True when `path` is a DICOM Part-10 file ("DICM" after the 128-byte preamble).
+fn is_dicom_file(path: &Path) -> bool {
+    let mut buf = [0u8; 132];
+    fs::File::open(path).and_then(|mut f| f.read_exact(&mut buf)).is_ok() && &buf[128..132] == b"DICM"
+}
+
+/// The study folders of a batch: when `dir` holds no DICOM file itself but some of its sub-folders do (anywhere
+/// below them), those sub-folders, sorted by name; otherwise None (a single study).
+pub fn batch_studies(dir: &Path) -> Option<Vec<PathBuf>> {
+    let entries: Vec<PathBuf> = fs::read_dir(dir).ok()?.flatten().map(|e| e.path()).collect();
+    if entries.iter().any(|p| p.is_file() && is_dicom_file(p)) {
+        return None;
+    }
+    let mut studies: Vec<PathBuf> = entries
+        .into_iter()
+        .filter(|p| p.is_dir())
+        .filter(|p| ingest::list_files(p).map(|fs_| fs_.iter().any(|f| is_dicom_file(f))).unwrap_or(false))
+        .collect();
+    studies.sort();
+    (!studies.is_empty()).then_some(studies)
+}
+
+/// One row of the batch summary.
+#[derive(Debug, Clone, Serialize)]
+pub struct BatchRow {
+    pub study: String,
+    pub ok: bool,
+    pub seconds: f64,
+    pub pages: Option<u64>,
+    /// The recommended ports in words, or why there is no plan.
+    pub plan: String,
+    pub warnings: usize,
+    pub report: Option<String>,
+    /// Why the study failed (the error chain).
+    pub error: Option<String>,
+}
+
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
+
+/// Run every stage on each study of a batch into `OUT/<study>/`, carrying on past a study that fails, and write
+/// `OUT/summary.csv` and `OUT/summary.md`. Returns the rows (the caller decides the exit code).
+pub fn run_batch(
+    runner: &Runner,
+    studies: &[PathBuf],
+    ingest_cfg: &IngestConfig,
+    procedure: &Procedure,
+    fit_options: &FitOptions,
+    config: &ReportConfig,
+) -> Result<Vec<BatchRow>> {
+    let mut rows = Vec::new();
+    for dir in studies {
+        let name =
+            dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| dir.display().to_string());
+        runner.say(&format!("== study {name}"));
+        let sub = Runner { out: runner.out.join(&name), ..runner.clone() };
+        let t0 = Instant::now();
+        let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            sub.report(dir, ingest_cfg, procedure, fit_options, config)
+        }));
+        let seconds = t0.elapsed().as_secs_f64();
+        let row = match result {
+            Ok(Ok(stage)) => {
+                let s = &stage.value.summary;
+                let plan = match s["plan"]["ports"].as_array() {
+                    Some(ports) if !ports.is_empty() => ports
+                        .iter()
+                        .map(|p| {
+                            format!("{}: {}", p["role"].as_str().unwrap_or(""), p["description"].as_str().unwrap_or(""))
+                        })
+                        .collect::<Vec<_>>()
+                        .join("; "),
+                    _ => format!("no plan: {}", s["plan"]["absent"].as_str().unwrap_or("no feasible set-up")),
+                };
+                let warnings = s["warnings"]
+                    .as_array()
+                    .map(|a| a.iter().map(|w| w["warnings"].as_array().map(|x| x.len()).unwrap_or(0)).sum())
+                    .unwrap_or(0);
+                BatchRow {
+                    study: name.clone(),
+                    ok: true,
+                    seconds,
+                    pages: s["pages"].as_u64(),
+                    plan,
+                    warnings,
+                    report: Some(format!("{name}/report/report.pdf")),
+                    error: None,
+                }
+            }
+            Ok(Err(e)) => {
+                runner.say(&format!("study {name} failed: {e:#}"));
+                BatchRow {
+                    study: name.clone(),
+                    ok: false,
+                    seconds,
+                    pages: None,
+                    plan: String::new(),
+                    warnings: 0,
+                    report: None,
+                    error: Some(format!("{e:#}")),
+                }
+            }
+            Err(panic) => {
+                let msg = panic
+                    .downcast_ref::<String>()
+                    .cloned()
+                    .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                    .unwrap_or_else(|| "unknown panic".into());
+                runner.say(&format!("study {name} failed (internal error): {msg}"));
+                BatchRow {
+                    study: name.clone(),
+                    ok: false,
+                    seconds,
+                    pages: None,
+                    plan: String::new(),
+                    warnings: 0,
+                    report: None,
+                    error: Some(format!("internal error: {msg}")),
+                }
+            }
+        };
+        rows.push(row);
+    }
+    fs::create_dir_all(&runner.out).with_context(|| format!("{}: cannot create", runner.out.display()))?;
+    let mut csv = String::from("study,status,seconds,pages,plan,warnings,report,error\n");
+    let mut md = format!(
+        "# portplan batch summary\n\n{} of {} studies reported; procedure {}.\n\n| study | status | s | pages | plan | warnings | report | why it failed |\n|---|---|---|---|---|---|---|---|\n",
+        rows.iter().filter(|r| r.ok).count(),
+        rows.len(),
+        procedure.name
+    );
+    for r in &rows {
+        let status = if r.ok { "ok" } else { "failed" };
+        let pages = r.pages.map(|p| p.to_string()).unwrap_or_default();
+        let report = r.report.clone().unwrap_or_default();
+        let error = r.error.clone().unwrap_or_default();
+        csv.push_str(&format!(
+            "{},{status},{:.1},{pages},{},{},{},{}\n",
+            csv_field(&r.study),
+            r.seconds,
+            csv_field(&r.plan),
+            r.warnings,
+            csv_field(&report),
+            csv_field(&error)
+        ));
+        let cell = |s: &str| s.replace('|', "\\|").replace('\n', " ");
+        md.push_str(&format!(
+            "| {} | {status} | {:.1} | {pages} | {} | {} | {} | {} |\n",
+            cell(&r.study),
+            r.seconds,
+            cell(&r.plan),
+            r.warnings,
+            cell(&report),
+            cell(&error)
+        ));
+    }
+    let write = |name: &str, text: &str| -> Result<()> {
+        let p = runner.out.join(name);
+        let tmp = runner.out.join(format!(".{name}.tmp-{}", std::process::id()));
+        fs::write(&tmp, text).with_context(|| format!("{}: cannot write", tmp.display()))?;
+        fs::rename(&tmp, &p).with_context(|| format!("{}: cannot move into place", p.display()))?;
+        Ok(())
+    };
+    write("summary.csv", &csv)?;
+    write("summary.md", &md)?;
+    runner.say(&format!(
+        "batch: {} of {} studies reported; summary in {}",
+        rows.iter().filter(|r| r.ok).count(),
+        rows.len(),
+        runner.out.join("summary.md").display()
+    ));
+    Ok(rows)
 }
 
 #[cfg(test)]

@@ -52,8 +52,12 @@ impl Projector {
         let s = self.px_mm;
         match self.kind {
             ViewKind::Coronal => (((p[0] - self.min[0]) / s).round() as i32, ((self.max[2] - p[2]) / s).round() as i32),
-            ViewKind::Sagittal => (((p[1] - self.min[1]) / s).round() as i32, ((self.max[2] - p[2]) / s).round() as i32),
-            ViewKind::Axial(_) => (((p[0] - self.min[0]) / s).round() as i32, ((p[1] - self.min[1]) / s).round() as i32),
+            ViewKind::Sagittal => {
+                (((p[1] - self.min[1]) / s).round() as i32, ((self.max[2] - p[2]) / s).round() as i32)
+            }
+            ViewKind::Axial(_) => {
+                (((p[0] - self.min[0]) / s).round() as i32, ((p[1] - self.min[1]) / s).round() as i32)
+            }
         }
     }
 
@@ -167,6 +171,121 @@ pub fn render(
     (img, proj)
 }
 
+/// Maps LPS points to pixels of an oblique (rotated) projection from [`render_surface`].
+#[derive(Debug, Clone, Copy)]
+pub struct ObliqueProjector {
+    /// Centre of the view (LPS mm), drawn at the image centre.
+    pub centre: Vec3,
+    /// Unit vectors: image right, image up, and the viewing direction (into the picture).
+    pub right: Vec3,
+    pub up: Vec3,
+    pub view: Vec3,
+    pub px_mm: f64,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl ObliqueProjector {
+    /// A view looking at `centre` from the front, turned by `azimuth` about the patient's long axis (positive
+    /// turns the viewer towards the patient's left) and raised by `elevation` (positive looks down from above).
+    pub fn looking_at(centre: Vec3, azimuth: f64, elevation: f64, px_mm: f64, width: u32, height: u32) -> Self {
+        // From the front (anterior, -y in LPS) the viewer looks along +y; image right is the patient's left (+x).
+        let (sa, ca) = azimuth.sin_cos();
+        let (se, ce) = elevation.sin_cos();
+        // Horizontal viewing direction turned about z, then tilted down by the elevation.
+        let h = [-sa, ca, 0.0];
+        let view = [h[0] * ce, h[1] * ce, -se];
+        let right = [ca, sa, 0.0];
+        let up = crate::volume::cross(right, view);
+        let up = if up[2] < 0.0 { [-up[0], -up[1], -up[2]] } else { up };
+        ObliqueProjector { centre, right, up, view, px_mm, width, height }
+    }
+
+    /// Pixel (column, row) of an LPS point.
+    pub fn to_px(&self, p: Vec3) -> (i32, i32) {
+        let d = [p[0] - self.centre[0], p[1] - self.centre[1], p[2] - self.centre[2]];
+        let x = crate::volume::dot(d, self.right) / self.px_mm + self.width as f64 / 2.0;
+        let y = -crate::volume::dot(d, self.up) / self.px_mm + self.height as f64 / 2.0;
+        (x.round() as i32, y.round() as i32)
+    }
+
+    /// Depth of a point along the viewing direction relative to the centre, mm (larger is farther).
+    pub fn depth(&self, p: Vec3) -> f64 {
+        crate::volume::dot([p[0] - self.centre[0], p[1] - self.centre[1], p[2] - self.centre[2]], self.view)
+    }
+}
+
+/// A shaded surface rendering of the voxels `colour` accepts (e.g. bone labels), seen through `proj`: each ray
+/// stops at the first accepted voxel; the colour is shaded by the surface normal from the depth map (headlight) and
+/// by depth, so the result reads as 3D. Returns the image and the depth map (mm along the view; +inf for no hit).
+pub fn render_surface(
+    v: &Volume,
+    proj: &ObliqueProjector,
+    step_mm: f64,
+    colour: &(dyn Fn([usize; 3]) -> Option<[u8; 3]> + Sync),
+    background: [u8; 3],
+) -> (RgbImage, Vec<f64>) {
+    let g = &v.geometry;
+    let (lo, hi) = lps_bounds(v);
+    let half_diag = 0.5 * ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2) + (hi[2] - lo[2]).powi(2)).sqrt();
+    let (w, h) = (proj.width, proj.height);
+    let hits: Vec<(f64, [u8; 3])> = (0..h)
+        .into_par_iter()
+        .flat_map_iter(|row| {
+            (0..w).map(move |col| {
+                let dx = (col as f64 - w as f64 / 2.0) * proj.px_mm;
+                let dy = -(row as f64 - h as f64 / 2.0) * proj.px_mm;
+                let base = [
+                    proj.centre[0] + dx * proj.right[0] + dy * proj.up[0],
+                    proj.centre[1] + dx * proj.right[1] + dy * proj.up[1],
+                    proj.centre[2] + dx * proj.right[2] + dy * proj.up[2],
+                ];
+                let mut t = -half_diag;
+                while t <= half_diag {
+                    let p = [base[0] + t * proj.view[0], base[1] + t * proj.view[1], base[2] + t * proj.view[2]];
+                    let f = g.lps_to_index(p);
+                    let idx = [f[0].round(), f[1].round(), f[2].round()];
+                    if idx.iter().zip(g.dims).all(|(x, n)| *x >= 0.0 && *x < n as f64) {
+                        if let Some(c) = colour([idx[0] as usize, idx[1] as usize, idx[2] as usize]) {
+                            return (t, c);
+                        }
+                    }
+                    t += step_mm;
+                }
+                (f64::INFINITY, background)
+            })
+        })
+        .collect();
+    let depth: Vec<f64> = hits.iter().map(|x| x.0).collect();
+    let finite: Vec<f64> = depth.iter().copied().filter(|d| d.is_finite()).collect();
+    let (dmin, dmax) = finite.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |m, &d| (m.0.min(d), m.1.max(d)));
+    let mut img = RgbImage::from_pixel(w, h, Rgb(background));
+    for row in 0..h {
+        for col in 0..w {
+            let i = (row * w + col) as usize;
+            let (d, c) = hits[i];
+            if !d.is_finite() {
+                continue;
+            }
+            let at = |cc: u32, rr: u32| {
+                let j = (rr.min(h - 1) * w + cc.min(w - 1)) as usize;
+                if depth[j].is_finite() {
+                    depth[j]
+                } else {
+                    d
+                }
+            };
+            let gx = (at(col + 1, row) - at(col.saturating_sub(1), row)) / (2.0 * proj.px_mm);
+            let gy = (at(col, row + 1) - at(col, row.saturating_sub(1))) / (2.0 * proj.px_mm);
+            let lambert = 1.0 / (1.0 + gx * gx + gy * gy).sqrt();
+            let fog = if dmax > dmin { 1.0 - 0.45 * (d - dmin) / (dmax - dmin) } else { 1.0 };
+            let s = (0.25 + 0.75 * lambert) * fog;
+            img.put_pixel(col, row, Rgb([(c[0] as f64 * s) as u8, (c[1] as f64 * s) as u8, (c[2] as f64 * s) as u8]));
+        }
+    }
+    (img, depth)
+}
+
 /// A distinct colour for index `n` (a fixed palette, cycled).
 pub fn palette(n: usize) -> [u8; 3] {
     const P: [[u8; 3]; 12] = [
@@ -197,7 +316,12 @@ pub fn draw(img: &mut RgbImage, f: impl FnOnce(&DrawingArea<BitMapBackend, plott
 }
 
 /// A polyline in pixel coordinates.
-pub fn polyline(area: &DrawingArea<BitMapBackend, plotters::coord::Shift>, pts: &[(i32, i32)], rgb: [u8; 3], width: u32) {
+pub fn polyline(
+    area: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
+    pts: &[(i32, i32)],
+    rgb: [u8; 3],
+    width: u32,
+) {
     if pts.len() < 2 {
         return;
     }
@@ -210,7 +334,13 @@ pub fn dot(area: &DrawingArea<BitMapBackend, plotters::coord::Shift>, p: (i32, i
 }
 
 /// Text with a dark outline so it reads over any background.
-pub fn label(area: &DrawingArea<BitMapBackend, plotters::coord::Shift>, text: &str, p: (i32, i32), size: u32, rgb: [u8; 3]) {
+pub fn label(
+    area: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
+    text: &str,
+    p: (i32, i32),
+    size: u32,
+    rgb: [u8; 3],
+) {
     let shadow = ("sans-serif", size as f64).into_font().color(&BLACK);
     for (dx, dy) in [(-1, 0), (1, 0), (0, -1), (0, 1), (1, 1)] {
         let _ = area.draw(&Text::new(text.to_string(), (p.0 + dx, p.1 + dy), shadow.clone()));
@@ -257,7 +387,12 @@ mod tests {
 
     #[test]
     fn projector_round_trips_and_orientation_is_radiological() {
-        let g = Geometry { dims: [10, 8, 6], spacing: [1.0, 1.0, 2.0], origin: [-5.0, -4.0, 0.0], axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] };
+        let g = Geometry {
+            dims: [10, 8, 6],
+            spacing: [1.0, 1.0, 2.0],
+            origin: [-5.0, -4.0, 0.0],
+            axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        };
         let mut hu = ndarray::Array3::<i16>::from_elem(g.shape(), -1000);
         hu[[5, 2, 9]] = 1000; // superior, anterior, patient-left voxel
         let v = Volume { geometry: g, hu };

@@ -714,8 +714,10 @@ impl Runner {
             w.write(&format!("{name}.png"), &crate::render::png_bytes(img))?;
         }
         w.write("summary.json", &serde_json::to_vec_pretty(&rep.summary)?)?;
-        let mut timings = BTreeMap::new();
+        let mut timings: BTreeMap<String, f64> =
+            rep.timings_s.iter().map(|(k, v)| (format!("build.{k}"), *v)).collect();
         timings.insert("build".into(), t_build);
+        timings.insert("write".into(), t0.elapsed().as_secs_f64() - t_build);
         timings.insert("total".into(), t0.elapsed().as_secs_f64());
         let manifest = w.commit(Manifest {
             stage: "report".into(),

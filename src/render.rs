@@ -118,6 +118,40 @@ pub fn render(
         ViewKind::Axial(z) => (z, z, 1.0),
     };
     let mut img = RgbImage::new(width, height);
+    if let Some(mip) = axis_aligned_mip(v, kind) {
+        // Fast path: the projection was reduced along the array axis (sequential memory); look it up per pixel.
+        let [ni, _, nk] = g.dims;
+        let rows: Vec<Vec<[u8; 3]>> = (0..height)
+            .into_par_iter()
+            .map(|row| {
+                (0..width)
+                    .map(|col| {
+                        let f = g.lps_to_index(proj.to_lps(col as f64, row as f64, depth_range.0));
+                        let (a, k) = match kind {
+                            ViewKind::Coronal => (f[0].round(), f[2].round()),
+                            _ => (f[1].round(), f[2].round()),
+                        };
+                        let na = if matches!(kind, ViewKind::Coronal) { ni } else { g.dims[1] };
+                        if a < 0.0 || k < 0.0 || a >= na as f64 || k >= nk as f64 {
+                            return [0u8; 3];
+                        }
+                        let (h, d) = mip[k as usize * na + a as usize];
+                        let ii = match kind {
+                            ViewKind::Coronal => [a as usize, d as usize, k as usize],
+                            _ => [d as usize, a as usize, k as usize],
+                        };
+                        shade(h as f64, lo, hi, colour.and_then(|c| c(ii)))
+                    })
+                    .collect()
+            })
+            .collect();
+        for (r, row) in rows.into_iter().enumerate() {
+            for (c, px) in row.into_iter().enumerate() {
+                img.put_pixel(c as u32, r as u32, Rgb(px));
+            }
+        }
+        return (img, proj);
+    }
     let rows: Vec<Vec<[u8; 3]>> = (0..height)
         .into_par_iter()
         .map(|row| {
@@ -240,17 +274,45 @@ pub fn render_surface(
                     proj.centre[1] + dx * proj.right[1] + dy * proj.up[1],
                     proj.centre[2] + dx * proj.right[2] + dy * proj.up[2],
                 ];
-                let mut t = -half_diag;
-                while t <= half_diag {
-                    let p = [base[0] + t * proj.view[0], base[1] + t * proj.view[1], base[2] + t * proj.view[2]];
-                    let f = g.lps_to_index(p);
-                    let idx = [f[0].round(), f[1].round(), f[2].round()];
+                // The ray in index space, clipped to the grid (slab test), then marched.
+                let f0 = g.lps_to_index([
+                    base[0] - half_diag * proj.view[0],
+                    base[1] - half_diag * proj.view[1],
+                    base[2] - half_diag * proj.view[2],
+                ]);
+                let f1 = g.lps_to_index([
+                    base[0] + half_diag * proj.view[0],
+                    base[1] + half_diag * proj.view[1],
+                    base[2] + half_diag * proj.view[2],
+                ]);
+                let (mut s0, mut s1) = (0.0f64, 1.0f64);
+                for a in 0..3 {
+                    let d = f1[a] - f0[a];
+                    let (lo_a, hi_a) = (-0.5, g.dims[a] as f64 - 0.5);
+                    if d.abs() < 1e-12 {
+                        if f0[a] < lo_a || f0[a] > hi_a {
+                            return (f64::INFINITY, background);
+                        }
+                    } else {
+                        let (ta, tb) = ((lo_a - f0[a]) / d, (hi_a - f0[a]) / d);
+                        s0 = s0.max(ta.min(tb));
+                        s1 = s1.min(ta.max(tb));
+                    }
+                }
+                let ds = step_mm / (2.0 * half_diag);
+                let mut sp = s0;
+                while sp <= s1 {
+                    let idx = [
+                        (f0[0] + sp * (f1[0] - f0[0])).round(),
+                        (f0[1] + sp * (f1[1] - f0[1])).round(),
+                        (f0[2] + sp * (f1[2] - f0[2])).round(),
+                    ];
                     if idx.iter().zip(g.dims).all(|(x, n)| *x >= 0.0 && *x < n as f64) {
                         if let Some(c) = colour([idx[0] as usize, idx[1] as usize, idx[2] as usize]) {
-                            return (t, c);
+                            return (-half_diag + sp * 2.0 * half_diag, c);
                         }
                     }
-                    t += step_mm;
+                    sp += ds;
                 }
                 (f64::INFINITY, background)
             })
@@ -284,6 +346,53 @@ pub fn render_surface(
         }
     }
     (img, depth)
+}
+
+/// Grey from HU in [lo, hi], blended with a tint.
+fn shade(h: f64, lo: f64, hi: f64, tint: Option<[u8; 3]>) -> [u8; 3] {
+    let gval = (((h - lo) / (hi - lo)).clamp(0.0, 1.0) * 255.0) as u8;
+    match tint {
+        Some(rgb) => {
+            let a = 0.65;
+            [
+                (rgb[0] as f64 * a + gval as f64 * (1.0 - a)) as u8,
+                (rgb[1] as f64 * a + gval as f64 * (1.0 - a)) as u8,
+                (rgb[2] as f64 * a + gval as f64 * (1.0 - a)) as u8,
+            ]
+        }
+        None => [gval; 3],
+    }
+}
+
+/// For a coronal (sagittal) MIP of a grid whose axes are the LPS axes (rows along y, columns along x): per (k, i)
+/// (per (k, j)) the maximum HU along j (along i) and where it is; row-major over k. None for other grids or views.
+fn axis_aligned_mip(v: &Volume, kind: ViewKind) -> Option<Vec<(i16, u16)>> {
+    let g = &v.geometry;
+    let aligned = (0..3).all(|a| (0..3).all(|c| if a == c { g.axes[a][c].abs() > 1.0 - 1e-9 } else { g.axes[a][c].abs() < 1e-9 }));
+    if !aligned || !matches!(kind, ViewKind::Coronal | ViewKind::Sagittal) {
+        return None;
+    }
+    let [ni, nj, nk] = g.dims;
+    let coronal = matches!(kind, ViewKind::Coronal);
+    let na = if coronal { ni } else { nj };
+    let per_k: Vec<Vec<(i16, u16)>> = (0..nk)
+        .into_par_iter()
+        .map(|k| {
+            let slice = v.hu.index_axis(ndarray::Axis(0), k);
+            let mut best = vec![(i16::MIN, 0u16); na];
+            for j in 0..nj {
+                for i in 0..ni {
+                    let h = slice[[j, i]];
+                    let (a, d) = if coronal { (i, j) } else { (j, i) };
+                    if h > best[a].0 {
+                        best[a] = (h, d as u16);
+                    }
+                }
+            }
+            best
+        })
+        .collect();
+    Some(per_k.into_iter().flatten().collect())
 }
 
 /// A distinct colour for index `n` (a fixed palette, cycled).

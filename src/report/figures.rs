@@ -359,7 +359,7 @@ pub fn oblique(v: &Volume, labels: &Array3<u8>, ribs: &RibsReport, a: &Anatomy, 
     let coarse =
         ObliqueProjector::looking_at(centre, 35f64.to_radians(), 15f64.to_radians(), px_mm * 2.0, w_px / 2, h_px / 2);
     let colour = bone_colour(labels);
-    let (img, _) = render::render_surface(v, &coarse, 1.0, &colour, [18, 18, 26]);
+    let (img, _) = render::render_surface(v, &coarse, 1.4, &colour, [18, 18, 26]);
     let mut img = image::imageops::resize(&img, w_px, h_px, image::imageops::FilterType::Triangle);
     let proj = ObliqueProjector { px_mm, width: w_px, height: h_px, ..coarse };
     let to = |q: Vec3| proj.to_px(q);

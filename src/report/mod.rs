@@ -97,6 +97,8 @@ pub struct Report {
     pub summary: serde_json::Value,
     /// The PDF's text by page (what the layout drew), for the summary and tests.
     pub text: Vec<Vec<String>>,
+    /// Wall-clock seconds per part.
+    pub timings_s: std::collections::BTreeMap<String, f64>,
 }
 
 fn lps(p: Vec3) -> String {
@@ -149,6 +151,12 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
     };
     let mut l = Layout::new(&footer);
     let mut figures: Vec<(String, RgbImage)> = Vec::new();
+    let mut timings = std::collections::BTreeMap::new();
+    let mut clock = std::time::Instant::now();
+    let mut lap = |name: &str| {
+        timings.insert(name.to_string(), clock.elapsed().as_secs_f64());
+        clock = std::time::Instant::now();
+    };
 
     // ---- Page 1: summary.
     l.paragraph_styled(&format!("Port plan: {}", o.procedure_name), 18.0, true, pdf::ACCENT, 0.0);
@@ -314,21 +322,25 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
         }
     }
 
+    lap("summary_and_charts");
     // ---- CT figures.
     l.page_break();
     l.heading("The rib cage, targets and ports on the CT", 330.0);
     let cor = figures::coronal(input.volume, input.labels, input.ribs, input.anatomy, plan);
     l.figure(&cor, 560.0, "Coronal maximum-intensity projection of the bone, ribs coloured by number (L = patient left, R = right, at each rib's lateral end), the fitted ICS curves from the sternal border to the mid-axillary line, the reference lines, and LIMA and LAD with their target points. With a plan: ports P1.. (see page 1), instrument paths and the arms' capsules.");
     figures.push(("coronal".into(), cor));
+    lap("coronal");
     let obl = figures::oblique(input.volume, input.labels, input.ribs, input.anatomy, plan);
     l.figure(&obl, 560.0, "Shaded 3D rendering of the bony thorax from the front-left (35\u{b0} oblique, 15\u{b0} from above) with the same overlays; the scale bar holds at the depth of the rib cage's centre.");
     figures.push(("rib_cage_3d".into(), obl));
+    lap("oblique");
     for (name, z, title, focus) in axial_levels(input.anatomy, plan) {
         let img = figures::axial(input.volume, input.labels, input.anatomy, plan, z, &title, focus);
         l.figure(&img, 330.0, &format!("{title}. Ribs tinted by number; dots: ICS curve samples within 2.5 mm of the slice; LIMA green, LAD red; instrument paths projected onto the slice."));
         figures.push((name, img));
     }
 
+    lap("axial");
     // ---- Anatomy tables.
     l.page_break();
     anatomy_tables(&mut l, input.ribs, input.anatomy);
@@ -341,6 +353,7 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
         format!("portplan {} report: {}", o.procedure_name, person_name(&m.patient_name))
     };
     let pdf = l.finish(&title, o.date, &o.config_key).map_err(ReportError::Pdf)?;
+    lap("pdf");
     let summary = serde_json::json!({
         "format_version": REPORT_FORMAT_VERSION,
         "procedure": o.procedure_name,
@@ -360,7 +373,7 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
         "warnings": input.warnings,
         "figures": figures.iter().map(|(n, i)| serde_json::json!({"name": format!("{n}.png"), "width": i.width(), "height": i.height()})).collect::<Vec<_>>(),
     });
-    Ok(Report { pdf, figures, summary, text })
+    Ok(Report { pdf, figures, summary, text, timings_s: timings })
 }
 
 /// Where the targets came from, in words.

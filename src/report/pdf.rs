@@ -61,14 +61,43 @@ pub enum Op {
         width: f32,
         colour: Rgb8,
     },
-    /// PNG bytes drawn into the box.
+    /// An RGB image drawn into the box.
     Image {
         x: f32,
         y: f32,
         w: f32,
         h: f32,
-        png: Arc<Vec<u8>>,
+        rgb: RawRgb,
     },
+}
+
+/// 8-bit RGB pixels handed to krilla as they are (no PNG round trip).
+#[derive(Debug, Clone, Hash)]
+pub struct RawRgb {
+    pub data: Arc<Vec<u8>>,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl krilla::image::CustomImage for RawRgb {
+    fn color_channel(&self) -> &[u8] {
+        &self.data
+    }
+    fn alpha_channel(&self) -> Option<&[u8]> {
+        None
+    }
+    fn bits_per_component(&self) -> krilla::image::BitsPerComponent {
+        krilla::image::BitsPerComponent::Eight
+    }
+    fn size(&self) -> (u32, u32) {
+        (self.width, self.height)
+    }
+    fn icc_profile(&self) -> Option<&[u8]> {
+        None
+    }
+    fn color_space(&self) -> krilla::image::ImageColorspace {
+        krilla::image::ImageColorspace::Rgb
+    }
 }
 
 /// The creation date written into the PDF's metadata.
@@ -378,9 +407,9 @@ impl Layout {
         let cap_lines = self.wrap(caption, 8.5, false, COLUMN_W).len() as f32;
         self.ensure(dh + cap_lines * 11.0 + 8.0);
         let x = MARGIN + (COLUMN_W - dw) / 2.0;
-        let png = Arc::new(crate::render::png_bytes(img));
+        let rgb = RawRgb { data: Arc::new(img.as_raw().clone()), width: img.width(), height: img.height() };
         let y = self.y;
-        self.ops().push(Op::Image { x, y, w: dw, h: dh, png });
+        self.ops().push(Op::Image { x, y, w: dw, h: dh, rgb });
         self.y += dh + 3.0;
         self.paragraph_styled(caption, 8.5, false, GREY, 0.0);
         self.y += 4.0;
@@ -465,8 +494,8 @@ impl Layout {
                             s.set_stroke(None);
                         }
                     }
-                    Op::Image { x, y, w, h, png } => {
-                        let img = Image::from_png(png.clone().into(), true)?;
+                    Op::Image { x, y, w, h, rgb } => {
+                        let img = Image::from_custom(rgb.clone(), true)?;
                         let size = Size::from_wh(*w, *h).ok_or("bad image size")?;
                         s.push_transform(&krilla::geom::Transform::from_translate(*x, *y));
                         s.draw_image(img, size);

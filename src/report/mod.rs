@@ -143,7 +143,7 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
         )
     } else {
         format!(
-            "portplan {}: {}, {}; a planning aid, to be checked against the CT",
+            "portplan {}, {}, ID {}: a planning aid; check against the CT",
             o.tool_version,
             person_name(&m.patient_name),
             or_dash(&m.patient_id)
@@ -181,10 +181,13 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
     rows.push(vec![
         "CT".into(),
         format!(
-            "{} {} {}, {} slices, {}x{} px, {:.3} x {:.3} x {:.3} mm voxels, kernel {}, patient position {}",
-            or_dash(&m.modality),
-            or_dash(&m.manufacturer),
-            or_dash(&m.model),
+            "{}, {} slices, {}x{} px, {:.3} x {:.3} x {:.3} mm voxels, kernel {}, patient position {}",
+            [m.modality.trim(), m.manufacturer.trim(), m.model.trim()]
+                .iter()
+                .filter(|s| !s.is_empty())
+                .copied()
+                .collect::<Vec<_>>()
+                .join(" "),
             g.dims[2],
             g.dims[0],
             g.dims[1],

@@ -383,12 +383,20 @@ impl Layout {
             this.line(MARGIN, y, PAGE_W - MARGIN, y, 0.3, [170, 170, 170]);
         };
         let hdr: Vec<String> = header.iter().map(|s| s.to_string()).collect();
+        let has_header = hdr.iter().any(|h| !h.is_empty());
         self.ensure(3.0 * lead + 8.0);
-        draw_row(self, &hdr, true, Some([225, 232, 242]));
+        if has_header {
+            draw_row(self, &hdr, true, Some([225, 232, 242]));
+        } else {
+            let y = self.y;
+            self.line(MARGIN, y, PAGE_W - MARGIN, y, 0.3, [170, 170, 170]);
+        }
         for (i, r) in rows.iter().enumerate() {
             if self.y + lead + 4.0 > Self::bottom() {
                 self.page_break();
-                draw_row(self, &hdr, true, Some([225, 232, 242]));
+                if has_header {
+                    draw_row(self, &hdr, true, Some([225, 232, 242]));
+                }
             }
             draw_row(self, r, false, (i % 2 == 1).then_some([246, 246, 246]));
         }
@@ -438,7 +446,16 @@ impl Layout {
     /// Serialise: footers ("page n of N"), metadata (title, creation date, a document ID from `id_seed`).
     pub fn finish(mut self, title: &str, date: PdfDate, id_seed: &str) -> Result<Vec<u8>, String> {
         let n = self.pages.len();
-        let footer_left = self.footer_left.clone();
+        // Shorten the left footer so that it never runs into the page number.
+        let mut footer_left = self.footer_left.clone();
+        let room = COLUMN_W - self.measure.width("page 999 of 999", 7.5, false) - 12.0;
+        if self.measure.width(&footer_left, 7.5, false) > room {
+            let mut chars: Vec<char> = footer_left.chars().collect();
+            while !chars.is_empty() && self.measure.width(&format!("{}\u{2026}", String::from_iter(&chars)), 7.5, false) > room {
+                chars.pop();
+            }
+            footer_left = format!("{}\u{2026}", String::from_iter(&chars));
+        }
         for (i, page) in self.pages.iter_mut().enumerate() {
             let y = PAGE_H - MARGIN + 4.0;
             page.push(Op::Line {

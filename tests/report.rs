@@ -1,0 +1,305 @@
+//! The report stage: the PDF parses (poppler), has the pages and the recommended ports in its text, the figures
+//! have their sizes, rendering is deterministic, `--anonymise` removes the patient, a run on the shared series
+//! writes every file, and batch mode carries on past a broken study.
+//!
+//! Text and page counts come from poppler's `pdftotext`/`pdfinfo` (Debian `poppler-utils`, installed by
+//! `.ci/run`): an independent reader, not the writer's own idea of its output. Without poppler the PDF checks say
+//! SKIPPED, except under CI where its absence is an error.
+
+mod common;
+
+use std::path::Path;
+use std::process::Command;
+
+use ndarray::Array3;
+use portplan::fit::{Anatomy, BodySurface};
+use portplan::ingest::StudyMeta;
+use portplan::labels::{self, Side};
+use portplan::procedure::ProcedureKind;
+use portplan::report::{self, pdf::PdfDate, PlanStatus, PlanView, ReportInput, ReportOptions, StageWarnings};
+use portplan::segment::{RibInfo, RibsReport};
+use portplan::volume::{Geometry, Volume};
+
+/// Run a poppler tool on a PDF file; None (with SKIPPED) when poppler is not installed outside CI.
+fn poppler(tool: &str, args: &[&str], pdf: &Path) -> Option<String> {
+    match Command::new(tool).args(args).arg(pdf).arg("-").output() {
+        Ok(o) => {
+            assert!(o.status.success(), "{tool} failed on {}: {}", pdf.display(), String::from_utf8_lossy(&o.stderr));
+            Some(String::from_utf8_lossy(&o.stdout).to_string())
+        }
+        Err(e) => {
+            if std::env::var_os("CI").is_some() {
+                panic!("{tool} is needed under CI (apt-get install poppler-utils): {e}");
+            }
+            eprintln!("SKIPPED: {tool} not found (apt-get install poppler-utils); PDF text checks not run");
+            None
+        }
+    }
+}
+
+fn pdf_text(pdf: &Path) -> Option<String> {
+    poppler("pdftotext", &["-layout"], pdf)
+}
+
+fn pdf_pages(pdf: &Path) -> Option<usize> {
+    let out = match Command::new("pdfinfo").arg(pdf).output() {
+        Ok(o) => String::from_utf8_lossy(&o.stdout).to_string(),
+        Err(_) => return poppler("pdfinfo", &[], pdf).map(|_| 0),
+    };
+    out.lines().find_map(|l| l.strip_prefix("Pages:").map(|n| n.trim().parse().expect("a page count")))
+}
+
+/// A small synthetic chest: a body cylinder, a sternum and two pairs of "ribs" (arcs of bone), with labels.
+fn synthetic() -> (Volume, Array3<u8>, RibsReport, StudyMeta) {
+    let g = Geometry {
+        dims: [160, 140, 60],
+        spacing: [2.0, 2.0, 3.0],
+        origin: [-160.0, -150.0, -90.0],
+        axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+    };
+    let mut hu = Array3::<i16>::from_elem(g.shape(), -1000);
+    let mut lab = Array3::<u8>::zeros(g.shape());
+    let mut ribs = Vec::new();
+    for (n, zc) in [(4u8, 0.0f64), (5, -30.0)] {
+        for side in Side::BOTH {
+            let mut centreline = Vec::new();
+            for t in 0..40 {
+                let a = t as f64 / 39.0 * 2.6;
+                centreline.push([side.sign() * 110.0 * a.sin(), -100.0 * a.cos() + 20.0, zc - 10.0 * a]);
+            }
+            ribs.push(RibInfo {
+                side,
+                number: Some(n),
+                label: if side == Side::Left { 91 + n } else { 103 + n },
+                voxel_count: 0,
+                centreline,
+                bbox: [[0.0; 3]; 2],
+                confidence: 0.9,
+                reason: format!("synthetic rib {n}"),
+            });
+        }
+    }
+    for ((k, j, i), h) in hu.indexed_iter_mut() {
+        let p = g.index_to_lps([i as f64, j as f64, k as f64]);
+        if (p[0] / 140.0).powi(2) + ((p[1] - 10.0) / 120.0).powi(2) < 1.0 {
+            *h = 40;
+            lab[[k, j, i]] = labels::BODY;
+        }
+        if p[0].abs() < 12.0 && (p[1] + 95.0).abs() < 6.0 {
+            *h = 700;
+            lab[[k, j, i]] = labels::STERNUM;
+        }
+        for r in &ribs {
+            if r.centreline.iter().any(|c| (c[0] - p[0]).powi(2) + (c[1] - p[1]).powi(2) + (c[2] - p[2]).powi(2) < 36.0) {
+                *h = 900;
+                lab[[k, j, i]] = r.label;
+            }
+        }
+    }
+    let meta = StudyMeta {
+        patient_name: "Testperson^Erika".into(),
+        patient_id: "PID-4711".into(),
+        patient_sex: "F".into(),
+        patient_age: "070Y".into(),
+        study_date: "20210304".into(),
+        study_description: "synthetic chest".into(),
+        modality: "CT".into(),
+        ..Default::default()
+    };
+    let report = RibsReport { format_version: 1, ribs, ics: vec![], warnings: vec!["right rib 12 not found".into()] };
+    (Volume { geometry: g, hu }, lab, report, meta)
+}
+
+fn anatomy() -> Anatomy {
+    Anatomy {
+        format_version: 1,
+        ics: vec![],
+        reference_lines: vec![],
+        lima: None,
+        lad: None,
+        heart: None,
+        body: BodySurface::default(),
+        abdomen: None,
+        warnings: vec!["LIMA not estimated: synthetic".into()],
+    }
+}
+
+fn options(anonymise: bool) -> ReportOptions {
+    ReportOptions {
+        anonymise,
+        date: PdfDate::from_dicom("20210304").unwrap(),
+        procedure_name: "cabg".into(),
+        procedure_kind: ProcedureKind::Cabg,
+        procedure_description: "test".into(),
+        config_key: "0123456789abcdef".into(),
+        tool_version: "test".into(),
+    }
+}
+
+fn build(plan: &PlanStatus, anonymise: bool) -> report::Report {
+    let (v, lab, ribs, meta) = synthetic();
+    let a = anatomy();
+    let o = options(anonymise);
+    let warnings = vec![
+        StageWarnings { stage: "segment".into(), warnings: ribs.warnings.clone() },
+        StageWarnings { stage: "fit".into(), warnings: a.warnings.clone() },
+    ];
+    let input = ReportInput {
+        volume: &v,
+        meta: &meta,
+        labels: &lab,
+        ribs: &ribs,
+        anatomy: &a,
+        plan,
+        warnings: &warnings,
+        options: &o,
+    };
+    report::build(&input).expect("the report builds")
+}
+
+fn write_pdf(dir: &Path, name: &str, bytes: &[u8]) -> std::path::PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, bytes).unwrap();
+    p
+}
+
+#[test]
+fn report_with_a_plan_has_ports_warnings_charts_and_is_deterministic() {
+    let plan = PlanStatus::Present(Box::new(PlanView::example_cabg([0.0, -60.0, -20.0])));
+    let r = build(&plan, false);
+    let again = build(&plan, false);
+    assert_eq!(r.pdf, again.pdf, "two renders of the same inputs are byte-identical");
+    let names: Vec<&str> = r.figures.iter().map(|(n, _)| n.as_str()).collect();
+    for want in ["pairs_index", "pairs_clearance", "pairs_angles", "pairs_cgci", "coronal", "rib_cage_3d", "axial_port1", "axial_port3"] {
+        assert!(names.contains(&want), "figure {want} missing from {names:?}");
+    }
+    for (n, img) in &r.figures {
+        assert!(img.width() >= 1200, "{n} is {} px wide", img.width());
+        assert!(img.height() >= 400, "{n} is {} px tall", img.height());
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let pdf = write_pdf(dir.path(), "r.pdf", &r.pdf);
+    let Some(text) = pdf_text(&pdf) else { return };
+    let flat = text.split_whitespace().collect::<Vec<_>>().join(" ");
+    for needle in [
+        "left 3rd ICS, 1.5 cm medial to the anterior axillary line",
+        "left 6th ICS, on the anterior axillary line",
+        "Verification: PASSED",
+        "segment: right rib 12 not found",
+        "fit: LIMA not estimated: synthetic",
+        "Erika Testperson",
+        "PID-4711",
+        "2021-03-04",
+        "0123456789abcdef",
+    ] {
+        assert!(flat.contains(needle), "PDF text lacks {needle:?}:\n{flat}");
+    }
+    let pages = pdf_pages(&pdf).unwrap();
+    assert_eq!(pages, r.summary["pages"].as_u64().unwrap() as usize);
+    assert!(pages >= 4, "{pages} pages");
+}
+
+#[test]
+fn anonymised_report_has_no_patient_name_or_id_anywhere() {
+    let r = build(&PlanStatus::Absent("the plan stage failed: no feasible pair".into()), true);
+    let raw = String::from_utf8_lossy(&r.pdf);
+    for secret in ["Testperson", "Erika", "PID-4711", "070Y"] {
+        assert!(!raw.contains(secret), "{secret} in the PDF bytes");
+        assert!(!r.text.iter().flatten().any(|t| t.contains(secret)), "{secret} in the PDF text");
+        assert!(!r.summary.to_string().contains(secret), "{secret} in summary.json");
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let pdf = write_pdf(dir.path(), "a.pdf", &r.pdf);
+    let Some(text) = pdf_text(&pdf) else { return };
+    assert!(!text.contains("Testperson") && !text.contains("PID-4711"));
+    let flat = text.split_whitespace().collect::<Vec<_>>().join(" ");
+    assert!(flat.contains("No plan is available: the plan stage failed: no feasible pair"), "{flat}");
+    assert!(flat.contains("anonymised"));
+    let info = Command::new("pdfinfo").arg(&pdf).output().unwrap();
+    assert!(!String::from_utf8_lossy(&info.stdout).contains("Testperson"), "the PDF title carries no name");
+}
+
+#[test]
+fn pinned_date_is_the_only_difference() {
+    let plan = PlanStatus::Absent("none".into());
+    let (v, lab, ribs, meta) = synthetic();
+    let a = anatomy();
+    let mut o = options(false);
+    let render = |o: &ReportOptions| {
+        report::build(&ReportInput {
+            volume: &v,
+            meta: &meta,
+            labels: &lab,
+            ribs: &ribs,
+            anatomy: &a,
+            plan: &plan,
+            warnings: &[],
+            options: o,
+        })
+        .unwrap()
+        .pdf
+    };
+    let one = render(&o);
+    o.date = PdfDate::from_dicom("20250101").unwrap();
+    let two = render(&o);
+    assert_ne!(one, two, "the date is written into the PDF");
+    assert_eq!(two, render(&o), "and with the date pinned the bytes repeat");
+    let dir = tempfile::tempdir().unwrap();
+    let (p1, p2) = (write_pdf(dir.path(), "1.pdf", &one), write_pdf(dir.path(), "2.pdf", &two));
+    let (Some(t1), Some(t2)) = (pdf_text(&p1), pdf_text(&p2)) else { return };
+    assert_eq!(t1.replace("2021-03-04", "DATE"), t2.replace("2025-01-01", "DATE").replace("2021-03-04", "DATE"));
+    let info = Command::new("pdfinfo").args(["-isodates"]).arg(&p2).output().unwrap();
+    let info = String::from_utf8_lossy(&info.stdout);
+    assert!(info.lines().any(|l| l.starts_with("CreationDate:") && l.contains("2025-01-01")), "{info}");
+}
+
+/// The run on the shared chest series through batch mode: one broken study beside it; every file is written for
+/// the good one, the broken one is listed with why, and the good report names the patient (not anonymised).
+#[test]
+fn batch_run_on_the_shared_chest_series_carries_on_past_a_broken_study() {
+    let Some(chest) = common::shared_ct("chest-midrc-419639-000082") else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let studies = dir.path().join("studies");
+    std::fs::create_dir_all(studies.join("broken")).unwrap();
+    // A file that claims to be DICOM and is not.
+    let mut junk = vec![0u8; 128];
+    junk.extend_from_slice(b"DICM");
+    junk.extend_from_slice(&[0xFF; 64]);
+    std::fs::write(studies.join("broken/slice1.dcm"), &junk).unwrap();
+    std::os::unix::fs::symlink(&chest, studies.join("chest")).unwrap();
+    let out = dir.path().join("out");
+    let t = std::time::Instant::now();
+    let o = common::portplan(&[
+        "run",
+        studies.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--procedure",
+        concat!(env!("CARGO_MANIFEST_DIR"), "/pipelines/cabg.toml"),
+    ]);
+    let secs = t.elapsed().as_secs_f64();
+    let log = common::text(&o);
+    assert!(!o.status.success(), "a failed study makes the batch exit non-zero:\n{log}");
+    let csv = std::fs::read_to_string(out.join("summary.csv")).expect("summary.csv");
+    let md = std::fs::read_to_string(out.join("summary.md")).expect("summary.md");
+    assert!(csv.lines().any(|l| l.starts_with("broken,failed,")), "{csv}");
+    assert!(csv.lines().any(|l| l.starts_with("chest,ok,")), "{csv}\n{log}");
+    assert!(md.contains("| broken | failed |"), "{md}");
+    let rep = out.join("chest/report");
+    for f in ["report.pdf", "summary.json", "manifest.json", "coronal.png", "rib_cage_3d.png"] {
+        let p = rep.join(f);
+        assert!(p.is_file() && std::fs::metadata(&p).unwrap().len() > 100, "{} missing", p.display());
+    }
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(rep.join("summary.json")).unwrap()).unwrap();
+    for f in summary["figures"].as_array().unwrap() {
+        let name = f["name"].as_str().unwrap();
+        let img = image::open(rep.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(img.width() as u64, f["width"].as_u64().unwrap());
+        assert!(img.width() >= 1200, "{name}");
+    }
+    eprintln!("batch run (2 studies, every stage) took {secs:.1} s");
+    let Some(text) = pdf_text(&rep.join("report.pdf")) else { return };
+    assert!(text.contains("MIDRC-RICORD-1A-419639-000082"), "the patient is named");
+    assert!(text.contains("2002-08-02"), "the scan date");
+    assert_eq!(pdf_pages(&rep.join("report.pdf")).unwrap(), summary["pages"].as_u64().unwrap() as usize);
+}

@@ -65,6 +65,15 @@ pub enum Command {
         #[arg(long)]
         targets: Option<PathBuf>,
     },
+    /// Anatomy -> ports and arm set-up: ranked ICS pairs, the verified plan (OUT/plan/plan.json, ports.mrk.json).
+    Plan {
+        #[command(flatten)]
+        stage: StageArgs,
+        #[arg(long)]
+        procedure: Option<PathBuf>,
+        #[arg(long)]
+        targets: Option<PathBuf>,
+    },
     /// Every stage up to the report: OUT/report/report.pdf, one PNG per figure, summary.json.
     Report {
         #[command(flatten)]
@@ -183,6 +192,13 @@ pub fn run(cli: Cli) -> Result<()> {
             runner(stage, cli.quiet)
                 .segment(&stage.dir, &ingest_config(stage), &proc_)
                 .with_context(|| format!("segment of {} failed", stage.dir.display()))?;
+            Ok(())
+        }
+        Command::Plan { stage, procedure: p, targets } => {
+            let proc_ = procedure(p)?;
+            runner(stage, cli.quiet)
+                .plan(&stage.dir, &ingest_config(stage), &proc_, &FitOptions { targets: targets.clone() })
+                .with_context(|| format!("plan of {} failed", stage.dir.display()))?;
             Ok(())
         }
         Command::Report { stage, procedure: p, targets, report } => {

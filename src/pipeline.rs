@@ -25,6 +25,7 @@ use sha2::{Digest, Sha256};
 
 use crate::fit::{self, Anatomy};
 use crate::ingest::{self, IngestConfig, StudyMeta};
+use crate::plan::{self, Plan, PlanError};
 use crate::procedure::{Procedure, ProcedureKind};
 use crate::report;
 use crate::segment::{self, RibsReport};
@@ -604,6 +605,113 @@ impl Runner {
     }
 }
 
+/// Resolves the procedure's robot: the model and the TOML text it came from (hashed into the plan's cache key).
+pub fn plan_robot(procedure: &Procedure, cfg: &plan::PlanConfig) -> Result<plan::cabg::RobotInput> {
+    let base = procedure.base_dir.clone().unwrap_or_else(|| PathBuf::from("."));
+    let origin = format!("procedure {}", procedure.name);
+    let model = cfg.robot.resolve(&base, &origin).map_err(PlanError::Robot)?;
+    let (origin, toml) = match (&cfg.robot.file, &cfg.robot.inline) {
+        (Some(f), _) => {
+            let p = base.join(f);
+            (p.display().to_string(), fs::read_to_string(&p).with_context(|| format!("{}: cannot read", p.display()))?)
+        }
+        (None, Some(inline)) => (origin, toml::to_string(inline)?),
+        (None, None) => (origin, String::new()),
+    };
+    // The collision override is part of the model too.
+    let toml = match &cfg.robot.collision {
+        Some(o) => format!("{toml}\n# override\n{}", serde_json::to_string(o)?),
+        None => toml,
+    };
+    Ok(plan::cabg::RobotInput { model, origin, toml })
+}
+
+/// Every stage up to plan, as [`Runner::plan`] returns them.
+pub type PlanStages = (Stage<IngestArtifact>, Stage<SegmentArtifact>, Stage<Anatomy>, Stage<Plan>);
+
+impl Runner {
+    /// Run (or reuse) plan, computing fit (and everything before it) first if needed.
+    pub fn plan(
+        &self,
+        dir: &Path,
+        ingest_cfg: &IngestConfig,
+        procedure: &Procedure,
+        options: &FitOptions,
+    ) -> Result<PlanStages> {
+        if procedure.kind == ProcedureKind::Abdominal {
+            return Err(PlanError::AbdominalNotHere.into());
+        }
+        let cfg = procedure.plan.clone().ok_or(PlanError::NoPlanSection)?;
+        let (ing, seg, fit) = self.fit(dir, ingest_cfg, procedure, options)?;
+        let robot = plan_robot(procedure, &cfg)?;
+        let key_cfg = serde_json::json!({
+            "plan": cfg,
+            "procedure": procedure.name,
+            "robot_sha256": hash_parts(&[robot.toml.as_bytes()]),
+        });
+        let key = stage_key("plan", plan::PLAN_FORMAT_VERSION, &key_cfg, std::slice::from_ref(&fit.manifest.key));
+        if let Some(s) = self.load_cached("plan", plan::PLAN_FORMAT_VERSION, &key, |d| {
+            Ok(serde_json::from_slice::<Plan>(&fs::read(d.join("plan.json"))?)?)
+        }) {
+            return Ok((ing, seg, fit, s));
+        }
+        let t0 = Instant::now();
+        let result = plan::cabg::plan(&fit.value, &robot, &cfg, &procedure.name)?;
+        let t_run = t0.elapsed().as_secs_f64();
+        let mut w = StageWriter::create(&self.out, "plan")?;
+        w.write("plan.json", &serde_json::to_vec_pretty(&result)?)?;
+        w.write(
+            "ports.mrk.json",
+            &serde_json::to_vec_pretty(&fit::markups::to_markups(&plan::cabg::port_markups(&result)))?,
+        )?;
+        let mut timings = BTreeMap::new();
+        timings.insert("optimise_and_verify".into(), t_run);
+        timings.insert("total".into(), t0.elapsed().as_secs_f64());
+        let best = result.best.map(|b| &result.pairs[b]);
+        let manifest = w.commit(Manifest {
+            stage: "plan".into(),
+            format_version: plan::PLAN_FORMAT_VERSION,
+            tool_version: TOOL_VERSION.into(),
+            key,
+            upstream_keys: vec![fit.manifest.key.clone()],
+            config: key_cfg,
+            files: vec![],
+            timings_s: timings,
+            warnings: result.warnings.clone(),
+            metadata: serde_json::json!({
+                "pairs": result.pairs.len(),
+                "feasible_pairs": result.pairs.iter().filter(|p| p.feasible).count(),
+                "best": best.map(|b| format!("right ICS {}, left ICS {}", b.right_ics, b.left_ics)),
+                "verified": result.verification.as_ref().map(|v| v.passed),
+                "starts": result.solver.n_starts,
+                "feasible_starts": result.solver.n_feasible_starts,
+            }),
+        })?;
+        for wmsg in &result.warnings {
+            self.say(&format!("warning: {wmsg}"));
+        }
+        let summary = match best {
+            Some(b) => format!(
+                "best pair right ICS {} / left ICS {} (U = {:.4}, clearance {:.1} mm), verification {}",
+                b.right_ics,
+                b.left_ics,
+                b.solution.as_ref().map(|s| s.objective).unwrap_or(f64::NAN),
+                b.solution.as_ref().map(|s| s.terms.clearance_mm).unwrap_or(f64::NAN),
+                if result.verification.as_ref().is_some_and(|v| v.passed) { "passed" } else { "FAILED" }
+            ),
+            None => "no feasible pair".into(),
+        };
+        self.say(&format!(
+            "plan: computed in {:.2} s: {} pairs, {}/{} starts feasible; {summary}",
+            t_run,
+            result.pairs.len(),
+            result.solver.n_feasible_starts,
+            result.solver.n_starts
+        ));
+        Ok((ing, seg, fit, Stage { value: result, manifest, reused: false }))
+    }
+}
+
 /// Options of the report stage (from the command line).
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct ReportConfig {
@@ -654,12 +762,11 @@ impl Runner {
         config: &ReportConfig,
     ) -> Result<Stage<ReportArtifact>> {
         let (ing, seg, fit) = self.fit(dir, ingest_cfg, procedure, fit_options)?;
-        let plan = self.plan_for_report(dir, ingest_cfg, procedure, fit_options);
+        let (plan_status, plan_record) = self.plan_for_report(dir, ingest_cfg, procedure, fit_options, &fit);
         let mut warnings = Vec::new();
         let date = report_date(config, &ing.value.meta.study_date, &mut warnings)?;
-        let (plan_status, plan_manifest) = plan;
         let upstream: Vec<String> =
-            std::iter::once(fit.manifest.key.clone()).chain(plan_manifest.as_ref().map(|m| m.key.clone())).collect();
+            std::iter::once(fit.manifest.key.clone()).chain(plan_record.as_ref().map(|m| m.0.clone())).collect();
         let cfg = serde_json::json!({
             "anonymise": config.anonymise,
             "date": date,
@@ -681,8 +788,8 @@ impl Runner {
             report::StageWarnings { stage: "segment".into(), warnings: seg.manifest.warnings.clone() },
             report::StageWarnings { stage: "fit".into(), warnings: fit.manifest.warnings.clone() },
         ];
-        if let Some(m) = &plan_manifest {
-            stage_warnings.push(report::StageWarnings { stage: "plan".into(), warnings: m.warnings.clone() });
+        if let Some((_, w)) = &plan_record {
+            stage_warnings.push(report::StageWarnings { stage: "plan".into(), warnings: w.clone() });
         }
         if !warnings.is_empty() {
             stage_warnings.push(report::StageWarnings { stage: "report".into(), warnings: warnings.clone() });
@@ -745,15 +852,63 @@ impl Runner {
         })
     }
 
-    /// The plan as the report sees it: present (with its manifest) or absent with the reason in words.
+    /// The plan as the report sees it: present (with its key and warnings) or absent with the reason in words. A
+    /// failed plan stage is not an error here: the report says why there is no plan.
     fn plan_for_report(
         &self,
-        _dir: &Path,
-        _ingest_cfg: &IngestConfig,
-        _procedure: &Procedure,
-        _fit_options: &FitOptions,
-    ) -> (report::PlanStatus, Option<Manifest>) {
-        (report::PlanStatus::Absent("the plan stage is not part of this build yet".into()), None)
+        dir: &Path,
+        ingest_cfg: &IngestConfig,
+        procedure: &Procedure,
+        fit_options: &FitOptions,
+        fit: &Stage<Anatomy>,
+    ) -> (report::PlanStatus, Option<(String, Vec<String>)>) {
+        use report::PlanStatus;
+        match procedure.kind {
+            ProcedureKind::Cabg => match self.plan(dir, ingest_cfg, procedure, fit_options) {
+                Ok((_, _, _, stage)) => {
+                    let robot = procedure.plan.as_ref().and_then(|cfg| plan_robot(procedure, cfg).ok()).map(|r| r.model);
+                    let view = report::adapt::from_cabg(&stage.value, &stage.manifest.key, robot.as_ref());
+                    (PlanStatus::Present(Box::new(view)), Some((stage.manifest.key, stage.manifest.warnings)))
+                }
+                Err(e) => {
+                    self.say(&format!("plan failed ({e:#}); the report says so"));
+                    (PlanStatus::Absent(format!("the plan stage failed: {e:#}")), None)
+                }
+            },
+            ProcedureKind::Abdominal => {
+                // The abdominal planner has no cached runner stage yet: it runs here (uncached) for the report.
+                let run = || -> Result<(crate::plan::abdominal::AbdominalPlan, String)> {
+                    let model = fit.value.abdomen.as_ref().context("the fit stage built no abdominal model")?;
+                    let cfg = crate::plan::abdominal::AbdominalConfig::from_procedure(procedure)?;
+                    let base = procedure.base_dir.clone().unwrap_or_else(|| PathBuf::from("."));
+                    let robot = cfg.load_robot(&base)?;
+                    let key = stage_key(
+                        "plan-abdominal",
+                        plan::PLAN_FORMAT_VERSION,
+                        &serde_json::json!({ "config": cfg, "procedure": procedure.name }),
+                        std::slice::from_ref(&fit.manifest.key),
+                    );
+                    let t0 = Instant::now();
+                    let p = crate::plan::abdominal::plan(model, &robot, &cfg)?;
+                    self.say(&format!(
+                        "plan (abdominal): computed in {:.2} s: {} set-ups on the Pareto front",
+                        t0.elapsed().as_secs_f64(),
+                        p.front.len()
+                    ));
+                    Ok((p, key))
+                };
+                match run() {
+                    Ok((p, key)) => {
+                        let view = report::adapt::from_abdominal(&p, &key);
+                        (PlanStatus::Present(Box::new(view)), Some((key, p.warnings)))
+                    }
+                    Err(e) => {
+                        self.say(&format!("abdominal plan failed ({e:#}); the report says so"));
+                        (PlanStatus::Absent(format!("the abdominal plan failed: {e:#}")), None)
+                    }
+                }
+            }
+        }
     }
 }
 

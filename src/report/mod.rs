@@ -274,10 +274,11 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
     // ---- Plan figures.
     if let Some(p) = plan {
         l.page_break();
-        l.heading("Candidate port pairs", 300.0);
-        if p.pairs.is_empty() {
+        if p.pairs.is_empty() && p.abdominal.is_none() {
+            l.heading("Candidate port pairs", 300.0);
             l.paragraph("The plan lists no candidate pairs.");
-        } else {
+        } else if !p.pairs.is_empty() {
+            l.heading("Candidate port pairs", 300.0);
             let f = charts::ranked_pairs(p);
             l.figure(&f, 300.0, "Ranked ICS pairs (Azimian Fig. 4): normalised overall index, higher is better; error bars span the restarts; infeasible pairs are grey, hatched and marked.");
             figures.push(("pairs_index".into(), f));
@@ -312,7 +313,7 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
                     .iter()
                     .map(|s| {
                         let mut r = vec![s.name.clone()];
-                        r.extend(s.values.iter().map(|(_, v)| format!("{v:.3}")));
+                        r.extend(s.values.iter().map(|(_, v)| if v.is_finite() { format!("{v:.3}") } else { "\u{2014}".into() }));
                         r
                     })
                     .collect();

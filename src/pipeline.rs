@@ -866,7 +866,8 @@ impl Runner {
         match procedure.kind {
             ProcedureKind::Cabg => match self.plan(dir, ingest_cfg, procedure, fit_options) {
                 Ok((_, _, _, stage)) => {
-                    let robot = procedure.plan.as_ref().and_then(|cfg| plan_robot(procedure, cfg).ok()).map(|r| r.model);
+                    let robot =
+                        procedure.plan.as_ref().and_then(|cfg| plan_robot(procedure, cfg).ok()).map(|r| r.model);
                     let view = report::adapt::from_cabg(&stage.value, &stage.manifest.key, robot.as_ref());
                     (PlanStatus::Present(Box::new(view)), Some((stage.manifest.key, stage.manifest.warnings)))
                 }

@@ -368,7 +368,8 @@ fn shade(h: f64, lo: f64, hi: f64, tint: Option<[u8; 3]>) -> [u8; 3] {
 /// (per (k, j)) the maximum HU along j (along i) and where it is; row-major over k. None for other grids or views.
 fn axis_aligned_mip(v: &Volume, kind: ViewKind) -> Option<Vec<(i16, u16)>> {
     let g = &v.geometry;
-    let aligned = (0..3).all(|a| (0..3).all(|c| if a == c { g.axes[a][c].abs() > 1.0 - 1e-9 } else { g.axes[a][c].abs() < 1e-9 }));
+    let aligned = (0..3)
+        .all(|a| (0..3).all(|c| if a == c { g.axes[a][c].abs() > 1.0 - 1e-9 } else { g.axes[a][c].abs() < 1e-9 }));
     if !aligned || !matches!(kind, ViewKind::Coronal | ViewKind::Sagittal) {
         return None;
     }

@@ -90,7 +90,8 @@ fn synthetic() -> (Volume, Array3<u8>, RibsReport, StudyMeta) {
             lab[[k, j, i]] = labels::STERNUM;
         }
         for r in &ribs {
-            if r.centreline.iter().any(|c| (c[0] - p[0]).powi(2) + (c[1] - p[1]).powi(2) + (c[2] - p[2]).powi(2) < 36.0) {
+            if r.centreline.iter().any(|c| (c[0] - p[0]).powi(2) + (c[1] - p[1]).powi(2) + (c[2] - p[2]).powi(2) < 36.0)
+            {
                 *h = 900;
                 lab[[k, j, i]] = r.label;
             }
@@ -170,7 +171,16 @@ fn report_with_a_plan_has_ports_warnings_charts_and_is_deterministic() {
     let again = build(&plan, false);
     assert_eq!(r.pdf, again.pdf, "two renders of the same inputs are byte-identical");
     let names: Vec<&str> = r.figures.iter().map(|(n, _)| n.as_str()).collect();
-    for want in ["pairs_index", "pairs_clearance", "pairs_angles", "pairs_cgci", "coronal", "rib_cage_3d", "axial_port1", "axial_port3"] {
+    for want in [
+        "pairs_index",
+        "pairs_clearance",
+        "pairs_angles",
+        "pairs_cgci",
+        "coronal",
+        "rib_cage_3d",
+        "axial_port1",
+        "axial_port3",
+    ] {
         assert!(names.contains(&want), "figure {want} missing from {names:?}");
     }
     for (n, img) in &r.figures {

@@ -48,7 +48,8 @@ pub fn from_cabg(plan: &Plan, key: &str, robot: Option<&RobotModel>) -> PlanView
             }
         }
         // Pose the arms at the middle LAD target (the anastomosis), else the first target.
-        let lads: Vec<usize> = plan.targets.iter().enumerate().filter(|(_, t)| t.kind == TargetKind::Lad).map(|(i, _)| i).collect();
+        let lads: Vec<usize> =
+            plan.targets.iter().enumerate().filter(|(_, t)| t.kind == TargetKind::Lad).map(|(i, _)| i).collect();
         let ti = lads.get(lads.len() / 2).copied().unwrap_or(0);
         if let (Some(model), Some(tr)) = (robot, s.targets.get(ti)) {
             let n_lad = lads.iter().position(|&i| i == ti).map(|k| k + 1);
@@ -92,7 +93,11 @@ pub fn from_cabg(plan: &Plan, key: &str, robot: Option<&RobotModel>) -> PlanView
             if let Some(s) = s {
                 let n = s.targets.len().max(1) as f64;
                 let mean_manip = s.targets.iter().map(|t| t.manipulation_angle_rad).sum::<f64>() / n;
-                angles.push(AngleView { name: "manipulation angle (mean)".into(), value_rad: mean_manip, preferred_rad: [alpha0, alpha0] });
+                angles.push(AngleView {
+                    name: "manipulation angle (mean)".into(),
+                    value_rad: mean_manip,
+                    preferred_rad: [alpha0, alpha0],
+                });
                 for kind in [TargetKind::Lad, TargetKind::Lima] {
                     let sel: Vec<(&crate::plan::TargetResult, f64)> = s
                         .targets
@@ -104,7 +109,8 @@ pub fn from_cabg(plan: &Plan, key: &str, robot: Option<&RobotModel>) -> PlanView
                     if sel.is_empty() {
                         continue;
                     }
-                    let m = sel.iter().map(|(t, _)| 0.5 * (t.right.elevation_rad + t.left.elevation_rad)).sum::<f64>() / sel.len() as f64;
+                    let m = sel.iter().map(|(t, _)| 0.5 * (t.right.elevation_rad + t.left.elevation_rad)).sum::<f64>()
+                        / sel.len() as f64;
                     let pref = sel[0].1;
                     let name = match kind {
                         TargetKind::Lad => "elevation at the LAD (mean)",
@@ -112,16 +118,25 @@ pub fn from_cabg(plan: &Plan, key: &str, robot: Option<&RobotModel>) -> PlanView
                     };
                     angles.push(AngleView { name: name.into(), value_rad: m, preferred_rad: [pref, pref] });
                 }
-                let defl = s.targets.iter().flat_map(|t| [t.right.deflection_rad, t.left.deflection_rad]).fold(0.0, f64::max);
+                let defl =
+                    s.targets.iter().flat_map(|t| [t.right.deflection_rad, t.left.deflection_rad]).fold(0.0, f64::max);
                 let omega = plan.config.max_deflection_deg.to_radians();
-                angles.push(AngleView { name: "port deflection (max)".into(), value_rad: defl, preferred_rad: [0.0, omega] });
+                angles.push(AngleView {
+                    name: "port deflection (max)".into(),
+                    value_rad: defl,
+                    preferred_rad: [0.0, omega],
+                });
             }
             PairView {
                 label: pair_label(p),
                 feasible: p.feasible,
                 reason: p.violated.clone().unwrap_or_default(),
                 index: p.overall_index,
-                index_spread: p.spread.as_ref().filter(|_| p.feasible).map(|sp| [idx(sp.objective_max), idx(sp.objective_min)]),
+                index_spread: p
+                    .spread
+                    .as_ref()
+                    .filter(|_| p.feasible)
+                    .map(|sp| [idx(sp.objective_max), idx(sp.objective_min)]),
                 clearance_mm: s.map(|s| s.indices.clearance_mm),
                 cgci: s.map(|s| s.indices.cgci),
                 angles,
@@ -133,7 +148,16 @@ pub fn from_cabg(plan: &Plan, key: &str, robot: Option<&RobotModel>) -> PlanView
         details: v
             .checks
             .iter()
-            .map(|c| format!("{} {}: worst {:.3} against {:.3} ({})", if c.passed { "ok" } else { "FAILED" }, c.name, c.worst, c.limit, c.detail))
+            .map(|c| {
+                format!(
+                    "{} {}: worst {:.3} against {:.3} ({})",
+                    if c.passed { "ok" } else { "FAILED" },
+                    c.name,
+                    c.worst,
+                    c.limit,
+                    c.detail
+                )
+            })
             .collect(),
     });
     PlanView {
@@ -196,7 +220,12 @@ pub fn from_abdominal(p: &AbdominalPlan, key: &str) -> PlanView {
             inward: None,
         });
     }
-    ports.push(PortView { role: "endoscope".into(), description: "at the umbilicus".into(), position: u, inward: None });
+    ports.push(PortView {
+        role: "endoscope".into(),
+        description: "at the umbilicus".into(),
+        position: u,
+        inward: None,
+    });
     let mut paths = Vec::new();
     let mut capsules = Vec::new();
     for (pi, a) in [&c.left, &c.right].iter().enumerate() {
@@ -214,10 +243,18 @@ pub fn from_abdominal(p: &AbdominalPlan, key: &str) -> PlanView {
         schemes.push(scheme(&sc.scheme_i));
         schemes.push(scheme(&sc.scheme_ii));
         schemes.push(scheme(&sc.scheme_iii));
-        for (name, (gdi, ci)) in ["Song Table 5: Scheme I", "Song Table 5: Scheme II", "Song Table 5: Scheme III"].iter().zip(sc.paper_table5) {
+        for (name, (gdi, ci)) in ["Song Table 5: Scheme I", "Song Table 5: Scheme II", "Song Table 5: Scheme III"]
+            .iter()
+            .zip(sc.paper_table5)
+        {
             schemes.push(SchemeView {
                 name: name.to_string(),
-                values: vec![("GDI".into(), gdi), ("CI (deg)".into(), ci), ("hand-eye (deg)".into(), f64::NAN), ("instrument (deg)".into(), f64::NAN)],
+                values: vec![
+                    ("GDI".into(), gdi),
+                    ("CI (deg)".into(), ci),
+                    ("hand-eye (deg)".into(), f64::NAN),
+                    ("instrument (deg)".into(), f64::NAN),
+                ],
                 ports: vec![],
             });
         }

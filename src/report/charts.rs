@@ -25,7 +25,7 @@ fn canvas() -> RgbImage {
 }
 
 /// Pairs in display order: feasible by index (best first), then infeasible; with their original indices.
-fn ordered(p: &PlanView) -> Vec<(usize, &PairView)> {
+pub fn ordered(p: &PlanView) -> Vec<(usize, &PairView)> {
     let mut v: Vec<(usize, &PairView)> = p.pairs.iter().enumerate().collect();
     v.sort_by(|a, b| {
         b.1.feasible
@@ -409,7 +409,7 @@ pub fn layout(v: &Volume, a: &Anatomy, p: &PlanView) -> RgbImage {
         let mut sets: Vec<(String, Vec<(String, crate::volume::Vec3)>)> =
             vec![("chosen".into(), p.ports.iter().map(|q| (q.role.clone(), q.position)).collect())];
         if let Some(ab) = &p.abdominal {
-            for sc in ab.schemes.iter().skip(1) {
+            for sc in ab.schemes.iter().skip(1).filter(|sc| !sc.ports.is_empty()) {
                 sets.push((sc.name.clone(), sc.ports.clone()));
             }
         }

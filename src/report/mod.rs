@@ -229,7 +229,7 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
                 None => l.paragraph_styled("Verification: not run by the plan stage.", 10.0, true, RED, 0.0),
             }
         }
-        (Some(_), _) => {
+        (Some(p), _) => {
             l.paragraph_styled(
                 "The plan stage ran but found no feasible set-up: no ports are recommended.",
                 10.5,
@@ -237,6 +237,12 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
                 RED,
                 0.0,
             );
+            let why: Vec<String> =
+                p.pairs.iter().filter(|q| !q.reason.is_empty()).map(|q| format!("{}: {}", q.label, q.reason)).collect();
+            if !why.is_empty() {
+                l.paragraph(&format!("What stopped each of the {} candidate pairs (most violated constraint of its least violating start):", p.pairs.len()));
+                l.bullets(&why, BLACK);
+            }
         }
         (None, PlanStatus::Absent(why)) => {
             l.paragraph_styled(&format!("No plan is available: {why}"), 10.5, true, RED, 0.0);
@@ -278,7 +284,29 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
             l.heading("Candidate port pairs", 300.0);
             l.paragraph("The plan lists no candidate pairs.");
         } else if !p.pairs.is_empty() {
-            l.heading("Candidate port pairs", 300.0);
+            l.heading("Candidate port pairs", 120.0);
+            let rows: Vec<Vec<String>> = charts::ordered(p)
+                .iter()
+                .map(|(i, q)| {
+                    let f =
+                        |v: Option<f64>, d: usize| v.map(|x| format!("{x:.d$}")).unwrap_or_else(|| "\u{2014}".into());
+                    vec![
+                        format!("{}{}", q.label, if p.chosen_pair == Some(*i) { " (chosen)" } else { "" }),
+                        if q.feasible { "yes".into() } else { "no".into() },
+                        f(q.index, 3),
+                        f(q.clearance_mm, 1),
+                        f(q.cgci, 3),
+                        if q.feasible { String::new() } else { q.reason.clone() },
+                    ]
+                })
+                .collect();
+            l.table(
+                &["pair (R / L ICS)", "feasible", "index", "clearance mm", "CGCI", "why infeasible"],
+                &rows,
+                &[1.3, 0.8, 0.7, 1.0, 0.7, 4.0],
+                7.5,
+            );
+            l.ensure(300.0);
             let f = charts::ranked_pairs(p);
             l.figure(&f, 300.0, "Ranked ICS pairs (Azimian Fig. 4): normalised overall index, higher is better; error bars span the restarts; infeasible pairs are grey, hatched and marked.");
             figures.push(("pairs_index".into(), f));
@@ -313,7 +341,13 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
                     .iter()
                     .map(|s| {
                         let mut r = vec![s.name.clone()];
-                        r.extend(s.values.iter().map(|(_, v)| if v.is_finite() { format!("{v:.3}") } else { "\u{2014}".into() }));
+                        r.extend(s.values.iter().map(|(_, v)| {
+                            if v.is_finite() {
+                                format!("{v:.3}")
+                            } else {
+                                "\u{2014}".into()
+                            }
+                        }));
                         r
                     })
                     .collect();

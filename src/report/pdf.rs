@@ -451,7 +451,9 @@ impl Layout {
         let room = COLUMN_W - self.measure.width("page 999 of 999", 7.5, false) - 12.0;
         if self.measure.width(&footer_left, 7.5, false) > room {
             let mut chars: Vec<char> = footer_left.chars().collect();
-            while !chars.is_empty() && self.measure.width(&format!("{}\u{2026}", String::from_iter(&chars)), 7.5, false) > room {
+            while !chars.is_empty()
+                && self.measure.width(&format!("{}\u{2026}", String::from_iter(&chars)), 7.5, false) > room
+            {
                 chars.pop();
             }
             footer_left = format!("{}\u{2026}", String::from_iter(&chars));

@@ -189,6 +189,14 @@ fn report_with_a_plan_has_ports_warnings_charts_and_is_deterministic() {
     }
     let dir = tempfile::tempdir().unwrap();
     let pdf = write_pdf(dir.path(), "r.pdf", &r.pdf);
+    // To look at it: REPORT_TEST_OUT=/some/folder cargo test --release --test report
+    if let Some(keep) = std::env::var_os("REPORT_TEST_OUT") {
+        std::fs::create_dir_all(&keep).unwrap();
+        std::fs::write(Path::new(&keep).join("example_plan.pdf"), &r.pdf).unwrap();
+        for (n, img) in &r.figures {
+            img.save(Path::new(&keep).join(format!("{n}.png"))).unwrap();
+        }
+    }
     let Some(text) = pdf_text(&pdf) else { return };
     let flat = text.split_whitespace().collect::<Vec<_>>().join(" ");
     for needle in [

@@ -43,13 +43,16 @@ fn label_of(labels: &[String], v: &SegmentValue<i32>) -> String {
     }
 }
 
+/// The error-bar range of a pair, if any.
+type SpreadFn<'a> = &'a dyn Fn(&PairView) -> Option<[f64; 2]>;
+
 /// A bar chart over the pairs: `value` gives the bar (None: no bar), `spread` optional error bars, `reference` an
-/// optional horizontal line (value, legend text); bars under `below_bad` of the reference are drawn red.
+/// optional horizontal line (value, legend text); feasible bars below the reference are drawn red.
 struct Bars<'a> {
     title: &'a str,
     y_label: &'a str,
     value: &'a dyn Fn(&PairView) -> Option<f64>,
-    spread: Option<&'a dyn Fn(&PairView) -> Option<[f64; 2]>>,
+    spread: Option<SpreadFn<'a>>,
     reference: Option<(f64, String)>,
 }
 
@@ -77,7 +80,7 @@ fn bar_chart(p: &PlanView, b: &Bars) -> RgbImage {
             .margin(16)
             .x_label_area_size(90)
             .y_label_area_size(90)
-            .build_cartesian_2d((0..n).into_segmented(), 0.0..ymax)
+            .build_cartesian_2d((0..(n - 1).max(1)).into_segmented(), 0.0..ymax)
         else {
             return;
         };
@@ -86,10 +89,10 @@ fn bar_chart(p: &PlanView, b: &Bars) -> RgbImage {
             .disable_x_mesh()
             .x_labels(n as usize)
             .x_label_formatter(&|v| label_of(&labels, v))
-            .x_label_style(("sans-serif", 18).into_font().transform(FontTransform::Rotate90))
+            .x_label_style(("sans-serif", 17))
             .y_label_style(("sans-serif", 18))
             .y_desc(b.y_label)
-            .x_desc("candidate pair (left arm ICS / right arm ICS), ranked")
+            .x_desc("candidate pair: R = ICS of the robot's right instrument, L = of its left; ranked, best first")
             .axis_desc_style(("sans-serif", 20))
             .draw();
         let mut legend_done = [false; 3];
@@ -256,7 +259,7 @@ pub fn angles(p: &PlanView) -> RgbImage {
             .margin(16)
             .x_label_area_size(90)
             .y_label_area_size(90)
-            .build_cartesian_2d((0..n).into_segmented(), 0.0..180.0)
+            .build_cartesian_2d((0..(n - 1).max(1)).into_segmented(), 0.0..180.0)
         else {
             return;
         };
@@ -265,10 +268,10 @@ pub fn angles(p: &PlanView) -> RgbImage {
             .disable_x_mesh()
             .x_labels(n as usize)
             .x_label_formatter(&|v| label_of(&labels, v))
-            .x_label_style(("sans-serif", 18).into_font().transform(FontTransform::Rotate90))
+            .x_label_style(("sans-serif", 17))
             .y_label_style(("sans-serif", 18))
             .y_desc("angle (degrees)")
-            .x_desc("candidate pair, ranked")
+            .x_desc("candidate pair (R / L instrument ICS), ranked")
             .axis_desc_style(("sans-serif", 20))
             .draw();
         for (k, name) in names.iter().enumerate() {

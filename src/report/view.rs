@@ -153,7 +153,7 @@ impl PlanView {
             let feasible = n < 6;
             let idx = 0.92 - 0.09 * n as f64;
             pairs.push(PairView {
-                label: format!("L{a} / L{b}"),
+                label: format!("R{a} / L{b}"),
                 feasible,
                 reason: if feasible { String::new() } else { "arms collide at the LAD targets".into() },
                 index: feasible.then_some(idx),

@@ -227,7 +227,7 @@ pub fn cgci(p: &PlanView) -> RgbImage {
         p,
         &Bars {
             title: "Combined global conditioning index per pair",
-            y_label: "CGCI (0..1, higher is better)",
+            y_label: "CGCI (higher is more dexterous)",
             value: &|q| q.cgci,
             spread: None,
             reference: None,

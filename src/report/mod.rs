@@ -279,7 +279,6 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
 
     // ---- Plan figures.
     if let Some(p) = plan {
-        l.page_break();
         if p.pairs.is_empty() && p.abdominal.is_none() {
             l.heading("Candidate port pairs", 300.0);
             l.paragraph("The plan lists no candidate pairs.");

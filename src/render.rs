@@ -118,6 +118,40 @@ pub fn render(
         ViewKind::Axial(z) => (z, z, 1.0),
     };
     let mut img = RgbImage::new(width, height);
+    if let Some(mip) = axis_aligned_mip(v, kind) {
+        // Fast path: the projection was reduced along the array axis (sequential memory); look it up per pixel.
+        let [ni, _, nk] = g.dims;
+        let rows: Vec<Vec<[u8; 3]>> = (0..height)
+            .into_par_iter()
+            .map(|row| {
+                (0..width)
+                    .map(|col| {
+                        let f = g.lps_to_index(proj.to_lps(col as f64, row as f64, depth_range.0));
+                        let (a, k) = match kind {
+                            ViewKind::Coronal => (f[0].round(), f[2].round()),
+                            _ => (f[1].round(), f[2].round()),
+                        };
+                        let na = if matches!(kind, ViewKind::Coronal) { ni } else { g.dims[1] };
+                        if a < 0.0 || k < 0.0 || a >= na as f64 || k >= nk as f64 {
+                            return [0u8; 3];
+                        }
+                        let (h, d) = mip[k as usize * na + a as usize];
+                        let ii = match kind {
+                            ViewKind::Coronal => [a as usize, d as usize, k as usize],
+                            _ => [d as usize, a as usize, k as usize],
+                        };
+                        shade(h as f64, lo, hi, colour.and_then(|c| c(ii)))
+                    })
+                    .collect()
+            })
+            .collect();
+        for (r, row) in rows.into_iter().enumerate() {
+            for (c, px) in row.into_iter().enumerate() {
+                img.put_pixel(c as u32, r as u32, Rgb(px));
+            }
+        }
+        return (img, proj);
+    }
     let rows: Vec<Vec<[u8; 3]>> = (0..height)
         .into_par_iter()
         .map(|row| {
@@ -169,6 +203,197 @@ pub fn render(
         }
     }
     (img, proj)
+}
+
+/// Maps LPS points to pixels of an oblique (rotated) projection from [`render_surface`].
+#[derive(Debug, Clone, Copy)]
+pub struct ObliqueProjector {
+    /// Centre of the view (LPS mm), drawn at the image centre.
+    pub centre: Vec3,
+    /// Unit vectors: image right, image up, and the viewing direction (into the picture).
+    pub right: Vec3,
+    pub up: Vec3,
+    pub view: Vec3,
+    pub px_mm: f64,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl ObliqueProjector {
+    /// A view looking at `centre` from the front, turned by `azimuth` about the patient's long axis (positive
+    /// turns the viewer towards the patient's left) and raised by `elevation` (positive looks down from above).
+    pub fn looking_at(centre: Vec3, azimuth: f64, elevation: f64, px_mm: f64, width: u32, height: u32) -> Self {
+        // From the front (anterior, -y in LPS) the viewer looks along +y; image right is the patient's left (+x).
+        let (sa, ca) = azimuth.sin_cos();
+        let (se, ce) = elevation.sin_cos();
+        // Horizontal viewing direction turned about z, then tilted down by the elevation.
+        let h = [-sa, ca, 0.0];
+        let view = [h[0] * ce, h[1] * ce, -se];
+        let right = [ca, sa, 0.0];
+        let up = crate::volume::cross(right, view);
+        let up = if up[2] < 0.0 { [-up[0], -up[1], -up[2]] } else { up };
+        ObliqueProjector { centre, right, up, view, px_mm, width, height }
+    }
+
+    /// Pixel (column, row) of an LPS point.
+    pub fn to_px(&self, p: Vec3) -> (i32, i32) {
+        let d = [p[0] - self.centre[0], p[1] - self.centre[1], p[2] - self.centre[2]];
+        let x = crate::volume::dot(d, self.right) / self.px_mm + self.width as f64 / 2.0;
+        let y = -crate::volume::dot(d, self.up) / self.px_mm + self.height as f64 / 2.0;
+        (x.round() as i32, y.round() as i32)
+    }
+
+    /// Depth of a point along the viewing direction relative to the centre, mm (larger is farther).
+    pub fn depth(&self, p: Vec3) -> f64 {
+        crate::volume::dot([p[0] - self.centre[0], p[1] - self.centre[1], p[2] - self.centre[2]], self.view)
+    }
+}
+
+/// A shaded surface rendering of the voxels `colour` accepts (e.g. bone labels), seen through `proj`: each ray
+/// stops at the first accepted voxel; the colour is shaded by the surface normal from the depth map (headlight) and
+/// by depth, so the result reads as 3D. Returns the image and the depth map (mm along the view; +inf for no hit).
+pub fn render_surface(
+    v: &Volume,
+    proj: &ObliqueProjector,
+    step_mm: f64,
+    colour: &(dyn Fn([usize; 3]) -> Option<[u8; 3]> + Sync),
+    background: [u8; 3],
+) -> (RgbImage, Vec<f64>) {
+    let g = &v.geometry;
+    let (lo, hi) = lps_bounds(v);
+    let half_diag = 0.5 * ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2) + (hi[2] - lo[2]).powi(2)).sqrt();
+    let (w, h) = (proj.width, proj.height);
+    let hits: Vec<(f64, [u8; 3])> = (0..h)
+        .into_par_iter()
+        .flat_map_iter(|row| {
+            (0..w).map(move |col| {
+                let dx = (col as f64 - w as f64 / 2.0) * proj.px_mm;
+                let dy = -(row as f64 - h as f64 / 2.0) * proj.px_mm;
+                let base = [
+                    proj.centre[0] + dx * proj.right[0] + dy * proj.up[0],
+                    proj.centre[1] + dx * proj.right[1] + dy * proj.up[1],
+                    proj.centre[2] + dx * proj.right[2] + dy * proj.up[2],
+                ];
+                // The ray in index space, clipped to the grid (slab test), then marched.
+                let f0 = g.lps_to_index([
+                    base[0] - half_diag * proj.view[0],
+                    base[1] - half_diag * proj.view[1],
+                    base[2] - half_diag * proj.view[2],
+                ]);
+                let f1 = g.lps_to_index([
+                    base[0] + half_diag * proj.view[0],
+                    base[1] + half_diag * proj.view[1],
+                    base[2] + half_diag * proj.view[2],
+                ]);
+                let (mut s0, mut s1) = (0.0f64, 1.0f64);
+                for a in 0..3 {
+                    let d = f1[a] - f0[a];
+                    let (lo_a, hi_a) = (-0.5, g.dims[a] as f64 - 0.5);
+                    if d.abs() < 1e-12 {
+                        if f0[a] < lo_a || f0[a] > hi_a {
+                            return (f64::INFINITY, background);
+                        }
+                    } else {
+                        let (ta, tb) = ((lo_a - f0[a]) / d, (hi_a - f0[a]) / d);
+                        s0 = s0.max(ta.min(tb));
+                        s1 = s1.min(ta.max(tb));
+                    }
+                }
+                let ds = step_mm / (2.0 * half_diag);
+                let mut sp = s0;
+                while sp <= s1 {
+                    let idx = [
+                        (f0[0] + sp * (f1[0] - f0[0])).round(),
+                        (f0[1] + sp * (f1[1] - f0[1])).round(),
+                        (f0[2] + sp * (f1[2] - f0[2])).round(),
+                    ];
+                    if idx.iter().zip(g.dims).all(|(x, n)| *x >= 0.0 && *x < n as f64) {
+                        if let Some(c) = colour([idx[0] as usize, idx[1] as usize, idx[2] as usize]) {
+                            return (-half_diag + sp * 2.0 * half_diag, c);
+                        }
+                    }
+                    sp += ds;
+                }
+                (f64::INFINITY, background)
+            })
+        })
+        .collect();
+    let depth: Vec<f64> = hits.iter().map(|x| x.0).collect();
+    let finite: Vec<f64> = depth.iter().copied().filter(|d| d.is_finite()).collect();
+    let (dmin, dmax) = finite.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |m, &d| (m.0.min(d), m.1.max(d)));
+    let mut img = RgbImage::from_pixel(w, h, Rgb(background));
+    for row in 0..h {
+        for col in 0..w {
+            let i = (row * w + col) as usize;
+            let (d, c) = hits[i];
+            if !d.is_finite() {
+                continue;
+            }
+            let at = |cc: u32, rr: u32| {
+                let j = (rr.min(h - 1) * w + cc.min(w - 1)) as usize;
+                if depth[j].is_finite() {
+                    depth[j]
+                } else {
+                    d
+                }
+            };
+            let gx = (at(col + 1, row) - at(col.saturating_sub(1), row)) / (2.0 * proj.px_mm);
+            let gy = (at(col, row + 1) - at(col, row.saturating_sub(1))) / (2.0 * proj.px_mm);
+            let lambert = 1.0 / (1.0 + gx * gx + gy * gy).sqrt();
+            let fog = if dmax > dmin { 1.0 - 0.45 * (d - dmin) / (dmax - dmin) } else { 1.0 };
+            let s = (0.25 + 0.75 * lambert) * fog;
+            img.put_pixel(col, row, Rgb([(c[0] as f64 * s) as u8, (c[1] as f64 * s) as u8, (c[2] as f64 * s) as u8]));
+        }
+    }
+    (img, depth)
+}
+
+/// Grey from HU in [lo, hi], blended with a tint.
+fn shade(h: f64, lo: f64, hi: f64, tint: Option<[u8; 3]>) -> [u8; 3] {
+    let gval = (((h - lo) / (hi - lo)).clamp(0.0, 1.0) * 255.0) as u8;
+    match tint {
+        Some(rgb) => {
+            let a = 0.65;
+            [
+                (rgb[0] as f64 * a + gval as f64 * (1.0 - a)) as u8,
+                (rgb[1] as f64 * a + gval as f64 * (1.0 - a)) as u8,
+                (rgb[2] as f64 * a + gval as f64 * (1.0 - a)) as u8,
+            ]
+        }
+        None => [gval; 3],
+    }
+}
+
+/// For a coronal (sagittal) MIP of a grid whose axes are the LPS axes (rows along y, columns along x): per (k, i)
+/// (per (k, j)) the maximum HU along j (along i) and where it is; row-major over k. None for other grids or views.
+fn axis_aligned_mip(v: &Volume, kind: ViewKind) -> Option<Vec<(i16, u16)>> {
+    let g = &v.geometry;
+    let aligned = (0..3)
+        .all(|a| (0..3).all(|c| if a == c { g.axes[a][c].abs() > 1.0 - 1e-9 } else { g.axes[a][c].abs() < 1e-9 }));
+    if !aligned || !matches!(kind, ViewKind::Coronal | ViewKind::Sagittal) {
+        return None;
+    }
+    let [ni, nj, nk] = g.dims;
+    let coronal = matches!(kind, ViewKind::Coronal);
+    let na = if coronal { ni } else { nj };
+    let per_k: Vec<Vec<(i16, u16)>> = (0..nk)
+        .into_par_iter()
+        .map(|k| {
+            let slice = v.hu.index_axis(ndarray::Axis(0), k);
+            let mut best = vec![(i16::MIN, 0u16); na];
+            for j in 0..nj {
+                for i in 0..ni {
+                    let h = slice[[j, i]];
+                    let (a, d) = if coronal { (i, j) } else { (j, i) };
+                    if h > best[a].0 {
+                        best[a] = (h, d as u16);
+                    }
+                }
+            }
+            best
+        })
+        .collect();
+    Some(per_k.into_iter().flatten().collect())
 }
 
 /// A distinct colour for index `n` (a fixed palette, cycled).

@@ -236,11 +236,17 @@ pub fn run(cli: Cli) -> Result<()> {
             }
             let stage = StageArgs { dir: ph_dir.join("dicom"), out: out.clone(), force: *force, series: None };
             let proc_ = Procedure::default_cabg();
+            // The phantom's report date is pinned (its scan date), so the demo's PDF is byte-for-byte repeatable.
+            let report = ReportConfig { anonymise: false, date: None };
             runner(&stage, cli.quiet)
-                .fit(&stage.dir, &ingest_config(&stage), &proc_, &FitOptions::default())
+                .report(&stage.dir, &ingest_config(&stage), &proc_, &FitOptions::default(), &report)
                 .context("the demo failed")?;
             if !cli.quiet {
-                eprintln!("demo: done; see {}/segment/qc.png and {}/fit/qc.png", out.display(), out.display());
+                eprintln!(
+                    "demo: done; the report is {}, the plan {}",
+                    out.join("report/report.pdf").display(),
+                    out.join("plan/plan.json").display()
+                );
             }
             Ok(())
         }

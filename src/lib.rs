@@ -12,6 +12,7 @@ pub mod nifti;
 pub mod optim;
 pub mod phantom;
 pub mod pipeline;
+pub mod plan;
 pub mod procedure;
 pub mod render;
 pub mod report;

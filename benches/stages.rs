@@ -19,11 +19,14 @@ fn bench(c: &mut Criterion) {
     let pb = indicatif::ProgressBar::hidden();
     let mut group = c.benchmark_group("stages");
     group.sample_size(10);
-    group.bench_function(format!("segment/{name}"), |b| b.iter(|| segment::run(&volume, &SegmentConfig::default(), &pb).unwrap()));
+    group.bench_function(format!("segment/{name}"), |b| {
+        b.iter(|| segment::run(&volume, &SegmentConfig::default(), &pb).unwrap())
+    });
     let seg = segment::run(&volume, &SegmentConfig::default(), &pb).unwrap();
     group.bench_function(format!("fit/{name}"), |b| {
         b.iter(|| {
-            let input = FitInput { volume: &volume, labels: &seg.labels, ribs: &seg.report, targets: None, abdomen: None };
+            let input =
+                FitInput { volume: &volume, labels: &seg.labels, ribs: &seg.report, targets: None, abdomen: None };
             fit::run(&input, &FitConfig::default(), &pb).unwrap()
         })
     });

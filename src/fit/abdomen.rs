@@ -355,7 +355,10 @@ mod tests {
         // towards the right ASIS (x = Ux + S, y = -Q/2), below the umbilicus (eq. 5 misprints Tx, see song_model).
         assert!((m.mcburney[2] + 1247.4).abs() < 1e-9 && (m.mcburney[0] + 320.0 / 3.0).abs() < 1e-9);
         let asis = [m.umbilicus[0] - 160.0, m.umbilicus[2] - 60.0];
-        let two_thirds = [m.umbilicus[0] + 2.0 / 3.0 * (asis[0] - m.umbilicus[0]), m.umbilicus[2] + 2.0 / 3.0 * (asis[1] - m.umbilicus[2])];
+        let two_thirds = [
+            m.umbilicus[0] + 2.0 / 3.0 * (asis[0] - m.umbilicus[0]),
+            m.umbilicus[2] + 2.0 / 3.0 * (asis[1] - m.umbilicus[2]),
+        ];
         assert!((m.mcburney[0] - two_thirds[0]).abs() < 1e-9 && (m.mcburney[2] - two_thirds[1]).abs() < 1e-9);
         assert!(m.mcburney[2] < m.umbilicus[2], "McBurney's point lies caudal of the umbilicus");
         // Table 3's port areas then span x in [Tx, APx] = [1098, 1247.4] (LPS z in [-1247.4, -1098]).

@@ -235,21 +235,25 @@ fn check_real(name: &str) {
             if s.clearance_upper_mm.is_some_and(|v| v > 0.0) && s.clearance_lower_mm.is_some_and(|v| v > 0.0) {
                 between += 1;
             }
-            // Outward normal: along it the body ends sooner than against it (the thorax is behind).
-            let first_out = |sign: f64| {
-                (1..800).map(|t| t as f64 * 0.25).find(|t| {
-                    let q = [
-                        s.point[0] + sign * t * s.normal[0],
-                        s.point[1] + sign * t * s.normal[1],
-                        s.point[2] + sign * t * s.normal[2],
-                    ];
-                    !grid.inside_body(q)
-                })
+            // Outward normal, checked independently of fit's rule: along it no lung within 60 mm while against it
+            // there is; where the lung is on neither side (costal margin), along it the body ends sooner.
+            let at = |sign: f64, t: f64| {
+                [
+                    s.point[0] + sign * t * s.normal[0],
+                    s.point[1] + sign * t * s.normal[1],
+                    s.point[2] + sign * t * s.normal[2],
+                ]
             };
-            let (fwd, back) = (first_out(1.0), first_out(-1.0));
+            let lung = |sign: f64| {
+                (1..=120)
+                    .any(|t| matches!(grid.label(at(sign, 0.5 * t as f64)), labels::LUNG_LEFT | labels::LUNG_RIGHT))
+            };
+            let first_out = |sign: f64| (1..1600).map(|t| t as f64 * 0.25).find(|t| !grid.inside_body(at(sign, *t)));
+            let (lf, lb) = (lung(1.0), lung(-1.0));
+            let ok = if lf != lb { lb } else { first_out(1.0).is_some_and(|f| first_out(-1.0).is_none_or(|b| b >= f)) };
             assert!(
-                fwd.is_some() && back.is_none_or(|b| b > fwd.unwrap()),
-                "{name} {} ICS {} u {}: normal points inwards ({fwd:?} vs {back:?})",
+                ok,
+                "{name} {} ICS {} u {}: normal points inwards (lung ahead {lf}, behind {lb})",
                 c.side.name(),
                 c.number,
                 s.u

@@ -170,7 +170,8 @@ fn rib12_low(ribs: &RibsReport, side: Side) -> Option<Vec3> {
     r.centreline.iter().copied().min_by(|a, b| a[2].total_cmp(&b[2]))
 }
 
-/// Iliac crest top and ASIS on `side`: lateral bone (> 200 HU, > 50 mm from the midline) below `z_below`.
+/// Iliac crest top and ASIS on `side`: lateral bone (> 200 HU, > 80 mm from the midline, beyond the lumbar
+/// transverse processes) below `z_below`.
 fn pelvis(grid: &Grid, side: Side, mid_x: f64, z_below: f64) -> Option<(Vec3, Vec3)> {
     let g = grid.g;
     let mut crest: Option<Vec3> = None;
@@ -186,7 +187,7 @@ fn pelvis(grid: &Grid, side: Side, mid_x: f64, z_below: f64) -> Option<(Vec3, Ve
             continue;
         }
         let p = g.index_to_lps([i as f64, j as f64, k as f64]);
-        if p[2] >= z_below || (p[0] - mid_x) * side.sign() < 50.0 {
+        if p[2] >= z_below || (p[0] - mid_x) * side.sign() < 80.0 {
             continue;
         }
         if crest.is_none_or(|c| p[2] > c[2]) {
@@ -200,7 +201,7 @@ fn pelvis(grid: &Grid, side: Side, mid_x: f64, z_below: f64) -> Option<(Vec3, Ve
             continue;
         }
         let p = g.index_to_lps([i as f64, j as f64, k as f64]);
-        if p[2] > crest[2] || p[2] < crest[2] - 80.0 || (p[0] - mid_x) * side.sign() < 50.0 {
+        if p[2] > crest[2] || p[2] < crest[2] - 80.0 || (p[0] - mid_x) * side.sign() < 80.0 {
             continue;
         }
         let l = grid.labels[[k, j, i]];

@@ -12,7 +12,7 @@
 //!   sternal border plus a margin (u = 0) and laterally where it crosses the MAL (u = 1), fitted with a cubic B-spline
 //!   by normalised arc length, then centred in the space (each point moved along the rib-to-rib direction to half-way
 //!   between the rib edges, twice, refitting each time). The outward normal at u is `t x s` (tangent x the rib-k+1-to-rib-k direction), turned
-//!   to the side where the line through the point leaves the body sooner; the width is the distance from the curve along `+-s` to the first voxel
+//!   away from the lung (else to the side where the line through the point leaves the body sooner); the width is the distance from the curve along `+-s` to the first voxel
 //!   of rib k and rib k+1; the skin point is where the ray along the normal leaves the body.
 //! - A port's position along its ICS is described relative to the line crossings: "2.0 cm medial to the AAL".
 
@@ -489,20 +489,20 @@ fn fit_one(
         spline = Spline::fit(&centred, config.ics_control_points).map_err(|e| e.to_string())?;
     }
     // Where smoothing still clips a bounding rib (typically at the sternal end, where the space narrows between
-    // cartilages), keep the longest stretch that is clear of both ribs and refit to it.
-    let clear_of_ribs = |sp: &Spline| {
-        (0..=200).all(|s| {
-            let l = grid.label(sp.point(s as f64 / 200.0));
-            l != upper_label && l != lower_label
-        })
+    // cartilages) or an end reaches the skin, keep the longest usable stretch and refit to it.
+    // A usable locus point is clear of both ribs and at least 3 mm inside the body in every axis direction (a
+    // point on the skin, e.g. in the fold between the arm and the chest wall, is no intercostal position).
+    let usable = |p: Vec3| {
+        let l = grid.label(p);
+        l != upper_label
+            && l != lower_label
+            && [[3.0, 0.0, 0.0], [-3.0, 0.0, 0.0], [0.0, 3.0, 0.0], [0.0, -3.0, 0.0], [0.0, 0.0, 3.0], [0.0, 0.0, -3.0]]
+                .iter()
+                .all(|d| grid.inside_body(add(p, *d)))
     };
+    let clear_of_ribs = |sp: &Spline| (0..=200).all(|s| usable(sp.point(s as f64 / 200.0)));
     for _ in 0..4 {
-        let clear: Vec<bool> = (0..=200)
-            .map(|s| {
-                let l = grid.label(spline.point(s as f64 / 200.0));
-                l != upper_label && l != lower_label
-            })
-            .collect();
+        let clear: Vec<bool> = (0..=200).map(|s| usable(spline.point(s as f64 / 200.0))).collect();
         if clear.iter().all(|c| *c) {
             break;
         }
@@ -526,7 +526,7 @@ fn fit_one(
         spline = Spline::fit(&kept, config.ics_control_points).map_err(|e| e.to_string())?;
     }
     if !clear_of_ribs(&spline) {
-        return Err("no smooth curve clear of both ribs was found between them".into());
+        return Err("no smooth curve clear of both ribs and under the skin was found between them".into());
     }
     let length_mm = spline.length();
     if length_mm < 20.0 {
@@ -546,10 +546,24 @@ fn fit_one(
         // Make the superior direction perpendicular to the tangent.
         s_dir = unit(sub(s_dir, scale(t, dot(s_dir, t))));
         let mut nrm = unit(cross(t, s_dir));
-        // Outward is the side on which the line through the point leaves the body sooner (the other way crosses
-        // the thorax); this holds at the apex too, where the wall faces up rather than away from the body's axis.
-        let exit = |d: Vec3| skin_along(grid, p, d, 400.0).map(|q| dist(q, p)).unwrap_or(0.0);
-        if exit(scale(nrm, -1.0)) < exit(nrm) {
+        // Outward is away from the lung: the line through the point meets lung within 60 mm on the inner side only.
+        // Where neither or both sides meet lung (the costal margin, over the heart or liver), outward is the side
+        // on which the line leaves the body sooner (the other way crosses the trunk); this also holds at the apex,
+        // where the wall faces up rather than away from the body's axis.
+        let lung_within = |d: Vec3| {
+            (1..=240).any(|t| {
+                let l = grid.label(add(p, scale(d, 0.25 * t as f64)));
+                l == labels::LUNG_LEFT || l == labels::LUNG_RIGHT
+            })
+        };
+        let (fwd_lung, back_lung) = (lung_within(nrm), lung_within(scale(nrm, -1.0)));
+        let flip = if fwd_lung != back_lung {
+            fwd_lung
+        } else {
+            let exit = |d: Vec3| skin_along(grid, p, d, 400.0).map(|q| dist(q, p)).unwrap_or(0.0);
+            exit(scale(nrm, -1.0)) < exit(nrm)
+        };
+        if flip {
             nrm = scale(nrm, -1.0);
         }
         // The space is bounded by the ribs and, towards the sternum, by their costal cartilages.

@@ -332,7 +332,11 @@ fn chest_series_plan_through_the_binary() {
     assert_eq!(plan.pairs.len(), 9, "every listed pair is in the ranked list");
     assert!(out.path().join("plan/ports.mrk.json").exists());
     for (k, p) in plan.pairs.iter().enumerate() {
-        assert!(p.restarts.len() >= 8);
+        let not_fitted = p.violated.as_ref().is_some_and(|v| v.contains("not fitted"));
+        assert!(p.restarts.len() >= 8 || (not_fitted && !p.feasible), "{p:?}");
+        if not_fitted {
+            continue;
+        }
         if p.feasible {
             assert_eq!(p.rank, Some(k + 1));
         } else {

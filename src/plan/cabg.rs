@@ -970,6 +970,34 @@ pub fn plan(anatomy: &Anatomy, robot: &RobotInput, cfg: &PlanConfig, procedure: 
             p.overall_index = Some(if uworst > ubest { (uworst - u) / (uworst - ubest) } else { 1.0 });
         }
     }
+    // Pairs that could not be planned because a space was not fitted are listed too, as infeasible, saying why.
+    for &i in &cfg.right_ics {
+        for &j in &cfg.left_ics {
+            if i >= j || pairs.iter().any(|p| p.right_ics == i && p.left_ics == j) {
+                continue;
+            }
+            let absent: Vec<String> = [i, j]
+                .iter()
+                .filter(|k| anatomy.ics(Side::Left, **k).is_none())
+                .map(|k| format!("left ICS {k}"))
+                .collect();
+            pairs.push(PairResult {
+                right_ics: i,
+                left_ics: j,
+                rank: None,
+                feasible: false,
+                overall_index: None,
+                violated: Some(format!(
+                    "{} not fitted (see the fit stage's warnings): not planned",
+                    absent.join(" and ")
+                )),
+                solution: None,
+                n_feasible_starts: 0,
+                restarts: vec![],
+                spread: None,
+            });
+        }
+    }
     let best = pairs.first().filter(|p| p.feasible).map(|_| 0);
     let verification = best.and_then(|b| pairs[b].solution.as_ref()).map(|s| verify(&problem, s));
     if best.is_none() {

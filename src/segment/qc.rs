@@ -158,7 +158,7 @@ pub fn render(vol: &Volume, lab: &Array3<u8>, rep: &RibsReport) -> image::RgbIma
     let (w, h) = img.dimensions();
     let mut buf = img.into_raw();
     {
-        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular());
+        crate::render::ensure_fonts();
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
         let title = TextStyle::from(("sans-serif", 18).into_font()).color(&WHITE);
         let warn = TextStyle::from(("sans-serif", 15).into_font()).color(&RGBColor(255, 200, 80));

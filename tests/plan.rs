@@ -4,83 +4,15 @@
 use std::path::Path;
 
 use nalgebra::{Point3, UnitQuaternion, Vector3};
-use portplan::fit::surface::{BodySurface, SkinRing};
-use portplan::fit::targets::TargetCurve;
-use portplan::fit::{Anatomy, IcsCurve, IcsSample, LineCrossing, Provenance, Spline};
+use portplan::fit::Anatomy;
 use portplan::labels::Side;
 use portplan::plan::cabg::{self, PairScene, Problem, SmoothMax};
 use portplan::plan::{Plan, PlanConfig};
 use portplan::procedure::Procedure;
 
-const R_SKIN: f64 = 160.0;
-
-/// A cylinder body (radius 160 mm, axis z, table at y = 160), left ICS 2-7 as arcs 25 mm under the skin from
-/// 20 deg to 95 deg lateral of anterior, the LIMA and LAD inside.
-fn phantom_anatomy() -> Anatomy {
-    let rings: Vec<SkinRing> = (0..=50)
-        .map(|k| SkinRing { z: -450.0 + 10.0 * k as f64, centre: [0.0, 0.0], radius_mm: vec![R_SKIN; 72] })
-        .collect();
-    let body = BodySurface { rings, posterior_y_mm: R_SKIN, anterior_y_mm: -R_SKIN };
-    let mut ics = Vec::new();
-    for k in 2u8..=7 {
-        let z = -80.0 - 25.0 * k as f64;
-        let r = R_SKIN - 25.0;
-        let (a0, a1) = (20f64.to_radians(), 95f64.to_radians());
-        let at = |u: f64| {
-            let a = a0 + (a1 - a0) * u;
-            [r * a.sin(), -r * a.cos(), z]
-        };
-        let pts: Vec<[f64; 3]> = (0..=20).map(|i| at(i as f64 / 20.0)).collect();
-        let spline = Spline::fit(&pts, 8).unwrap();
-        let samples = (0..=50)
-            .map(|i| {
-                let u = i as f64 / 50.0;
-                let a = a0 + (a1 - a0) * u;
-                IcsSample {
-                    u,
-                    point: spline.point(u),
-                    tangent: [a.cos(), a.sin(), 0.0],
-                    normal: [a.sin(), -a.cos(), 0.0],
-                    width_mm: Some(15.0),
-                    clearance_upper_mm: Some(7.0),
-                    clearance_lower_mm: Some(7.0),
-                    skin_point: Some([R_SKIN * a.sin(), -R_SKIN * a.cos(), z]),
-                    depth_mm: Some(25.0),
-                }
-            })
-            .collect();
-        let length_mm = spline.length();
-        let crossings = vec![
-            LineCrossing { line: "MCL".into(), u: 0.2, point: at(0.2), miss_mm: 0.0 },
-            LineCrossing { line: "AAL".into(), u: 0.6, point: at(0.6), miss_mm: 0.0 },
-            LineCrossing { line: "MAL".into(), u: 1.0, point: at(1.0), miss_mm: 0.0 },
-        ];
-        ics.push(IcsCurve { side: Side::Left, number: k, spline, length_mm, samples, crossings });
-    }
-    let lima: Vec<[f64; 3]> = (0..10).map(|i| [25.0, -125.0, -150.0 - 10.0 * i as f64]).collect();
-    let lad: Vec<[f64; 3]> = (0..5).map(|i| [35.0, -80.0, -220.0 - 8.0 * i as f64]).collect();
-    Anatomy {
-        format_version: portplan::fit::ANATOMY_FORMAT_VERSION,
-        ics,
-        reference_lines: vec![],
-        lima: Some(TargetCurve {
-            name: "LIMA".into(),
-            curve: lima.clone(),
-            targets: lima,
-            provenance: Provenance::Automatic("test".into()),
-        }),
-        lad: Some(TargetCurve {
-            name: "LAD".into(),
-            curve: lad.clone(),
-            targets: lad,
-            provenance: Provenance::Automatic("test".into()),
-        }),
-        heart: None,
-        body,
-        abdomen: None,
-        warnings: vec![],
-    }
-}
+#[path = "support/cylinder_scene.rs"]
+mod scene;
+use scene::{phantom_anatomy, R_SKIN};
 
 fn procedure() -> Procedure {
     Procedure::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/cabg.toml")).unwrap()

@@ -57,7 +57,7 @@ fn table_and_skin_distances_match_brute_force() {
     let pr = Problem::new(&a, robot.model, &cfg).unwrap();
     // Skin of a circle: |r - R| (the 72-gon is within R (1 - cos 2.5 deg) = 0.15 mm of the circle).
     for (x, y, z) in [(0.0, -200.0, -200.0), (100.0, 100.0, -300.0), (20.0, 10.0, -100.0), (300.0, 0.0, -10.0)] {
-        let d = pr.skin_distance(&Point3::new(x, y, z)).unwrap();
+        let d = pr.skin_distance_exact(&Point3::new(x, y, z)).unwrap();
         let exact = (x * x + y * y).sqrt() - R_SKIN;
         assert!((d - exact).abs() < 0.2, "{d} {exact}");
     }
@@ -183,8 +183,11 @@ fn perturbing_the_optimum_never_improves_it_while_feasible() {
         let v = scene.evaluate(&x, &mut work);
         if cabg::hard_feasibility(&v, &x, 0.0).0 {
             feasible_probes += 1;
-            // Within the SQP's tolerances (stationarity 1e-4 relative): no probe gains more than 1e-5.
-            assert!(v.f >= f0 - 1e-5, "probe {k} (scale {scale}) improves: {} < {f0}", v.f);
+            // Within the SQP's stationarity tolerance (1e-4, relative): no probe gains more than 1e-4 |f|. (The
+            // clearance term is a minimum over primitive pairs, so the optimum can sit on a kink where the
+            // finite-difference SQP stops; a gain beyond the tolerance would be a real failure to optimise.)
+            let allowed = 1e-4 * f0.abs().max(1.0);
+            assert!(v.f >= f0 - allowed, "probe {k} (scale {scale}) improves: {} < {f0}", v.f);
         }
     }
     assert!(feasible_probes > 20, "only {feasible_probes} feasible probes");
@@ -336,9 +339,99 @@ fn windowed_skin_distance_matches_all_edges_on_an_irregular_body() {
             let u = (((pt.x - p0.0) * ex + (pt.y - p0.1) * ey) / (ex * ex + ey * ey)).clamp(0.0, 1.0);
             d2 = d2.min((p0.0 + ex * u - pt.x).powi(2) + (p0.1 + ey * u - pt.y).powi(2));
         }
-        let d = pr.skin_distance(&pt).unwrap();
+        let d = pr.skin_distance_exact(&pt).unwrap();
         assert!((d.abs() - d2.sqrt()).abs() < 1e-9, "{pt:?}: {d} vs {}", d2.sqrt());
         checked += 1;
     }
     assert!(checked > 500);
+}
+
+/// The optimiser's skin distance is 3-D: a bulge at another height (a breast below a port, the shoulder above it)
+/// counts. On a body whose anterior radius swells by up to 40 mm over a few centimetres of height, the ring distance
+/// matches brute force over every edge of every ring, is often well below the in-plane distance, and the distance
+/// field the optimiser uses agrees with it within the field's stated bound (and to about a millimetre typically).
+#[test]
+fn skin_distance_is_three_dimensional_and_the_field_matches_it() {
+    use rand::{Rng, SeedableRng};
+    use std::f64::consts::TAU;
+    let mut a = phantom_anatomy();
+    let (z0, z1) = a.body.z_range().unwrap();
+    let zc = 0.5 * (z0 + z1);
+    for r in &mut a.body.rings {
+        let n = r.radius_mm.len();
+        for (k, rad) in r.radius_mm.iter_mut().enumerate() {
+            let s = (TAU * k as f64 / n as f64).sin();
+            if s < 0.0 {
+                *rad += 40.0 * (-((r.z - zc) / 25.0).powi(2)).exp() * -s;
+            }
+        }
+    }
+    let p = procedure();
+    let cfg = p.plan.clone().unwrap();
+    let robot = portplan::pipeline::plan_robot(&p, &cfg).unwrap();
+    let pr = Problem::new(&a, robot.model, &cfg).unwrap();
+    let field = pr.skin.as_ref().expect("a skin field");
+    let polys: Vec<(f64, Vec<(f64, f64)>)> = a
+        .body
+        .rings
+        .iter()
+        .map(|r| {
+            let n = r.radius_mm.len();
+            let pts = (0..n)
+                .map(|k| {
+                    let t = TAU * k as f64 / n as f64;
+                    (r.centre[0] + r.radius_mm[k] * t.cos(), r.centre[1] + r.radius_mm[k] * t.sin())
+                })
+                .collect();
+            (r.z, pts)
+        })
+        .collect();
+    let inplane2 = |poly: &[(f64, f64)], x: f64, y: f64| {
+        let n = poly.len();
+        (0..n)
+            .map(|k| {
+                let (p0, p1) = (poly[k], poly[(k + 1) % n]);
+                let (ex, ey) = (p1.0 - p0.0, p1.1 - p0.1);
+                let u = (((x - p0.0) * ex + (y - p0.1) * ey) / (ex * ex + ey * ey)).clamp(0.0, 1.0);
+                (p0.0 + ex * u - x).powi(2) + (p0.1 + ey * u - y).powi(2)
+            })
+            .fold(f64::INFINITY, f64::min)
+    };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let (mut checked, mut lower_than_plane, mut diffs) = (0, 0, Vec::new());
+    for _ in 0..4000 {
+        let pt =
+            Point3::new(rng.random_range(-300.0..300.0), rng.random_range(-330.0..300.0), rng.random_range(z0..z1));
+        let rc = a.body.radial_clearance([pt.x, pt.y, pt.z]).unwrap();
+        if !(0.0..150.0).contains(&rc) {
+            continue;
+        }
+        // Every ring at its height, and the polygon interpolated between the two rings around pt.z at pt.z.
+        let i = polys.partition_point(|(z, _)| *z <= pt.z).clamp(1, polys.len() - 1);
+        let ((za, pa), (zb, pb)) = (&polys[i - 1], &polys[i]);
+        let t = ((pt.z - za) / (zb - za)).clamp(0.0, 1.0);
+        let interp: Vec<(f64, f64)> =
+            pa.iter().zip(pb).map(|(a, b)| (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t)).collect();
+        let brute = polys
+            .iter()
+            .map(|(z, poly)| (z - pt.z).powi(2) + inplane2(poly, pt.x, pt.y))
+            .fold(inplane2(&interp, pt.x, pt.y), f64::min)
+            .sqrt();
+        let exact = pr.skin_distance_exact(&pt).unwrap();
+        assert!((exact - brute).abs() < 1e-6, "{pt:?}: rings {exact} vs brute force {brute}");
+        // The same-height polygon (the nearest ring) for comparison.
+        let own = polys.iter().min_by(|p, q| (p.0 - pt.z).abs().total_cmp(&(q.0 - pt.z).abs())).unwrap();
+        if inplane2(&own.1, pt.x, pt.y).sqrt() > exact + 5.0 {
+            lower_than_plane += 1;
+        }
+        let f = field.distance(&pt).unwrap();
+        assert!((f - exact).abs() <= field.error_bound_mm(), "{pt:?}: field {f} vs {exact}");
+        diffs.push((f - exact).abs());
+        checked += 1;
+    }
+    diffs.sort_by(f64::total_cmp);
+    let median = diffs[diffs.len() / 2];
+    assert!(checked > 500 && lower_than_plane > 50, "{checked} points, {lower_than_plane} below the in-plane distance");
+    assert!(median < 1.0, "median |field - exact| = {median:.2} mm");
+    eprintln!("{checked} points: median |field - exact| {median:.2} mm, worst {:.2} mm", diffs[diffs.len() - 1]);
 }

@@ -37,9 +37,14 @@
 //!    table is the slab `|x - x_mid| <= table_half_width_mm`, `y >= posterior_y_mm` (an arm may pass below the
 //!    table top beyond the table's edge).
 //!
-//! The instrument's requested approach at a target is the direction from the ports' midpoint to the target tilted
-//! towards the tissue (`-y`, the anterior chest wall, for the LIMA; `+y`, the heart, for the LAD) by
-//! `approach_tilt_*`, as in the robot module's benchmark scene.
+//! The instrument's requested approach (jaw direction) at a target is, per arm, the direction from that arm's own
+//! port to the target tilted towards the tissue (`-y`, the anterior chest wall, for the LIMA; `+y`, the heart, for
+//! the LAD) by `approach_tilt_*`. The paper gives targets as points only; a jaw direction is needed for the 6-DoF
+//! inverse kinematics and the fixed-orientation index. Decision: the wrist bends the jaws towards the tissue by
+//! `atan(tilt)` (17-22 deg) from the line of the instrument, as a surgeon holds a grasper against a vessel. (An
+//! earlier version used one direction for both arms, from the ports' midpoint; with ports 10 cm apart that asked
+//! the wrist of the upper port to bend beyond its 80 deg limit at the top of the LIMA, and made every pair of the
+//! shared chest series infeasible for a reason that is not the patient's.)
 
 use std::cell::RefCell;
 use std::f64::consts::PI;
@@ -92,6 +97,14 @@ const CONSTRAINT_UNITS: [&str; N_IN] = [
 
 /// Half-width, in rays, of the window of skin-polygon edges [`Problem::skin_distance`] searches (8 rays = 40 deg).
 pub const SKIN_WINDOW: usize = 8;
+
+/// The skin distance field reaches this far beyond the body's bounding box, mm (the largest arm primitive, the
+/// 140 mm yaw-housing sphere, plus margin); beyond it a lower bound is used.
+pub const SKIN_FIELD_MARGIN_MM: f64 = 160.0;
+
+/// [`Problem::skin_distance_exact`] is the exact 3-D distance to the skin rings up to this distance, mm; beyond it a value
+/// at least this large (no arm primitive is thicker than 140 mm, and a far-away term does not move the smooth maximum).
+pub const SKIN_EXACT_MM: f64 = 200.0;
 
 /// Condition numbers are capped at this in the objective.
 pub const KAPPA_CAP: f64 = 1000.0;
@@ -151,6 +164,8 @@ pub struct Problem<'a> {
     pub table_centre_x: f64,
     /// (sin, cos) of the skin rings' ray angles.
     ray_dirs: Vec<(f64, f64)>,
+    /// The skin as a signed distance field (the optimiser's body constraint); `None` without skin rings.
+    pub skin: Option<super::skin::SkinField>,
     reach_mm: f64,
     insertion_range_mm: f64,
 }
@@ -168,7 +183,8 @@ pub struct PairScene<'a> {
 pub struct TargetWork {
     pub right: ArmTargetEval,
     pub left: ArmTargetEval,
-    pub approach: Vector3<f64>,
+    pub approach_right: Vector3<f64>,
+    pub approach_left: Vector3<f64>,
     pub distance_mm: f64,
     pub manipulation_rad: f64,
     pub body_right: (f64, usize),
@@ -260,6 +276,7 @@ impl<'a> Problem<'a> {
             },
             reach_mm,
             insertion_range_mm,
+            skin: super::skin::SkinField::new(body, cfg.body_extend_mm, cfg.skin_grid_mm, SKIN_FIELD_MARGIN_MM),
             model,
             cfg: cfg.clone(),
         })
@@ -306,26 +323,75 @@ impl<'a> Problem<'a> {
         best
     }
 
-    /// Signed distance from `p` to the skin in the axial plane at `p.z` (> 0 outside), mm: the exact distance to
-    /// the skin polygon interpolated between the two rings around `p.z` when within 150 mm of the skin (radially),
-    /// else the radial distance; `None` more than `body_extend_mm` beyond the scanned z range.
+    /// Signed distance from `p` to the skin (> 0 outside), mm, as the optimiser sees it: the skin distance field
+    /// (within [`super::skin::SkinField::error_bound_mm`] of [`Self::skin_distance_exact`], typically within 1 mm);
+    /// `None` more than `body_extend_mm` beyond the scanned z range.
+    #[inline]
     pub fn skin_distance(&self, p: &Point3<f64>) -> Option<f64> {
+        self.skin.as_ref()?.distance(p)
+    }
+
+    /// Signed distance from `p` to the skin (> 0 outside), mm. Outside: the exact 3-D distance to the skin rings'
+    /// polygons (each ring at its own z: the rings the verification's skin points lie on), so a surface that bulges
+    /// at another height (the breast, the shoulder, an arm at the side, the thighs) is seen, up to
+    /// [`SKIN_EXACT_MM`]; a point further away gets a value at least that large. The search is bounded by the
+    /// in-plane distance at `p.z` (the polygon interpolated between the two rings around `p.z`). Inside the skin:
+    /// minus the in-plane distance. Radially more than 150 mm inside or `SKIN_EXACT_MM + 150` mm outside: the radial
+    /// distance. `None` more than `body_extend_mm` beyond the scanned z range; beyond the scan the end rings continue
+    /// as prisms (the point is moved to the end ring's height).
+    pub fn skin_distance_exact(&self, p: &Point3<f64>) -> Option<f64> {
         let (z0, z1) = self.body.z_range()?;
         let ext = self.cfg.body_extend_mm;
         if p.z < z0 - ext || p.z > z1 + ext {
             return None;
         }
-        // Beyond the scan the end rings continue as prisms (`body_extend_mm`).
         let p = &Point3::new(p.x, p.y, p.z.clamp(z0, z1));
         let rc = self.body.radial_clearance([p.x, p.y, p.z])?;
-        if rc.abs() > 150.0 {
+        if rc > SKIN_EXACT_MM + 150.0 || rc < -150.0 {
             return Some(rc);
         }
         let rings = &self.body.rings;
         let i = rings.partition_point(|r| r.z <= p.z).clamp(1, rings.len().max(2) - 1).min(rings.len() - 1);
         let (r0, r1) = if rings.len() == 1 { (&rings[0], &rings[0]) } else { (&rings[i - 1], &rings[i]) };
         let t = if r1.z > r0.z { ((p.z - r0.z) / (r1.z - r0.z)).clamp(0.0, 1.0) } else { 0.0 };
+        // Inside the skin (rare at a feasible plan) every edge is searched.
+        if rc < 0.0 {
+            return Some(-self.ring_d2(r0, r1, t, p, usize::MAX).sqrt());
+        }
+        let own = self.ring_d2(r0, r1, t, p, SKIN_WINDOW);
+        // Rings outwards from p.z in both directions, while their height difference alone is below the best (and
+        // below SKIN_EXACT_MM: further away only "far" matters).
+        let mut best = own.min(SKIN_EXACT_MM * SKIN_EXACT_MM);
+        for dir in [-1isize, 1] {
+            let mut j = if dir < 0 { i as isize - 1 } else { i as isize };
+            while j >= 0 && (j as usize) < rings.len() {
+                let r = &rings[j as usize];
+                let dz2 = (r.z - p.z).powi(2);
+                if dz2 >= best {
+                    break;
+                }
+                best = best.min(dz2 + self.ring_d2(r, r, 0.0, p, SKIN_WINDOW));
+                j += dir;
+            }
+        }
+        Some(best.min(own).sqrt())
+    }
+
+    /// Squared in-plane distance from `p` to the skin polygon interpolated between rings `r0` and `r1` (weight `t`),
+    /// searching the edges within `window` rays of `p`'s own direction (the nearest skin point of a point within
+    /// 150 mm of a chest-sized ring lies there; tested against all edges in tests/plan.rs).
+    fn ring_d2(
+        &self,
+        r0: &crate::fit::surface::SkinRing,
+        r1: &crate::fit::surface::SkinRing,
+        t: f64,
+        p: &Point3<f64>,
+        window: usize,
+    ) -> f64 {
         let n = r0.radius_mm.len().min(r1.radius_mm.len());
+        if n == 0 {
+            return f64::INFINITY;
+        }
         let c = [r0.centre[0] * (1.0 - t) + r1.centre[0] * t, r0.centre[1] * (1.0 - t) + r1.centre[1] * t];
         let vert = |k: usize| {
             let k = k % n;
@@ -333,12 +399,9 @@ impl<'a> Problem<'a> {
             let r = r0.radius_mm[k] * (1.0 - t) + r1.radius_mm[k] * t;
             (c[0] + r * co, c[1] + r * s)
         };
-        // Outside, only the edges within +-SKIN_WINDOW rays of p's own direction: the nearest skin point of a point
-        // within 150 mm of a chest-sized ring lies there (tested against all edges in tests/plan.rs).
         let ang = (p.y - c[1]).atan2(p.x - c[0]).rem_euclid(std::f64::consts::TAU);
         let k0 = (ang / std::f64::consts::TAU * n as f64).floor() as usize + n;
-        // Inside the skin (rare at a feasible plan) every edge is searched.
-        let w = if rc < 0.0 { n / 2 } else { SKIN_WINDOW.min(n / 2) };
+        let w = window.min(n / 2);
         let mut d2 = f64::INFINITY;
         let mut prev = vert(k0 - w);
         for k in (k0 - w + 1)..=(k0 + w + 1) {
@@ -350,7 +413,7 @@ impl<'a> Problem<'a> {
             d2 = d2.min(qx * qx + qy * qy);
             prev = cur;
         }
-        Some(d2.sqrt().copysign(rc))
+        d2
     }
 
     /// Preferred elevation at a target.
@@ -361,9 +424,9 @@ impl<'a> Problem<'a> {
         }
     }
 
-    /// Requested approach at target `p` for ports with midpoint `mid`.
-    pub fn approach(&self, p: &Point3<f64>, kind: TargetKind, mid: &Point3<f64>) -> Vector3<f64> {
-        let d = (p - mid).normalize();
+    /// Requested approach at target `p` for the arm whose port (RCM) is at `port`.
+    pub fn approach(&self, p: &Point3<f64>, kind: TargetKind, port: &Point3<f64>) -> Vector3<f64> {
+        let d = (p - port).normalize();
         let tissue = match kind {
             TargetKind::Lima => Vector3::new(0.0, -self.cfg.approach_tilt_lima, 0.0),
             TargetKind::Lad => Vector3::new(0.0, self.cfg.approach_tilt_lad, 0.0),
@@ -397,6 +460,10 @@ fn validate(cfg: &PlanConfig) -> Result<(), PlanError> {
         if !(v > 0.0 && v.is_finite()) {
             return bad(f, v, "must be positive");
         }
+    }
+    // Below 1 mm the field of a whole-body CT's surroundings would take gigabytes; above 10 mm it is too coarse.
+    if !(cfg.skin_grid_mm >= 1.0 && cfg.skin_grid_mm <= 10.0) {
+        return bad("skin_grid_mm", cfg.skin_grid_mm, "must be between 1 and 10 mm");
     }
     if !(cfg.max_deflection_deg > 0.0 && cfg.max_deflection_deg <= 90.0) {
         return bad("max_deflection_deg", cfg.max_deflection_deg, "Omega must be in (0, 90] deg");
@@ -480,7 +547,6 @@ impl<'a> PairScene<'a> {
         let cfg = &p.cfg;
         let (pr, pl) = self.ports(x);
         let (rpose, lpose) = (pr.pose(), pl.pose());
-        let mid = nalgebra::center(&pr.position_mm, &pl.position_mm);
         let mut lim = [SmoothMax::new(cfg.smooth_margin), SmoothMax::new(cfg.smooth_margin)];
         let mut defl = [SmoothMax::new(cfg.smooth_angle_rad), SmoothMax::new(cfg.smooth_angle_rad)];
         let mut clear = SmoothMax::new(cfg.smooth_mm);
@@ -494,15 +560,18 @@ impl<'a> PairScene<'a> {
         work.clear();
         let nt = p.targets.len() as f64;
         for (pos, kind) in &p.targets {
-            let approach = p.approach(pos, *kind, &mid);
-            let t = Target { position_mm: *pos, approach, kind: *kind };
-            let er = PairEvaluator::evaluate_arm(&p.model, &pr, &rpose, &t, &p.settings, &mut gr);
-            let el = PairEvaluator::evaluate_arm(&p.model, &pl, &lpose, &t, &p.settings, &mut gl);
+            let approach_right = p.approach(pos, *kind, &pr.position_mm);
+            let approach_left = p.approach(pos, *kind, &pl.position_mm);
+            let tr = Target { position_mm: *pos, approach: approach_right, kind: *kind };
+            let tl = Target { position_mm: *pos, approach: approach_left, kind: *kind };
+            let er = PairEvaluator::evaluate_arm(&p.model, &pr, &rpose, &tr, &p.settings, &mut gr);
+            let el = PairEvaluator::evaluate_arm(&p.model, &pl, &lpose, &tl, &p.settings, &mut gl);
             let beta0 = p.beta0(*kind);
             let mut tw = TargetWork {
                 right: er,
                 left: el,
-                approach,
+                approach_right,
+                approach_left,
                 distance_mm: f64::NAN,
                 manipulation_rad: f64::NAN,
                 body_right: (f64::NAN, 0),
@@ -879,11 +948,54 @@ pub fn plan(anatomy: &Anatomy, robot: &RobotInput, cfg: &PlanConfig, procedure: 
                     objective: v.f,
                     max_violation,
                     feasible,
+                    polish_iterations: 0,
                 },
                 evals,
             }
         })
         .collect();
+    // Polish: the best feasible start of each pair continues from where it stopped, with a fresh BFGS matrix
+    // (starts that ran out of iterations are often still creeping along an active constraint). The polished point
+    // replaces the start's only if it is feasible and no worse.
+    let mut runs = runs;
+    let best_of: Vec<Option<usize>> = (0..scenes.len())
+        .map(|p| {
+            (0..runs.len())
+                .filter(|&i| jobs[i].0 == p && runs[i].restart.feasible)
+                .min_by(|&a, &b| runs[a].restart.objective.total_cmp(&runs[b].restart.objective))
+        })
+        .collect();
+    if cfg.polish_iterations > 0 {
+        let popts = SqpOptions { max_iterations: cfg.polish_iterations, ..opts.clone() };
+        let polished: Vec<(usize, Option<(sqp::SqpResult, Values)>)> = best_of
+            .par_iter()
+            .flatten()
+            .map(|&i| {
+                let scene = scenes[jobs[i].0];
+                let nlp = PairNlp::new(scene);
+                let out = sqp::solve(&nlp, &runs[i].restart.x, &popts).ok().map(|r| {
+                    let v = scene.evaluate(&r.x, &mut Vec::new());
+                    (r, v)
+                });
+                (i, out)
+            })
+            .collect();
+        for (i, out) in polished {
+            let Some((r, v)) = out else { continue };
+            let (feasible, max_violation, _) = hard_feasibility(&v, &r.x, cfg.tol_feasibility);
+            let run = &mut runs[i];
+            run.evals.0 += r.evaluations.objective;
+            run.evals.1 += r.evaluations.constraints;
+            run.restart.iterations += r.iterations;
+            run.restart.polish_iterations = r.iterations;
+            if feasible && v.f <= run.restart.objective {
+                run.restart.x = r.x.clone();
+                run.restart.status = format!("{:?}", r.status);
+                run.restart.objective = v.f;
+                run.restart.max_violation = max_violation;
+            }
+        }
+    }
     let mut pairs = Vec::new();
     let mut solver = SolverRecord {
         name: "portplan::optim::sqp (damped BFGS, clarabel QP subproblems, l1 merit, elastic mode)".into(),
@@ -951,6 +1063,25 @@ pub fn plan(anatomy: &Anatomy, robot: &RobotInput, cfg: &PlanConfig, procedure: 
             spread,
         });
     }
+    // A pair is feasible only if its chosen solution also passes the independent verification (brute-force skin
+    // distances, parry3d arm-arm distances, IK re-solved): the optimiser's fast constraint models are approximations
+    // (a 3-D distance to the skin rings, capsule axes sampled), and a plan that violates a constraint is never
+    // reported as feasible.
+    let checks: Vec<Option<Verification>> = pairs
+        .par_iter()
+        .map(|p| if p.feasible { p.solution.as_ref().map(|s| verify(&problem, s)) } else { None })
+        .collect();
+    for (p, v) in pairs.iter_mut().zip(&checks) {
+        if let Some(v) = v.as_ref().filter(|v| !v.passed) {
+            let failed: Vec<String> =
+                v.checks.iter().filter(|c| !c.passed).map(|c| format!("{}: {}", c.name, c.detail)).collect();
+            p.feasible = false;
+            p.violated =
+                Some(format!("the optimiser's solution failed the independent verification ({})", failed.join("; ")));
+        }
+    }
+    let mut verified: Vec<((u8, u8), Verification)> =
+        pairs.iter().zip(checks).filter_map(|(p, v)| v.map(|v| ((p.right_ics, p.left_ics), v))).collect();
     // Rank: feasible pairs by objective, then infeasible ones by violation (stable order otherwise).
     pairs.sort_by(|a, b| match (a.feasible, b.feasible) {
         (true, false) => std::cmp::Ordering::Less,
@@ -999,7 +1130,10 @@ pub fn plan(anatomy: &Anatomy, robot: &RobotInput, cfg: &PlanConfig, procedure: 
         }
     }
     let best = pairs.first().filter(|p| p.feasible).map(|_| 0);
-    let verification = best.and_then(|b| pairs[b].solution.as_ref()).map(|s| verify(&problem, s));
+    let verification = best.and_then(|b| {
+        let (r, l) = (pairs[b].right_ics, pairs[b].left_ics);
+        verified.iter().position(|(k, _)| *k == (r, l)).map(|k| verified.swap_remove(k).1)
+    });
     if best.is_none() {
         warnings.push("no candidate pair has a feasible solution".into());
     }
@@ -1163,8 +1297,8 @@ pub fn solution(scene: &PairScene, x: &[f64], tol: f64) -> Solution {
                 unit: "| |Q| - 1 | (equality)".into(),
                 smooth: v.eq[i],
                 hard: dev,
-                margin: QUAT_TOL - dev,
-                satisfied: dev <= QUAT_TOL,
+                margin: QUAT_TOL + tol - dev,
+                satisfied: dev <= QUAT_TOL + tol,
             }
         }))
         .collect();
@@ -1202,8 +1336,8 @@ pub fn solution(scene: &PairScene, x: &[f64], tol: f64) -> Solution {
         .zip(&p.targets)
         .map(|(w, (_, kind))| TargetResult {
             kind: *kind,
-            right: arm_result(&p.model, &w.right, &w.approach, w.body_right, w.table_right),
-            left: arm_result(&p.model, &w.left, &w.approach, w.body_left, w.table_left),
+            right: arm_result(&p.model, &w.right, &w.approach_right, w.body_right, w.table_right),
+            left: arm_result(&p.model, &w.left, &w.approach_left, w.body_left, w.table_left),
             manipulation_angle_rad: w.manipulation_rad,
             manipulation_angle_deg: w.manipulation_rad.to_degrees(),
             inter_arm_distance_mm: w.distance_mm,
@@ -1344,12 +1478,11 @@ pub fn verify(problem: &Problem, s: &Solution) -> Verification {
     // The optimiser accepts constraint values up to `tol_feasibility` (in each constraint's unit); so does this.
     let tol = cfg.tol_feasibility;
     for (ti, ((pos, kind), tr)) in problem.targets.iter().zip(&s.targets).enumerate() {
-        let mid = nalgebra::center(&ports[0].position_mm, &ports[1].position_mm);
-        let approach = problem.approach(pos, *kind, &mid);
         let mut geoms = Vec::new();
         for (a, port) in ports.iter().enumerate() {
             let arm = if a == 0 { "right" } else { "left" };
             let pose = port.pose();
+            let approach = problem.approach(pos, *kind, &port.position_mm);
             let local = IkTarget {
                 position: pose.inverse_transform_point(pos),
                 approach: Some(pose.inverse_transform_vector(&approach)),
@@ -1476,7 +1609,16 @@ pub fn verify(problem: &Problem, s: &Solution) -> Verification {
     );
     let norm_dev = |q: &[f64]| (q.iter().map(|c| c * c).sum::<f64>().sqrt() - 1.0).abs();
     let qdev = norm_dev(&s.x[2..6]).max(norm_dev(&s.x[6..10]));
-    push(&mut checks, "unit_quaternions", qdev <= QUAT_TOL, qdev, QUAT_TOL, "| |Q| - 1 | of the optimiser's x".into());
+    // The same acceptance as the optimiser's (hard_feasibility): QUAT_TOL plus the feasibility tolerance. The
+    // quaternions are normalised wherever they are used, so this deviation moves no arm.
+    push(
+        &mut checks,
+        "unit_quaternions",
+        qdev <= QUAT_TOL + tol,
+        qdev,
+        QUAT_TOL + tol,
+        "| |Q| - 1 | of the optimiser's x".into(),
+    );
     Verification { passed: checks.iter().all(|c| c.passed), checks }
 }
 

@@ -17,6 +17,7 @@
 
 pub mod abdominal;
 pub mod cabg;
+pub mod skin;
 
 use serde::{Deserialize, Serialize};
 
@@ -24,7 +25,7 @@ use crate::robot::model::{CollisionSpec, RobotRef};
 use crate::robot::TargetKind;
 
 /// Format version of `plan.json`; bump when the schema changes.
-pub const PLAN_FORMAT_VERSION: u32 = 1;
+pub const PLAN_FORMAT_VERSION: u32 = 2;
 
 /// The `[plan]` section of a CABG procedure file. Every field is documented in `pipelines/cabg.toml`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -65,9 +66,12 @@ pub struct PlanConfig {
     /// Arms must stay this far outside the skin, mm.
     pub body_margin_mm: f64,
     /// Extra margin the optimiser keeps from the skin on top of `body_margin_mm`, mm: it covers the gap between the
-    /// radial skin distance it uses (an over-estimate of the Euclidean one) and the brute-force distance the
+    /// skin distance field it uses (see [`skin::SkinField`]; capsule axes sampled) and the brute-force distance the
     /// verification measures.
     pub body_buffer_mm: f64,
+    /// Cell size of the skin distance field, mm.
+    #[serde(default = "default_skin_grid_mm")]
+    pub skin_grid_mm: f64,
     /// Beyond the scanned z range the end skin rings are extended as prisms this far (the neck and shoulders, the
     /// abdomen continue), mm; arm points further out are not checked against the body.
     pub body_extend_mm: f64,
@@ -77,8 +81,8 @@ pub struct PlanConfig {
     pub table_half_width_mm: f64,
     /// Points sampled along each capsule axis for the body constraint.
     pub body_samples_per_capsule: usize,
-    /// Instrument approach at a target: from the ports' midpoint to the target, tilted by this fraction towards the
-    /// tissue (anterior chest wall for the LIMA, the heart for the LAD).
+    /// Instrument approach at a target, per arm: from that arm's port to the target, tilted by this fraction towards
+    /// the tissue (anterior chest wall for the LIMA, the heart for the LAD).
     pub approach_tilt_lima: f64,
     pub approach_tilt_lad: f64,
     /// Temperatures of the smooth max (log-sum-exp) aggregating targets: normalised joint margin, rad, mm.
@@ -89,6 +93,9 @@ pub struct PlanConfig {
     pub start_tilt_deg: f64,
     /// SQP iterations per start.
     pub max_iterations: usize,
+    /// Further SQP iterations for the best feasible start of each pair (its quasi-Newton matrix reset), 0 = none.
+    #[serde(default = "default_polish_iterations")]
+    pub polish_iterations: usize,
     /// SQP feasibility tolerance (constraint values are in the units above), and stationarity tolerance.
     pub tol_feasibility: f64,
     pub tol_stationarity: f64,
@@ -117,6 +124,7 @@ impl Default for PlanConfig {
             min_clearance_mm: 20.0,
             body_margin_mm: 0.0,
             body_buffer_mm: 5.0,
+            skin_grid_mm: default_skin_grid_mm(),
             body_extend_mm: 150.0,
             table_margin_mm: 0.0,
             table_half_width_mm: 260.0,
@@ -128,6 +136,7 @@ impl Default for PlanConfig {
             smooth_mm: 0.5,
             start_tilt_deg: 20.0,
             max_iterations: 60,
+            polish_iterations: default_polish_iterations(),
             tol_feasibility: 1e-6,
             tol_stationarity: 1e-4,
         }
@@ -267,9 +276,14 @@ pub struct Restart {
     pub stream: u64,
     pub x0: Vec<f64>,
     pub x: Vec<f64>,
-    /// SQP status (`Converged`, `MaxIterations`, ...), or the error text.
+    /// SQP status (`Converged`, `MaxIterations`, ...), or the error text; after polishing, the polishing run's.
     pub status: String,
+    /// Iterations, polishing included.
     pub iterations: usize,
+    /// Iterations of the polishing run (the pair's best feasible start continued with a fresh BFGS matrix), 0 if
+    /// this start was not polished.
+    #[serde(default)]
+    pub polish_iterations: usize,
     pub objective: f64,
     /// Largest violation of the hard (not smoothed) constraints at `x`, in each constraint's unit.
     pub max_violation: f64,
@@ -415,4 +429,12 @@ pub struct Check {
     pub worst: f64,
     pub limit: f64,
     pub detail: String,
+}
+
+fn default_skin_grid_mm() -> f64 {
+    3.0
+}
+
+fn default_polish_iterations() -> usize {
+    100
 }

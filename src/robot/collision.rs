@@ -60,11 +60,14 @@ impl PosedGeometry {
             CollisionFrame::Rcm => 0,
             CollisionFrame::Yaw => 1,
             CollisionFrame::Shaft => 2,
+            CollisionFrame::Instrument => 3,
         };
+        let depth = model.collision_frame_depth(CollisionFrame::Instrument, q);
         let rw = port.rotation.matrix();
         let tw = port.translation.vector;
         let place = |f: CollisionFrame, p: &[f64; 3]| -> Point3<f64> {
-            let local = frames[idx(f)] * Vector3::new(p[0], p[1], p[2]);
+            let dz = if f == CollisionFrame::Instrument { depth } else { 0.0 };
+            let local = frames[idx(f)] * Vector3::new(p[0], p[1], p[2] + dz);
             Point3::from(rw * local + tw)
         };
         let c = &model.collision;

@@ -25,7 +25,7 @@
 //! d = 0.0102
 //! approach_axis = "z"             # tool-frame axis that is the instrument's approach direction
 //!
-//! [[collision.capsules]]          # always millimetres; frames: "rcm", "yaw", "shaft" (see CollisionFrame)
+//! [[collision.capsules]]          # always millimetres; frames: "rcm", "yaw", "shaft", "instrument" (see CollisionFrame)
 //! name = "instrument holder"
 //! frame = "shaft"
 //! a_mm = [0.0, 0.0, -50.0]
@@ -184,19 +184,25 @@ pub struct ToolSpec {
     pub approach_axis: Axis,
 }
 
-/// The moving frame a collision primitive is rigidly attached to. All three have their origin at the RCM.
+/// The moving frame a collision primitive is rigidly attached to. `rcm`, `yaw` and `shaft` have their origin at the
+/// RCM; `instrument` travels with the insertion joint.
 ///
 /// * `rcm`: the port frame itself (does not move).
 /// * `yaw`: turns with the outer yaw only. Axes: `z` = shaft direction (into the body) at `q = 0`, `x` = the
 ///   outer-pitch axis, `y = z x x`. Use it for the parts that do not pitch (yaw housing, proximal parallelogram link).
 /// * `shaft`: turns with outer yaw and outer pitch, does not translate with insertion. It coincides with `yaw` at
 ///   `q = 0`, so `z` is always the shaft direction; "behind the RCM" (outside the body) is `z < 0`.
+/// * `instrument`: the `shaft` frame moved along the shaft with the insertion joint, its origin at the wrist-pitch
+///   axis (the instrument's distal end of the straight shaft, at depth `q_insertion + depth0_mm` beyond the RCM). The
+///   instrument's housing and the carriage holding it sit at a fixed distance behind the wrist (`z = -L`, `L` the
+///   instrument's length), so they come closer to the patient as the instrument goes deeper, as on a real arm.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum CollisionFrame {
     Rcm,
     Yaw,
     Shaft,
+    Instrument,
 }
 
 /// A capsule (cylinder with hemispherical caps, Azimian's "cylisphere"): segment `a`-`b` and radius, mm.
@@ -686,19 +692,32 @@ impl RobotModel {
         match frame {
             CollisionFrame::Rcm => Matrix3::identity(),
             CollisionFrame::Yaw => rot_axis(&h.yaw_axis, q[0]) * y0,
-            CollisionFrame::Shaft => rot_axis(&h.yaw_axis, q[0]) * rot_axis(&h.pitch_axis, q[1]) * y0,
+            CollisionFrame::Shaft | CollisionFrame::Instrument => {
+                rot_axis(&h.yaw_axis, q[0]) * rot_axis(&h.pitch_axis, q[1]) * y0
+            }
         }
     }
 
-    /// Rotations of the `[rcm, yaw, shaft]` collision frames at `q` (same as [`Self::collision_frame`], fewer trig calls).
+    /// Origin of a collision frame along its own `z` axis, mm: the wrist-pitch depth `q_insertion + depth0_mm` for
+    /// `instrument`, 0 (the RCM) for the others.
     #[inline]
-    pub fn collision_frames(&self, q: &JointVector) -> [Matrix3<f64>; 3] {
+    pub fn collision_frame_depth(&self, frame: CollisionFrame, q: &JointVector) -> f64 {
+        match frame {
+            CollisionFrame::Instrument => q[2] + self.home.depth0_mm,
+            _ => 0.0,
+        }
+    }
+
+    /// Rotations of the `[rcm, yaw, shaft, instrument]` collision frames at `q` (same as [`Self::collision_frame`],
+    /// fewer trig calls).
+    #[inline]
+    pub fn collision_frames(&self, q: &JointVector) -> [Matrix3<f64>; 4] {
         let h = &self.home;
         let y0 = Matrix3::from_columns(&[h.pitch_axis, h.shaft.cross(&h.pitch_axis), h.shaft]);
         let ry = rot_axis(&h.yaw_axis, q[0]);
         let yaw = ry * y0;
         let shaft = ry * rot_axis(&h.pitch_axis, q[1]) * y0;
-        [Matrix3::identity(), yaw, shaft]
+        [Matrix3::identity(), yaw, shaft, shaft]
     }
 
     /// A copy with the collision geometry overridden (errors name this model's file).

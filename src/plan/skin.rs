@@ -1,0 +1,293 @@
+//! A signed distance field of the patient's skin, for the planner's arm-to-body constraint.
+//!
+//! The fit stage describes the skin as rings (one star-shaped polygon every few millimetres along z). The CABG
+//! optimiser asks for the distance from hundreds of points on the arms to the skin in every evaluation, tens of
+//! thousands of times per plan, and the answer must be a 3-D distance: the nearest skin is often at another height
+//! (the breast below a port, the shoulder above it, the thighs below the abdomen). This module voxelises the body
+//! (the polygon at each height interpolated between the two rings around it, the end rings continued as prisms
+//! `extend_mm` beyond the scan), runs an exact Euclidean distance transform (Felzenszwalb and Huttenlocher's
+//! separable lower-envelope algorithm) inside and outside, and answers queries by trilinear interpolation.
+//!
+//! Accuracy: the field is the distance to the voxelised surface, which lies within half a cell diagonal of the
+//! polygons, and interpolation adds at most a cell diagonal in the worst case (typically well under a millimetre);
+//! [`SkinField::error_bound_mm`] states the bound, the procedure's `body_buffer_mm` absorbs it, and the plan's
+//! independent verification measures the real distances by brute force. Beyond the grid (more than `margin_mm`
+//! from the body's bounding box), the distance to that box is returned: a lower bound.
+//!
+//! Deliberately not done: a mesh of the skin (parry3d's TriMesh queries would be exact but two orders of magnitude
+//! slower per query), or anything above and below the checked z range (queries there return `None`: unknown).
+
+use nalgebra::Point3;
+use rayon::prelude::*;
+
+use crate::fit::BodySurface;
+
+/// Squared distance "infinity" for the transform (cells).
+const FAR: f32 = 1e20;
+
+/// Signed distance to the skin on a regular grid (> 0 outside), mm.
+#[derive(Debug, Clone)]
+pub struct SkinField {
+    origin: [f64; 3],
+    h: f64,
+    n: [usize; 3],
+    /// Signed distance at the cell centres, x fastest.
+    data: Vec<f32>,
+    /// The body's bounding box (the checked z range in z).
+    bbox: ([f64; 3], [f64; 3]),
+}
+
+impl SkinField {
+    /// Voxelises `body` with cells of `spacing_mm`, `margin_mm` around its bounding box, the end rings continued
+    /// `extend_mm` beyond the scan. `None` without rings.
+    pub fn new(body: &BodySurface, extend_mm: f64, spacing_mm: f64, margin_mm: f64) -> Option<SkinField> {
+        let (z0, z1) = body.z_range()?;
+        let n_rays = body.rings.first()?.radius_mm.len();
+        if n_rays < 3 || body.rings.iter().any(|r| r.radius_mm.len() != n_rays) {
+            return None;
+        }
+        let dirs: Vec<(f64, f64)> = (0..n_rays)
+            .map(|k| {
+                let a = std::f64::consts::TAU * k as f64 / n_rays as f64;
+                (a.cos(), a.sin())
+            })
+            .collect();
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        for r in &body.rings {
+            for (k, &(c, s)) in dirs.iter().enumerate() {
+                let (x, y) = (r.centre[0] + r.radius_mm[k] * c, r.centre[1] + r.radius_mm[k] * s);
+                lo = [lo[0].min(x), lo[1].min(y)];
+                hi = [hi[0].max(x), hi[1].max(y)];
+            }
+        }
+        let bbox = ([lo[0], lo[1], z0 - extend_mm], [hi[0], hi[1], z1 + extend_mm]);
+        let h = spacing_mm;
+        let origin = [bbox.0[0] - margin_mm, bbox.0[1] - margin_mm, bbox.0[2] - margin_mm];
+        let n = [0, 1, 2].map(|a| (((bbox.1[a] - bbox.0[a]) + 2.0 * margin_mm) / h).ceil() as usize + 1);
+        let plane = n[0] * n[1];
+        // Inside mask, slice by slice (scanline fill of the interpolated polygon).
+        let mut inside = vec![false; plane * n[2]];
+        inside.par_chunks_mut(plane).enumerate().for_each(|(k, sl)| {
+            let z = origin[2] + k as f64 * h;
+            if z < bbox.0[2] || z > bbox.1[2] {
+                return;
+            }
+            let zc = z.clamp(z0, z1);
+            let rings = &body.rings;
+            let i = rings.partition_point(|r| r.z <= zc).clamp(1, rings.len().max(2) - 1).min(rings.len() - 1);
+            let (r0, r1) = if rings.len() == 1 { (&rings[0], &rings[0]) } else { (&rings[i - 1], &rings[i]) };
+            let t = if r1.z > r0.z { ((zc - r0.z) / (r1.z - r0.z)).clamp(0.0, 1.0) } else { 0.0 };
+            let c = [r0.centre[0] * (1.0 - t) + r1.centre[0] * t, r0.centre[1] * (1.0 - t) + r1.centre[1] * t];
+            let poly: Vec<(f64, f64)> = (0..n_rays)
+                .map(|k| {
+                    let r = r0.radius_mm[k] * (1.0 - t) + r1.radius_mm[k] * t;
+                    (c[0] + r * dirs[k].0, c[1] + r * dirs[k].1)
+                })
+                .collect();
+            let mut xs = Vec::new();
+            for j in 0..n[1] {
+                let y = origin[1] + j as f64 * h;
+                xs.clear();
+                for e in 0..n_rays {
+                    let (a, b) = (poly[e], poly[(e + 1) % n_rays]);
+                    if (a.1 <= y) != (b.1 <= y) {
+                        xs.push(a.0 + (y - a.1) / (b.1 - a.1) * (b.0 - a.0));
+                    }
+                }
+                xs.sort_by(f64::total_cmp);
+                for pair in xs.chunks_exact(2) {
+                    let i0 = ((pair[0] - origin[0]) / h).ceil().max(0.0) as usize;
+                    let i1 = (((pair[1] - origin[0]) / h).floor() as isize).min(n[0] as isize - 1);
+                    for ii in i0 as isize..=i1 {
+                        sl[j * n[0] + ii as usize] = true;
+                    }
+                }
+            }
+        });
+        // Squared distances (cells) to the nearest inside cell and to the nearest outside cell.
+        let d_in = edt(&inside, n, true);
+        let d_out = edt(&inside, n, false);
+        // Half a cell moves the boundary from the cell centres to between them.
+        let data = d_in
+            .par_iter()
+            .zip(&d_out)
+            .zip(&inside)
+            .map(|((&a, &b), &ins)| if ins { -((b.sqrt() - 0.5) * h as f32) } else { (a.sqrt() - 0.5) * h as f32 })
+            .collect();
+        Some(SkinField { origin, h, n, data, bbox })
+    }
+
+    /// Worst-case difference between [`Self::distance`] and the distance to the skin polygons, mm: half a cell
+    /// diagonal (voxelisation) plus a cell diagonal (interpolation of a 1-Lipschitz function).
+    pub fn error_bound_mm(&self) -> f64 {
+        1.5 * self.h * 3f64.sqrt()
+    }
+
+    /// Cell size, mm.
+    pub fn spacing_mm(&self) -> f64 {
+        self.h
+    }
+
+    /// Signed distance from `p` to the skin (> 0 outside), mm; `None` above or below the checked z range.
+    pub fn distance(&self, p: &Point3<f64>) -> Option<f64> {
+        let (lo, hi) = self.bbox;
+        if p.z < lo[2] || p.z > hi[2] {
+            return None;
+        }
+        let g = [(p.x - self.origin[0]) / self.h, (p.y - self.origin[1]) / self.h, (p.z - self.origin[2]) / self.h];
+        if (0..3).any(|a| g[a] < 0.0 || g[a] > (self.n[a] - 1) as f64) {
+            // Beyond the grid: the distance to the body's bounding box, a lower bound.
+            let d: f64 = (0..2).map(|a| (lo[a] - [p.x, p.y][a]).max([p.x, p.y][a] - hi[a]).max(0.0).powi(2)).sum();
+            return Some(d.sqrt());
+        }
+        let i = [0, 1, 2].map(|a| (g[a].floor() as usize).min(self.n[a] - 2));
+        let f = [0, 1, 2].map(|a| g[a] - i[a] as f64);
+        let at = |dx: usize, dy: usize, dz: usize| {
+            self.data[((i[2] + dz) * self.n[1] + i[1] + dy) * self.n[0] + i[0] + dx] as f64
+        };
+        let lerp = |a: f64, b: f64, t: f64| a + (b - a) * t;
+        let c00 = lerp(at(0, 0, 0), at(1, 0, 0), f[0]);
+        let c10 = lerp(at(0, 1, 0), at(1, 1, 0), f[0]);
+        let c01 = lerp(at(0, 0, 1), at(1, 0, 1), f[0]);
+        let c11 = lerp(at(0, 1, 1), at(1, 1, 1), f[0]);
+        Some(lerp(lerp(c00, c10, f[1]), lerp(c01, c11, f[1]), f[2]))
+    }
+}
+
+/// Exact squared Euclidean distance transform (in cells) to the cells where `mask == target`.
+fn edt(mask: &[bool], n: [usize; 3], target: bool) -> Vec<f32> {
+    let mut d: Vec<f32> = mask.iter().map(|&m| if m == target { 0.0 } else { FAR }).collect();
+    let (nx, ny, nz) = (n[0], n[1], n[2]);
+    // x: contiguous rows.
+    d.par_chunks_mut(nx).for_each(|row| {
+        let mut s = Scratch::new(nx);
+        s.run(row);
+    });
+    // y: per z plane, each column.
+    d.par_chunks_mut(nx * ny).for_each(|pl| {
+        let mut s = Scratch::new(ny);
+        let mut col = vec![0f32; ny];
+        for i in 0..nx {
+            for j in 0..ny {
+                col[j] = pl[j * nx + i];
+            }
+            s.run(&mut col);
+            for j in 0..ny {
+                pl[j * nx + i] = col[j];
+            }
+        }
+    });
+    // z: gather columns per (x, y) in parallel blocks of rows.
+    let plane = nx * ny;
+    let cols: Vec<Vec<f32>> = (0..plane)
+        .into_par_iter()
+        .map(|c| {
+            let mut s = Scratch::new(nz);
+            let mut col: Vec<f32> = (0..nz).map(|k| d[k * plane + c]).collect();
+            s.run(&mut col);
+            col
+        })
+        .collect();
+    for (c, col) in cols.iter().enumerate() {
+        for (k, v) in col.iter().enumerate() {
+            d[k * plane + c] = *v;
+        }
+    }
+    d
+}
+
+/// Felzenszwalb-Huttenlocher 1-D lower envelope of parabolas.
+struct Scratch {
+    v: Vec<usize>,
+    z: Vec<f32>,
+    out: Vec<f32>,
+}
+
+impl Scratch {
+    fn new(n: usize) -> Self {
+        Scratch { v: vec![0; n], z: vec![0.0; n + 1], out: vec![0.0; n] }
+    }
+
+    fn run(&mut self, f: &mut [f32]) {
+        let n = f.len();
+        if n == 0 {
+            return;
+        }
+        let (v, z) = (&mut self.v, &mut self.z);
+        let mut k = 0usize;
+        // Skip leading "infinite" cells as parabola roots: they never win against a finite one.
+        let first = f.iter().position(|&x| x < FAR);
+        let Some(first) = first else { return };
+        v[0] = first;
+        z[0] = f32::NEG_INFINITY;
+        z[1] = f32::INFINITY;
+        for q in first + 1..n {
+            if f[q] >= FAR {
+                continue;
+            }
+            let para = |p: usize| f[p] + (p * p) as f32;
+            let mut s = (para(q) - para(v[k])) / (2.0 * (q as f32 - v[k] as f32));
+            // z[0] = -inf ends the loop at k = 0 at the latest.
+            while s <= z[k] {
+                k -= 1;
+                s = (para(q) - para(v[k])) / (2.0 * (q as f32 - v[k] as f32));
+            }
+            k += 1;
+            v[k] = q;
+            z[k] = s;
+            z[k + 1] = f32::INFINITY;
+        }
+        let mut k = 0usize;
+        for q in 0..n {
+            while z[k + 1] < q as f32 {
+                k += 1;
+            }
+            let p = v[k];
+            let dq = q as f32 - p as f32;
+            self.out[q] = dq * dq + f[p];
+        }
+        f.copy_from_slice(&self.out);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn one_dimensional_transform_matches_brute_force() {
+        let mut f = vec![FAR, 0.0, FAR, FAR, FAR, 4.0, FAR, 0.0, FAR, FAR];
+        let orig = f.clone();
+        Scratch::new(f.len()).run(&mut f);
+        for q in 0..f.len() {
+            let brute = (0..orig.len())
+                .filter(|&p| orig[p] < FAR)
+                .map(|p| (q as f32 - p as f32).powi(2) + orig[p])
+                .fold(f32::INFINITY, f32::min);
+            assert_eq!(f[q], brute, "cell {q}");
+        }
+    }
+
+    #[test]
+    fn three_dimensional_transform_matches_brute_force() {
+        let n = [7, 5, 6];
+        let mut mask = vec![false; 7 * 5 * 6];
+        for &(x, y, z) in &[(1usize, 1usize, 1usize), (5, 3, 4), (2, 4, 0)] {
+            mask[(z * 5 + y) * 7 + x] = true;
+        }
+        let d = edt(&mask, n, true);
+        for z in 0..6 {
+            for y in 0..5 {
+                for x in 0..7 {
+                    let brute = [(1, 1, 1), (5, 3, 4), (2, 4, 0)]
+                        .iter()
+                        .map(|&(a, b, c): &(i32, i32, i32)| {
+                            ((x as i32 - a).pow(2) + (y as i32 - b).pow(2) + (z as i32 - c).pow(2)) as f32
+                        })
+                        .fold(f32::INFINITY, f32::min);
+                    assert_eq!(d[(z * 5 + y) * 7 + x], brute, "({x},{y},{z})");
+                }
+            }
+        }
+    }
+}

@@ -347,7 +347,7 @@ impl<'a> Problem<'a> {
         }
         let p = &Point3::new(p.x, p.y, p.z.clamp(z0, z1));
         let rc = self.body.radial_clearance([p.x, p.y, p.z])?;
-        if rc > SKIN_EXACT_MM + 150.0 || rc < -150.0 {
+        if !(-150.0..=SKIN_EXACT_MM + 150.0).contains(&rc) {
             return Some(rc);
         }
         let rings = &self.body.rings;

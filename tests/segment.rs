@@ -151,6 +151,78 @@ fn segment_chest_series_ribs_numbered_from_rib_1() {
     }
 }
 
+/// How far round the chest towards the sternum a point lies, in degrees: 0 at the rib's most lateral point, 90 at
+/// the front of the sternum. The rib cage at the rib's level is taken as an ellipse centred on the midline (`cx`, the
+/// mean x of the spine label) with the lateral point's |x - cx| and (y_lateral - y_sternum_front) as semi-axes, so
+/// the angle does not depend on the patient's size. The anterior axillary line lies at roughly 30-45 degrees.
+fn angle_forward(p: [f64; 3], lateral: [f64; 3], cx: f64, y_front: f64) -> f64 {
+    let a = (lateral[0] - cx).abs().max(1.0);
+    let b = (lateral[1] - y_front).max(1.0);
+    ((lateral[1] - p[1]) / b).atan2((p[0] - cx).abs() / a).to_degrees()
+}
+
+#[test]
+fn segment_chest_series_anterior_ribs_reach_the_costal_cartilage() {
+    // On this series (an 85-year-old with heavily calcified costal cartilages) the anterior bony parts of left ribs
+    // 5-8 used to be lost where the lingula leaves them far from any lung (the cardiac notch): rib 6's centreline
+    // began at the lateral wall, rib 7's just in front of its most lateral point, and left ICS 5-7 lay behind the
+    // anterior axillary line. The bony part must now run to the costochondral junction, and the calcified
+    // cartilage in front of it must be cartilage (117), not rib.
+    let Some(vol) = load("chest-midrc-419639-000082") else { return };
+    let seg = run(&vol, &SegmentConfig::default());
+    let g = &vol.geometry;
+    let (mut sx, mut sn, mut sty) = (0.0, 0usize, Vec::new());
+    let (mut dense_rib, mut dense_cart) = (0usize, 0usize);
+    for ((k, j, i), &v) in seg.labels.indexed_iter() {
+        let p = g.index_to_lps([i as f64, j as f64, k as f64]);
+        if v == labels::SPINE {
+            sx += p[0];
+            sn += 1;
+        } else if v == labels::STERNUM {
+            sty.push(p[1]);
+        }
+        if vol.hu[[k, j, i]] >= 900 {
+            match labels::rib_of_label(v) {
+                Some((_, n)) if (2..=8).contains(&n) => dense_rib += 1,
+                _ if v == labels::COSTAL_CARTILAGE => dense_cart += 1,
+                _ => {}
+            }
+        }
+    }
+    assert!(sn > 0 && sty.len() > 100, "no spine or sternum labelled");
+    let cx = sx / sn as f64;
+    sty.sort_by(|a, b| a.total_cmp(b));
+    let y_front = sty[sty.len() / 20];
+    let lateral = |c: &[[f64; 3]]| *c.iter().max_by(|a, b| (a[0] - cx).abs().total_cmp(&(b[0] - cx).abs())).unwrap();
+    for n in 3..=8u8 {
+        let r = seg.report.ribs.iter().find(|r| r.side == Side::Left && r.number == Some(n)).expect("left rib");
+        let phi = angle_forward(r.centreline[0], lateral(&r.centreline), cx, y_front);
+        eprintln!("left rib {n}: anterior end {:.0?}, {phi:.0} deg forward of its lateral point", r.centreline[0]);
+        // Ribs 3-7 reach the costal cartilage in front of the anterior axillary line (measured 39-51 deg; before the
+        // fix rib 6 stopped at 33 deg and rib 7 at 14). Rib 8's bony part ends at the anterolateral wall here (its
+        // long cartilage is calcified from there on, measured 18 deg), but still in front of its lateral point.
+        let min = if n <= 7 { 36.0 } else { 10.0 };
+        assert!(phi >= min, "left rib {n}: anterior end only {phi:.0} deg forward of the lateral wall (>= {min})");
+    }
+    for n in 2..=7u8 {
+        let ics = seg.report.ics.iter().find(|c| c.side == Side::Left && c.number == n).expect("left ICS");
+        let phi = angle_forward(ics.mid_curve[0], lateral(&ics.mid_curve), cx, y_front);
+        eprintln!("left ICS {n}: mid-curve starts {phi:.0} deg forward of its lateral point");
+        // ICS 2-6 measured 36-49 deg (before: ICS 5 at 31, ICS 6 at 13); ICS 7 closes where rib 8's bone ends.
+        let min = if n <= 6 { 33.0 } else { 10.0 };
+        assert!(phi >= min, "left ICS {n}: mid-curve starts only {phi:.0} deg forward of the lateral wall (>= {min})");
+    }
+    // Calcified cartilage (>= 900 HU granules; bony rib has barely any voxels that dense) is cartilage: measured
+    // 2.6k such voxels left in ribs 2-8 (mostly the cupped rib ends) against 11k in the cartilage; before, 11.8k in
+    // the ribs against 1.9k.
+    eprintln!("voxels >= 900 HU: {dense_rib} labelled rib 2-8, {dense_cart} labelled costal cartilage");
+    assert!(2 * dense_rib < dense_cart, "calcified cartilage labelled as rib: {dense_rib} vs {dense_cart}");
+    for n in 2..=7u8 {
+        let r = seg.report.ribs.iter().find(|r| r.side == Side::Left && r.number == Some(n)).unwrap();
+        assert!(r.reason.contains("costochondral junction"), "left rib {n}: {}", r.reason);
+    }
+}
+
 #[test]
 fn segment_wholebody_series_has_twelve_ribs_a_side() {
     let Some(vol) = load("wholebody-tcga-de-a4ma") else { return };

@@ -379,6 +379,45 @@ pub fn run(
     }
     progress.inc(1);
 
+    // Numbered ribs: members, centreline (merged fragments, the longest connected run) and the costochondral
+    // junction, where the bony rib ends and its (calcified) cartilage begins.
+    let mut by_key: std::collections::BTreeMap<(Side, u8), Vec<usize>> = Default::default();
+    for (m, side, nb, _, _) in &numbered {
+        if let Some(nn) = nb {
+            by_key.entry((*side, *nn)).or_default().push(*m);
+        }
+    }
+    let mut ccj_of = vec![f64::INFINITY; objs.n + 1];
+    #[allow(clippy::type_complexity)]
+    let groups: Vec<((Side, u8), Vec<usize>, Vec<(f64, Vec3)>, Option<f64>)> = by_key
+        .into_iter()
+        .map(|(key, members)| {
+            let mut cl: Vec<(f64, Vec3, [f64; 3])> = members
+                .iter()
+                .flat_map(|&m| info[m].centreline.iter().zip(&info[m].profile).map(|(c, p)| (c.0, c.1, *p)))
+                .collect();
+            cl.sort_by(|a, b| b.0.total_cmp(&a.0));
+            let cl = longest_run(&cl, |c| c.1, 16.0);
+            let ccj = ribs::costochondral_junction(&cl);
+            if dbg {
+                eprintln!("rib {:?} {}: junction {ccj:?}", key.0, key.1);
+                for (t, p, h) in &cl {
+                    eprintln!(
+                        "    {t:.0}: ({:.0},{:.0},{:.0}) vol {:.0} hu {:.0} dense {:.2}",
+                        p[0], p[1], p[2], h[0], h[1], h[2]
+                    );
+                }
+            }
+            let cut: Vec<(f64, Vec3)> = cl.iter().filter(|c| ccj.is_none_or(|j| c.0 < j)).map(|c| (c.0, c.1)).collect();
+            (key, members, cut, ccj)
+        })
+        .collect();
+    for (_, members, _, ccj) in &groups {
+        for &m in members {
+            ccj_of[info[m].id as usize] = ccj.unwrap_or(f64::INFINITY);
+        }
+    }
+
     // Label map.
     let mut rib_label = vec![0u8; objs.n + 1];
     let mut kind_of = vec![Kind::Other; objs.n + 1];
@@ -414,9 +453,9 @@ pub fn run(
                         Kind::Rib if hu[q] < config.rib_trim_hu => labels::BODY,
                         Kind::Rib => {
                             let l = rib_label[oi];
+                            let t = ribs::theta(&f, &sp, &axis, i, j, k);
                             if l != labels::OTHER_BONE
-                                && ribs::theta(&f, &sp, &axis, i, j, k) > 120.0
-                                && f.dx(&sp, i, k).abs() < 35.0
+                                && (t > ccj_of[oi] || (t > 120.0 && f.dx(&sp, i, k).abs() < 35.0))
                             {
                                 labels::COSTAL_CARTILAGE
                             } else {
@@ -476,31 +515,24 @@ pub fn run(
         }
     }
     // One RibInfo per (side, number); unnumbered rib objects each get their own.
-    let mut by_key: std::collections::BTreeMap<(Side, u8), Vec<usize>> = Default::default();
     for (m, side, nb, conf, reason) in &numbered {
-        match nb {
-            Some(nn) => by_key.entry((*side, *nn)).or_default().push(*m),
-            None => {
-                let o = &info[*m];
-                ribs_out.push(RibInfo {
-                    side: *side,
-                    number: None,
-                    label: labels::OTHER_BONE,
-                    voxel_count: o.count,
-                    centreline: o.centreline.iter().map(|p| p.1).collect(),
-                    bbox: o.bbox_lps,
-                    confidence: *conf,
-                    reason: reason.clone(),
-                });
-            }
+        if nb.is_none() {
+            let o = &info[*m];
+            ribs_out.push(RibInfo {
+                side: *side,
+                number: None,
+                label: labels::OTHER_BONE,
+                voxel_count: o.count,
+                centreline: o.centreline.iter().map(|p| p.1).collect(),
+                bbox: o.bbox_lps,
+                confidence: *conf,
+                reason: reason.clone(),
+            });
         }
     }
     let mut tagged: Vec<ics::TaggedRib> = Vec::new();
-    for ((side, nn), members) in &by_key {
+    for ((side, nn), members, cl, ccj) in &groups {
         let (_, _, _, conf, reason) = numbered.iter().find(|x| x.0 == members[0]).unwrap();
-        let mut cl: Vec<(f64, Vec3)> = members.iter().flat_map(|&m| info[m].centreline.clone()).collect();
-        cl.sort_by(|a, b| b.0.partial_cmp(&a.0).unwrap());
-        let cl = longest_run(&cl, 16.0);
         let mut bb = info[members[0]].bbox_lps;
         for &m in members {
             for a in 0..3 {
@@ -510,6 +542,13 @@ pub fn run(
         }
         let label = labels::rib(*side, *nn);
         tagged.push((*side, *nn, cl.clone()));
+        let junction = match ccj {
+            Some(j) => format!(
+                "; bony part ends at the costochondral junction, {j:.0} deg round the chest axis (calcified \
+                 cartilage in front of it is costal cartilage)"
+            ),
+            None => String::new(),
+        };
         ribs_out.push(RibInfo {
             side: *side,
             number: Some(*nn),
@@ -518,7 +557,7 @@ pub fn run(
             centreline: cl.iter().map(|p| p.1).collect(),
             bbox: bb,
             confidence: if lr_bad { conf * 0.4 } else { *conf },
-            reason: reason.clone(),
+            reason: format!("{reason}{junction}"),
         });
     }
     ribs_out.sort_by_key(|r| (r.side, r.number.unwrap_or(99)));
@@ -532,13 +571,13 @@ pub fn run(
     Ok(Segmentation { labels: labels_arr, report, qc })
 }
 
-/// The longest run of consecutive centreline points no more than `gap` mm apart: a stray fragment merged into a
-/// rib (a calcification at the same level) must not bend its centreline.
-fn longest_run(cl: &[(f64, Vec3)], gap: f64) -> Vec<(f64, Vec3)> {
+/// The longest run of consecutive centreline points (position by `pos`) no more than `gap` mm apart: a stray
+/// fragment merged into a rib (a calcification at the same level) must not bend its centreline.
+fn longest_run<T: Clone>(cl: &[T], pos: impl Fn(&T) -> Vec3, gap: f64) -> Vec<T> {
     let mut best = (0usize, 0usize);
     let mut start = 0;
     for n in 1..=cl.len() {
-        let brk = n == cl.len() || crate::volume::norm(ribs::sub(cl[n].1, cl[n - 1].1)) > gap;
+        let brk = n == cl.len() || crate::volume::norm(ribs::sub(pos(&cl[n]), pos(&cl[n - 1]))) > gap;
         if brk {
             if n - start > best.1 - best.0 {
                 best = (start, n);

@@ -64,6 +64,8 @@ pub struct RibParams {
     /// Ribs grow into the spine zone only this far behind the vertebral front (heads and necks, not the transverse
     /// processes behind them).
     pub rib_head_back: f64,
+    /// Ribs grow without the near-lung test this far in front of the vertebral front (negative: anterior), mm.
+    pub free_front: f64,
 }
 
 impl Default for RibParams {
@@ -76,6 +78,7 @@ impl Default for RibParams {
             seed_back: 70.0,
             core_half_width: 8.0,
             rib_head_back: 36.0,
+            free_front: -50.0,
         }
     }
 }
@@ -293,7 +296,10 @@ pub fn find_objects(cls: &[u8], f: &Frame, sp: &SpineTrace, p: &RibParams) -> Ob
             // compete with the ribs on equal terms.
             return c & NEAR == 0 || c & MEASURED == 0;
         }
-        c & NEAR != 0
+        // Far in front of the vertebrae (the cardiac notch, where the lingula leaves the anterior ribs 4-7 far from
+        // any lung) ribs grow on regardless of the lung: the scapulae never reach this far forward, and a rib cut
+        // there would lose its anterior bony part to an unseeded fragment.
+        c & NEAR != 0 || f.dp(sp, j, k) < p.free_front
     };
     let allowed_st = |q: usize, _: u16| {
         let c = cls[q];
@@ -386,6 +392,8 @@ pub struct ObjInfo {
     pub medial_z: f64,
     /// Centreline points with their angle (deg, 0 = posterior, 180 = anterior), ordered anterior to posterior.
     pub centreline: Vec<(f64, Vec3)>,
+    /// Per centreline point: [bone volume in its 3-degree bin (mm3), mean HU, fraction of voxels >= 900 HU (calcified cartilage)].
+    pub profile: Vec<[f64; 3]>,
     pub arc_mm: f64,
     pub kind: Kind,
     pub side: Side,
@@ -440,6 +448,8 @@ pub fn describe(
             // Angular bins of 3 degrees.
             let nb = 60;
             let mut bins = vec![(0usize, 0.0f64, 0.0f64, 0.0f64); nb + 1];
+            // Per bin: voxels at or above the trim, their summed HU, those at or above 900 HU.
+            let mut hstat = vec![(0usize, 0.0f64, 0usize); nb + 1];
             for &q in l {
                 let (i, j, k) = d.ijk(q as usize);
                 let dx = f.dx(sp, i, k);
@@ -456,6 +466,10 @@ pub fn describe(
                 }
                 let t = theta(f, sp, ax, i, j, k);
                 let b = ((t / 3.0) as usize).min(nb);
+                let h = &mut hstat[b];
+                h.0 += 1;
+                h.1 += hu[q as usize] as f64;
+                h.2 += (hu[q as usize] >= 900) as usize;
                 let e = &mut bins[b];
                 e.0 += 1;
                 e.1 += i as f64;
@@ -481,11 +495,14 @@ pub fn describe(
             }
             let medial_z = if mn > 0 { f.lps(0.0, 0.0, mz / mn as f64)[2] } else { f64::NAN };
             let mut cl: Vec<(f64, Vec3)> = Vec::new();
+            let mut profile: Vec<[f64; 3]> = Vec::new();
             for b in (0..=nb).rev() {
                 let e = bins[b];
                 if (e.0 as f64) * vox >= 8.0 {
                     let (i, j, k) = (e.1 / e.0 as f64, e.2 / e.0 as f64, e.3 / e.0 as f64);
                     cl.push(((b as f64 + 0.5) * 3.0, f.lps(i, j, k)));
+                    let h = hstat[b];
+                    profile.push([h.0 as f64 * vox, h.1 / h.0.max(1) as f64, h.2 as f64 / h.0.max(1) as f64]);
                 }
             }
             let arc: f64 = cl.windows(2).map(|w| crate::volume::norm(sub(w[1].1, w[0].1))).sum();
@@ -505,6 +522,7 @@ pub fn describe(
                 centroid_z: f.lps(0.0, 0.0, sz / c)[2],
                 medial_z,
                 centreline: cl,
+                profile,
                 arc_mm: arc,
                 kind: Kind::Other,
                 side: if mean_dx >= 0.0 { Side::Left } else { Side::Right },
@@ -666,6 +684,36 @@ pub fn candidates(objs: &[ObjInfo], side: Side, slope: f64, fov_dx_spine: f64) -
     merged
 }
 
+/// Angle (deg) of the costochondral junction on a rib's centreline, or `None` when no calcified cartilage is seen.
+///
+/// `cl` holds (angle, point, profile) ordered anterior to posterior (see [`ObjInfo::profile`]). Bony rib is cortex
+/// round fatty marrow, and barely any of its voxels reach 900 HU; calcified costal cartilage is dense granules, and a
+/// tenth to a third of its voxels do. Going forward from the lateral wall (angle >= 95 deg), the junction is the first
+/// point whose dense fraction exceeds the rib's own posterior level (`3 x` its median over 30-95 deg, plus 0.03, and
+/// at least 0.05) with one of the next two anterior points also over it; the junction lies half-way between that
+/// point and the bony one behind it. A rib without calcified cartilage (young patients, the phantom) is not cut.
+pub fn costochondral_junction(cl: &[(f64, Vec3, [f64; 3])]) -> Option<f64> {
+    let mut base: Vec<f64> = cl.iter().filter(|c| c.0 >= 30.0 && c.0 <= 95.0).map(|c| c.2[2]).collect();
+    if base.len() < 3 {
+        return None;
+    }
+    base.sort_by(|a, b| a.total_cmp(b));
+    let thr = (3.0 * base[base.len() / 2] + 0.03).max(0.05);
+    // Posterior to anterior: indices from the end.
+    let n = cl.len();
+    for r in 1..n {
+        let i = n - 1 - r; // point i, its posterior neighbour i + 1
+        if cl[i].0 < 95.0 || cl[i].2[2] < thr {
+            continue;
+        }
+        let next = (1..=2).filter_map(|s| i.checked_sub(s)).any(|a| cl[a].2[2] >= thr);
+        if next {
+            return Some(0.5 * (cl[i].0 + cl[i + 1].0));
+        }
+    }
+    None
+}
+
 /// How a side was numbered.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Anchor {
@@ -734,6 +782,36 @@ mod tests {
     }
 
     #[test]
+    fn costochondral_junction_is_where_calcified_cartilage_starts() {
+        // Bony from 30 to 120 deg (no dense voxels), calcified from 126 deg on; one dense outlier at 105 deg alone.
+        let mut cl: Vec<(f64, Vec3, [f64; 3])> = (10..=50)
+            .rev()
+            .map(|b| {
+                let t = b as f64 * 3.0;
+                let calc = if t >= 126.0 {
+                    0.2
+                } else if t == 105.0 {
+                    0.3
+                } else {
+                    0.0
+                };
+                (t, [0.0; 3], [300.0, 400.0, calc])
+            })
+            .collect();
+        assert_eq!(costochondral_junction(&cl), Some(124.5));
+        // No calcification: no cut.
+        for c in cl.iter_mut() {
+            c.2[2] = 0.0;
+        }
+        assert_eq!(costochondral_junction(&cl), None);
+        // Uniformly dense bone (the phantom's cortex, a high-dose scan): the rib's own level, no cut.
+        for c in cl.iter_mut() {
+            c.2[2] = 0.3;
+        }
+        assert_eq!(costochondral_junction(&cl), None);
+    }
+
+    #[test]
     fn level_is_head_height_when_the_rib_reaches_the_spine() {
         let o = ObjInfo {
             id: 1,
@@ -746,6 +824,7 @@ mod tests {
             centroid_z: -50.0,
             medial_z: -12.0,
             centreline: vec![(150.0, [0.0, 0.0, -100.0]), (90.0, [0.0, 0.0, -60.0]), (30.0, [0.0, 0.0, -20.0])],
+            profile: vec![[100.0, 500.0, 0.5]; 3],
             arc_mm: 100.0,
             kind: Kind::Rib,
             side: Side::Left,

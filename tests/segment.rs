@@ -50,6 +50,58 @@ fn count_labels(seg: &Segmentation) -> BTreeMap<u8, usize> {
     c
 }
 
+/// The vertebral level (continuous: disc n at n, counted from the top of the traced spine) and vertebra index that
+/// the vertebral cross-check gave each numbered rib's head, from its `reason`.
+fn vertebral_levels(seg: &Segmentation) -> BTreeMap<(Side, u8), (f64, i32)> {
+    let mut m = BTreeMap::new();
+    for r in &seg.report.ribs {
+        let (Some(n), Some(t)) = (r.number, r.reason.split("vertebral cross-check: head at level ").nth(1)) else {
+            continue;
+        };
+        let level = t.split(',').next().and_then(|x| x.parse().ok());
+        let v = t.split(", vertebra ").nth(1).and_then(|x| x.split(' ').next()).and_then(|x| x.parse().ok());
+        match (level, v) {
+            (Some(l), Some(v)) => m.insert((r.side, n), (l, v)),
+            _ => panic!("no vertebral level in {:?}", r.reason),
+        };
+    }
+    m
+}
+
+/// The vertebral cross-check ran, left and right rib k sit within half a level of each other, and (when
+/// `consecutive`) rib k+1 sits 0.5-1.6 levels below rib k with no disagreement reported at all: the tolerances of
+/// the check itself (a rib head's height is only known to a few mm, and ribs 1 and 10-12 articulate higher on their
+/// vertebra than ribs 2-9, so the vertebra index can differ by one at a level boundary).
+fn check_vertebral_levels(seg: &Segmentation, min_ribs: usize, consecutive: bool) {
+    let v = vertebral_levels(seg);
+    eprintln!("vertebral level and vertebra per rib head: {v:.2?}");
+    assert!(v.len() >= min_ribs, "only {} ribs have a vertebral level", v.len());
+    for n in 1..=12u8 {
+        if let (Some(l), Some(r)) = (v.get(&(Side::Left, n)), v.get(&(Side::Right, n))) {
+            assert!((l.0 - r.0).abs() <= 0.5, "rib {n}: left head at level {:.2}, right at {:.2}", l.0, r.0);
+        }
+    }
+    assert!(
+        !seg.report.warnings.iter().any(|w| w.contains("vertebral cross-check conflicts") && w.contains("right at")),
+        "left/right vertebral disagreement reported"
+    );
+    if consecutive {
+        for ((side, n), a) in &v {
+            if let Some(b) = v.get(&(*side, n + 1)) {
+                let d = b.0 - a.0;
+                assert!((0.5..=1.6).contains(&d), "{} ribs {n} and {}: {d:.2} levels apart", side.name(), n + 1);
+                assert!(b.1 == a.1 + 1 || b.1 == a.1 + 2 || b.1 == a.1, "vertebra {} then {}", a.1, b.1);
+            }
+        }
+        assert!(
+            !seg.report.warnings.iter().any(|w| w.contains("vertebral cross-check")),
+            "cross-check warning: {:?}",
+            seg.report.warnings
+        );
+        assert!(seg.report.ribs.iter().filter(|r| r.number.is_some()).all(|r| r.reason.ends_with("agrees")));
+    }
+}
+
 /// The checks every real chest series must pass. Returns the number of numbered ribs per side.
 fn check_rib_cage(vol: &Volume, seg: &Segmentation, min_per_side: usize) -> [usize; 2] {
     let g = &vol.geometry;
@@ -145,6 +197,8 @@ fn segment_chest_series_ribs_numbered_from_rib_1() {
     // The series runs from the neck to the 11th/12th ribs.
     let n = check_rib_cage(&vol, &seg, 11);
     assert!(n.iter().all(|&x| x <= 12));
+    // The vertebral cross-check agrees on this series: rib k+1 one vertebra below rib k, left and right alike.
+    check_vertebral_levels(&seg, 20, true);
     for r in seg.report.ribs.iter().filter(|r| r.number == Some(1)) {
         assert!(r.reason.contains("rib 1"), "reason: {}", r.reason);
         assert!(r.confidence >= 0.7);
@@ -229,6 +283,10 @@ fn segment_wholebody_series_has_twelve_ribs_a_side() {
     let seg = run(&vol, &SegmentConfig::default());
     let n = check_rib_cage(&vol, &seg, 12);
     assert_eq!(n, [12, 12], "the whole rib cage is in the field of view");
+    // Left/right agreement of the vertebral levels holds; the consecutive check does not here (low-dose, 5 mm thick
+    // slices: the upper thoracic discs are barely seen, and rib 12's head lies two disc levels below rib 11's), so
+    // the warnings and lowered confidence it gives are expected.
+    check_vertebral_levels(&seg, 22, false);
 }
 
 /// TotalSegmentator's labels resampled (nearest) onto our grid.
@@ -332,6 +390,8 @@ fn dist_to_polyline(p: [f64; 3], l: &[[f64; 3]]) -> f64 {
 fn phantom_scores(seed: u64) -> (f64, f64) {
     let ph = portplan::phantom::generate(&portplan::phantom::PhantomSpec { seed, ..Default::default() });
     let seg = run(&ph.volume, &SegmentConfig::default());
+    // The phantom's ribs are numbered right, so the vertebral cross-check must agree everywhere.
+    check_vertebral_levels(&seg, 24, true);
     let mut worst = (1.0f64, 0.0f64);
     for t in &ph.truth.ribs {
         let l = labels::rib(t.side, t.number);

@@ -2,8 +2,9 @@
 //!
 //! The stage runs classical image processing only (see the submodules): [`tissue`] (body, lungs, bone masks),
 //! [`spine`] (the vertebral column traced per slice), [`ribs`] (rib objects split from the spine, sternum, scapulae
-//! and clavicles, and numbered by their level along the spine with explicit anchors), [`ics`] (intercostal mid-curves
-//! and chest-wall regions) and [`qc`] (the quick-look picture). It does no file I/O: the pipeline runner writes
+//! and clavicles, and numbered by their level along the spine with explicit anchors), [`levels`] (intervertebral discs
+//! along the spine, for an independent cross-check of the rib numbers that warns and lowers the confidence but never
+//! renumbers), [`ics`] (intercostal mid-curves and chest-wall regions) and [`qc`] (the quick-look picture). It does no file I/O: the pipeline runner writes
 //! `labels.nii.gz`, `ribs.json` and `qc.png` from the returned [`Segmentation`].
 //!
 //! Deliberately not done: organs other than the lungs, per-vertebra labels, oblique (non axis-aligned) grids.
@@ -88,6 +89,7 @@ pub struct Segmentation {
 }
 
 pub mod ics;
+pub mod levels;
 pub mod morph;
 pub mod qc;
 pub mod ribs;
@@ -236,6 +238,8 @@ pub fn run(
         (a.min(b), a.max(b))
     };
     let mut numbered: Vec<(usize, Side, Option<u8>, f64, String)> = Vec::new();
+    // Head height (LPS z, mm) of each numbered rib that reaches the spine.
+    let mut heads: Vec<(Side, u8, f64)> = Vec::new();
     #[allow(clippy::type_complexity)]
     let mut side_levels: Vec<(Side, Vec<(u8, f64)>, f64)> = Vec::new();
     let all_cands: Vec<Vec<ribs::Cand>> =
@@ -348,6 +352,9 @@ pub fn run(
             let nb = if valid { Some(number as u8) } else { None };
             if let Some(nn) = nb {
                 lv.push((nn, c.level));
+                if c.reaches_spine {
+                    heads.push((side, nn, c.level));
+                }
             }
             for &m in &c.members {
                 numbered.push((m, side, nb, conf, reason.clone()));
@@ -377,6 +384,11 @@ pub fn run(
             }
         }
     }
+    // The discs are looked for where the rib heads are (+-40 mm): the spacing of the thoracic discs, not the
+    // taller lumbar or shorter cervical ones, sets the suppression and gap-filling distances.
+    let zr = heads.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, h| (a.0.min(h.2), a.1.max(h.2)));
+    let vlevels = if heads.is_empty() { None } else { levels::find(hu, &f, &sp, (zr.0 - 40.0, zr.1 + 40.0), dbg) };
+    let vcheck = vertebral_cross_check(vlevels.as_ref(), &heads, &mut warnings);
     progress.inc(1);
 
     // Numbered ribs: members, centreline (merged fragments, the longest connected run) and the costochondral
@@ -549,6 +561,10 @@ pub fn run(
             ),
             None => String::new(),
         };
+        let (vnote, vfactor) = vcheck
+            .get(&(*side, *nn))
+            .cloned()
+            .unwrap_or_else(|| ("; vertebral cross-check: head not at the spine, not checked".to_string(), 1.0));
         ribs_out.push(RibInfo {
             side: *side,
             number: Some(*nn),
@@ -556,8 +572,8 @@ pub fn run(
             voxel_count: counts.get(&label).copied().unwrap_or(0),
             centreline: cl.iter().map(|p| p.1).collect(),
             bbox: bb,
-            confidence: if lr_bad { conf * 0.4 } else { *conf },
-            reason: format!("{reason}{junction}"),
+            confidence: if lr_bad { conf * 0.4 } else { *conf } * vfactor,
+            reason: format!("{reason}{junction}{vnote}"),
         });
     }
     ribs_out.sort_by_key(|r| (r.side, r.number.unwrap_or(99)));
@@ -569,6 +585,87 @@ pub fn run(
     tick("qc::render");
     progress.inc(1);
     Ok(Segmentation { labels: labels_arr, report, qc })
+}
+
+/// Cross-check the rib numbers against the vertebral levels found along the spine (see [`levels`]): consecutive
+/// rib numbers on a side must have their heads one vertebra apart (0.5-1.6 levels), and left and right rib k within
+/// half a level of each other. Returns, per (side, number), the text for its `reason` and a confidence factor (0.6
+/// for every rib of a side where the check disagrees); disagreements are also warnings. Numbers are never changed.
+fn vertebral_cross_check(
+    lv: Option<&levels::Levels>,
+    heads: &[(Side, u8, f64)],
+    warnings: &mut Vec<String>,
+) -> std::collections::BTreeMap<(Side, u8), (String, f64)> {
+    let mut out = std::collections::BTreeMap::new();
+    let Some(lv) = lv else {
+        if !heads.is_empty() {
+            warnings.push(
+                "vertebral cross-check not done: no regular pattern of intervertebral discs found along the spine"
+                    .to_string(),
+            );
+        }
+        for &(side, n, _) in heads {
+            out.insert((side, n), ("; vertebral cross-check: not done (no disc pattern along the spine)".into(), 1.0));
+        }
+        return out;
+    };
+    let at: std::collections::BTreeMap<(Side, u8), Option<f64>> =
+        heads.iter().map(|&(s, n, z)| ((s, n), lv.coord(z))).collect();
+    let mut issues: Vec<(Vec<Side>, String)> = Vec::new();
+    for side in Side::BOTH {
+        for n in 1..12u8 {
+            if let (Some(Some(a)), Some(Some(b))) = (at.get(&(side, n)), at.get(&(side, n + 1))) {
+                let d = b - a;
+                if !(0.5..=1.6).contains(&d) {
+                    issues.push((
+                        vec![side],
+                        format!(
+                            "{} ribs {n} and {}: heads {d:.1} vertebral levels apart (vertebrae {} and {} from the top \
+                             of the traced spine), 1 expected",
+                            side.name(),
+                            n + 1,
+                            levels::vertebra_of(*a),
+                            levels::vertebra_of(*b)
+                        ),
+                    ));
+                }
+            }
+        }
+    }
+    for n in 1..=12u8 {
+        if let (Some(Some(l)), Some(Some(r))) = (at.get(&(Side::Left, n)), at.get(&(Side::Right, n))) {
+            if (l - r).abs() > 0.5 {
+                issues.push((
+                    Side::BOTH.to_vec(),
+                    format!(
+                        "rib {n}: left head at vertebral level {l:.1} (vertebra {}), right at {r:.1} (vertebra {})",
+                        levels::vertebra_of(*l),
+                        levels::vertebra_of(*r)
+                    ),
+                ));
+            }
+        }
+    }
+    for (_, msg) in &issues {
+        warnings.push(format!("vertebral cross-check conflicts with the rib numbers: {msg} (numbers not changed)"));
+    }
+    let n_inferred = lv.filled.iter().filter(|&&f| f).count();
+    for (&(side, n), c) in &at {
+        let bad: Vec<&str> = issues.iter().filter(|(s, _)| s.contains(&side)).map(|(_, m)| m.as_str()).collect();
+        let text = match c {
+            None => "; vertebral cross-check: head outside the discs found, not checked".to_string(),
+            Some(c) => format!(
+                "; vertebral cross-check: head at level {c:.2}, vertebra {} from the top of the traced spine ({} \
+                 discs, {n_inferred} inferred, {:.0} mm apart): {}",
+                levels::vertebra_of(*c),
+                lv.disc_z.len(),
+                lv.spacing,
+                if bad.is_empty() { "agrees".to_string() } else { format!("CONFLICTS ({})", bad.join("; ")) }
+            ),
+        };
+        out.insert((side, n), (text, if bad.is_empty() { 1.0 } else { 0.6 }));
+    }
+    out
 }
 
 /// The longest run of consecutive centreline points (position by `pos`) no more than `gap` mm apart: a stray

@@ -2,7 +2,10 @@
 //! band), grow the seeds (and a sternum seed) through the bone by competing breadth-first fronts so that ribs joined
 //! by cartilage or touching the vertebrae are split where the fronts meet, then grow ribs and spine into the spine
 //! zone to recover rib necks and heads. Objects are described by a centreline (centroids of angular bins around the
-//! chest axis), kept as ribs when long and thin, and numbered per side by their level along the spine.
+//! chest axis), kept as ribs when long and thin, and numbered per side by their level along the spine. Far in front
+//! of the vertebrae ribs grow without the near-lung test (the cardiac notch), and a rib's bony part ends at its
+//! costochondral junction ([`costochondral_junction`]: where calcified cartilage starts); what lies beyond is
+//! costal cartilage.
 //!
 //! Numbering (see [`number_side`]): ribs are sorted by a level key (the height the rib would have at the spine,
 //! `z + s * theta`, with the rib slope `s` measured on the scan), gaps larger than 1.6 rib spacings count as missing

@@ -392,6 +392,10 @@ fn phantom_scores(seed: u64) -> (f64, f64) {
     let seg = run(&ph.volume, &SegmentConfig::default());
     // The phantom's ribs are numbered right, so the vertebral cross-check must agree everywhere.
     check_vertebral_levels(&seg, 24, true);
+    // Truth: rib k articulates with its own vertebra, so vertebra index minus rib number is one constant.
+    let offsets: std::collections::BTreeSet<i32> =
+        vertebral_levels(&seg).iter().map(|((_, n), (_, v))| v - *n as i32).collect();
+    assert_eq!(offsets.len(), 1, "seed {seed}: vertebra - rib number varies: {offsets:?}");
     let mut worst = (1.0f64, 0.0f64);
     for t in &ph.truth.ribs {
         let l = labels::rib(t.side, t.number);

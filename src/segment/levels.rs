@@ -116,24 +116,29 @@ pub fn find(hu: &[i16], f: &Frame, sp: &SpineTrace, zr: (f64, f64), debug: bool)
 ///
 /// On the real series the disc levels stand out as excursions above the body's own level (sclerotic end plates on
 /// either side of a thin or calcified disc, blurred together by thick slices), while the cancellous bodies between
-/// are flat, so the disc signal is the positive part of `det` averaged over +-2.5 mm. The spacing is the lag (14-34
-/// mm) that maximises the profile's autocorrelation; discs are the strongest maxima (>= 20 HU), each suppressing
-/// +-0.6 spacings; a gap of 1.6 spacings or more gets evenly spaced inferred discs.
+/// are flat, so the disc signal is the positive part of `det` averaged over +-2.5 mm (triangular weights). The
+/// spacing is the lag (14-34 mm) that maximises the profile's autocorrelation; discs are the strongest maxima (>= 20
+/// HU), each suppressing +-0.6 spacings; a gap of 1.6 spacings or more gets evenly spaced inferred discs. (The
+/// phantom's discs are plain dips between uniform bodies: there the maxima are the body centres, half a level off,
+/// which the cross-check does not mind: it compares level differences.)
 pub fn discs_from_profile(z: &[f64], det: &[f64], dz: f64) -> Option<Levels> {
     let n = z.len();
     let h = (2.5 / dz).round() as usize;
+    // Triangular weights, so that a flat-topped excursion peaks at its centre.
     let e: Vec<f64> = (0..n)
         .map(|k| {
-            let v: Vec<f64> = det[k.saturating_sub(h)..(k + h + 1).min(n)]
-                .iter()
-                .filter(|x| x.is_finite())
-                .map(|x| x.max(0.0))
-                .collect();
-            if v.is_empty() || !det[k].is_finite() {
-                f64::NAN
-            } else {
-                v.iter().sum::<f64>() / v.len() as f64
+            if !det[k].is_finite() {
+                return f64::NAN;
             }
+            let (mut s, mut w) = (0.0, 0.0);
+            for q in k.saturating_sub(h)..(k + h + 1).min(n) {
+                if det[q].is_finite() {
+                    let wq = (h + 1 - q.abs_diff(k)) as f64;
+                    s += wq * det[q].max(0.0);
+                    w += wq;
+                }
+            }
+            s / w
         })
         .collect();
     // Spacing from the autocorrelation of the detrended profile.

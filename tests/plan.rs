@@ -275,27 +275,30 @@ fn chest_series_plan_through_the_binary() {
         if p.feasible {
             assert_eq!(p.rank, Some(k + 1));
         } else {
-            assert!(p.violated.as_ref().is_some_and(|v| v.contains("violated")), "{:?}", p.violated);
+            // Either the optimiser found no feasible start (the constraint is named), or its solution failed the
+            // independent verification (the failed check is named).
+            let checks = ["ik_within_limits", "fk_reaches", "joint_values", "deflection", "parry3d", "brute_force"];
+            let named = |v: &String| {
+                v.contains("violated")
+                    || (v.contains("independent verification") && checks.iter().any(|c| v.contains(c)))
+                    || v.contains("above_table")
+                    || v.contains("unit_quaternions")
+            };
+            assert!(p.violated.as_ref().is_some_and(named), "{:?}", p.violated);
             assert!(p.rank.is_none() && p.overall_index.is_none());
         }
     }
-    match plan.best {
-        Some(b) => {
-            assert!(plan.verification.as_ref().unwrap().passed);
-            let s = plan.pairs[b].solution.as_ref().unwrap();
-            for port in &s.ports {
-                // Left hemithorax: x > the sternum's x; u within [0, 1] runs from the sternal border to the MAL.
-                assert!(port.position_mm[0] > 0.0 && (0.0..=1.0).contains(&port.u));
-            }
-        }
-        None => {
-            println!(
-                "no feasible pair on the chest series: {:?}",
-                plan.pairs.iter().map(|p| &p.violated).collect::<Vec<_>>()
-            );
-            assert!(plan.verification.is_none());
-            assert!(plan.warnings.iter().any(|w| w.contains("no candidate pair")));
-        }
+    // Since session 2 (per-arm jaw direction, the holder travelling with the insertion, the 3-D skin field) the
+    // chest series has verified feasible pairs: losing them is a regression.
+    let b = plan.best.unwrap_or_else(|| {
+        panic!("no feasible pair: {:?}", plan.pairs.iter().map(|p| &p.violated).collect::<Vec<_>>())
+    });
+    assert!(plan.verification.as_ref().unwrap().passed);
+    assert!(plan.pairs.iter().filter(|p| p.feasible).count() >= 3, "fewer than 3 feasible pairs");
+    let s = plan.pairs[b].solution.as_ref().unwrap();
+    for port in &s.ports {
+        // Left hemithorax: x > the sternum's x; u within [0, 1] runs from the sternal border to the MAL.
+        assert!(port.position_mm[0] > 0.0 && (0.0..=1.0).contains(&port.u));
     }
 }
 

@@ -758,3 +758,48 @@ fn classify(info: &mut [ribs::ObjInfo], objs: &ribs::Objects, vox: f64) {
         };
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn discs() -> levels::Levels {
+        // Discs every 20 mm from z = 0 down.
+        levels::Levels { disc_z: (0..14).map(|n| -20.0 * n as f64).collect(), filled: vec![false; 14], spacing: 20.0 }
+    }
+
+    #[test]
+    fn vertebral_cross_check_agrees_on_consistent_heads_and_flags_what_conflicts() {
+        // Rib k's head a little below disc k, both sides alike: agrees, confidence kept, no warning.
+        let heads: Vec<(Side, u8, f64)> =
+            Side::BOTH.iter().flat_map(|&s| (1..=12u8).map(move |k| (s, k, -20.0 * k as f64 - 3.0))).collect();
+        let mut w = Vec::new();
+        let out = vertebral_cross_check(Some(&discs()), &heads, &mut w);
+        assert!(w.is_empty(), "{w:?}");
+        assert_eq!(out.len(), 24);
+        for (text, f) in out.values() {
+            assert!(text.ends_with("agrees") && *f == 1.0, "{text}");
+        }
+        assert!(out[&(Side::Left, 5)].0.contains("vertebra 5 from the top"));
+
+        // Left ribs 7-12 one level lower (a rib missed above them, or an extra vertebra): the left side conflicts at
+        // ribs 6/7, the right is fine except for the left/right comparison of ribs 7-12.
+        let shifted: Vec<(Side, u8, f64)> = heads
+            .iter()
+            .map(|&(s, k, z)| if s == Side::Left && k >= 7 { (s, k, z - 20.0) } else { (s, k, z) })
+            .collect();
+        let mut w = Vec::new();
+        let out = vertebral_cross_check(Some(&discs()), &shifted, &mut w);
+        assert!(w.iter().any(|m| m.contains("left ribs 6 and 7: heads 2.0 vertebral levels apart")), "{w:?}");
+        assert!(w.iter().any(|m| m.contains("rib 7: left head at vertebral level 8.2")), "{w:?}");
+        assert!(w.iter().all(|m| m.contains("numbers not changed")));
+        assert_eq!(out[&(Side::Left, 3)].1, 0.6);
+        assert!(out[&(Side::Left, 9)].0.contains("CONFLICTS"));
+
+        // No disc pattern: a warning, nothing checked, confidence kept.
+        let mut w = Vec::new();
+        let out = vertebral_cross_check(None, &heads, &mut w);
+        assert_eq!(w.len(), 1);
+        assert!(out.values().all(|(t, f)| t.contains("not done") && *f == 1.0));
+    }
+}

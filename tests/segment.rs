@@ -4,7 +4,10 @@
 //! What is checked on the real series cannot be an exact answer (there is no hand-drawn truth): the numbering must
 //! start at rib 1, be unique and monotonic, left rib k must sit at the level of right rib k, the scapulae and
 //! clavicles must be found as their own objects (so they were not swallowed by a rib), and no rib may cross the
-//! midline or be the size of a scapula. On the abdominal slab, TotalSegmentator's labels are the reference.
+//! midline or be the size of a scapula. On the chest series the anterior bony ribs must reach their costochondral
+//! junctions in front of the anterior axillary line with the calcified cartilage labelled as cartilage, and the
+//! vertebral cross-check must agree (on the whole-body series only its left/right part is asserted). On the
+//! abdominal slab, TotalSegmentator's labels are the reference.
 
 mod common;
 

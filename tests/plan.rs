@@ -181,13 +181,14 @@ fn perturbing_the_optimum_never_improves_it_while_feasible() {
             x[o..o + 4].copy_from_slice(&[q.w, q.i, q.j, q.k]);
         }
         let v = scene.evaluate(&x, &mut work);
-        if cabg::hard_feasibility(&v, &x, 0.0).0 {
+        // Feasible for the problem the optimiser solves: its smoothed constraints (log-sum-exp aggregates, which
+        // lie above the hard maxima by up to tau ln N, so their boundary is slightly inside the hard one; a probe
+        // into that gap may improve the objective and is not a failure to optimise) and the hard ones.
+        let smooth_ok = v.ineq.iter().all(|h| *h <= cfg.tol_feasibility);
+        if smooth_ok && cabg::hard_feasibility(&v, &x, 0.0).0 {
             feasible_probes += 1;
-            // Within the SQP's stationarity tolerance (1e-4, relative): no probe gains more than 1e-4 |f|. (The
-            // clearance term is a minimum over primitive pairs, so the optimum can sit on a kink where the
-            // finite-difference SQP stops; a gain beyond the tolerance would be a real failure to optimise.)
-            let allowed = 1e-4 * f0.abs().max(1.0);
-            assert!(v.f >= f0 - allowed, "probe {k} (scale {scale}) improves: {} < {f0}", v.f);
+            // Within the SQP's tolerances (stationarity 1e-4 relative): no probe gains more than 1e-5.
+            assert!(v.f >= f0 - 1e-5, "probe {k} (scale {scale}) improves: {} < {f0}", v.f);
         }
     }
     assert!(feasible_probes > 20, "only {feasible_probes} feasible probes");

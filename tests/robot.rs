@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use nalgebra::{DMatrix, Matrix3, Point3, Rotation3, SMatrix, Translation3, Unit, UnitQuaternion, Vector3};
 use portplan::robot::collision::{
     capsule_capsule, capsule_sphere, clearance, distance_to_mesh, distance_to_points, min_distance, min_distance_parry,
-    PosedGeometry, WorldCapsule, WorldSphere,
+    soft_min_distance, PosedGeometry, WorldCapsule, WorldSphere,
 };
 use portplan::robot::dh::{Chain, Jacobian, JointVector, Pose};
 use portplan::robot::ik::{self, IkError, IkTarget};
@@ -507,6 +507,58 @@ mod robot {
         }
         let dp = distance_to_points(&g, &pts);
         assert!(dp >= dm - 1e-9 && dp - dm < 0.5, "{dp} {dm}");
+    }
+
+    #[test]
+    fn soft_min_distance_is_within_tau_ln_n_below_the_hard_minimum() {
+        let m = load("azimian_davinci.toml");
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        let n_pairs = ((m.collision.capsules.len() + m.collision.spheres.len()) as f64).powi(2);
+        for _ in 0..200 {
+            let q = JointVector::from_column_slice(&[
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-0.9..0.9),
+                rng.random_range(0.0..200.0),
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+            ]);
+            let a = PosedGeometry::pose(&m, &Pose::identity(), &q);
+            let port = Pose::from_parts(
+                Translation3::new(rng.random_range(-300.0..300.0), rng.random_range(-300.0..300.0), 0.0),
+                Rotation3::from_euler_angles(0.0, 0.0, rng.random_range(-PI..PI)),
+            );
+            let b = PosedGeometry::pose(&m, &port, &q);
+            let hard = min_distance(&a, &b);
+            for tau in [0.1, 0.5, 5.0] {
+                let (soft, h) = soft_min_distance(&a, &b, tau);
+                assert_eq!(h, hard);
+                assert!(soft <= hard + 1e-12 && soft >= hard - tau * n_pairs.ln() - 1e-9, "{soft} {hard} {tau}");
+            }
+        }
+    }
+
+    #[test]
+    fn instrument_holder_travels_with_the_insertion() {
+        // The holder's near end sits 416.2 mm behind the wrist-pitch axis (FK), so 416.2 - q3 behind the RCM.
+        let m = load("azimian_davinci.toml");
+        let holder = m.collision.capsules.iter().position(|c| c.name == "instrument holder").unwrap();
+        for q3 in [0.0, 80.0, 224.0] {
+            let q = JointVector::from_column_slice(&[0.3, -0.4, q3, 0.0, 0.0, 0.0, 0.0]);
+            let g = PosedGeometry::pose(&m, &Pose::identity(), &q);
+            let c = &g.capsules()[holder];
+            let shaft = m.collision_frame(portplan::robot::model::CollisionFrame::Shaft, &q).column(2).into_owned();
+            // Depth along the shaft (negative = behind the RCM) and distance off the shaft line.
+            let depth = c.a.coords.dot(&shaft);
+            let off = (c.a.coords - shaft * depth).norm();
+            assert!((depth - (q3 - 416.2)).abs() < 1e-9 && off < 1e-9, "q3 {q3}: depth {depth}, off {off}");
+            // The wrist-pitch point from the kinematic chain is 416.2 mm in front of the holder.
+            let chain = m.chain();
+            let wrist = chain.tip(&JointVector::from_column_slice(&[0.3, -0.4, q3, 0.0, 0.0, 0.0, 0.0]));
+            let tip_depth = wrist.translation.vector.dot(&shaft);
+            assert!(tip_depth > depth + 416.2 - 1e-6, "tip {tip_depth} vs holder {depth}");
+        }
     }
 
     #[test]

@@ -581,7 +581,13 @@ impl<'a> PairScene<'a> {
             };
             for (a, e) in [(0usize, &er), (1usize, &el)] {
                 if e.solved {
-                    lim[a].push(-e.limits.worst_margin_normalised);
+                    // Every joint's margin enters the smooth maximum (not only the worst one per target, whose
+                    // switching from joint to joint would kink the constraint).
+                    let q = &e.q;
+                    for (j, joint) in p.model.joints.iter().enumerate() {
+                        let range = (joint.max - joint.min).max(1e-12);
+                        lim[a].push(-((q[j] - joint.min).min(joint.max - q[j]) / range));
+                    }
                     defl[a].push(e.deflection_rad - p.omega);
                     fp[a] += e.kfp.min(KAPPA_CAP);
                     fo[a] += e.kfo.min(KAPPA_CAP);
@@ -601,7 +607,8 @@ impl<'a> PairScene<'a> {
                 }
             }
             if er.solved && el.solved {
-                let d = collision::min_distance(&gr, &gl);
+                // Smooth over the primitive pairs (at most the hard minimum: conservative for the constraint).
+                let (d, _) = collision::soft_min_distance(&gr, &gl, cfg.smooth_mm);
                 let m = manipulation_angle(&er.shaft, &el.shaft);
                 tw.distance_mm = d;
                 tw.manipulation_rad = m;
@@ -1067,19 +1074,55 @@ pub fn plan(anatomy: &Anatomy, robot: &RobotInput, cfg: &PlanConfig, procedure: 
     // distances, parry3d arm-arm distances, IK re-solved): the optimiser's fast constraint models are approximations
     // (a 3-D distance to the skin rings, capsule axes sampled), and a plan that violates a constraint is never
     // reported as feasible.
-    let checks: Vec<Option<Verification>> = pairs
+    // Each pair's feasible starts are verified best first; the first that passes is the pair's solution. A pair
+    // none of whose starts passes is infeasible, with the best start's failed checks (values and limits).
+    let tol = cfg.tol_feasibility;
+    let checked: Vec<Option<(Option<Solution>, Verification)>> = pairs
         .par_iter()
-        .map(|p| if p.feasible { p.solution.as_ref().map(|s| verify(&problem, s)) } else { None })
+        .enumerate()
+        .map(|(pi, p)| {
+            if !p.feasible {
+                return None;
+            }
+            let mut order: Vec<&Restart> = p.restarts.iter().filter(|r| r.feasible).collect();
+            order.sort_by(|a, b| a.objective.total_cmp(&b.objective));
+            let mut first_failure = None;
+            for (k, r) in order.iter().enumerate() {
+                let sol = if k == 0 { p.solution.clone() } else { Some(solution(&scenes[pi], &r.x, tol)) };
+                let v = verify(&problem, sol.as_ref()?);
+                if v.passed {
+                    return Some((if k == 0 { None } else { sol }, v));
+                }
+                first_failure.get_or_insert((None, v));
+            }
+            first_failure
+        })
         .collect();
-    for (p, v) in pairs.iter_mut().zip(&checks) {
-        if let Some(v) = v.as_ref().filter(|v| !v.passed) {
-            let failed: Vec<String> =
-                v.checks.iter().filter(|c| !c.passed).map(|c| format!("{}: {}", c.name, c.detail)).collect();
-            p.feasible = false;
-            p.violated =
-                Some(format!("the optimiser's solution failed the independent verification ({})", failed.join("; ")));
-        }
-    }
+    let checks: Vec<Option<Verification>> = pairs
+        .iter_mut()
+        .zip(checked)
+        .map(|(p, c)| {
+            let (replacement, v) = c?;
+            if let Some(sol) = replacement {
+                p.solution = Some(sol);
+            }
+            if !v.passed {
+                let failed: Vec<String> = v
+                    .checks
+                    .iter()
+                    .filter(|c| !c.passed)
+                    .map(|c| format!("{}: worst {:.3} against {:.3}, {}", c.name, c.worst, c.limit, c.detail))
+                    .collect();
+                p.feasible = false;
+                p.violated = Some(format!(
+                    "none of its {} feasible start(s) passed the independent verification; the best failed {}",
+                    p.n_feasible_starts,
+                    failed.join("; ")
+                ));
+            }
+            Some(v)
+        })
+        .collect();
     let mut verified: Vec<((u8, u8), Verification)> =
         pairs.iter().zip(checks).filter_map(|(p, v)| v.map(|v| ((p.right_ics, p.left_ics), v))).collect();
     // Rank: feasible pairs by objective, then infeasible ones by violation (stable order otherwise).

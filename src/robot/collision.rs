@@ -184,6 +184,41 @@ pub fn min_distance(x: &PosedGeometry, y: &PosedGeometry) -> f64 {
     d
 }
 
+/// Smooth minimum distance between two arms: `-tau ln sum_ij exp(-d_ij / tau)` over every primitive pair, and the
+/// hard minimum. The smooth value is at most the hard one and at least `hard - tau ln(pairs)`; unlike the hard minimum
+/// it does not kink where the closest pair changes, which an optimiser with finite-difference gradients needs.
+pub fn soft_min_distance(x: &PosedGeometry, y: &PosedGeometry, tau: f64) -> (f64, f64) {
+    let mut ds = [0.0f64; (MAX_CAPSULES + MAX_SPHERES) * (MAX_CAPSULES + MAX_SPHERES)];
+    let mut n = 0;
+    for a in x.capsules() {
+        for b in y.capsules() {
+            ds[n] = capsule_capsule(a, b);
+            n += 1;
+        }
+        for s in y.spheres() {
+            ds[n] = capsule_sphere(a, s);
+            n += 1;
+        }
+    }
+    for s in x.spheres() {
+        for b in y.capsules() {
+            ds[n] = capsule_sphere(b, s);
+            n += 1;
+        }
+        for t in y.spheres() {
+            ds[n] = sphere_sphere(s, t);
+            n += 1;
+        }
+    }
+    let ds = &ds[..n];
+    let hard = ds.iter().copied().fold(f64::INFINITY, f64::min);
+    if !hard.is_finite() {
+        return (hard, hard);
+    }
+    let sum: f64 = ds.iter().map(|d| (-(d - hard) / tau).exp()).sum();
+    (hard - tau * sum.ln(), hard)
+}
+
 /// Eq. 9: clearance `C = inf_k d_min(k)` over per-target minimum distances.
 pub fn clearance(dmins: &[f64]) -> f64 {
     dmins.iter().copied().fold(f64::INFINITY, f64::min)

@@ -26,10 +26,12 @@
 //! Constraints `h <= 0` (each target-wise family aggregated by a smooth maximum, log-sum-exp with temperature
 //! `tau`, `LSE >= max`, so a point feasible for the optimiser is feasible for the hard maximum; the bias is at most
 //! `tau ln N`):
-//! 0-1. joint limits, per arm: `LSE_k(-m_k)` with `m_k` the worst joint margin at target k divided by that joint's
-//!    range (eq. 17); when the target lies beyond the instrument's reach, `(distance - reach) / insertion range`;
+//! 0-1. joint limits, per arm: `LSE_{k,j}(-m_kj)` with `m_kj` joint j's margin at target k divided by its range
+//!    (eq. 17; every joint enters, so the aggregate does not kink where the worst joint changes); when the target
+//!    lies beyond the instrument's reach, `(distance - reach) / insertion range`;
 //! 2-3. deflection, per arm: `LSE_k(delta_k - Omega)`, rad (eq. 18);
-//! 4. inter-arm clearance: `LSE_k(C_min - d_k)`, mm;
+//! 4. inter-arm clearance: `LSE_k(C_min - d_k)`, mm, with `d_k` the smooth minimum over primitive pairs
+//!    ([`collision::soft_min_distance`], at most the hard one) of the two arms' distance at target k;
 //! 5-6. body, per arm: `LSE(body_margin + body_buffer - (radial skin clearance - radius))` over points sampled along
 //!    every capsule axis and every sphere centre, all targets, mm (samples outside the scanned z range are counted,
 //!    not constrained);

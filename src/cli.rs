@@ -7,7 +7,7 @@ use clap::{Parser, Subcommand};
 
 use crate::ingest::{self, IngestConfig};
 use crate::pipeline::{self, FitOptions, ReportConfig, Runner, Verbosity};
-use crate::procedure::Procedure;
+use crate::procedure::{Procedure, ProcedureKind};
 
 /// CT-based port placement and arm set-up planning for robot-assisted surgery.
 #[derive(Debug, Parser)]
@@ -259,9 +259,15 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Plan { stage, procedure: p, targets } => {
             let proc_ = procedure(p)?;
-            runner(stage, cli.quiet)
-                .plan(&stage.dir, &ingest_config(stage), &proc_, &FitOptions { targets: targets.clone() })
-                .with_context(|| format!("plan of {} failed", stage.dir.display()))?;
+            let r = runner(stage, cli.quiet);
+            let opts = FitOptions { targets: targets.clone() };
+            match proc_.kind {
+                ProcedureKind::Abdominal => {
+                    r.plan_abdominal(&stage.dir, &ingest_config(stage), &proc_, &opts).map(|_| ())
+                }
+                ProcedureKind::Cabg => r.plan(&stage.dir, &ingest_config(stage), &proc_, &opts).map(|_| ()),
+            }
+            .with_context(|| format!("plan of {} failed", stage.dir.display()))?;
             Ok(())
         }
         Command::Report { stage, procedure: p, targets, report } => {

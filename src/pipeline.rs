@@ -712,6 +712,73 @@ impl Runner {
     }
 }
 
+/// Every stage up to the abdominal plan.
+pub type AbdominalPlanStages =
+    (Stage<IngestArtifact>, Stage<SegmentArtifact>, Stage<Anatomy>, Stage<plan::abdominal::AbdominalPlan>);
+
+impl Runner {
+    /// Run (or reuse) the abdominal plan (Song et al.: NSGA-II over the passive joints), computing fit first if
+    /// needed; writes `OUT/plan/plan.json` (the Pareto front, the chosen set-up, Schemes I-III) and `ports.mrk.json`.
+    pub fn plan_abdominal(
+        &self,
+        dir: &Path,
+        ingest_cfg: &IngestConfig,
+        procedure: &Procedure,
+        options: &FitOptions,
+    ) -> Result<AbdominalPlanStages> {
+        let (ing, seg, fit) = self.fit(dir, ingest_cfg, procedure, options)?;
+        let cfg = plan::abdominal::AbdominalConfig::from_procedure(procedure)?;
+        let base = procedure.base_dir.clone().unwrap_or_else(|| PathBuf::from("."));
+        let robot = cfg.load_robot(&base)?;
+        let key_cfg = serde_json::json!({ "config": cfg, "procedure": procedure.name, "robot": format!("{robot:?}") });
+        let key = stage_key("plan", plan::PLAN_FORMAT_VERSION, &key_cfg, std::slice::from_ref(&fit.manifest.key));
+        if let Some(s) = self.load_cached("plan", plan::PLAN_FORMAT_VERSION, &key, |d| {
+            Ok(serde_json::from_slice::<plan::abdominal::AbdominalPlan>(&fs::read(d.join("plan.json"))?)?)
+        }) {
+            return Ok((ing, seg, fit, s));
+        }
+        let model = fit.value.abdomen.as_ref().context("the fit stage built no abdominal model")?;
+        let t0 = Instant::now();
+        let result = plan::abdominal::plan(model, &robot, &cfg)?;
+        let mut w = StageWriter::create(&self.out, "plan")?;
+        w.write("plan.json", &serde_json::to_vec_pretty(&result)?)?;
+        w.write(
+            "ports.mrk.json",
+            &serde_json::to_vec_pretty(&fit::markups::to_markups(&plan::abdominal::port_markups(&result)))?,
+        )?;
+        let mut timings = BTreeMap::new();
+        timings.insert("nsga2".into(), result.nsga2_seconds);
+        timings.insert("total".into(), t0.elapsed().as_secs_f64());
+        let manifest = w.commit(Manifest {
+            stage: "plan".into(),
+            format_version: plan::PLAN_FORMAT_VERSION,
+            tool_version: TOOL_VERSION.into(),
+            key,
+            upstream_keys: vec![fit.manifest.key.clone()],
+            config: key_cfg,
+            files: vec![],
+            timings_s: timings,
+            warnings: result.warnings.clone(),
+            metadata: serde_json::json!({
+                "front": result.front.len(),
+                "hypervolume": result.hypervolume,
+                "chosen": result.chosen.name,
+                "chosen_feasible": result.chosen.feasible,
+            }),
+        })?;
+        for wmsg in &result.warnings {
+            self.say(&format!("warning: {wmsg}"));
+        }
+        self.say(&format!(
+            "plan (abdominal): computed in {:.2} s: {} set-ups on the Pareto front, chosen: {}",
+            t0.elapsed().as_secs_f64(),
+            result.front.len(),
+            result.chosen.name
+        ));
+        Ok((ing, seg, fit, Stage { value: result, manifest, reused: false }))
+    }
+}
+
 /// Options of the report stage (from the command line).
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct ReportConfig {
@@ -762,7 +829,7 @@ impl Runner {
         config: &ReportConfig,
     ) -> Result<Stage<ReportArtifact>> {
         let (ing, seg, fit) = self.fit(dir, ingest_cfg, procedure, fit_options)?;
-        let (plan_status, plan_record) = self.plan_for_report(dir, ingest_cfg, procedure, fit_options, &fit);
+        let (plan_status, plan_record) = self.plan_for_report(dir, ingest_cfg, procedure, fit_options);
         let mut warnings = Vec::new();
         let date = report_date(config, &ing.value.meta.study_date, &mut warnings)?;
         let upstream: Vec<String> =
@@ -860,7 +927,6 @@ impl Runner {
         ingest_cfg: &IngestConfig,
         procedure: &Procedure,
         fit_options: &FitOptions,
-        fit: &Stage<Anatomy>,
     ) -> (report::PlanStatus, Option<(String, Vec<String>)>) {
         use report::PlanStatus;
         match procedure.kind {
@@ -876,39 +942,16 @@ impl Runner {
                     (PlanStatus::Absent(format!("the plan stage failed: {e:#}")), None)
                 }
             },
-            ProcedureKind::Abdominal => {
-                // The abdominal planner has no cached runner stage yet: it runs here (uncached) for the report.
-                let run = || -> Result<(crate::plan::abdominal::AbdominalPlan, String)> {
-                    let model = fit.value.abdomen.as_ref().context("the fit stage built no abdominal model")?;
-                    let cfg = crate::plan::abdominal::AbdominalConfig::from_procedure(procedure)?;
-                    let base = procedure.base_dir.clone().unwrap_or_else(|| PathBuf::from("."));
-                    let robot = cfg.load_robot(&base)?;
-                    let key = stage_key(
-                        "plan-abdominal",
-                        plan::PLAN_FORMAT_VERSION,
-                        &serde_json::json!({ "config": cfg, "procedure": procedure.name }),
-                        std::slice::from_ref(&fit.manifest.key),
-                    );
-                    let t0 = Instant::now();
-                    let p = crate::plan::abdominal::plan(model, &robot, &cfg)?;
-                    self.say(&format!(
-                        "plan (abdominal): computed in {:.2} s: {} set-ups on the Pareto front",
-                        t0.elapsed().as_secs_f64(),
-                        p.front.len()
-                    ));
-                    Ok((p, key))
-                };
-                match run() {
-                    Ok((p, key)) => {
-                        let view = report::adapt::from_abdominal(&p, &key);
-                        (PlanStatus::Present(Box::new(view)), Some((key, p.warnings)))
-                    }
-                    Err(e) => {
-                        self.say(&format!("abdominal plan failed ({e:#}); the report says so"));
-                        (PlanStatus::Absent(format!("the abdominal plan failed: {e:#}")), None)
-                    }
+            ProcedureKind::Abdominal => match self.plan_abdominal(dir, ingest_cfg, procedure, fit_options) {
+                Ok((_, _, _, stage)) => {
+                    let view = report::adapt::from_abdominal(&stage.value, &stage.manifest.key);
+                    (PlanStatus::Present(Box::new(view)), Some((stage.manifest.key, stage.manifest.warnings)))
                 }
-            }
+                Err(e) => {
+                    self.say(&format!("abdominal plan failed ({e:#}); the report says so"));
+                    (PlanStatus::Absent(format!("the abdominal plan failed: {e:#}")), None)
+                }
+            },
         }
     }
 }

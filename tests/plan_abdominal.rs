@@ -386,17 +386,35 @@ fn plan_on_the_ct_derived_model() {
     }
     let series = data.join("wholebody-tcga-de-a4ma");
     let out = root().join("target/test-plan-abdominal-ct");
-    let status = std::process::Command::new(env!("CARGO_BIN_EXE_portplan"))
-        .arg("fit")
-        .arg(&series)
-        .arg("--out")
-        .arg(&out)
-        .arg("--procedure")
-        .arg(root().join("pipelines/cholecystectomy-appendectomy.toml"))
-        .arg("-q")
-        .status()
-        .unwrap();
-    assert!(status.success(), "portplan fit failed");
+    let _ = std::fs::remove_dir_all(&out);
+    let plan_cmd = || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_portplan"))
+            .arg("plan")
+            .arg(&series)
+            .arg("--out")
+            .arg(&out)
+            .arg("--procedure")
+            .arg(root().join("pipelines/cholecystectomy-appendectomy.toml"))
+            .arg("-q")
+            .status()
+            .unwrap()
+    };
+    assert!(plan_cmd().success(), "portplan plan failed");
+    // The abdominal plan is a cached stage of its own: OUT/plan/plan.json (front, chosen set-up, schemes) and the
+    // ports as 3D Slicer markups; a second run reuses it byte for byte.
+    let written = std::fs::read(out.join("plan/plan.json")).unwrap();
+    let staged: AbdominalPlan = serde_json::from_slice(&written).expect("plan.json is an abdominal plan");
+    assert!(staged.chosen.feasible && !staged.front.is_empty() && staged.hypervolume > 0.0);
+    // The recorded reference is worse than every front point in both objectives (else the hypervolume ignores part
+    // of the front).
+    let r = staged.hv_reference;
+    assert!(staged.front.iter().all(|m| m.objectives[0] < r[0] && m.objectives[1] < r[1]), "reference {r:?}");
+    let mrk = std::fs::read_to_string(out.join("plan/ports.mrk.json")).unwrap();
+    assert!(mrk.contains("left instrument port") && mrk.contains("endoscope port"), "{mrk}");
+    let manifest = std::fs::read(out.join("plan/manifest.json")).unwrap();
+    assert!(plan_cmd().success());
+    assert_eq!(std::fs::read(out.join("plan/plan.json")).unwrap(), written, "plan.json rewritten or changed");
+    assert_eq!(std::fs::read(out.join("plan/manifest.json")).unwrap(), manifest, "the cached stage was recomputed");
     let text = std::fs::read_to_string(out.join("fit/anatomy.json")).unwrap();
     let v: serde_json::Value = serde_json::from_str(&text).unwrap();
     let model: AbdomenModel = serde_json::from_value(v["abdomen"].clone()).expect("anatomy.json has an abdomen");

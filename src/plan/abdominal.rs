@@ -64,7 +64,9 @@
 //!   NSGA-II's first generation ([`AbdominalConfig::seed_with_schemes`]): the feasible set is tiny (1 in 400 000
 //!   uniform samples of Table 2's box), and without them the front misses its low-CI end.
 //! * **Hypervolume**: exact 2-D, in (GDI, CI in degrees) units, w.r.t. [`AbdominalConfig::hv_reference`]
-//!   (default `(-3, 20 deg)`, worse than every scheme in the paper).
+//!   (default `(-3, 20 deg)`, worse than every scheme in the paper). When some front point is not better than that
+//!   reference in both objectives (a CT-derived patient), the front's nadir plus 10 % of its span is used instead,
+//!   recorded in the plan's `hv_reference`, with a warning.
 //!
 //! # What we found against the paper (typical patient, defaults, seed 1)
 //! * Table 4's ten solutions evaluated with our reconstruction satisfy the rectangles, spacings and link-4 rules, but
@@ -877,9 +879,30 @@ pub struct AbdominalPlan {
     pub population: usize,
     /// Per-generation hypervolume of the feasible first front.
     pub hypervolume_history: Vec<f64>,
+    /// Wall-clock times of this run. Not written to plan.json (the same input must give the same bytes): the
+    /// runner records them in the stage's manifest; 0 when read back.
+    #[serde(skip)]
     pub nsga2_seconds: f64,
+    #[serde(skip)]
     pub total_seconds: f64,
     pub warnings: Vec<String>,
+}
+
+/// The chosen set-up's ports as named points for 3D Slicer: both instrument ports and the endoscope port, LPS mm.
+pub fn port_markups(plan: &AbdominalPlan) -> Vec<crate::fit::markups::NamedPoints> {
+    let c = &plan.chosen;
+    [
+        ("left instrument port", c.left.port_lps_mm),
+        ("right instrument port", c.right.port_lps_mm),
+        ("endoscope port (umbilicus)", c.endoscope_port_lps_mm),
+    ]
+    .into_iter()
+    .map(|(name, p)| crate::fit::markups::NamedPoints {
+        name: format!("{name} ({})", c.name),
+        kind: "Fiducial".into(),
+        points_lps: vec![p],
+    })
+    .collect()
 }
 
 fn deg6(x: &[f64; 6]) -> [f64; 6] {
@@ -1059,14 +1082,33 @@ pub fn plan(model: &AbdomenModel, robot: &RobotModel, cfg: &AbdominalConfig) -> 
         ChoiceRule::Weighted => nsga2::weighted_choice(&objs, &cfg.weights)?,
     };
     let pts: Vec<[f64; 2]> = front.iter().map(|m| m.objectives).collect();
-    let hypervolume = nsga2::hypervolume_2d(&pts, cfg.hv_reference);
+    // A front not entirely better than the configured reference (a CT-derived patient far from Song's typical one)
+    // would get a hypervolume of 0 or one that ignores part of it: measure it against the front's own nadir plus
+    // 10 % of its span instead, and say so.
+    let mut hv_note = None;
+    let hv_reference = if pts.iter().all(|p| p[0] < cfg.hv_reference[0] && p[1] < cfg.hv_reference[1]) {
+        cfg.hv_reference
+    } else {
+        let (lo, hi) = pts.iter().fold(([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]), |(lo, hi), p| {
+            ([lo[0].min(p[0]), lo[1].min(p[1])], [hi[0].max(p[0]), hi[1].max(p[1])])
+        });
+        let r = [hi[0] + (0.1 * (hi[0] - lo[0])).max(0.1), hi[1] + (0.1 * (hi[1] - lo[1])).max(1.0)];
+        hv_note = Some(format!(
+            "the Pareto front lies beyond the configured hypervolume reference (GDI {:.2}, CI {:.1} deg): its \
+             hypervolume is measured against the front's nadir plus 10 % (GDI {:.2}, CI {:.1} deg) and is comparable \
+             only with plans measured against that point",
+            cfg.hv_reference[0], cfg.hv_reference[1], r[0], r[1]
+        ));
+        r
+    };
+    let hypervolume = nsga2::hypervolume_2d(&pts, hv_reference);
     let chosen_x = front[chosen_index].x_rad;
     let choice_name = match cfg.choice {
         ChoiceRule::Knee => "knee of the Pareto front",
         ChoiceRule::Weighted => "weighted choice on the normalised Pareto front",
     };
     let chosen = setup(&geo, robot, chosen_x, "chosen", choice_name);
-    let mut warnings = Vec::new();
+    let mut warnings: Vec<String> = hv_note.into_iter().collect();
     for a in [&chosen.left, &chosen.right] {
         for j in &a.active {
             if !j.within_limits {
@@ -1169,7 +1211,7 @@ pub fn plan(model: &AbdomenModel, robot: &RobotModel, cfg: &AbdominalConfig) -> 
         n_gdi_samples_appendix: geo.samples.len() - geo.n_gallbladder_samples,
         front,
         hypervolume,
-        hv_reference: cfg.hv_reference,
+        hv_reference,
         chosen_index,
         choice: cfg.choice,
         chosen,

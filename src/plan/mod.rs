@@ -146,7 +146,7 @@ impl Default for PlanConfig {
 /// Errors of the plan stage.
 #[derive(Debug, thiserror::Error)]
 pub enum PlanError {
-    #[error("the abdominal planner (Song et al., NSGA-II) lives in plan::abdominal, which this build does not have")]
+    #[error("an abdominal procedure is planned by plan::abdominal (Runner::plan_abdominal), not the CABG planner")]
     AbdominalNotHere,
     #[error("the procedure has no [plan] section for a CABG plan")]
     NoPlanSection,

@@ -96,7 +96,21 @@ pub fn frame(
     image::imageops::overlay(&mut out, img, LEFT as i64, TOP as i64);
     let (iw, ih) = (img.width() as i32, img.height() as i32);
     render::draw(&mut out, |area| {
-        let title_style = ("sans-serif", 26.0).into_font().style(FontStyle::Bold).color(&BLACK);
+        // Long titles (a port's full description) shrink to stay on the figure, down to 15 px.
+        let avail = (FIGURE_W - LEFT - 10) as f64;
+        let mut size = 26.0;
+        while size > 15.0
+            && area
+                .estimate_text_size(
+                    title,
+                    &("sans-serif", size).into_font().style(FontStyle::Bold).into_text_style(area),
+                )
+                .map_or(0, |s| s.0) as f64
+                > avail
+        {
+            size -= 1.0;
+        }
+        let title_style = ("sans-serif", size).into_font().style(FontStyle::Bold).color(&BLACK);
         let _ = area.draw(&Text::new(title.to_string(), (LEFT as i32, 14), title_style));
         let (l, t) = (LEFT as i32, TOP as i32);
         let _ = area.draw(&Rectangle::new([(l - 1, t - 1), (l + iw, t + ih)], BLACK.stroke_width(2)));
@@ -170,13 +184,24 @@ fn capsule(
     r_px: f64,
     rgb: [u8; 3],
 ) {
-    let c = RGBAColor(rgb[0], rgb[1], rgb[2], 0.30);
+    // A light fill and a solid outline: several arms' capsules overlap on a projection, and the anatomy under them
+    // must stay readable.
+    let c = RGBAColor(rgb[0], rgb[1], rgb[2], 0.10);
+    let edge = RGBColor(rgb[0], rgb[1], rgb[2]);
     let w = (2.0 * r_px).round().max(2.0) as u32;
     let _ = area.draw(&PathElement::new(vec![a, b], c.stroke_width(w)));
-    let _ = area.draw(&Circle::new(a, r_px as i32, c.filled()));
-    let _ = area.draw(&Circle::new(b, r_px as i32, c.filled()));
-    let edge = RGBColor(rgb[0], rgb[1], rgb[2]);
-    let _ = area.draw(&PathElement::new(vec![a, b], edge.stroke_width(2)));
+    let (dx, dy) = ((b.0 - a.0) as f64, (b.1 - a.1) as f64);
+    let len = (dx * dx + dy * dy).sqrt();
+    if len > 0.5 {
+        let (nx, ny) = (-dy / len * r_px, dx / len * r_px);
+        for sgn in [1.0, -1.0] {
+            let off = |p: (i32, i32)| (p.0 + (sgn * nx).round() as i32, p.1 + (sgn * ny).round() as i32);
+            let _ = area.draw(&PathElement::new(vec![off(a), off(b)], edge.stroke_width(2)));
+        }
+    }
+    let _ = area.draw(&Circle::new(a, r_px as i32, edge.stroke_width(2)));
+    let _ = area.draw(&Circle::new(b, r_px as i32, edge.stroke_width(2)));
+    let _ = area.draw(&PathElement::new(vec![a, b], edge.stroke_width(1)));
 }
 
 /// The label colour closure used for the bone views: ribs by number, sternum, cartilage, spine.
@@ -276,7 +301,7 @@ fn plan_legend(plan: &PlanView) -> Vec<(String, [u8; 3])> {
         out.push(("instrument paths".into(), PATH));
     }
     if !plan.capsules.is_empty() {
-        out.push((format!("arm capsules at {}", short(&plan.posed_at, 14)), [200, 200, 255]));
+        out.push((format!("arm capsules at {} (outlines)", short(&plan.posed_at, 14)), [150, 150, 150]));
     }
     out
 }

@@ -321,3 +321,55 @@ fn real_chest_series_fit_checks() {
 fn real_wholebody_series_fit_checks() {
     check_real("wholebody-tcga-de-a4ma");
 }
+
+/// End to end on the phantom: fit fed the segment stage's own output (not the truth), so the two stages' errors
+/// add up (measured: worst ICS mean 2.97 / 0.68 mm, LIMA 4.0 / 5.1 mm on seeds 1 / 2). Every space the
+/// segmentation gives is fitted within 3.5 mm of the true mid-curve (mean), no curve sample lies in a true bounding
+/// rib, and the LIMA is within 6 mm.
+#[test]
+fn phantom_through_segmentation_fits_the_true_curves() {
+    for seed in [1, 2] {
+        let ph = generate(&PhantomSpec { seed, ..Default::default() });
+        let seg = portplan::segment::run(&ph.volume, &Default::default(), &indicatif::ProgressBar::hidden()).unwrap();
+        let input =
+            FitInput { volume: &ph.volume, labels: &seg.labels, ribs: &seg.report, targets: None, abdomen: None };
+        let a = fit::run(&input, &FitConfig::default(), &indicatif::ProgressBar::hidden()).unwrap();
+        assert!(a.ics.len() >= 16, "seed {seed}: only {} ICS curves: {:?}", a.ics.len(), a.warnings);
+        let mut worst: f64 = 0.0;
+        for c in &a.ics {
+            let truth = ph.truth.ics.iter().find(|t| t.side == c.side && t.number == c.number).unwrap();
+            let d: Vec<f64> = c.samples.iter().map(|s| to_polyline(&truth.mid_curve, s.point)).collect();
+            let mean = d.iter().sum::<f64>() / d.len() as f64;
+            worst = worst.max(mean);
+            assert!(mean <= 3.5, "seed {seed} {} ICS {}: mean distance {mean:.2} mm", c.side.name(), c.number);
+            for s in &c.samples {
+                let l = ph.labels[idx(&ph, s.point)];
+                assert!(
+                    labels::rib_of_label(l).is_none_or(|r| r.1 != c.number && r.1 != c.number + 1),
+                    "seed {seed} {} ICS {}: a sample lies in a true bounding rib",
+                    c.side.name(),
+                    c.number
+                );
+            }
+        }
+        let lima = a.lima.as_ref().expect("LIMA");
+        let lima_mean = lima.targets.iter().map(|p| to_polyline(&ph.truth.lima, *p)).sum::<f64>() / 10.0;
+        let lad = a.lad.as_ref().expect("LAD");
+        let lad_mean = lad.targets.iter().map(|p| to_polyline(&ph.truth.lad, *p)).sum::<f64>() / 5.0;
+        eprintln!(
+            "seed {seed}: {} ICS, worst mean {worst:.2} mm; LIMA {lima_mean:.1} mm, LAD {lad_mean:.1} mm",
+            a.ics.len()
+        );
+        assert!(lima_mean <= 6.0, "seed {seed}: LIMA {lima_mean:.1} mm");
+        // Not asserted (known failure, see the fit issue): without a heart label the fit stage estimates the heart
+        // from the soft tissue between the lungs, which on the phantom takes in the organs under the diaphragm, and
+        // the LAD lands 60-90 mm from the truth. With the heart labelled (phantom_lima_and_lad_are_within_tolerance)
+        // it is within 10 mm.
+        if lad_mean > 10.0 {
+            eprintln!(
+                "KNOWN FAILURE seed {seed}: LAD through segmentation {lad_mean:.1} mm from the truth ({:?})",
+                lad.provenance
+            );
+        }
+    }
+}

@@ -361,10 +361,11 @@ fn phantom_through_segmentation_fits_the_true_curves() {
             a.ics.len()
         );
         assert!(lima_mean <= 6.0, "seed {seed}: LIMA {lima_mean:.1} mm");
-        // Not asserted (known failure, see the fit issue): without a heart label the fit stage estimates the heart
-        // from the soft tissue between the lungs, which on the phantom takes in the organs under the diaphragm, and
-        // the LAD lands 60-90 mm from the truth. With the heart labelled (phantom_lima_and_lad_are_within_tolerance)
-        // it is within 10 mm.
+        // Without a heart label the fit stage estimates the heart from the soft tissue between the lungs, above the
+        // diaphragm interpolated between the lung bases (without that floor it took in the organs under the
+        // diaphragm and the LAD was 86-106 mm off). The LAD is then 21-27 mm from the truth: asserted within 35 mm,
+        // and reported above 10 mm (the bar with the heart labelled, phantom_lima_and_lad_are_within_tolerance).
+        assert!(lad_mean <= 35.0, "seed {seed}: LAD {lad_mean:.1} mm from the truth");
         if lad_mean > 10.0 {
             eprintln!(
                 "KNOWN FAILURE seed {seed}: LAD through segmentation {lad_mean:.1} mm from the truth ({:?})",

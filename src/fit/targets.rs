@@ -364,6 +364,44 @@ fn estimate_heart(grid: &Grid) -> Vec<[usize; 3]> {
             }
         }
     }
+    // The heart rests on the diaphragm, and under it lie the liver's left lobe and the stomach, with no lung above
+    // them. The diaphragm's height under the heart is interpolated along each row (x) between the lung bases on
+    // either side (the lowest lung voxel of each column, where the lungs flank the column on both sides);
+    // candidates more than 5 mm below it are dropped.
+    let mut base = vec![None::<usize>; nj * ni];
+    for j in 0..nj {
+        for i in 0..ni {
+            base[j * ni + i] = (0..nk).find(|&k| is_lung(grid.labels[[k, j, i]]));
+        }
+    }
+    let margin = (5.0 / g.spacing[2]).round() as usize;
+    for j in 0..nj {
+        let row = &base[j * ni..(j + 1) * ni];
+        let mut prev: Option<(usize, usize)> = None;
+        let next: Vec<Option<(usize, usize)>> = {
+            let mut nx = vec![None; ni];
+            let mut cur = None;
+            for i in (0..ni).rev() {
+                if let Some(b) = row[i] {
+                    cur = Some((i, b));
+                }
+                nx[i] = cur;
+            }
+            nx
+        };
+        for i in 0..ni {
+            if let Some(b) = row[i] {
+                prev = Some((i, b));
+                continue;
+            }
+            let (Some((il, bl)), Some((ir, br))) = (prev, next[i]) else { continue };
+            let t = (i - il) as f64 / (ir - il) as f64;
+            let floor = (bl as f64 * (1.0 - t) + br as f64 * t).round() as usize;
+            for k in 0..floor.saturating_sub(margin).min(nk) {
+                cand[[k, j, i]] = 0;
+            }
+        }
+    }
     // 3D opening (box of radius ~5 mm in-plane and along z): cuts the thin bridges through the fat under the heart
     // (to the liver) and around the great vessels.
     let r = ((5.0 / g.spacing[0]).round() as usize).max(1);

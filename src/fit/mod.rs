@@ -37,7 +37,7 @@ pub use surface::BodySurface;
 pub use targets::{HeartModel, TargetCurve};
 
 /// Format version of `anatomy.json`; bump when the schema changes.
-pub const ANATOMY_FORMAT_VERSION: u32 = 1;
+pub const ANATOMY_FORMAT_VERSION: u32 = 2;
 
 /// Settings of the fit stage (hashed into the cache key; the procedure file may override them).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

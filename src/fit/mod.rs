@@ -36,7 +36,8 @@ pub use spline::Spline;
 pub use surface::BodySurface;
 pub use targets::{HeartModel, TargetCurve};
 
-/// Format version of `anatomy.json`; bump when the schema changes.
+/// Format version of `anatomy.json`; bump when the schema changes, or what the stage computes (cache keys do not hash
+/// the code).
 pub const ANATOMY_FORMAT_VERSION: u32 = 2;
 
 /// Settings of the fit stage (hashed into the cache key; the procedure file may override them).

@@ -218,6 +218,59 @@ fn angle_forward(p: [f64; 3], lateral: [f64; 3], cx: f64, y_front: f64) -> f64 {
     ((lateral[1] - p[1]) / b).atan2((p[0] - cx).abs() / a).to_degrees()
 }
 
+/// The midline (mean x of the spine label) and the front of the sternum (5th percentile of its y), LPS mm.
+fn midline_and_sternal_front(vol: &Volume, seg: &Segmentation) -> (f64, f64) {
+    let g = &vol.geometry;
+    let (mut sx, mut sn, mut sty) = (0.0, 0usize, Vec::new());
+    for ((k, j, i), &v) in seg.labels.indexed_iter() {
+        if v == labels::SPINE || v == labels::STERNUM {
+            let p = g.index_to_lps([i as f64, j as f64, k as f64]);
+            if v == labels::SPINE {
+                sx += p[0];
+                sn += 1;
+            } else {
+                sty.push(p[1]);
+            }
+        }
+    }
+    assert!(sn > 0 && sty.len() > 100, "no spine or sternum labelled");
+    sty.sort_by(|a, b| a.total_cmp(b));
+    (sx / sn as f64, sty[sty.len() / 20])
+}
+
+#[test]
+fn segment_chest_series_right_ribs_run_from_the_front_to_the_spine() {
+    // Right rib 3's posterolateral arc lies on the pleura of the lung apex, in slices with too little lung for the
+    // near-lung test; there the right scapula's growth took it, rib 3 was left as its posterior third (head to 58
+    // deg round the chest) and its lateral and anterior part a fragment at no rib's level (labelled background), so
+    // right ICS 2 and 3 had no mid-curve in front of the mid-axillary line. Right ribs 2-6 must run from in front
+    // of the anterior axillary line to the spine like the left ones, and right ICS 2-6 must reach as far forward.
+    let Some(vol) = load("chest-midrc-419639-000082") else { return };
+    let seg = run(&vol, &SegmentConfig::default());
+    let (cx, y_front) = midline_and_sternal_front(&vol, &seg);
+    let lateral = |c: &[[f64; 3]]| *c.iter().max_by(|a, b| (a[0] - cx).abs().total_cmp(&(b[0] - cx).abs())).unwrap();
+    for n in 2..=6u8 {
+        let r = seg.report.ribs.iter().find(|r| r.side == Side::Right && r.number == Some(n)).expect("right rib");
+        let phi = angle_forward(r.centreline[0], lateral(&r.centreline), cx, y_front);
+        let head = r.centreline.last().unwrap();
+        eprintln!(
+            "right rib {n}: {} points, anterior end {:.0?}, {phi:.0} deg forward of its lateral point; head {:.0?}",
+            r.centreline.len(),
+            r.centreline[0],
+            head
+        );
+        // Measured 50-63 deg (before the fix rib 3 ended behind its lateral point, at the scapula).
+        assert!(phi >= 36.0, "right rib {n}: anterior end only {phi:.0} deg forward of the lateral wall (>= 36)");
+        assert!((head[0] - cx).abs() < 50.0, "right rib {n}: vertebral end {head:.0?} is not at the spine");
+    }
+    for n in 2..=6u8 {
+        let ics = seg.report.ics.iter().find(|c| c.side == Side::Right && c.number == n).expect("right ICS");
+        let phi = angle_forward(ics.mid_curve[0], lateral(&ics.mid_curve), cx, y_front);
+        eprintln!("right ICS {n}: {} points, starts {phi:.0} deg forward of its lateral point", ics.mid_curve.len());
+        assert!(phi >= 33.0, "right ICS {n}: mid-curve starts only {phi:.0} deg forward of the lateral wall (>= 33)");
+    }
+}
+
 #[test]
 fn segment_chest_series_anterior_ribs_reach_the_costal_cartilage() {
     // On this series (an 85-year-old with heavily calcified costal cartilages) the anterior bony parts of left ribs

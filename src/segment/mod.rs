@@ -172,7 +172,7 @@ pub fn run(
     let rp = ribs::RibParams::default();
     ribs::mark_zone(&mut cls, &f, &sp, &rp);
     tick("ribs::mark_zone");
-    tissue::near_lung(&mut cls, d, f.di, f.dj, 18.0, 0.4);
+    tissue::near_lung(&mut cls, d, f.di, f.dj, 18.0, 8.0, 0.4);
     tick("tissue::near_lung");
     progress.inc(1);
 
@@ -431,7 +431,8 @@ pub fn run(
     }
 
     // Label map.
-    let mut rib_label = vec![0u8; objs.n + 1];
+    // Rib-shaped objects left out of the count (a fragment at no rib's level) are other bone, not background.
+    let mut rib_label = vec![labels::OTHER_BONE; objs.n + 1];
     let mut kind_of = vec![Kind::Other; objs.n + 1];
     for o in &info {
         kind_of[o.id as usize] = o.kind;

@@ -18,7 +18,7 @@ use rayon::prelude::*;
 
 use super::morph::{self, Dims};
 use super::spine::SpineTrace;
-use super::tissue::{BONE, MEASURED, NEAR, ZONE};
+use super::tissue::{BONE, CLOSE, MEASURED, NEAR, ZONE};
 use crate::labels::Side;
 use crate::volume::{Geometry, Vec3};
 
@@ -296,8 +296,8 @@ pub fn find_objects(cls: &[u8], f: &Frame, sp: &SpineTrace, p: &RibParams) -> Ob
         }
         if scapulae.contains(&oid) {
             // Scapulae own the bone far from the lungs; where the distance was not measured (apex, bases) they
-            // compete with the ribs on equal terms.
-            return c & NEAR == 0 || c & MEASURED == 0;
+            // compete with the ribs on equal terms, except on the pleura (a rib's posterolateral arc at the apex).
+            return c & CLOSE == 0 && (c & NEAR == 0 || c & MEASURED == 0);
         }
         // Far in front of the vertebrae (the cardiac notch, where the lingula leaves the anterior ribs 4-7 far from
         // any lung) ribs grow on regardless of the lung: the scapulae never reach this far forward, and a rib cut

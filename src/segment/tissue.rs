@@ -21,19 +21,30 @@ pub const CORE: u8 = 16;
 pub const NEAR: u8 = 32;
 /// The slice has enough lung for `NEAR` to be a distance test.
 pub const MEASURED: u8 = 64;
+/// Within a few mm of the lung in a slice with too little lung for `NEAR` to be measured (the apex, the bases): the
+/// bone there lies on the pleura and is rib, never scapula. Shares its bit with the lung search's scratch flag,
+/// which [`lungs`] clears before it returns.
+pub const CLOSE: u8 = 128;
 
 /// Set `NEAR` on voxels within `radius` mm (in-plane) of the lung in slices whose lung area is at least `frac` of
 /// the largest; in the other slices (lung bases, abdomen, neck) every voxel is `NEAR`. This keeps rib growth off the
 /// scapulae, which lie on the ribs where the lungs are large, without cutting the low ribs that lie on the liver.
-pub fn near_lung(cls: &mut [u8], d: Dims, di: f64, dj: f64, radius: f64, frac: f64) {
+/// In those other slices, voxels within `close` mm of whatever lung the slice has are also `CLOSE` (the scapulae
+/// must not take a rib lying on the pleura there, see `ribs::find_objects`).
+pub fn near_lung(cls: &mut [u8], d: Dims, di: f64, dj: f64, radius: f64, close: f64, frac: f64) {
     let n = d.slice_len();
     let areas: Vec<usize> = cls.par_chunks(n).map(|c| c.iter().filter(|&&v| v & LUNG != 0).count()).collect();
     let max = areas.iter().copied().max().unwrap_or(0);
     cls.par_chunks_mut(n).zip(areas.par_iter()).for_each(|(c, &a)| {
-        if max == 0 || (a as f64) < frac * max as f64 {
+        let measured = max > 0 && (a as f64) >= frac * max as f64;
+        if !measured {
             c.iter_mut().for_each(|v| *v |= NEAR);
-            return;
+            if a == 0 {
+                return;
+            }
         }
+        let radius = if measured { radius } else { close };
+        let flag = if measured { NEAR } else { CLOSE };
         // Crop to the lung's bounding box padded by the radius.
         let (mut i0, mut i1, mut j0, mut j1) = (d.ni, 0, d.nj, 0);
         for (p, &v) in c.iter().enumerate() {
@@ -55,12 +66,14 @@ pub fn near_lung(cls: &mut [u8], d: Dims, di: f64, dj: f64, radius: f64, frac: f
                 m[y * w + x] = c[(j0 + y) * d.ni + i0 + x] & LUNG != 0;
             }
         }
-        c.iter_mut().for_each(|v| *v |= MEASURED);
+        if measured {
+            c.iter_mut().for_each(|v| *v |= MEASURED);
+        }
         let dist = morph::edt_2d(&m, w, hgt, di as f32, dj as f32);
         for y in 0..hgt {
             for x in 0..w {
                 if (dist[y * w + x] as f64) <= radius {
-                    c[(j0 + y) * d.ni + i0 + x] |= NEAR;
+                    c[(j0 + y) * d.ni + i0 + x] |= flag;
                 }
             }
         }
@@ -142,7 +155,7 @@ pub fn body(hu: &[i16], d: Dims, di: f64, cls: &mut [u8]) {
 
 /// Lungs: air inside the body in large 3D components (sets `LUNG`). Returns the number of lung voxels.
 pub fn lungs(hu: &[i16], d: Dims, voxel_ml: f64, cls: &mut [u8]) -> usize {
-    const AIR: u8 = 128;
+    const AIR: u8 = CLOSE;
     cls.par_iter_mut().zip(hu.par_iter()).for_each(|(c, &h)| {
         if *c & BODY != 0 && h < -400 && h > -1500 {
             *c |= AIR;

@@ -272,6 +272,66 @@ fn segment_chest_series_right_ribs_run_from_the_front_to_the_spine() {
 }
 
 #[test]
+fn segment_chest_series_ics_continue_between_the_costal_cartilages() {
+    // The bony ribs end at their costochondral junctions, left rib 8's at the anterolateral wall, so left ICS 7's
+    // mid-curve had only 2 points between the sternal border and the mid-axillary line (not fitted) and the others
+    // stopped at the lower rib's junction. The mid-curves now run on between the calcified cartilages: in front of
+    // the bony end of the lower rib, never on a rib or cartilage label, and the fit takes left and right ICS 2-7.
+    let Some(vol) = load("chest-midrc-419639-000082") else { return };
+    let seg = run(&vol, &SegmentConfig::default());
+    let (cx, y_front) = midline_and_sternal_front(&vol, &seg);
+    let g = &vol.geometry;
+    let label = |p: [f64; 3]| {
+        let x = g.lps_to_index(p);
+        seg.labels[[x[2].round() as usize, x[1].round() as usize, x[0].round() as usize]]
+    };
+    let lateral = |c: &[[f64; 3]]| *c.iter().max_by(|a, b| (a[0] - cx).abs().total_cmp(&(b[0] - cx).abs())).unwrap();
+    for side in Side::BOTH {
+        for n in 2..=7u8 {
+            let ics = seg.report.ics.iter().find(|c| c.side == side && c.number == n).expect("ICS");
+            let lower = seg.report.ribs.iter().find(|r| r.side == side && r.number == Some(n + 1)).expect("rib");
+            let lat = lateral(&ics.mid_curve);
+            let (phi_ics, phi_rib) = (
+                angle_forward(ics.mid_curve[0], lat, cx, y_front),
+                angle_forward(lower.centreline[0], lat, cx, y_front),
+            );
+            eprintln!(
+                "{} ICS {n}: {} points, starts {phi_ics:.0} deg forward of its lateral point, rib {}'s bony end at \
+                 {phi_rib:.0}",
+                side.name(),
+                ics.mid_curve.len(),
+                n + 1
+            );
+            assert!(
+                phi_ics >= phi_rib + 5.0,
+                "{} ICS {n} stops at {phi_ics:.0} deg, not in front of rib {}'s bony end ({phi_rib:.0} deg)",
+                side.name(),
+                n + 1
+            );
+            let bad = ics.mid_curve.iter().filter(|&&p| {
+                let l = label(p);
+                l == labels::COSTAL_CARTILAGE || l == labels::STERNUM || labels::rib_of_label(l).is_some()
+            });
+            assert_eq!(bad.count(), 0, "{} ICS {n}: mid-curve points on a rib or cartilage", side.name());
+        }
+    }
+    let input =
+        portplan::fit::FitInput { volume: &vol, labels: &seg.labels, ribs: &seg.report, targets: None, abdomen: None };
+    let a = portplan::fit::run(&input, &portplan::fit::FitConfig::default(), &indicatif::ProgressBar::hidden())
+        .expect("fit");
+    for side in Side::BOTH {
+        for n in 2..=7u8 {
+            assert!(
+                a.ics.iter().any(|c| c.side == side && c.number == n),
+                "{} ICS {n} not fitted: {:?}",
+                side.name(),
+                a.warnings
+            );
+        }
+    }
+}
+
+#[test]
 fn segment_chest_series_anterior_ribs_reach_the_costal_cartilage() {
     // On this series (an 85-year-old with heavily calcified costal cartilages) the anterior bony parts of left ribs
     // 5-8 used to be lost where the lingula leaves them far from any lung (the cardiac notch): rib 6's centreline

@@ -1,9 +1,14 @@
 //! Intercostal spaces: ICS k between rib k and rib k+1 on each side. The mid-curve pairs the two rib centrelines at
 //! equal angle around the chest axis and takes the midpoints, from the sternal (anterior) end of the shorter rib to
-//! the posterior angle of the ribs (the most posterior point of each centreline). The chest-wall region is the soft
-//! tissue on the straight segments between the paired rib points, thickened by a few mm.
+//! the posterior angle of the ribs (the most posterior point of each centreline). Where a rib's bony part ends at
+//! its costochondral junction, its calcified costal cartilage's centreline stands in for it, so the mid-curve runs
+//! on between the cartilages towards the sternum or the costal margin; that continuation stops at the first angle
+//! where the two are less than 6 mm apart (the cartilages of the lower ribs meet), where the midpoint is in or next to
+//! bone (a rib, cartilage, the sternum) or after a gap of more than 9 degrees. The chest-wall region is the
+//! soft tissue on the straight segments between the paired points, thickened by a few mm.
 //!
 //! Deliberately not done: following the pleura exactly or the muscle layers; the region is a guide, not anatomy.
+//! Uncalcified cartilage is not seen by the bone threshold, so the continuation ends where the calcification does.
 
 use ndarray::Array3;
 
@@ -27,11 +32,93 @@ fn posterior_angle(cl: &[(f64, Vec3)]) -> f64 {
     cl.iter().max_by(|a, b| a.1[1].partial_cmp(&b.1[1]).unwrap()).map(|p| p.0).unwrap_or(0.0)
 }
 
-/// Mid-curves of every ICS whose two ribs are both numbered. `ribs` holds (side, number, centreline tagged with
-/// angle, ordered anterior to posterior).
-pub fn mid_curves(ribs: &[TaggedRib]) -> (Vec<IcsInfo>, Vec<IcsPairs>) {
+/// Is the midpoint `m` inside the body and clear of ribs, cartilage, sternum and other bone by 1 mm in every axis
+/// direction? (Lung is allowed: between widely spaced ribs the chord's midpoint lies behind the curved wall; the fit
+/// centres the curve in the space.)
+fn clear_of_bone(lab: &Array3<u8>, g: &Geometry, m: Vec3) -> bool {
+    let (nk, nj, ni) = lab.dim();
+    let offs = [
+        [0.0, 0.0, 0.0],
+        [1.0, 0.0, 0.0],
+        [-1.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0],
+        [0.0, -1.0, 0.0],
+        [0.0, 0.0, 1.0],
+        [0.0, 0.0, -1.0],
+    ];
+    offs.iter().all(|o| {
+        let idx = g.lps_to_index([m[0] + o[0], m[1] + o[1], m[2] + o[2]]);
+        let (i, j, k) = (idx[0].round(), idx[1].round(), idx[2].round());
+        if i < 0.0 || j < 0.0 || k < 0.0 || i >= ni as f64 || j >= nj as f64 || k >= nk as f64 {
+            return false;
+        }
+        let l = lab[[k as usize, j as usize, i as usize]];
+        matches!(l, labels::BODY | labels::ICS_REGION | labels::LUNG_LEFT | labels::LUNG_RIGHT)
+    })
+}
+
+/// The centre of the soft-tissue gap between the paired points `p` and `q`: along the segment between them (0.5 mm
+/// steps), the clear stretch (no bone label) whose centre lies nearest the midpoint, if at least 4 mm long. The
+/// angular centroids of calcified cartilage are rougher than a bony rib's, so the plain midpoint can touch one.
+fn gap_centre(lab: &Array3<u8>, g: &Geometry, p: Vec3, q: Vec3) -> Option<Vec3> {
+    let len = crate::volume::norm(super::ribs::sub(q, p));
+    let n = (len / 0.5).ceil().max(1.0) as usize;
+    let at = |s: usize| {
+        let f = s as f64 / n as f64;
+        [p[0] + f * (q[0] - p[0]), p[1] + f * (q[1] - p[1]), p[2] + f * (q[2] - p[2])]
+    };
+    let (nk, nj, ni) = lab.dim();
+    let clear = |x: Vec3| {
+        let idx = g.lps_to_index(x);
+        let (i, j, k) = (idx[0].round(), idx[1].round(), idx[2].round());
+        i >= 0.0
+            && j >= 0.0
+            && k >= 0.0
+            && i < ni as f64
+            && j < nj as f64
+            && k < nk as f64
+            && matches!(
+                lab[[k as usize, j as usize, i as usize]],
+                labels::BODY | labels::ICS_REGION | labels::LUNG_LEFT | labels::LUNG_RIGHT
+            )
+    };
+    let mut best: Option<(f64, f64, f64)> = None; // (distance of the run's centre from the midpoint, start, end) in steps
+    let mut start = None;
+    for s in 0..=n + 1 {
+        let c = s <= n && clear(at(s));
+        match (c, start) {
+            (true, None) => start = Some(s),
+            (false, Some(s0)) => {
+                let (a, b) = (s0 as f64, (s - 1) as f64);
+                let d = (0.5 * (a + b) - 0.5 * n as f64).abs();
+                if (b - a) * len / n as f64 >= 4.0 && best.is_none_or(|x| d < x.0) {
+                    best = Some((d, a, b));
+                }
+                start = None;
+            }
+            _ => {}
+        }
+    }
+    best.map(|(_, a, b)| {
+        let f = 0.5 * (a + b) / n as f64;
+        [p[0] + f * (q[0] - p[0]), p[1] + f * (q[1] - p[1]), p[2] + f * (q[2] - p[2])]
+    })
+}
+
+/// Mid-curves of every ICS whose two ribs are both numbered. `ribs` holds (side, number, bony centreline tagged
+/// with angle, ordered anterior to posterior); `cartilage` the same for the costal cartilage in front of a rib's
+/// costochondral junction (ribs without one are absent). `lab` (the label map on `g`) is used to keep the
+/// continuation between the cartilages in soft tissue.
+pub fn mid_curves(
+    ribs: &[TaggedRib],
+    cartilage: &[TaggedRib],
+    lab: &Array3<u8>,
+    g: &Geometry,
+) -> (Vec<IcsInfo>, Vec<IcsPairs>) {
     let mut out = Vec::new();
     let mut pairs_out = Vec::new();
+    let cart = |side: Side, n: u8| cartilage.iter().find(|r| r.0 == side && r.1 == n).map(|r| &r.2[..]).unwrap_or(&[]);
+    let at = |cl: &[(f64, Vec3)], t: f64| cl.iter().find(|(u, _)| (u - t).abs() < 1.0).map(|p| p.1);
     for side in Side::BOTH {
         for k in 1..=11u8 {
             let a = ribs.iter().find(|r| r.0 == side && r.1 == k);
@@ -44,10 +131,48 @@ pub fn mid_curves(ribs: &[TaggedRib]) -> (Vec<IcsInfo>, Vec<IcsPairs>) {
                 if *t < lo {
                     continue;
                 }
-                if let Some((_, q)) = b.2.iter().find(|(u, _)| (u - t).abs() < 1.0) {
+                if let Some(q) = at(&b.2, *t) {
                     mid.push([(p[0] + q[0]) / 2.0, (p[1] + q[1]) / 2.0, (p[2] + q[2]) / 2.0]);
-                    pairs.push((*p, *q));
+                    pairs.push((*p, q));
                 }
+            }
+            // Continue in front of the bony pairs where either rib goes on as cartilage (the other bony or cartilage).
+            if let Some(&front) = pairs.first() {
+                let (ca, cb) = (cart(side, k), cart(side, k + 1));
+                let t0 = a.2.iter().find(|(_, p)| *p == front.0).map(|x| x.0).unwrap_or(f64::INFINITY);
+                let mut angles: Vec<f64> =
+                    ca.iter().chain(cb).chain(a.2.iter()).chain(b.2.iter()).map(|x| x.0).filter(|&t| t > t0).collect();
+                angles.sort_by(|x, y| x.total_cmp(y));
+                angles.dedup_by(|x, y| (*x - *y).abs() < 1.0);
+                let (mut ext, mut ext_pairs, mut last) = (Vec::new(), Vec::new(), t0);
+                for t in angles {
+                    let p = at(&a.2, t).or_else(|| at(ca, t));
+                    let q = at(&b.2, t).or_else(|| at(cb, t));
+                    let (Some(p), Some(q)) = (p, q) else { continue };
+                    let m = gap_centre(lab, g, p, q);
+                    if t - last > 9.0
+                        || crate::volume::norm(super::ribs::sub(p, q)) < 6.0
+                        || !m.is_some_and(|m| clear_of_bone(lab, g, m))
+                    {
+                        if std::env::var_os("PORTPLAN_DEBUG").is_some() {
+                            eprintln!(
+                                "{} ICS {k}: continuation stops at {t:.1} deg (last {last:.1}): gap {:.1} mm, centre {m:.0?}, p {p:.0?} q {q:.0?}",
+                                side.name(),
+                                crate::volume::norm(super::ribs::sub(p, q)),
+                            );
+                        }
+                        break;
+                    }
+                    ext.extend(m);
+                    ext_pairs.push((p, q));
+                    last = t;
+                }
+                ext.reverse();
+                ext_pairs.reverse();
+                ext.append(&mut mid);
+                ext_pairs.append(&mut pairs);
+                mid = ext;
+                pairs = ext_pairs;
             }
             if mid.len() >= 2 {
                 out.push(IcsInfo { side, number: k, mid_curve: mid });

@@ -4,7 +4,7 @@
 //! [`spine`] (the vertebral column traced per slice), [`ribs`] (rib objects split from the spine, sternum, scapulae
 //! and clavicles, and numbered by their level along the spine with explicit anchors), [`levels`] (intervertebral discs
 //! along the spine, for an independent cross-check of the rib numbers that warns and lowers the confidence but never
-//! renumbers), [`ics`] (intercostal mid-curves and chest-wall regions) and [`qc`] (the quick-look picture). It does no file I/O: the pipeline runner writes
+//! renumbers), [`ics`] (intercostal mid-curves, continued between the costal cartilages, and chest-wall regions) and [`qc`] (the quick-look picture). It does no file I/O: the pipeline runner writes
 //! `labels.nii.gz`, `ribs.json` and `qc.png` from the returned [`Segmentation`].
 //!
 //! Deliberately not done: organs other than the lungs, per-vertebra labels, oblique (non axis-aligned) grids.
@@ -15,8 +15,9 @@ use serde::{Deserialize, Serialize};
 use crate::labels::Side;
 use crate::volume::Vec3;
 
-/// Format version of `ribs.json`; bump when its schema changes.
-pub const RIBS_FORMAT_VERSION: u32 = 1;
+/// Format version of `ribs.json` (and the segment stage's cache key); bump when its schema or content changes (2: ICS
+/// mid-curves continued between the costal cartilages).
+pub const RIBS_FORMAT_VERSION: u32 = 2;
 
 /// Tunable settings of the stage (hashed into the cache key).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -65,7 +66,8 @@ pub struct IcsInfo {
     pub side: Side,
     /// ICS k lies between rib k and rib k+1.
     pub number: u8,
-    /// Mid-curve between the two rib centrelines, sternal end to the posterior angle, LPS mm.
+    /// Mid-curve between the two rib centrelines, sternal end to the posterior angle, LPS mm. In front of a rib's
+    /// costochondral junction it runs between the (calcified) costal cartilages instead (see [`ics::mid_curves`]).
     pub mid_curve: Vec<Vec3>,
 }
 
@@ -401,7 +403,7 @@ pub fn run(
     }
     let mut ccj_of = vec![f64::INFINITY; objs.n + 1];
     #[allow(clippy::type_complexity)]
-    let groups: Vec<((Side, u8), Vec<usize>, Vec<(f64, Vec3)>, Option<f64>)> = by_key
+    let groups: Vec<((Side, u8), Vec<usize>, Vec<(f64, Vec3)>, Option<f64>, Vec<(f64, Vec3)>)> = by_key
         .into_iter()
         .map(|(key, members)| {
             let mut cl: Vec<(f64, Vec3, [f64; 3])> = members
@@ -421,10 +423,13 @@ pub fn run(
                 }
             }
             let cut: Vec<(f64, Vec3)> = cl.iter().filter(|c| ccj.is_none_or(|j| c.0 < j)).map(|c| (c.0, c.1)).collect();
-            (key, members, cut, ccj)
+            // The (calcified) costal cartilage in front of the junction: the same object's angular centroids.
+            let cart: Vec<(f64, Vec3)> =
+                cl.iter().filter(|c| ccj.is_some_and(|j| c.0 >= j)).map(|c| (c.0, c.1)).collect();
+            (key, members, cut, ccj, cart)
         })
         .collect();
-    for (_, members, _, ccj) in &groups {
+    for (_, members, _, ccj, _) in &groups {
         for &m in members {
             ccj_of[info[m].id as usize] = ccj.unwrap_or(f64::INFINITY);
         }
@@ -544,7 +549,8 @@ pub fn run(
         }
     }
     let mut tagged: Vec<ics::TaggedRib> = Vec::new();
-    for ((side, nn), members, cl, ccj) in &groups {
+    let mut cartilages: Vec<ics::TaggedRib> = Vec::new();
+    for ((side, nn), members, cl, ccj, cart) in &groups {
         let (_, _, _, conf, reason) = numbered.iter().find(|x| x.0 == members[0]).unwrap();
         let mut bb = info[members[0]].bbox_lps;
         for &m in members {
@@ -555,6 +561,9 @@ pub fn run(
         }
         let label = labels::rib(*side, *nn);
         tagged.push((*side, *nn, cl.clone()));
+        if !cart.is_empty() {
+            cartilages.push((*side, *nn, cart.clone()));
+        }
         let junction = match ccj {
             Some(j) => format!(
                 "; bony part ends at the costochondral junction, {j:.0} deg round the chest axis (calcified \
@@ -578,8 +587,8 @@ pub fn run(
         });
     }
     ribs_out.sort_by_key(|r| (r.side, r.number.unwrap_or(99)));
-    let (ics_out, pairs) = ics::mid_curves(&tagged);
     let mut labels_arr = Array3::from_shape_vec((nk, nj, ni), lab).expect("shape");
+    let (ics_out, pairs) = ics::mid_curves(&tagged, &cartilages, &labels_arr, g);
     ics::paint_regions(&mut labels_arr, g, &pairs);
     let report = RibsReport { format_version: RIBS_FORMAT_VERSION, ribs: ribs_out, ics: ics_out, warnings };
     let qc = qc::render(volume, &labels_arr, &report);

@@ -5,8 +5,9 @@
 //! start at rib 1, be unique and monotonic, left rib k must sit at the level of right rib k, the scapulae and
 //! clavicles must be found as their own objects (so they were not swallowed by a rib), and no rib may cross the
 //! midline or be the size of a scapula. On the chest series the anterior bony ribs must reach their costochondral
-//! junctions in front of the anterior axillary line with the calcified cartilage labelled as cartilage, and the
-//! vertebral cross-check must agree (on the whole-body series only its left/right part is asserted). On the
+//! junctions in front of the anterior axillary line with the calcified cartilage labelled as cartilage, right ribs 2-6
+//! must run from there to the spine (not lost to the scapula), the ICS mid-curves must continue between the
+//! calcified cartilages in front of the bony rib ends and be fitted, and the vertebral cross-check must agree (on the whole-body series only its left/right part is asserted). On the
 //! abdominal slab, TotalSegmentator's labels are the reference.
 
 mod common;

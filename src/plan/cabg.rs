@@ -875,6 +875,16 @@ fn sqp_options(cfg: &PlanConfig) -> SqpOptions {
     }
 }
 
+/// Scales the two quaternions of `x` (`x[2..6]`, `x[6..10]`) to unit length.
+pub fn normalise_quaternions(x: &mut [f64]) {
+    for o in [2usize, 6] {
+        let n = x[o..o + 4].iter().map(|c| c * c).sum::<f64>().sqrt();
+        if n > 0.0 && n.is_finite() {
+            x[o..o + 4].iter_mut().for_each(|c| *c /= n);
+        }
+    }
+}
+
 /// The stream of start `start` of pair `pair`.
 pub fn stream_of(pair: usize, start: usize) -> u64 {
     (pair as u64) << 32 | start as u64
@@ -943,6 +953,10 @@ pub fn plan(anatomy: &Anatomy, robot: &RobotInput, cfg: &PlanConfig, procedure: 
                 ),
                 Err(e) => (x0.clone(), format!("error: {e}"), 0, (0, 0)),
             };
+            // The quaternions are used normalised everywhere, so projecting them onto |Q| = 1 changes no other
+            // value and satisfies eq. 19 exactly (the SQP stops within its tolerance of it).
+            let mut x = x;
+            normalise_quaternions(&mut x);
             let v = scene.evaluate(&x, &mut Vec::with_capacity(problem.targets.len()));
             let (feasible, max_violation, _) = hard_feasibility(&v, &x, cfg.tol_feasibility);
             RunOut {
@@ -990,7 +1004,9 @@ pub fn plan(anatomy: &Anatomy, robot: &RobotInput, cfg: &PlanConfig, procedure: 
             })
             .collect();
         for (i, out) in polished {
-            let Some((r, v)) = out else { continue };
+            let Some((mut r, _)) = out else { continue };
+            normalise_quaternions(&mut r.x);
+            let v = scenes[jobs[i].0].evaluate(&r.x, &mut Vec::new());
             let (feasible, max_violation, _) = hard_feasibility(&v, &r.x, cfg.tol_feasibility);
             let run = &mut runs[i];
             run.evals.0 += r.evaluations.objective;

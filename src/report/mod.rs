@@ -448,7 +448,14 @@ fn axial_levels(a: &Anatomy, plan: Option<&PlanView>) -> Vec<(String, f64, Strin
                     (
                         format!("axial_port{}", n + 1),
                         port.position[2],
-                        format!("Axial slice through P{} ({}): {}", n + 1, port.role, port.description),
+                        format!(
+                            "Axial slice through P{} ({}): {}",
+                            n + 1,
+                            port.role,
+                            // The title takes the position ("left 3rd ICS, 2.6 cm lateral to the AAL"); the
+                            // guideline and the active constraints stay in the caption.
+                            port.description.split(" (").next().unwrap_or(&port.description)
+                        ),
                         Some(port.position),
                     )
                 })

@@ -165,23 +165,30 @@ pub fn sphere_sphere(a: &WorldSphere, b: &WorldSphere) -> f64 {
 #[inline]
 pub fn min_distance(x: &PosedGeometry, y: &PosedGeometry) -> f64 {
     let mut d = f64::INFINITY;
+    for_each_pair_distance(x, y, |v| d = d.min(v));
+    d
+}
+
+/// Calls `f` with the distance of every primitive pair between two arms (capsule-capsule, capsule-sphere,
+/// sphere-sphere).
+#[inline]
+fn for_each_pair_distance(x: &PosedGeometry, y: &PosedGeometry, mut f: impl FnMut(f64)) {
     for a in x.capsules() {
         for b in y.capsules() {
-            d = d.min(capsule_capsule(a, b));
+            f(capsule_capsule(a, b));
         }
         for s in y.spheres() {
-            d = d.min(capsule_sphere(a, s));
+            f(capsule_sphere(a, s));
         }
     }
     for s in x.spheres() {
         for b in y.capsules() {
-            d = d.min(capsule_sphere(b, s));
+            f(capsule_sphere(b, s));
         }
         for t in y.spheres() {
-            d = d.min(sphere_sphere(s, t));
+            f(sphere_sphere(s, t));
         }
     }
-    d
 }
 
 /// Smooth minimum distance between two arms: `-tau ln sum_ij exp(-d_ij / tau)` over every primitive pair, and the
@@ -190,26 +197,10 @@ pub fn min_distance(x: &PosedGeometry, y: &PosedGeometry) -> f64 {
 pub fn soft_min_distance(x: &PosedGeometry, y: &PosedGeometry, tau: f64) -> (f64, f64) {
     let mut ds = [0.0f64; (MAX_CAPSULES + MAX_SPHERES) * (MAX_CAPSULES + MAX_SPHERES)];
     let mut n = 0;
-    for a in x.capsules() {
-        for b in y.capsules() {
-            ds[n] = capsule_capsule(a, b);
-            n += 1;
-        }
-        for s in y.spheres() {
-            ds[n] = capsule_sphere(a, s);
-            n += 1;
-        }
-    }
-    for s in x.spheres() {
-        for b in y.capsules() {
-            ds[n] = capsule_sphere(b, s);
-            n += 1;
-        }
-        for t in y.spheres() {
-            ds[n] = sphere_sphere(s, t);
-            n += 1;
-        }
-    }
+    for_each_pair_distance(x, y, |v| {
+        ds[n] = v;
+        n += 1;
+    });
     let ds = &ds[..n];
     let hard = ds.iter().copied().fold(f64::INFINITY, f64::min);
     if !hard.is_finite() {

@@ -34,6 +34,10 @@ use crate::volume::{Geometry, Volume};
 /// The tool version that goes into every cache key.
 pub const TOOL_VERSION: &str = env!("CARGO_PKG_VERSION");
 
+/// Hash of the library's source code and Cargo.lock (see build.rs): part of every cache key, so that a stage
+/// cached by other code is recomputed.
+pub const CODE_HASH: &str = env!("PORTPLAN_CODE_HASH");
+
 /// Format version of the ingest artifacts (`volume.bin`, `volume.nii.gz`, the manifest's metadata).
 pub const INGEST_FORMAT_VERSION: u32 = 1;
 
@@ -83,7 +87,7 @@ pub fn hash_parts(parts: &[&[u8]]) -> String {
 /// The cache key of a stage.
 pub fn stage_key(stage: &str, format_version: u32, config: &serde_json::Value, upstream: &[String]) -> String {
     let cfg = serde_json::to_vec(config).expect("a JSON value serialises");
-    let mut parts: Vec<&[u8]> = vec![stage.as_bytes(), TOOL_VERSION.as_bytes()];
+    let mut parts: Vec<&[u8]> = vec![stage.as_bytes(), TOOL_VERSION.as_bytes(), CODE_HASH.as_bytes()];
     let fv = format_version.to_le_bytes();
     parts.push(&fv);
     parts.push(&cfg);

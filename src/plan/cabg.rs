@@ -585,10 +585,8 @@ impl<'a> PairScene<'a> {
                 if e.solved {
                     // Every joint's margin enters the smooth maximum (not only the worst one per target, whose
                     // switching from joint to joint would kink the constraint).
-                    let q = &e.q;
                     for (j, joint) in p.model.joints.iter().enumerate() {
-                        let range = (joint.max - joint.min).max(1e-12);
-                        lim[a].push(-((q[j] - joint.min).min(joint.max - q[j]) / range));
+                        lim[a].push(-joint.margin_normalised(e.q[j]));
                     }
                     defl[a].push(e.deflection_rad - p.omega);
                     fp[a] += e.kfp.min(KAPPA_CAP);
@@ -996,7 +994,8 @@ pub fn plan(anatomy: &Anatomy, robot: &RobotInput, cfg: &PlanConfig, procedure: 
             .map(|&i| {
                 let scene = scenes[jobs[i].0];
                 let nlp = PairNlp::new(scene);
-                let out = sqp::solve(&nlp, &runs[i].restart.x, &popts).ok().map(|r| {
+                let out = sqp::solve(&nlp, &runs[i].restart.x, &popts).ok().map(|mut r| {
+                    normalise_quaternions(&mut r.x);
                     let v = scene.evaluate(&r.x, &mut Vec::new());
                     (r, v)
                 });
@@ -1004,9 +1003,7 @@ pub fn plan(anatomy: &Anatomy, robot: &RobotInput, cfg: &PlanConfig, procedure: 
             })
             .collect();
         for (i, out) in polished {
-            let Some((mut r, _)) = out else { continue };
-            normalise_quaternions(&mut r.x);
-            let v = scenes[jobs[i].0].evaluate(&r.x, &mut Vec::new());
+            let Some((r, v)) = out else { continue };
             let (feasible, max_violation, _) = hard_feasibility(&v, &r.x, cfg.tol_feasibility);
             let run = &mut runs[i];
             run.evals.0 += r.evaluations.objective;
@@ -1088,12 +1085,11 @@ pub fn plan(anatomy: &Anatomy, robot: &RobotInput, cfg: &PlanConfig, procedure: 
             spread,
         });
     }
-    // A pair is feasible only if its chosen solution also passes the independent verification (brute-force skin
+    // A pair is feasible only if a solution of it also passes the independent verification (brute-force skin
     // distances, parry3d arm-arm distances, IK re-solved): the optimiser's fast constraint models are approximations
-    // (a 3-D distance to the skin rings, capsule axes sampled), and a plan that violates a constraint is never
-    // reported as feasible.
-    // Each pair's feasible starts are verified best first; the first that passes is the pair's solution. A pair
-    // none of whose starts passes is infeasible, with the best start's failed checks (values and limits).
+    // (the skin distance field, capsule axes sampled), and a plan that violates a constraint is never reported as
+    // feasible. Each pair's feasible starts are verified best first; the first that passes is the pair's solution.
+    // A pair none of whose starts passes is infeasible, with the best start's failed checks (values and limits).
     let tol = cfg.tol_feasibility;
     let checked: Vec<Option<(Option<Solution>, Verification)>> = pairs
         .par_iter()

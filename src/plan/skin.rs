@@ -159,10 +159,7 @@ fn edt(mask: &[bool], n: [usize; 3], target: bool) -> Vec<f32> {
     let mut d: Vec<f32> = mask.iter().map(|&m| if m == target { 0.0 } else { FAR }).collect();
     let (nx, ny, nz) = (n[0], n[1], n[2]);
     // x: contiguous rows.
-    d.par_chunks_mut(nx).for_each(|row| {
-        let mut s = Scratch::new(nx);
-        s.run(row);
-    });
+    d.par_chunks_mut(nx).for_each_init(|| Scratch::new(nx), |s, row| s.run(row));
     // y: per z plane, each column.
     d.par_chunks_mut(nx * ny).for_each(|pl| {
         let mut s = Scratch::new(ny);
@@ -181,12 +178,14 @@ fn edt(mask: &[bool], n: [usize; 3], target: bool) -> Vec<f32> {
     let plane = nx * ny;
     let cols: Vec<Vec<f32>> = (0..plane)
         .into_par_iter()
-        .map(|c| {
-            let mut s = Scratch::new(nz);
-            let mut col: Vec<f32> = (0..nz).map(|k| d[k * plane + c]).collect();
-            s.run(&mut col);
-            col
-        })
+        .map_init(
+            || Scratch::new(nz),
+            |s, c| {
+                let mut col: Vec<f32> = (0..nz).map(|k| d[k * plane + c]).collect();
+                s.run(&mut col);
+                col
+            },
+        )
         .collect();
     for (c, col) in cols.iter().enumerate() {
         for (k, v) in col.iter().enumerate() {

@@ -197,9 +197,8 @@ pub fn limit_report(model: &RobotModel, q: &JointVector) -> LimitReport {
         insertion_margin_mm: f64::INFINITY,
     };
     for (i, j) in model.joints.iter().enumerate() {
-        let m = margin(q[i], j.min, j.max);
-        let range = (j.max - j.min).max(1e-12);
-        let mn = m / range;
+        let m = j.margin(q[i]);
+        let mn = j.margin_normalised(q[i]);
         if mn < rep.worst_margin_normalised {
             rep.worst_margin_normalised = mn;
             rep.worst_margin = m;

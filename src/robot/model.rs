@@ -339,6 +339,20 @@ pub struct JointInfo {
     pub max: f64,
 }
 
+impl JointInfo {
+    /// Distance of `q` from the nearer limit (negative outside), in the joint's unit.
+    #[inline]
+    pub fn margin(&self, q: f64) -> f64 {
+        (q - self.min).min(self.max - q)
+    }
+
+    /// [`Self::margin`] divided by the joint's range.
+    #[inline]
+    pub fn margin_normalised(&self, q: f64) -> f64 {
+        self.margin(q) / (self.max - self.min).max(1e-12)
+    }
+}
+
 /// Geometry of the mechanism at `q = 0`, in the port (RCM) frame; derived and checked at load, used by the IK.
 #[derive(Clone, Copy, Debug)]
 pub struct HomeGeometry {

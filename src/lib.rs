@@ -4,6 +4,7 @@
 //! output artifact; [`pipeline`] owns all disk I/O and caching. See `ARCHITECTURE.md` for the map.
 
 pub mod cli;
+pub mod edt;
 pub mod error;
 pub mod fit;
 pub mod ingest;

@@ -322,6 +322,35 @@ fn real_wholebody_series_fit_checks() {
     check_real("wholebody-tcga-de-a4ma");
 }
 
+/// The heart estimate (no heart label from segment) against the phantom's true heart, seeds 1-3: Dice and centroid.
+/// Measured: Dice 0.967 on seed 1.
+#[test]
+fn phantom_heart_estimate_matches_the_true_heart() {
+    for seed in [1, 2, 3] {
+        let ph = generate(&PhantomSpec { seed, ..Default::default() });
+        let seg = portplan::segment::run(&ph.volume, &Default::default(), &indicatif::ProgressBar::hidden()).unwrap();
+        assert!(!seg.labels.iter().any(|&l| l == labels::HEART), "segment labels no heart: the estimate is tested");
+        let grid = fit::Grid { g: &ph.volume.geometry, labels: &seg.labels, hu: &ph.volume.hu, body: None };
+        let est = fit::heart::estimate(&grid);
+        let truth = ph.labels.iter().filter(|&&l| l == labels::HEART).count();
+        let both = est.iter().filter(|&&[i, j, k]| ph.labels[[k, j, i]] == labels::HEART).count();
+        let dice = 2.0 * both as f64 / (est.len() + truth) as f64;
+        let g = &ph.volume.geometry;
+        let n = est.len().max(1) as f64;
+        let mut c = [0.0; 3];
+        for &[i, j, k] in &est {
+            let p = g.index_to_lps([i as f64, j as f64, k as f64]);
+            for a in 0..3 {
+                c[a] += p[a] / n;
+            }
+        }
+        let off = dist(c, ph.truth.heart_centre);
+        eprintln!("seed {seed}: heart Dice {dice:.3}, centroid {off:.1} mm from the truth, {} voxels", est.len());
+        assert!(dice >= 0.90, "seed {seed}: heart Dice {dice:.3}");
+        assert!(off <= 5.0, "seed {seed}: heart centroid {off:.1} mm off");
+    }
+}
+
 /// End to end on the phantom: fit fed the segment stage's own output (not the truth), so the two stages' errors
 /// add up (measured: worst ICS mean 2.97 / 0.68 mm, LIMA 4.0 / 5.1 mm on seeds 1 / 2). Every space the
 /// segmentation gives is fitted within 3.5 mm of the true mid-curve (mean), no curve sample lies in a true bounding
@@ -361,16 +390,9 @@ fn phantom_through_segmentation_fits_the_true_curves() {
             a.ics.len()
         );
         assert!(lima_mean <= 6.0, "seed {seed}: LIMA {lima_mean:.1} mm");
-        // Without a heart label the fit stage estimates the heart from the soft tissue between the lungs, above the
-        // diaphragm interpolated between the lung bases (without that floor it took in the organs under the
-        // diaphragm and the LAD was 86-106 mm off). The LAD is then 21-27 mm from the truth: asserted within 35 mm,
-        // and reported above 10 mm (the bar with the heart labelled, phantom_lima_and_lad_are_within_tolerance).
-        assert!(lad_mean <= 35.0, "seed {seed}: LAD {lad_mean:.1} mm from the truth");
-        if lad_mean > 10.0 {
-            eprintln!(
-                "KNOWN FAILURE seed {seed}: LAD through segmentation {lad_mean:.1} mm from the truth ({:?})",
-                lad.provenance
-            );
-        }
+        // Without a heart label the fit stage estimates the heart itself (fit::heart); the LAD is then placed on
+        // that estimate. Before the persistence split it took in the organs under the diaphragm (86-106 mm off),
+        // then with a floor interpolated between the lung bases 21-27 mm; now 8.4-8.5 mm (seeds 1-2).
+        assert!(lad_mean <= 10.0, "seed {seed}: LAD {lad_mean:.1} mm from the truth ({:?})", lad.provenance);
     }
 }

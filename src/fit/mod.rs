@@ -17,6 +17,7 @@
 //! provenance.
 
 pub mod abdomen;
+pub mod heart;
 pub mod ics;
 pub mod markups;
 pub mod qc;

@@ -4,10 +4,8 @@
 //!   lateral of the left sternal border, `lima_depth_mm` behind the inner (posterior) face of the costal cartilages
 //!   or ribs (where the column passes between two ribs, just in front of the lung), from the level of the 1st to the
 //!   6th left ICS; sampled at `lima_points` evenly spaced points including both ends. Its provenance says so.
-//! - **Heart**: the segment stage's heart label when present; otherwise the soft tissue (-30..250 HU) inside the
-//!   lungs' per-slice convex hull, in front of the spine, opened and reduced to its largest connected part and cut
-//!   above where its cross-section falls under 22 % of its largest (the great vessels), with candidates under the right lung base dropped (the liver
-//!   below).
+//! - **Heart**: the segment stage's heart label when present; otherwise estimated by [`super::heart::estimate`]
+//!   (the soft tissue between the lungs above the diaphragm, ball-opened, its largest part, the great vessels cut).
 //! - **LAD**: along the anterior interventricular groove: per axial level, the deepest dent of the heart's anterior
 //!   outline (between the right ventricle in front and the left ventricle on the left), or the centroid of coronary
 //!   calcification (> 130 HU) beside it; smoothed from base to apex; its middle third is sampled at `lad_points`
@@ -205,8 +203,8 @@ pub fn heart(grid: &Grid, warnings: &mut Vec<String>) -> Option<HeartModel> {
     let mut source = "segment stage's heart label".to_string();
     let min_voxels = (100_000.0 / g.voxel_volume_mm3()) as usize; // 100 ml
     if mask.len() < min_voxels {
-        source = "soft tissue between the lungs, opened, largest part, cut at 22 % of the largest cross-section".into();
-        mask = estimate_heart(grid);
+        source = "estimated: soft tissue between the lungs above the diaphragm, ball-opened (15 mm), largest part, great vessels cut".into();
+        mask = super::heart::estimate(grid);
     }
     if mask.len() < min_voxels {
         warnings.push(format!(
@@ -238,18 +236,19 @@ pub fn heart(grid: &Grid, warnings: &mut Vec<String>) -> Option<HeartModel> {
     let e = eig.eigenvectors.column(imax);
     let mut axis = unit([e[0], e[1], e[2]]);
     // Apex points left, anterior, inferior: +x, -y, -z in LPS.
-    if dot(axis, unit([1.0, -1.0, -1.0])) < 0.0 {
+    if dot(axis, TYPICAL_LONG_AXIS) < 0.0 {
         axis = scale(axis, -1.0);
     }
-    let mut proj: Vec<(f64, usize)> = pts.iter().enumerate().map(|(n, p)| (dot(sub(*p, c), axis), n)).collect();
-    proj.sort_by(|a, b| b.0.total_cmp(&a.0));
-    let top = (proj.len() / 200).max(1);
-    let mut apex = [0.0; 3];
-    for &(_, idx) in &proj[..top] {
-        for a in 0..3 {
-            apex[a] += pts[idx][a] / top as f64;
-        }
+    // A wide heart (a large right atrium, a horizontal heart) has its principal axis from right to left, not from
+    // the base to the apex: then the axis runs from the centroid to the apex, the heart's extreme point in the
+    // typical apex direction.
+    let mut axis_source = "principal axis";
+    if dot(axis, TYPICAL_LONG_AXIS) < MAX_AXIS_DEVIATION_DEG.to_radians().cos() {
+        let apex = extreme_mean(&pts, TYPICAL_LONG_AXIS);
+        axis = unit(sub(apex, c));
+        axis_source = "centroid to apex (the principal axis is more than 35 deg from the typical long axis)";
     }
+    let apex = extreme_mean(&pts, axis);
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
     for p in &pts {
@@ -266,11 +265,30 @@ pub fn heart(grid: &Grid, warnings: &mut Vec<String>) -> Option<HeartModel> {
         apex,
         bbox: [lo, hi],
         anterior_surface: vec![],
-        source,
+        source: format!("{source}; long axis: {axis_source}"),
         mask,
     };
     model.anterior_surface = anterior_surface(grid, &model);
     Some(model)
+}
+
+/// The typical long axis of the heart (base to apex) in LPS: 50 deg left of anterior, 30 deg below the axial plane.
+const TYPICAL_LONG_AXIS: Vec3 = [0.663_414, -0.556_670, -0.5];
+/// Beyond this angle from [`TYPICAL_LONG_AXIS`] the principal axis is not taken as the long axis.
+const MAX_AXIS_DEVIATION_DEG: f64 = 35.0;
+
+/// The mean of the 0.5 % of the points furthest along `d`.
+fn extreme_mean(pts: &[Vec3], d: Vec3) -> Vec3 {
+    let mut proj: Vec<(f64, usize)> = pts.iter().enumerate().map(|(n, p)| (dot(*p, d), n)).collect();
+    proj.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let top = (proj.len() / 200).max(1);
+    let mut m = [0.0; 3];
+    for &(_, idx) in &proj[..top] {
+        for a in 0..3 {
+            m[a] += pts[idx][a] / top as f64;
+        }
+    }
+    m
 }
 
 fn in_mask(set: &std::collections::HashSet<[usize; 3]>, g: &crate::volume::Geometry, p: Vec3) -> bool {
@@ -304,303 +322,6 @@ fn anterior_surface(grid: &Grid, h: &HeartModel) -> Vec<Vec3> {
         z += step_z;
     }
     out
-}
-
-fn estimate_heart(grid: &Grid) -> Vec<[usize; 3]> {
-    let g = grid.g;
-    let [ni, nj, nk] = g.dims;
-    // Per slice: candidates inside the lungs' convex hull, in front of the spine.
-    let mut cand = ndarray::Array3::<u8>::zeros((nk, nj, ni));
-    let mut area = vec![0usize; nk];
-    for k in 0..nk {
-        let mut lung_pts: Vec<[f64; 2]> = Vec::new();
-        let mut spine_front = f64::INFINITY;
-        for j in 0..nj {
-            for i in 0..ni {
-                let l = grid.labels[[k, j, i]];
-                if is_lung(l) {
-                    lung_pts.push([i as f64, j as f64]);
-                }
-                if labels::is_spine(l) {
-                    spine_front = spine_front.min(j as f64);
-                }
-            }
-        }
-        if lung_pts.len() < 200 {
-            continue;
-        }
-        let hull = convex_hull(&lung_pts);
-        for j in 0..nj {
-            if j as f64 >= spine_front {
-                continue;
-            }
-            for i in 0..ni {
-                let l = grid.labels[[k, j, i]];
-                let hu = grid.hu[[k, j, i]];
-                if !is_lung(l)
-                    && !is_wall_bone(l)
-                    && !labels::is_spine(l)
-                    && (-30..=250).contains(&hu)
-                    && inside_hull(&hull, [i as f64, j as f64])
-                {
-                    cand[[k, j, i]] = 1;
-                    area[k] += 1;
-                }
-            }
-        }
-    }
-    // Under the right lung's base lies the liver dome, not the heart: drop candidates with right lung above them
-    // (within 50 mm in the same column).
-    let reach = (50.0 / g.spacing[2]).round() as usize;
-    for j in 0..nj {
-        for i in 0..ni {
-            let mut last_lung: Option<usize> = None;
-            for k in (0..nk).rev() {
-                if grid.labels[[k, j, i]] == labels::LUNG_RIGHT {
-                    last_lung = Some(k);
-                } else if cand[[k, j, i]] == 1 && last_lung.is_some_and(|kl| kl - k <= reach) {
-                    cand[[k, j, i]] = 0;
-                }
-            }
-        }
-    }
-    // The heart rests on the diaphragm, and under it lie the liver's left lobe and the stomach, with no lung above
-    // them. The diaphragm's height under the heart is interpolated along each row (x) between the lung bases on
-    // either side (the lowest lung voxel of each column, where the lungs flank the column on both sides);
-    // candidates more than 5 mm below it are dropped.
-    let mut base = vec![None::<usize>; nj * ni];
-    for j in 0..nj {
-        for i in 0..ni {
-            base[j * ni + i] = (0..nk).find(|&k| is_lung(grid.labels[[k, j, i]]));
-        }
-    }
-    let margin = (5.0 / g.spacing[2]).round() as usize;
-    for j in 0..nj {
-        let row = &base[j * ni..(j + 1) * ni];
-        let mut prev: Option<(usize, usize)> = None;
-        let next: Vec<Option<(usize, usize)>> = {
-            let mut nx = vec![None; ni];
-            let mut cur = None;
-            for i in (0..ni).rev() {
-                if let Some(b) = row[i] {
-                    cur = Some((i, b));
-                }
-                nx[i] = cur;
-            }
-            nx
-        };
-        for i in 0..ni {
-            if let Some(b) = row[i] {
-                prev = Some((i, b));
-                continue;
-            }
-            let (Some((il, bl)), Some((ir, br))) = (prev, next[i]) else { continue };
-            let t = (i - il) as f64 / (ir - il) as f64;
-            let floor = (bl as f64 * (1.0 - t) + br as f64 * t).round() as usize;
-            for k in 0..floor.saturating_sub(margin).min(nk) {
-                cand[[k, j, i]] = 0;
-            }
-        }
-    }
-    // 3D opening (box of radius ~5 mm in-plane and along z): cuts the thin bridges through the fat under the heart
-    // (to the liver) and around the great vessels.
-    let r = ((5.0 / g.spacing[0]).round() as usize).max(1);
-    let rz = ((5.0 / g.spacing[2]).round() as usize).max(1);
-    let eroded = morph_z(&morph2d(&cand, r, true), rz, true);
-    let opened = morph2d(&morph_z(&eroded, rz, false), r, false);
-    let opened = ndarray::Zip::from(&opened).and(&cand).map_collect(|a, b| a & b);
-    // Largest 6-connected component.
-    let comp = largest_component(&opened);
-    // Cut the great vessels: walking up from the largest cross-section, stop where it falls under 35 %.
-    let mut carea = vec![0usize; nk];
-    for &[_, _, k] in &comp {
-        carea[k] += 1;
-    }
-    let Some((kmax, &amax)) = carea.iter().enumerate().max_by_key(|(_, a)| **a) else { return vec![] };
-    let thr = (amax as f64 * 0.22) as usize;
-    let mut hi = kmax;
-    while hi + 1 < nk && carea[hi + 1] >= thr {
-        hi += 1;
-    }
-    let _ = area;
-    comp.into_iter().filter(|&[_, _, k]| k <= hi).collect()
-}
-
-/// Erosion or dilation along k (z) with a run of 2r+1 slices.
-fn morph_z(m: &ndarray::Array3<u8>, r: usize, erode: bool) -> ndarray::Array3<u8> {
-    let (nk, nj, ni) = m.dim();
-    let mut out = ndarray::Array3::<u8>::zeros((nk, nj, ni));
-    for k in 0..nk {
-        let k0 = k.saturating_sub(r);
-        let k1 = (k + r).min(nk - 1);
-        for j in 0..nj {
-            for i in 0..ni {
-                let v = if erode {
-                    k >= r && k + r < nk && (k0..=k1).all(|kk| m[[kk, j, i]] != 0)
-                } else {
-                    (k0..=k1).any(|kk| m[[kk, j, i]] != 0)
-                };
-                out[[k, j, i]] = v as u8;
-            }
-        }
-    }
-    out
-}
-
-fn morph2d(m: &ndarray::Array3<u8>, r: usize, erode: bool) -> ndarray::Array3<u8> {
-    use rayon::prelude::*;
-    let (nk, nj, ni) = m.dim();
-    let mut out = ndarray::Array3::<u8>::zeros((nk, nj, ni));
-    let src = m.as_slice().expect("contiguous");
-    out.as_slice_mut().expect("contiguous").par_chunks_mut(nj * ni).enumerate().for_each(|(k, dst)| {
-        let sl = &src[k * nj * ni..(k + 1) * nj * ni];
-        let (mut j0, mut j1, mut i0, mut i1) = (usize::MAX, 0, usize::MAX, 0);
-        for j in 0..nj {
-            for i in 0..ni {
-                if sl[j * ni + i] != 0 {
-                    j0 = j0.min(j);
-                    j1 = j1.max(j);
-                    i0 = i0.min(i);
-                    i1 = i1.max(i);
-                }
-            }
-        }
-        if j0 == usize::MAX {
-            return;
-        }
-        let (j0, j1) = (j0.saturating_sub(r), (j1 + r).min(nj - 1));
-        let (i0, i1) = (i0.saturating_sub(r), (i1 + r).min(ni - 1));
-        let get = |j: isize, i: isize| -> u8 {
-            if j < 0 || i < 0 || j >= nj as isize || i >= ni as isize {
-                0
-            } else {
-                sl[j as usize * ni + i as usize]
-            }
-        };
-        let (w, h) = (i1 - i0 + 1, j1 - j0 + 1);
-        let mut tmp = vec![0u8; w * h];
-        let ri = r as isize;
-        for j in 0..h {
-            for i in 0..w {
-                let (jj, ii) = ((j + j0) as isize, (i + i0) as isize);
-                let mut v = if erode { 1 } else { 0 };
-                for d in -ri..=ri {
-                    let x = get(jj, ii + d);
-                    if erode && x == 0 {
-                        v = 0;
-                        break;
-                    }
-                    if !erode && x != 0 {
-                        v = 1;
-                        break;
-                    }
-                }
-                tmp[j * w + i] = v;
-            }
-        }
-        for j in 0..h {
-            for i in 0..w {
-                let mut v = if erode { 1 } else { 0 };
-                for d in -ri..=ri {
-                    let jj = j as isize + d;
-                    // Outside the expanded box every voxel is unset, for erosion and dilation alike.
-                    let x = if jj < 0 || jj >= h as isize { 0 } else { tmp[jj as usize * w + i] };
-                    if erode && x == 0 {
-                        v = 0;
-                        break;
-                    }
-                    if !erode && x != 0 {
-                        v = 1;
-                        break;
-                    }
-                }
-                dst[(j + j0) * ni + i + i0] = v;
-            }
-        }
-    });
-    out
-}
-
-fn largest_component(m: &ndarray::Array3<u8>) -> Vec<[usize; 3]> {
-    let (nk, nj, ni) = m.dim();
-    let mut seen = ndarray::Array3::<u8>::zeros((nk, nj, ni));
-    let mut best: Vec<[usize; 3]> = Vec::new();
-    for k in 0..nk {
-        for j in 0..nj {
-            for i in 0..ni {
-                if m[[k, j, i]] == 0 || seen[[k, j, i]] == 1 {
-                    continue;
-                }
-                let mut comp = Vec::new();
-                let mut stack = vec![[i, j, k]];
-                seen[[k, j, i]] = 1;
-                while let Some([x, y, z]) = stack.pop() {
-                    comp.push([x, y, z]);
-                    let nb = [
-                        (x as isize - 1, y as isize, z as isize),
-                        (x as isize + 1, y as isize, z as isize),
-                        (x as isize, y as isize - 1, z as isize),
-                        (x as isize, y as isize + 1, z as isize),
-                        (x as isize, y as isize, z as isize - 1),
-                        (x as isize, y as isize, z as isize + 1),
-                    ];
-                    for (a, b, c) in nb {
-                        if a < 0 || b < 0 || c < 0 || a >= ni as isize || b >= nj as isize || c >= nk as isize {
-                            continue;
-                        }
-                        let (a, b, c) = (a as usize, b as usize, c as usize);
-                        if m[[c, b, a]] == 1 && seen[[c, b, a]] == 0 {
-                            seen[[c, b, a]] = 1;
-                            stack.push([a, b, c]);
-                        }
-                    }
-                }
-                if comp.len() > best.len() {
-                    best = comp;
-                }
-            }
-        }
-    }
-    best
-}
-
-/// Convex hull (Andrew's monotone chain), counter-clockwise.
-fn convex_hull(pts: &[[f64; 2]]) -> Vec<[f64; 2]> {
-    let mut p = pts.to_vec();
-    p.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
-    p.dedup();
-    if p.len() < 3 {
-        return p;
-    }
-    let cr = |o: [f64; 2], a: [f64; 2], b: [f64; 2]| (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
-    let mut lower: Vec<[f64; 2]> = Vec::new();
-    for &q in &p {
-        while lower.len() >= 2 && cr(lower[lower.len() - 2], lower[lower.len() - 1], q) <= 0.0 {
-            lower.pop();
-        }
-        lower.push(q);
-    }
-    let mut upper: Vec<[f64; 2]> = Vec::new();
-    for &q in p.iter().rev() {
-        while upper.len() >= 2 && cr(upper[upper.len() - 2], upper[upper.len() - 1], q) <= 0.0 {
-            upper.pop();
-        }
-        upper.push(q);
-    }
-    lower.pop();
-    upper.pop();
-    lower.extend(upper);
-    lower
-}
-
-fn inside_hull(h: &[[f64; 2]], q: [f64; 2]) -> bool {
-    if h.len() < 3 {
-        return false;
-    }
-    (0..h.len()).all(|i| {
-        let (a, b) = (h[i], h[(i + 1) % h.len()]);
-        (b[0] - a[0]) * (q[1] - a[1]) - (b[1] - a[1]) * (q[0] - a[0]) >= 0.0
-    })
 }
 
 /// The LAD estimate on a heart: per axial level, the anterior interventricular groove is the deepest dent of the
@@ -794,41 +515,4 @@ fn lad_on_axis(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut V
             h.source
         )),
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn hull_contains_interior_not_exterior() {
-        let pts = vec![[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0], [5.0, 5.0], [2.0, 8.0]];
-        let h = convex_hull(&pts);
-        assert_eq!(h.len(), 4);
-        assert!(inside_hull(&h, [5.0, 5.0]));
-        assert!(inside_hull(&h, [0.0, 5.0]));
-        assert!(!inside_hull(&h, [11.0, 5.0]));
-        assert!(!inside_hull(&h, [-0.1, -0.1]));
-    }
-
-    #[test]
-    fn largest_component_and_opening() {
-        let mut m = ndarray::Array3::<u8>::zeros((3, 20, 20));
-        for k in 0..3 {
-            for j in 2..12 {
-                for i in 2..12 {
-                    m[[k, j, i]] = 1;
-                }
-            }
-        }
-        m[[1, 15, 15]] = 1;
-        assert_eq!(largest_component(&m).len(), 300);
-        let e = morph2d(&m, 1, true);
-        assert_eq!(e[[1, 15, 15]], 0, "a lone voxel is eroded");
-        assert_eq!(e[[1, 2, 2]], 0, "an edge voxel is eroded");
-        assert_eq!(e[[1, 3, 3]], 1, "one voxel in from the edge survives a radius-1 square");
-        assert_eq!(e[[1, 5, 5]], 1);
-        let d = morph2d(&e, 1, false);
-        assert_eq!(d[[1, 5, 5]], 1);
-    }
 }

@@ -20,10 +20,8 @@
 use nalgebra::Point3;
 use rayon::prelude::*;
 
+use crate::edt::edt_sq;
 use crate::fit::BodySurface;
-
-/// Squared distance "infinity" for the transform (cells).
-const FAR: f32 = 1e20;
 
 /// Signed distance to the skin on a regular grid (> 0 outside), mm.
 #[derive(Debug, Clone)]
@@ -105,8 +103,8 @@ impl SkinField {
             }
         });
         // Squared distances (cells) to the nearest inside cell and to the nearest outside cell.
-        let d_in = edt(&inside, n, true);
-        let d_out = edt(&inside, n, false);
+        let d_in = edt_sq(&inside, n, true, [1.0; 3]);
+        let d_out = edt_sq(&inside, n, false, [1.0; 3]);
         // Half a cell moves the boundary from the cell centres to between them.
         let data = d_in
             .par_iter()
@@ -151,142 +149,5 @@ impl SkinField {
         let c01 = lerp(at(0, 0, 1), at(1, 0, 1), f[0]);
         let c11 = lerp(at(0, 1, 1), at(1, 1, 1), f[0]);
         Some(lerp(lerp(c00, c10, f[1]), lerp(c01, c11, f[1]), f[2]))
-    }
-}
-
-/// Exact squared Euclidean distance transform (in cells) to the cells where `mask == target`.
-fn edt(mask: &[bool], n: [usize; 3], target: bool) -> Vec<f32> {
-    let mut d: Vec<f32> = mask.iter().map(|&m| if m == target { 0.0 } else { FAR }).collect();
-    let (nx, ny, nz) = (n[0], n[1], n[2]);
-    // x: contiguous rows.
-    d.par_chunks_mut(nx).for_each_init(|| Scratch::new(nx), |s, row| s.run(row));
-    // y: per z plane, each column.
-    d.par_chunks_mut(nx * ny).for_each(|pl| {
-        let mut s = Scratch::new(ny);
-        let mut col = vec![0f32; ny];
-        for i in 0..nx {
-            for j in 0..ny {
-                col[j] = pl[j * nx + i];
-            }
-            s.run(&mut col);
-            for j in 0..ny {
-                pl[j * nx + i] = col[j];
-            }
-        }
-    });
-    // z: gather columns per (x, y) in parallel blocks of rows.
-    let plane = nx * ny;
-    let cols: Vec<Vec<f32>> = (0..plane)
-        .into_par_iter()
-        .map_init(
-            || Scratch::new(nz),
-            |s, c| {
-                let mut col: Vec<f32> = (0..nz).map(|k| d[k * plane + c]).collect();
-                s.run(&mut col);
-                col
-            },
-        )
-        .collect();
-    for (c, col) in cols.iter().enumerate() {
-        for (k, v) in col.iter().enumerate() {
-            d[k * plane + c] = *v;
-        }
-    }
-    d
-}
-
-/// Felzenszwalb-Huttenlocher 1-D lower envelope of parabolas.
-struct Scratch {
-    v: Vec<usize>,
-    z: Vec<f32>,
-    out: Vec<f32>,
-}
-
-impl Scratch {
-    fn new(n: usize) -> Self {
-        Scratch { v: vec![0; n], z: vec![0.0; n + 1], out: vec![0.0; n] }
-    }
-
-    fn run(&mut self, f: &mut [f32]) {
-        let n = f.len();
-        if n == 0 {
-            return;
-        }
-        let (v, z) = (&mut self.v, &mut self.z);
-        let mut k = 0usize;
-        // Skip leading "infinite" cells as parabola roots: they never win against a finite one.
-        let first = f.iter().position(|&x| x < FAR);
-        let Some(first) = first else { return };
-        v[0] = first;
-        z[0] = f32::NEG_INFINITY;
-        z[1] = f32::INFINITY;
-        for q in first + 1..n {
-            if f[q] >= FAR {
-                continue;
-            }
-            let para = |p: usize| f[p] + (p * p) as f32;
-            let mut s = (para(q) - para(v[k])) / (2.0 * (q as f32 - v[k] as f32));
-            // z[0] = -inf ends the loop at k = 0 at the latest.
-            while s <= z[k] {
-                k -= 1;
-                s = (para(q) - para(v[k])) / (2.0 * (q as f32 - v[k] as f32));
-            }
-            k += 1;
-            v[k] = q;
-            z[k] = s;
-            z[k + 1] = f32::INFINITY;
-        }
-        let mut k = 0usize;
-        for q in 0..n {
-            while z[k + 1] < q as f32 {
-                k += 1;
-            }
-            let p = v[k];
-            let dq = q as f32 - p as f32;
-            self.out[q] = dq * dq + f[p];
-        }
-        f.copy_from_slice(&self.out);
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn one_dimensional_transform_matches_brute_force() {
-        let mut f = vec![FAR, 0.0, FAR, FAR, FAR, 4.0, FAR, 0.0, FAR, FAR];
-        let orig = f.clone();
-        Scratch::new(f.len()).run(&mut f);
-        for q in 0..f.len() {
-            let brute = (0..orig.len())
-                .filter(|&p| orig[p] < FAR)
-                .map(|p| (q as f32 - p as f32).powi(2) + orig[p])
-                .fold(f32::INFINITY, f32::min);
-            assert_eq!(f[q], brute, "cell {q}");
-        }
-    }
-
-    #[test]
-    fn three_dimensional_transform_matches_brute_force() {
-        let n = [7, 5, 6];
-        let mut mask = vec![false; 7 * 5 * 6];
-        for &(x, y, z) in &[(1usize, 1usize, 1usize), (5, 3, 4), (2, 4, 0)] {
-            mask[(z * 5 + y) * 7 + x] = true;
-        }
-        let d = edt(&mask, n, true);
-        for z in 0..6 {
-            for y in 0..5 {
-                for x in 0..7 {
-                    let brute = [(1, 1, 1), (5, 3, 4), (2, 4, 0)]
-                        .iter()
-                        .map(|&(a, b, c): &(i32, i32, i32)| {
-                            ((x as i32 - a).pow(2) + (y as i32 - b).pow(2) + (z as i32 - c).pow(2)) as f32
-                        })
-                        .fold(f32::INFINITY, f32::min);
-                    assert_eq!(d[(z * 5 + y) * 7 + x], brute, "({x},{y},{z})");
-                }
-            }
-        }
     }
 }

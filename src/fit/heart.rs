@@ -23,9 +23,10 @@
 //! 4. **Largest 6-connected part**, then the **great-vessel cut**: walking up from its largest cross-section, the
 //!    heart ends below the first slice whose cross-section falls under [`VESSEL_CUT`] of the largest (what remains
 //!    above it is the ascending aorta and the pulmonary trunk, which the ball can pass through).
-//! 5. **Back to voxels**: the voxels of the heart cells and of one cell around them that are soft tissue themselves
-//!    (-30..400 HU, not lung or bone), so the outline has the volume's resolution and the fat in the grooves (where
-//!    the coronary arteries run) stays outside the heart.
+//! 5. **Back to voxels**: the voxels of the heart cells that are soft tissue themselves (-30..400 HU, not lung or
+//!    bone), so the fat in the grooves (where the coronary arteries run) stays outside the heart. (Taking one cell
+//!    more around the heart added the pericardium over the epicardial fat: 410 instead of 332 ml on the chest
+//!    series, and a smoother anterior outline.)
 //!
 //! Deliberately not done: chambers, valves, the pericardium, or any atlas or learned shape; the result is a rough
 //! solid for placing the LAD, and the fit stage says where it came from. Slices are taken in the volume's order
@@ -412,27 +413,7 @@ pub fn estimate(grid: &Grid) -> Vec<[usize; 3]> {
             heart[q] = true;
         }
     }
-    // 5. Back to voxels: heart cells and one cell around them, soft tissue voxels only.
-    let near = {
-        let mut d = heart.clone();
-        for &q in &comp {
-            if q / plane > hi {
-                continue;
-            }
-            let (i, j, k) = (q % nx, (q / nx) % ny, q / plane);
-            for dk in -1isize..=1 {
-                for dj in -1isize..=1 {
-                    for di in -1isize..=1 {
-                        let (a, b, e) = (i as isize + di, j as isize + dj, k as isize + dk);
-                        if a >= 0 && b >= 0 && e >= 0 && a < nx as isize && b < ny as isize && e < nz as isize {
-                            d[c.idx(a as usize, b as usize, e as usize)] = true;
-                        }
-                    }
-                }
-            }
-        }
-        d
-    };
+    // 5. Back to voxels: the soft-tissue voxels of the heart cells.
     let g = grid.g;
     let [ni, nj, nk] = g.dims;
     let f = c.f;
@@ -442,7 +423,7 @@ pub fn estimate(grid: &Grid) -> Vec<[usize; 3]> {
             let mut v = Vec::new();
             for j in 0..nj {
                 for i in 0..ni {
-                    if !near[c.idx(i / f[0], j / f[1], k / f[2])] {
+                    if !heart[c.idx(i / f[0], j / f[1], k / f[2])] {
                         continue;
                     }
                     let l = grid.labels[[k, j, i]];

@@ -208,8 +208,8 @@ fn markups_round_trip_through_targets() {
 
 /// Checks on a real series: every ICS curve between its ribs, normals outward, LIMA behind the cartilages in the
 /// chest wall, LAD on the heart's anterior surface.
-fn check_real(name: &str) {
-    let Some(dir) = shared_ct(name) else { return };
+fn check_real(name: &str) -> Option<Anatomy> {
+    let dir = shared_ct(name)?;
     let out = tempfile::tempdir().unwrap();
     let a = run_fit(&dir, out.path(), &[]);
     let (_, lab) = portplan::nifti::read_labels(&out.path().join("segment/labels.nii.gz")).unwrap();
@@ -310,11 +310,32 @@ fn check_real(name: &str) {
             assert!(d < 8.0, "{name}: LAD target {p:?} is {d:.1} mm from the heart's anterior surface");
         }
     }
+    // Coronary calcium: every deposit is bright, off the ribs, sternum and spine, in the mediastinum beside the
+    // heart; none is left unmeasured against the LAD.
+    if let Some(h) = &a.heart {
+        for d in &a.coronary_calcium {
+            assert!(d.peak_hu >= 130 && d.volume_mm3 >= 3.0, "{name}: {d:?}");
+            assert!(d.peak_hu >= a.coronary_calcium_threshold_hu, "{name}: {d:?} under the threshold");
+            let l = grid.label(d.centroid);
+            assert!(labels::rib_of_label(l).is_none() && l != labels::STERNUM, "{name}: deposit on bone {l}: {d:?}");
+            let in_box = (0..3).all(|x| d.centroid[x] >= h.bbox[0][x] - 15.0 && d.centroid[x] <= h.bbox[1][x] + 15.0);
+            assert!(in_box, "{name}: deposit {d:?} away from the heart (box {:?})", h.bbox);
+            assert!(d.distance_to_lad_mm.is_some(), "{name}: {d:?}");
+        }
+    }
+    Some(a)
 }
 
 #[test]
 fn real_chest_series_fit_checks() {
-    check_real("chest-midrc-419639-000082");
+    let a = check_real("chest-midrc-419639-000082");
+    // The elderly patient's coronary calcium is found: a large deposit (211 mm3, 1129 HU when measured) at the
+    // right of the aortic root, where the right coronary artery leaves it (labelled costal cartilage by segment).
+    if let Some(a) = a {
+        let big: Vec<_> = a.coronary_calcium.iter().filter(|d| d.volume_mm3 >= 100.0 && d.peak_hu >= 600).collect();
+        assert!(!big.is_empty(), "no large coronary deposit found: {:?}", a.coronary_calcium);
+        assert!(big.iter().all(|d| d.centroid[0] < 0.0), "the large deposit lies right of the midline: {big:?}");
+    }
 }
 
 #[test]
@@ -349,6 +370,72 @@ fn phantom_heart_estimate_matches_the_true_heart() {
         assert!(dice >= 0.90, "seed {seed}: heart Dice {dice:.3}");
         assert!(off <= 5.0, "seed {seed}: heart centroid {off:.1} mm off");
     }
+}
+
+/// Coronary calcium on the phantom: a deposit put on the true LAD (2 mm outside the heart) pulls the automatic LAD
+/// through it; one put on the right of the heart (where the right coronary artery runs) is found and reported, and
+/// leaves the LAD alone. Through the segment stage, so whatever label it gives the deposits.
+#[test]
+fn phantom_coronary_calcium_guides_the_lad() {
+    let mut ph = generate(&PhantomSpec { seed: 1, ..Default::default() });
+    let c = ph.truth.heart_centre;
+    let g = ph.volume.geometry.clone();
+    let outward = |p: Vec3, by: f64| {
+        let d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
+        let n = dist(p, c);
+        [p[0] + d[0] / n * by, p[1] + d[1] / n * by, p[2] + d[2] / n * by]
+    };
+    let on_lad = outward(ph.truth.lad[22], 2.0);
+    // The right of the heart: march from the centre to the patient's right (-x) and a little forwards until the
+    // true heart ends, then 3 mm on.
+    let mut q = c;
+    while ph.labels[idx(&ph, q)] == labels::HEART {
+        q = [q[0] - 0.5, q[1] - 0.15, q[2]];
+    }
+    let on_rca = [q[0] - 3.0, q[1] - 1.0, q[2]];
+    for centre in [on_lad, on_rca] {
+        let f = g.lps_to_index(centre);
+        // Groove fat around the artery (the phantom's fat around the heart is only 4 mm thick, and real coronary
+        // arteries lie in fat, not against the lung), then the calcified plaque.
+        for dk in -8i64..=8 {
+            for dj in -8i64..=8 {
+                for di in -8i64..=8 {
+                    let v = [f[0].round() as i64 + di, f[1].round() as i64 + dj, f[2].round() as i64 + dk];
+                    let p = g.index_to_lps([v[0] as f64, v[1] as f64, v[2] as f64]);
+                    let h = &mut ph.volume.hu[[v[2] as usize, v[1] as usize, v[0] as usize]];
+                    if dist(p, centre) <= 6.0 && *h < -200 {
+                        *h = -100;
+                    }
+                }
+            }
+        }
+        for dk in -3i64..=3 {
+            for dj in -3i64..=3 {
+                for di in -3i64..=3 {
+                    let v = [f[0].round() as i64 + di, f[1].round() as i64 + dj, f[2].round() as i64 + dk];
+                    let p = g.index_to_lps([v[0] as f64, v[1] as f64, v[2] as f64]);
+                    if dist(p, centre) <= 1.8 {
+                        ph.volume.hu[[v[2] as usize, v[1] as usize, v[0] as usize]] = 450;
+                    }
+                }
+            }
+        }
+    }
+    let seg = portplan::segment::run(&ph.volume, &Default::default(), &indicatif::ProgressBar::hidden()).unwrap();
+    let input = FitInput { volume: &ph.volume, labels: &seg.labels, ribs: &seg.report, targets: None, abdomen: None };
+    let a = fit::run(&input, &FitConfig::default(), &indicatif::ProgressBar::hidden()).unwrap();
+    eprintln!("deposits: {:?}", a.coronary_calcium);
+    let near = |p: Vec3| a.coronary_calcium.iter().find(|d| dist(d.centroid, p) <= 2.0);
+    let d_lad = near(on_lad).expect("the deposit on the LAD is found");
+    assert!(d_lad.on_lad, "{d_lad:?}");
+    assert!(d_lad.distance_to_lad_mm.unwrap() <= 2.0, "the LAD passes through it: {d_lad:?}");
+    let d_rca = near(on_rca).expect("the deposit on the right of the heart is found");
+    assert!(!d_rca.on_lad && d_rca.distance_to_lad_mm.unwrap() > 12.0, "{d_rca:?}");
+    assert_eq!(a.coronary_calcium.len(), 2, "no other deposit on a phantom: {:?}", a.coronary_calcium);
+    let lad = a.lad.as_ref().unwrap();
+    let mean = lad.targets.iter().map(|p| to_polyline(&ph.truth.lad, *p)).sum::<f64>() / 5.0;
+    assert!(mean <= 10.0, "LAD {mean:.1} mm from the truth");
+    assert!(format!("{:?}", lad.provenance).contains("calcium"), "{:?}", lad.provenance);
 }
 
 /// End to end on the phantom: fit fed the segment stage's own output (not the truth), so the two stages' errors

@@ -119,6 +119,8 @@ fn anatomy() -> Anatomy {
         lima: None,
         lad: None,
         heart: None,
+        coronary_calcium: vec![],
+        coronary_calcium_threshold_hu: portplan::fit::coronary::CALCIUM_HU,
         body: BodySurface::default(),
         abdomen: None,
         warnings: vec!["LIMA not estimated: synthetic".into()],

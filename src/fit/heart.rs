@@ -521,7 +521,7 @@ mod tests {
         assert_eq!(parts[idx(31, 10, 10)], pb);
         let merged = persistence_split(&mask, &depth, n, 5.0);
         assert_eq!(merged[idx(10, 10, 10)], merged[idx(27, 10, 10)], "a low peak is merged");
-        assert!((0..mask.len()).all(|q| (parts[q] == usize::MAX) == !mask[q]));
+        assert!((0..mask.len()).all(|q| (parts[q] == usize::MAX) != mask[q]));
     }
 
     #[test]

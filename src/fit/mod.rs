@@ -17,6 +17,7 @@
 //! provenance.
 
 pub mod abdomen;
+pub mod coronary;
 pub mod heart;
 pub mod ics;
 pub mod markups;
@@ -39,7 +40,7 @@ pub use targets::{HeartModel, TargetCurve};
 
 /// Format version of `anatomy.json`; bump when the schema changes, or what the stage computes (cache keys do not hash
 /// the code).
-pub const ANATOMY_FORMAT_VERSION: u32 = 2;
+pub const ANATOMY_FORMAT_VERSION: u32 = 3;
 
 /// Settings of the fit stage (hashed into the cache key; the procedure file may override them).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -97,6 +98,10 @@ pub struct Anatomy {
     pub lima: Option<TargetCurve>,
     pub lad: Option<TargetCurve>,
     pub heart: Option<HeartModel>,
+    /// Coronary calcium deposits on the heart (empty without a heart or calcium), largest first.
+    pub coronary_calcium: Vec<coronary::CalciumDeposit>,
+    /// The HU threshold the deposits were found at (130, or above the blood on a contrast-enhanced scan).
+    pub coronary_calcium_threshold_hu: i16,
     pub body: BodySurface,
     pub abdomen: Option<abdomen::AbdomenModel>,
     pub warnings: Vec<String>,
@@ -263,6 +268,27 @@ pub fn run(input: &FitInput, config: &FitConfig, progress: &indicatif::ProgressB
             Some(c)
         }),
     };
+    // Coronary calcium guides an automatic LAD through the deposits on it; the others are reported.
+    let coronary_calcium_threshold_hu =
+        heart.as_ref().map(|h| coronary::calcium_threshold(&grid, h)).unwrap_or(coronary::CALCIUM_HU);
+    let mut coronary_calcium =
+        heart.as_ref().map(|h| coronary::deposits(&grid, h, coronary_calcium_threshold_hu)).unwrap_or_default();
+    if let Some(c) = lad.as_mut() {
+        coronary::guide_lad(c, &mut coronary_calcium);
+    }
+    if !coronary_calcium.is_empty() {
+        let on = coronary_calcium.iter().filter(|d| d.on_lad).count();
+        let vol: f64 = coronary_calcium.iter().map(|d| d.volume_mm3).sum();
+        if on == 0 {
+            warnings.push(format!(
+                "coronary calcium (>= {coronary_calcium_threshold_hu} HU): {} deposit(s), {vol:.0} mm3 in all, none within {:.0} mm of the LAD estimate \
+                 (nearest {:.0} mm): the other coronary arteries; the LAD is not guided by calcium",
+                coronary_calcium.len(),
+                coronary::LAD_CAPTURE_MM,
+                coronary_calcium.iter().filter_map(|d| d.distance_to_lad_mm).fold(f64::INFINITY, f64::min)
+            ));
+        }
+    }
     // The LAD lies on the heart: its target points (from the estimate or from a surgeon's curve alike) are put on
     // the heart's anterior surface, the same rule for both so that an exported curve re-imports exactly.
     if let (Some(c), Some(h)) = (lad.as_mut(), heart.as_ref()) {
@@ -282,6 +308,8 @@ pub fn run(input: &FitInput, config: &FitConfig, progress: &indicatif::ProgressB
         lima,
         lad,
         heart,
+        coronary_calcium,
+        coronary_calcium_threshold_hu,
         body,
         abdomen,
         warnings,

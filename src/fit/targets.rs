@@ -7,8 +7,8 @@
 //! - **Heart**: the segment stage's heart label when present; otherwise estimated by [`super::heart::estimate`]
 //!   (the soft tissue between the lungs above the diaphragm, ball-opened, its largest part, the great vessels cut).
 //! - **LAD**: along the anterior interventricular groove: per axial level, the deepest dent of the heart's anterior
-//!   outline (between the right ventricle in front and the left ventricle on the left), or the centroid of coronary
-//!   calcification (> 130 HU) beside it; smoothed from base to apex; its middle third is sampled at `lad_points`
+//!   outline (between the right ventricle in front and the left ventricle on the left); smoothed from base to apex
+//!   (coronary calcium then pulls it through the deposits on it: [`super::coronary`]); its middle third is sampled at `lad_points`
 //!   points. Where no groove shows on at least 5 levels (a smooth heart), the groove is placed geometrically: 30
 //!   degrees left of anterior about the heart's long axis, on its surface.
 //!
@@ -326,8 +326,8 @@ fn anterior_surface(grid: &Grid, h: &HeartModel) -> Vec<Vec3> {
 
 /// The LAD estimate on a heart: per axial level, the anterior interventricular groove is the deepest dent of the
 /// heart's anterior outline (between the right ventricle in front and the left ventricle on the left), at least
-/// 2 mm deep within 40 mm either side; the LAD point lies 1 mm in front of the outline there, or at the centroid of
-/// coronary calcification within 6 mm. The points from the top of the mask to the apex are smoothed by a spline.
+/// 2 mm deep within 40 mm either side; the LAD point lies 1 mm in front of the outline there. The points from the
+/// top of the mask to the apex are smoothed by a spline.
 pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<String>) -> Option<TargetCurve> {
     let g = grid.g;
     let [ni, _, nk] = g.dims;
@@ -340,7 +340,6 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
     let span = (k_hi - k_lo) as f64;
     let win = (40.0 / g.spacing[0]).round() as isize;
     let mut pts: Vec<Vec3> = Vec::new();
-    let mut used_calcium = 0;
     for &k in &ks {
         // Skip the top 10 % (atria, roots) and the bottom 5 % (diaphragmatic surface).
         let f = (k - k_lo) as f64 / span.max(1.0);
@@ -382,29 +381,7 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
         let Some((_, i)) = best else { continue };
         let surf = g.index_to_lps([i as f64, front[i] as f64, k as f64]);
         let p = add(surf, [0.0, -1.0, 0.0]);
-        // Coronary calcification near the groove point.
-        let (mut c, mut n) = ([0.0; 3], 0.0);
-        let st = g.spacing[0].max(0.7);
-        let rr = 6.0;
-        let mut dx = -rr;
-        while dx <= rr {
-            let mut dy = -rr;
-            while dy <= rr {
-                let q = add(p, [dx, dy, 0.0]);
-                if dx * dx + dy * dy <= rr * rr && grid.hu(q) > 130 && !is_wall_bone(grid.label(q)) {
-                    c = add(c, q);
-                    n += 1.0;
-                }
-                dy += st;
-            }
-            dx += st;
-        }
-        if n >= 2.0 {
-            used_calcium += 1;
-            pts.push(scale(c, 1.0 / n));
-        } else {
-            pts.push(p);
-        }
+        pts.push(p);
     }
     if pts.len() < 5 {
         return lad_on_axis(grid, h, config, warnings);
@@ -432,11 +409,10 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
         curve,
         targets,
         provenance: Provenance::Automatic(format!(
-            "anterior interventricular groove (deepest dent of the heart's anterior outline per level) on the heart ({}); \
-             coronary calcification guided {} of {} points",
-            h.source,
-            used_calcium,
-            pts.len()
+            "anterior interventricular groove (deepest dent of the heart's anterior outline per level, {} levels) on the \
+             heart ({})",
+            pts.len(),
+            h.source
         )),
     })
 }

@@ -432,6 +432,22 @@ fn provenance(l: &mut Layout, a: &Anatomy) {
     }
     if let Some(h) = &a.heart {
         items.push(format!("Heart: {:.0} ml, apex at LPS {} mm ({})", h.volume_ml, lps(h.apex), h.source));
+        let cal = &a.coronary_calcium;
+        items.push(if cal.is_empty() {
+            format!("Coronary calcium: none found (>= {} HU)", a.coronary_calcium_threshold_hu)
+        } else {
+            let on = cal.iter().filter(|d| d.on_lad).count();
+            let nearest =
+                cal.iter().filter(|d| !d.on_lad).filter_map(|d| d.distance_to_lad_mm).fold(f64::INFINITY, f64::min);
+            format!(
+                "Coronary calcium (>= {} HU): {} deposit(s), {:.0} mm3, the largest at LPS {} mm; {on} on the LAD \
+                 (guiding it), the nearest other {nearest:.0} mm from it (the other coronary arteries)",
+                a.coronary_calcium_threshold_hu,
+                cal.len(),
+                cal.iter().map(|d| d.volume_mm3).sum::<f64>(),
+                lps(cal[0].centroid)
+            )
+        });
     }
     l.bullets(&items, BLACK);
 }

@@ -71,6 +71,8 @@ pub fn phantom_anatomy() -> Anatomy {
             provenance: Provenance::Automatic("test".into()),
         }),
         heart: None,
+        coronary_calcium: vec![],
+        coronary_calcium_threshold_hu: portplan::fit::coronary::CALCIUM_HU,
         body,
         abdomen: None,
         warnings: vec![],

@@ -454,6 +454,8 @@ fn segment_abdomen_slab_refuses_unprovable_numbers_and_matches_totalsegmentator_
     let ours: Vec<u8> = seg.labels.iter().copied().collect();
     let mut dices = Vec::new();
     let mut offsets = Vec::new();
+    let [ni, nj, _] = vol.geometry.dims;
+    let bottom = 3 * ni * nj; // the three lowest slices of the slab (k = 0, 1, 2)
     for l in 92u8..=115 {
         let n_ts = ts.iter().filter(|&&v| v == l).count();
         if n_ts < 1000 {
@@ -472,18 +474,32 @@ fn segment_abdomen_slab_refuses_unprovable_numbers_and_matches_totalsegmentator_
         let dice = 2.0 * inter as f64 / (n_ts + n_us) as f64;
         let (s1, n1) = labels::rib_of_label(l).unwrap();
         let (s2, n2) = labels::rib_of_label(m).unwrap();
-        eprintln!("TS {} rib {n1}: ours {} rib {n2}, Dice {dice:.3}", s1.name(), s2.name());
+        // Voxels of this rib in the slab's three lowest slices, TotalSegmentator's and ours.
+        let ts_low = ts[..bottom].iter().filter(|&&v| v == l).count();
+        let us_low = ours[..bottom].iter().filter(|&&v| v == m).count();
+        eprintln!(
+            "TS {} rib {n1}: ours {} rib {n2}, Dice {dice:.3} (lowest 3 slices: TS {ts_low}, ours {us_low} voxels)",
+            s1.name(),
+            s2.name()
+        );
         assert_eq!(s1, s2, "side mismatch");
+        // Every rib matches to 0.80 (the bar; measured 0.80-0.86), except TotalSegmentator's left rib 7 as
+        // long as the reference misses most of it at the bottom of the slab: there the CT shows the rib's full
+        // cortical ring with its marrow (ours: 214, 192, 178 voxels in slices 0-2) and the reference labels only its
+        // tip (48, 27, 27) and nothing else there; in slices 3-7 it also stops short of the rib's anterior end.
+        // Measured 0.730. When a reference labels the whole ring, this rib must reach 0.80 too.
+        let reference_misses_it = s1 == Side::Left && n1 == 7 && 5 * ts_low < 2 * us_low;
+        let bar = if reference_misses_it { 0.72 } else { 0.80 };
+        assert!(dice >= bar, "TS {} rib {n1}: Dice {dice:.3} < {bar}", s1.name());
         offsets.push(n1 as i32 - n2 as i32);
         dices.push(dice);
     }
-    assert!(dices.len() >= 8, "only {} ribs compared", dices.len());
+    assert!(dices.len() >= 10, "only {} ribs compared", dices.len());
     let mut sorted = dices.clone();
     sorted.sort_by(|a, b| a.partial_cmp(b).unwrap());
     let median = sorted[sorted.len() / 2];
     eprintln!("Dice: median {median:.3}, min {:.3}; TS number - ours: {offsets:?}", sorted[0]);
-    assert!(median >= 0.80, "median rib Dice {median:.3} < 0.80");
-    assert!(sorted[0] >= 0.70, "worst rib Dice {:.3} < 0.70", sorted[0]);
+    assert!(median >= 0.82, "median rib Dice {median:.3} < 0.82");
     assert!(offsets.iter().all(|&o| o == offsets[0]), "rib order differs from TotalSegmentator: {offsets:?}");
 }
 

@@ -696,7 +696,11 @@ fn longest_run<T: Clone>(cl: &[T], pos: impl Fn(&T) -> Vec3, gap: f64) -> Vec<T>
 }
 
 /// Fill the marrow of every rib, slice by slice: holes enclosed by one rib label in an axial slice (a rib cut
-/// obliquely shows as a ring whose fatty marrow no bone threshold keeps) take that label. Works in each rib's small
+/// obliquely shows as a ring whose fatty marrow no bone threshold keeps) take that label. The rib is first closed by
+/// the 3x3 cross ([`morph::close_cross_2d`]): a thin rib cut obliquely shows its marrow as a narrow cleft whose
+/// cortex does not meet on one side, so the cleft opens to the outside through a slot a pixel or two wide and a plain hole
+/// fill leaves it out (on the abdominal slab TotalSegmentator's left rib 9 lost a stripe of marrow in slices 13-19
+/// that way: Dice 0.79, 0.85 with the slot closed). Only body, lung or background pixels are relabelled. Works in each rib's small
 /// in-slice bounding box.
 fn fill_rib_marrow(lab: &mut [u8], d: Dims) {
     let n = d.slice_len();
@@ -713,19 +717,20 @@ fn fill_rib_marrow(lab: &mut [u8], d: Dims) {
             }
         }
         for (v, [i0, i1, j0, j1]) in bb {
-            let (w, h) = (i1 - i0 + 3, j1 - j0 + 3);
-            let mut m = vec![false; w * h];
-            for y in 0..h - 2 {
-                for x in 0..w - 2 {
-                    m[(y + 1) * w + x + 1] = s[(j0 + y) * d.ni + i0 + x] == v;
+            // A margin of 2 pixels: the closing's dilation must not reach the edge of the box.
+            let (w, h) = (i1 - i0 + 5, j1 - j0 + 5);
+            let mut before = vec![false; w * h];
+            for y in 0..h - 4 {
+                for x in 0..w - 4 {
+                    before[(y + 2) * w + x + 2] = s[(j0 + y) * d.ni + i0 + x] == v;
                 }
             }
-            let before = m.clone();
+            let mut m = morph::close_cross_2d(&before, w, h);
             morph::fill_holes_2d(&mut m, w, h, usize::MAX);
-            for y in 0..h - 2 {
-                for x in 0..w - 2 {
+            for y in 0..h - 4 {
+                for x in 0..w - 4 {
                     let q = (j0 + y) * d.ni + i0 + x;
-                    let p = (y + 1) * w + x + 1;
+                    let p = (y + 2) * w + x + 2;
                     if m[p]
                         && !before[p]
                         && matches!(s[q], labels::BODY | labels::BACKGROUND | labels::LUNG_LEFT | labels::LUNG_RIGHT)

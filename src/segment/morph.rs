@@ -131,6 +131,23 @@ pub fn square_morph_2d(mask: &[bool], ni: usize, nj: usize, r: usize, erode: boo
     out
 }
 
+/// 2D binary closing by the 3x3 cross (dilation, then erosion; outside the image counts as background): fills
+/// clefts and slots up to two pixels wide (and so closes a cavity whose opening is that narrow), nothing wider.
+pub fn close_cross_2d(mask: &[bool], ni: usize, nj: usize) -> Vec<bool> {
+    let step = |m: &[bool], erode: bool| -> Vec<bool> {
+        let mut out = vec![false; ni * nj];
+        for j in 0..nj {
+            for i in 0..ni {
+                let p = j * ni + i;
+                let nb = [m[p], i > 0 && m[p - 1], i + 1 < ni && m[p + 1], j > 0 && m[p - ni], j + 1 < nj && m[p + ni]];
+                out[p] = if erode { nb.iter().all(|&b| b) } else { nb.iter().any(|&b| b) };
+            }
+        }
+        out
+    };
+    step(&step(mask, false), true)
+}
+
 /// Local enclosure fill: a pixel is set when it is set in `mask` or when `mask` has a set pixel within `li` pixels
 /// to its left and to its right and within `lj` pixels above and below it (fills marrow cavities and small holes
 /// without labelling the background).
@@ -402,6 +419,35 @@ mod tests {
         assert!(f[2 * ni + 2], "ring centre filled");
         assert!(!f[4 * ni + 6], "a gap open above and below is not a hole");
         assert!(!f[0], "outside untouched");
+    }
+
+    #[test]
+    fn cross_closing_fills_a_slot_up_to_two_pixels_wide_and_no_wider() {
+        // A bone block (x 1..=7, y 1..=9) with a marrow cavity (x 3..=5, y 5..=7) that opens to the outside through a
+        // slot (y 1..=4) one or two pixels wide: the closing fills the slot between its end pixels, and the cavity is
+        // then a hole. Through a slot three pixels wide the cavity stays open.
+        let (ni, nj) = (9, 11);
+        let block = |slot: &[usize]| {
+            let mut m = vec![false; ni * nj];
+            for y in 1..=9 {
+                for x in 1..=7 {
+                    let cavity = (3..=5).contains(&x) && (5..=7).contains(&y);
+                    let in_slot = slot.contains(&x) && y <= 4;
+                    m[y * ni + x] = !cavity && !in_slot;
+                }
+            }
+            m
+        };
+        for slot in [&[4][..], &[4, 5]] {
+            let mut c = close_cross_2d(&block(slot), ni, nj);
+            assert!(c[2 * ni + 4] && c[3 * ni + 4] && !c[ni + 4], "slot {slot:?} filled between its end pixels");
+            assert!(!c[6 * ni + 4], "cavity not filled by the closing itself");
+            fill_holes_2d(&mut c, ni, nj, usize::MAX);
+            assert!(c[6 * ni + 4] && !c[0] && !c[ni + 8], "slot {slot:?}: cavity filled, nothing outside");
+        }
+        let mut c = close_cross_2d(&block(&[3, 4, 5]), ni, nj);
+        fill_holes_2d(&mut c, ni, nj, usize::MAX);
+        assert!(!c[6 * ni + 4] && !c[3 * ni + 4], "a slot three pixels wide is not closed");
     }
 
     #[test]

@@ -1,5 +1,5 @@
 //! Image-processing helpers on flat `u8` masks in the `[nk, nj, ni]` layout (i fastest): 2D and 3D connected
-//! components, 2D hole filling, 2D square erosion/dilation, per-slice 2D Euclidean distance transforms in mm and a
+//! components (run-based union-find; 3D in parallel over slices), 2D hole filling, 2D square erosion/dilation, per-slice 2D Euclidean distance transforms in mm and a
 //! 3D hysteresis threshold. Hand-written rather than taken from ndarray-ndimage so that every pass works on `u8`
 //! masks in place with rayon over slices and never materialises an `i32`/`f64` copy of the volume.
 //!
@@ -40,38 +40,69 @@ impl Dims {
 /// Connected components of a 2D mask (8-connected when `conn8`), as a label image (0 = background, 1.. = component)
 /// and the pixel count of each component (index 0 unused).
 pub fn label_2d(mask: &[bool], ni: usize, nj: usize, conn8: bool) -> (Vec<u32>, Vec<usize>) {
-    let mut lab = vec![0u32; ni * nj];
-    let mut sizes = vec![0usize];
-    let mut stack = Vec::new();
-    for start in 0..ni * nj {
-        if !mask[start] || lab[start] != 0 {
-            continue;
+    // Runs of each row, joined (union-find on run numbers) with the touching runs of the row above; components are
+    // numbered in the order of their first pixel, as a scan with a flood fill would number them.
+    let mut runs: Vec<(u32, u32, u32)> = Vec::new();
+    let mut row_start = Vec::with_capacity(nj + 1);
+    for j in 0..nj {
+        row_start.push(runs.len());
+        let row = &mask[j * ni..(j + 1) * ni];
+        let mut i = 0;
+        while i < ni {
+            if row[i] {
+                let a = i;
+                while i + 1 < ni && row[i + 1] {
+                    i += 1;
+                }
+                runs.push((j as u32, a as u32, i as u32));
+            }
+            i += 1;
         }
-        let id = sizes.len() as u32;
-        let mut n = 0usize;
-        lab[start] = id;
-        stack.push(start);
-        while let Some(p) = stack.pop() {
-            n += 1;
-            let (i, j) = ((p % ni) as isize, (p / ni) as isize);
-            for dj in -1isize..=1 {
-                for di in -1isize..=1 {
-                    if (di == 0 && dj == 0) || (!conn8 && di != 0 && dj != 0) {
-                        continue;
-                    }
-                    let (x, y) = (i + di, j + dj);
-                    if x < 0 || y < 0 || x >= ni as isize || y >= nj as isize {
-                        continue;
-                    }
-                    let q = y as usize * ni + x as usize;
-                    if mask[q] && lab[q] == 0 {
-                        lab[q] = id;
-                        stack.push(q);
-                    }
+    }
+    row_start.push(runs.len());
+    let mut parent: Vec<u32> = (0..runs.len() as u32).collect();
+    let find = |p: &mut [u32], mut x: u32| {
+        while p[x as usize] != x {
+            let g = p[p[x as usize] as usize];
+            p[x as usize] = g;
+            x = g;
+        }
+        x
+    };
+    let slack = conn8 as u32;
+    for j in 1..nj {
+        let (mut x, mut y) = (row_start[j], row_start[j - 1]);
+        while x < row_start[j + 1] && y < row_start[j] {
+            let (a, b) = (runs[x], runs[y]);
+            if a.1 <= b.2 + slack && b.1 <= a.2 + slack {
+                let (ra, rb) = (find(&mut parent, x as u32), find(&mut parent, y as u32));
+                if ra != rb {
+                    let (lo, hi) = if ra < rb { (ra, rb) } else { (rb, ra) };
+                    parent[hi as usize] = lo;
                 }
             }
+            if a.2 < b.2 {
+                x += 1;
+            } else {
+                y += 1;
+            }
         }
-        sizes.push(n);
+    }
+    let mut lab = vec![0u32; ni * nj];
+    let mut sizes = vec![0usize];
+    let mut id_of = vec![0u32; runs.len()];
+    for r in 0..runs.len() {
+        let root = find(&mut parent, r as u32) as usize;
+        if root == r {
+            id_of[r] = sizes.len() as u32;
+            sizes.push(0);
+        } else {
+            id_of[r] = id_of[root];
+        }
+        let (j, a, b) = runs[r];
+        let id = id_of[r];
+        sizes[id as usize] += (b - a + 1) as usize;
+        lab[j as usize * ni + a as usize..=j as usize * ni + b as usize].fill(id);
     }
     (lab, sizes)
 }
@@ -257,39 +288,157 @@ pub fn edt_2d(mask: &[bool], ni: usize, nj: usize, di: f32, dj: f32) -> Vec<f32>
     out
 }
 
-/// Connected components of the voxels where `pred(mask[idx])` holds, 26-connected when `conn26` (else 6).
-/// Returns the voxels of each component (flat indices), largest first.
-pub fn components_3d(mask: &[u8], d: Dims, pred: impl Fn(u8) -> bool, conn26: bool) -> Vec<Vec<u32>> {
-    let mut seen = vec![0u64; d.len().div_ceil(64)];
-    let mut comps = Vec::new();
-    let mut stack: Vec<u32> = Vec::new();
-    let offs = neighbour_offsets(conn26);
-    for start in 0..d.len() {
-        if !pred(mask[start]) || (seen[start >> 6] >> (start & 63)) & 1 == 1 {
-            continue;
+/// 3D connected components of the voxels where `pred` holds (26-connected when `conn26`, else 6-connected), largest
+/// first (equal sizes in the order of their first voxel), each as its voxel indices in ascending order.
+///
+/// Run-based and parallel over slices: each slice's rows are cut into runs of consecutive voxels, runs are joined
+/// (union-find on run numbers) with the overlapping runs of the row above in the same slice and of the three rows
+/// (26-connected; the same row when 6-connected) of the slice below, and each component's runs are expanded into
+/// voxel indices at the end. The components are the same as a flood fill's, and so is their order.
+pub fn components_3d(mask: &[u8], d: Dims, pred: impl Fn(u8) -> bool + Sync, conn26: bool) -> Vec<Vec<u32>> {
+    let (ni, nj) = (d.ni, d.nj);
+    let n = d.slice_len();
+    // Per slice: runs as (row, first i, last i), and the index of each row's first run (nj + 1 entries).
+    type SliceRuns = (Vec<(u32, u32, u32)>, Vec<u32>);
+    let slices: Vec<SliceRuns> = mask
+        .par_chunks(n)
+        .map(|sl| {
+            let mut runs = Vec::new();
+            let mut row_start = Vec::with_capacity(nj + 1);
+            for j in 0..nj {
+                row_start.push(runs.len() as u32);
+                let row = &sl[j * ni..(j + 1) * ni];
+                let mut i = 0;
+                while i < ni {
+                    if pred(row[i]) {
+                        let a = i;
+                        while i + 1 < ni && pred(row[i + 1]) {
+                            i += 1;
+                        }
+                        runs.push((j as u32, a as u32, i as u32));
+                    }
+                    i += 1;
+                }
+            }
+            row_start.push(runs.len() as u32);
+            (runs, row_start)
+        })
+        .collect();
+    let mut offset = Vec::with_capacity(slices.len() + 1);
+    offset.push(0usize);
+    for (r, _) in &slices {
+        offset.push(offset.last().unwrap() + r.len());
+    }
+    let total = *offset.last().unwrap();
+    let mut parent: Vec<u32> = (0..total as u32).collect();
+    fn find(p: &mut [u32], mut x: u32) -> u32 {
+        while p[x as usize] != x {
+            let g = p[p[x as usize] as usize];
+            p[x as usize] = g;
+            x = g;
         }
-        seen[start >> 6] |= 1 << (start & 63);
-        let mut comp = Vec::new();
-        stack.push(start as u32);
-        while let Some(p) = stack.pop() {
-            comp.push(p);
-            let (i, j, k) = d.ijk(p as usize);
-            for &(di, dj, dk) in &offs {
-                let (x, y, z) = (i as isize + di, j as isize + dj, k as isize + dk);
-                if x < 0 || y < 0 || z < 0 || x >= d.ni as isize || y >= d.nj as isize || z >= d.nk as isize {
+        x
+    }
+    let union = |p: &mut [u32], a: u32, b: u32| {
+        let (ra, rb) = (find(p, a), find(p, b));
+        if ra != rb {
+            let (lo, hi) = if ra < rb { (ra, rb) } else { (rb, ra) };
+            p[hi as usize] = lo;
+        }
+    };
+    // Runs of rows `a` (numbers from `oa`) and `b` (from `ob`) that touch: overlap, or (diagonal neighbours) meet
+    // at a corner.
+    let slack = conn26 as u32;
+    let join_rows = |p: &mut [u32], a: &[(u32, u32, u32)], oa: usize, b: &[(u32, u32, u32)], ob: usize| {
+        let (mut x, mut y) = (0, 0);
+        while x < a.len() && y < b.len() {
+            let (ra, rb) = (a[x], b[y]);
+            if ra.1 <= rb.2 + slack && rb.1 <= ra.2 + slack {
+                union(p, (oa + x) as u32, (ob + y) as u32);
+            }
+            // Advance the run that ends first.
+            if ra.2 < rb.2 {
+                x += 1;
+            } else {
+                y += 1;
+            }
+        }
+    };
+    type Runs = [(u32, u32, u32)];
+    fn row<'a>(rs: &[u32], runs: &'a Runs, j: usize) -> (usize, &'a Runs) {
+        (rs[j] as usize, &runs[rs[j] as usize..rs[j + 1] as usize])
+    }
+    for (k, (runs, rs)) in slices.iter().enumerate() {
+        for j in 1..nj {
+            let (sa, a) = row(rs, runs, j);
+            let (sb, b) = row(rs, runs, j - 1);
+            // Within a slice, 26-connectivity is 8-connectivity and 6 is 4.
+            join_rows(&mut parent, a, offset[k] + sa, b, offset[k] + sb);
+        }
+        if k + 1 < slices.len() {
+            let (nruns, nrs) = &slices[k + 1];
+            for j in 0..nj {
+                let (sa, a) = row(rs, runs, j);
+                if a.is_empty() {
                     continue;
                 }
-                let q = d.idx(x as usize, y as usize, z as usize);
-                if pred(mask[q]) && (seen[q >> 6] >> (q & 63)) & 1 == 0 {
-                    seen[q >> 6] |= 1 << (q & 63);
-                    stack.push(q as u32);
+                let rows = if conn26 { j.saturating_sub(1)..(j + 2).min(nj) } else { j..j + 1 };
+                for jb in rows {
+                    let (sb, b) = row(nrs, nruns, jb);
+                    if conn26 {
+                        join_rows(&mut parent, a, offset[k] + sa, b, offset[k + 1] + sb);
+                    } else {
+                        // 6-connected across slices: the same voxel only, no corner contact.
+                        let (mut x, mut y) = (0, 0);
+                        while x < a.len() && y < b.len() {
+                            if a[x].1 <= b[y].2 && b[y].1 <= a[x].2 {
+                                union(&mut parent, (offset[k] + sa + x) as u32, (offset[k + 1] + sb + y) as u32);
+                            }
+                            if a[x].2 < b[y].2 {
+                                x += 1;
+                            } else {
+                                y += 1;
+                            }
+                        }
+                    }
                 }
             }
         }
-        comps.push(comp);
     }
-    comps.sort_by_key(|c| std::cmp::Reverse(c.len()));
-    comps
+    // Components: roots are their lowest-numbered run, which holds the component's first voxel.
+    let mut comp_of = vec![u32::MAX; total];
+    let mut sizes: Vec<(usize, u32)> = Vec::new(); // (voxel count, root run)
+    for r in 0..total {
+        let root = find(&mut parent, r as u32) as usize;
+        if comp_of[root] == u32::MAX {
+            comp_of[root] = sizes.len() as u32;
+            sizes.push((0, root as u32));
+        }
+        comp_of[r] = comp_of[root];
+    }
+    let mut k_of_run = Vec::with_capacity(total);
+    for (k, (runs, _)) in slices.iter().enumerate() {
+        k_of_run.extend(std::iter::repeat_n(k as u32, runs.len()));
+    }
+    let run_at = |r: usize| {
+        let k = k_of_run[r] as usize;
+        slices[k].0[r - offset[k]]
+    };
+    for r in 0..total {
+        let (_, a, b) = run_at(r);
+        sizes[comp_of[r] as usize].0 += (b - a + 1) as usize;
+    }
+    let mut comps: Vec<Vec<u32>> = sizes.iter().map(|&(c, _)| Vec::with_capacity(c)).collect();
+    for r in 0..total {
+        let (j, a, b) = run_at(r);
+        let base = (k_of_run[r] as usize * nj + j as usize) * ni;
+        comps[comp_of[r] as usize].extend((base + a as usize) as u32..=(base + b as usize) as u32);
+    }
+    // Largest first; equal sizes by first voxel (the order a scan in index order would find them).
+    let mut order: Vec<usize> = (0..comps.len()).collect();
+    order.sort_by_key(|&c| (std::cmp::Reverse(sizes[c].0), sizes[c].1));
+    let mut comps: Vec<Option<Vec<u32>>> = comps.into_iter().map(Some).collect();
+    order.into_iter().map(|c| comps[c].take().unwrap()).collect()
 }
 
 /// The 6 or 26 neighbour offsets `(di, dj, dk)`.
@@ -325,29 +474,117 @@ pub fn hysteresis(values: &[i16], d: Dims, strong: i16, weak: i16, allowed: &[bo
             }
         })
         .collect();
-    let offs = neighbour_offsets(true);
-    let mut stack: Vec<usize> = out.iter().enumerate().filter(|(_, &v)| v == 2).map(|(p, _)| p).collect();
-    while let Some(p) = stack.pop() {
-        let (i, j, k) = d.ijk(p);
-        for &(di, dj, dk) in &offs {
-            let (x, y, z) = (i as isize + di, j as isize + dj, k as isize + dk);
-            if x < 0 || y < 0 || z < 0 || x >= d.ni as isize || y >= d.nj as isize || z >= d.nk as isize {
-                continue;
-            }
-            let q = d.idx(x as usize, y as usize, z as usize);
-            if out[q] == 1 {
-                out[q] = 2;
-                stack.push(q);
+    // The weak voxels 26-connected to a strong one are exactly the components of (weak or strong) that hold a strong
+    // voxel.
+    let comps = components_3d(&out, d, |v| v != 0, true);
+    let keep: Vec<bool> = comps.par_iter().map(|c| c.iter().any(|&q| out[q as usize] == 2)).collect();
+    out.par_iter_mut().for_each(|v| *v = 0);
+    for (c, k) in comps.iter().zip(keep) {
+        if k {
+            for &q in c {
+                out[q as usize] = 1;
             }
         }
     }
-    out.par_iter_mut().for_each(|v| *v = (*v == 2) as u8);
     out
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Flood-fill references (the implementations the run-based ones replaced): components in scan order of their
+    /// first voxel, then (3D) largest first, stable.
+    fn flood_2d(mask: &[bool], ni: usize, nj: usize, conn8: bool) -> (Vec<u32>, Vec<usize>) {
+        let mut lab = vec![0u32; ni * nj];
+        let mut sizes = vec![0usize];
+        for start in 0..ni * nj {
+            if !mask[start] || lab[start] != 0 {
+                continue;
+            }
+            let id = sizes.len() as u32;
+            let (mut n, mut stack) = (0, vec![start]);
+            lab[start] = id;
+            while let Some(p) = stack.pop() {
+                n += 1;
+                let (i, j) = ((p % ni) as isize, (p / ni) as isize);
+                for (di, dj) in [(-1, -1), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)] {
+                    let (x, y) = (i + di, j + dj);
+                    if (!conn8 && di != 0 && dj != 0) || x < 0 || y < 0 || x >= ni as isize || y >= nj as isize {
+                        continue;
+                    }
+                    let q = y as usize * ni + x as usize;
+                    if mask[q] && lab[q] == 0 {
+                        lab[q] = id;
+                        stack.push(q);
+                    }
+                }
+            }
+            sizes.push(n);
+        }
+        (lab, sizes)
+    }
+
+    fn flood_3d(mask: &[u8], d: Dims, conn26: bool) -> Vec<Vec<u32>> {
+        let mut seen = vec![false; d.len()];
+        let mut comps = Vec::new();
+        for start in 0..d.len() {
+            if mask[start] == 0 || seen[start] {
+                continue;
+            }
+            seen[start] = true;
+            let (mut comp, mut stack) = (Vec::new(), vec![start]);
+            while let Some(p) = stack.pop() {
+                comp.push(p as u32);
+                let (i, j, k) = d.ijk(p);
+                for (a, b, c) in neighbour_offsets(conn26) {
+                    let (x, y, z) = (i as isize + a, j as isize + b, k as isize + c);
+                    if x < 0 || y < 0 || z < 0 || x >= d.ni as isize || y >= d.nj as isize || z >= d.nk as isize {
+                        continue;
+                    }
+                    let q = d.idx(x as usize, y as usize, z as usize);
+                    if mask[q] != 0 && !seen[q] {
+                        seen[q] = true;
+                        stack.push(q);
+                    }
+                }
+            }
+            comp.sort_unstable();
+            comps.push(comp);
+        }
+        comps.sort_by_key(|c| std::cmp::Reverse(c.len()));
+        comps
+    }
+
+    /// A reproducible pseudo-random mask with about `fill` of its voxels set (xorshift).
+    fn random_mask(len: usize, fill: f64, seed: u64) -> Vec<u8> {
+        let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..len)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                ((x >> 11) as f64 / (1u64 << 53) as f64) < fill
+            })
+            .map(|b| b as u8)
+            .collect()
+    }
+
+    #[test]
+    fn run_based_components_match_a_flood_fill() {
+        for (seed, fill) in [(1u64, 0.3), (2, 0.45), (3, 0.55), (4, 0.7)] {
+            let (ni, nj) = (23, 17);
+            let m2: Vec<bool> = random_mask(ni * nj, fill, seed).iter().map(|&v| v == 1).collect();
+            for conn8 in [false, true] {
+                assert_eq!(label_2d(&m2, ni, nj, conn8), flood_2d(&m2, ni, nj, conn8), "2D seed {seed} conn8 {conn8}");
+            }
+            let d = Dims { ni: 13, nj: 11, nk: 9 };
+            let m3 = random_mask(d.len(), fill * 0.6, seed + 10);
+            for conn26 in [false, true] {
+                assert_eq!(components_3d(&m3, d, |v| v == 1, conn26), flood_3d(&m3, d, conn26), "3D seed {seed}");
+            }
+        }
+    }
 
     #[test]
     fn label_2d_counts_components() {

@@ -132,32 +132,44 @@ pub fn fill_holes_2d(mask: &mut [bool], ni: usize, nj: usize, max_hole: usize) {
 /// 2D binary erosion (`erode`) or dilation by a (2r+1)x(2r+1) square, separable with running counts (O(1) per
 /// pixel). Outside the image counts as background.
 pub fn square_morph_2d(mask: &[bool], ni: usize, nj: usize, r: usize, erode: bool) -> Vec<bool> {
-    let w = 2 * r + 1;
-    let pass = |get: &dyn Fn(usize) -> bool, n: usize, out: &mut dyn FnMut(usize, bool)| {
-        // Window [x - r, x + r]; count of foreground inside the image.
-        let mut c = 0usize;
-        for x in 0..r.min(n) {
-            c += get(x) as usize;
-        }
-        for x in 0..n {
-            if x + r < n {
-                c += get(x + r) as usize;
+    let w = (2 * r + 1) as u16;
+    let decide = |c: u16| if erode { c == w } else { c > 0 };
+    // Horizontal pass: window [x - r, x + r] along each row, foreground counted inside the image.
+    let mut tmp = vec![false; ni * nj];
+    for (row, t) in mask.chunks_exact(ni).zip(tmp.chunks_exact_mut(ni)) {
+        let mut c = row[..r.min(ni)].iter().filter(|&&v| v).count() as u16;
+        for x in 0..ni {
+            if x + r < ni {
+                c += row[x + r] as u16;
             }
             if x > r {
-                c -= get(x - r - 1) as usize;
+                c -= row[x - r - 1] as u16;
             }
-            out(x, if erode { c == w } else { c > 0 });
+            t[x] = decide(c);
         }
-    };
-    let mut tmp = vec![false; ni * nj];
-    for j in 0..nj {
-        let row = &mask[j * ni..(j + 1) * ni];
-        let t = &mut tmp[j * ni..(j + 1) * ni];
-        pass(&|x| row[x], ni, &mut |x, v| t[x] = v);
+    }
+    // Vertical pass: one running count per column, a row added and a row dropped per output row.
+    let mut cnt = vec![0u16; ni];
+    for y in 0..r.min(nj) {
+        for (c, &v) in cnt.iter_mut().zip(&tmp[y * ni..(y + 1) * ni]) {
+            *c += v as u16;
+        }
     }
     let mut out = vec![false; ni * nj];
-    for i in 0..ni {
-        pass(&|y| tmp[y * ni + i], nj, &mut |y, v| out[y * ni + i] = v);
+    for y in 0..nj {
+        if y + r < nj {
+            for (c, &v) in cnt.iter_mut().zip(&tmp[(y + r) * ni..(y + r + 1) * ni]) {
+                *c += v as u16;
+            }
+        }
+        if y > r {
+            for (c, &v) in cnt.iter_mut().zip(&tmp[(y - r - 1) * ni..(y - r) * ni]) {
+                *c -= v as u16;
+            }
+        }
+        for (o, &c) in out[y * ni..(y + 1) * ni].iter_mut().zip(&cnt) {
+            *o = decide(c);
+        }
     }
     out
 }
@@ -183,6 +195,26 @@ pub fn close_cross_2d(mask: &[bool], ni: usize, nj: usize) -> Vec<bool> {
 /// to its left and to its right and within `lj` pixels above and below it (fills marrow cavities and small holes
 /// without labelling the background).
 pub fn enclosed_fill_2d(mask: &[bool], ni: usize, nj: usize, li: usize, lj: usize) -> Vec<bool> {
+    // Nothing outside the set pixels' bounding box can be enclosed: work on that box alone.
+    let (mut i0, mut i1, mut j0, mut j1) = (ni, 0, nj, 0);
+    for (j, row) in mask.chunks_exact(ni).enumerate() {
+        if let (Some(a), Some(b)) = (row.iter().position(|&v| v), row.iter().rposition(|&v| v)) {
+            (i0, i1, j0, j1) = (i0.min(a), i1.max(b), j0.min(j), j);
+        }
+    }
+    if i0 > i1 {
+        return vec![false; ni * nj];
+    }
+    if (i0, i1, j0, j1) != (0, ni - 1, 0, nj - 1) {
+        let (w, h) = (i1 - i0 + 1, j1 - j0 + 1);
+        let crop: Vec<bool> = (j0..=j1).flat_map(|j| mask[j * ni + i0..=j * ni + i1].iter().copied()).collect();
+        let f = enclosed_fill_2d(&crop, w, h, li, lj);
+        let mut out = vec![false; ni * nj];
+        for y in 0..h {
+            out[(j0 + y) * ni + i0..=(j0 + y) * ni + i1].copy_from_slice(&f[y * w..(y + 1) * w]);
+        }
+        return out;
+    }
     // Distance (in pixels, capped) to the last set pixel in each direction.
     let cap = u16::MAX;
     let mut l = vec![cap; ni * nj];
@@ -587,6 +619,38 @@ mod tests {
     }
 
     #[test]
+    fn square_morph_matches_brute_force() {
+        let (ni, nj) = (19, 14);
+        for (seed, fill) in [(5u64, 0.3), (6, 0.6), (7, 0.85)] {
+            let m: Vec<bool> = random_mask(ni * nj, fill, seed).iter().map(|&v| v == 1).collect();
+            for r in 1..=3usize {
+                for erode in [false, true] {
+                    let brute: Vec<bool> = (0..ni * nj)
+                        .map(|p| {
+                            let (i, j) = ((p % ni) as isize, (p / ni) as isize);
+                            let r = r as isize;
+                            let mut inside =
+                                (j - r..=j + r).flat_map(|y| (i - r..=i + r).map(move |x| (x, y))).map(|(x, y)| {
+                                    x >= 0
+                                        && y >= 0
+                                        && x < ni as isize
+                                        && y < nj as isize
+                                        && m[y as usize * ni + x as usize]
+                                });
+                            if erode {
+                                inside.all(|v| v)
+                            } else {
+                                inside.any(|v| v)
+                            }
+                        })
+                        .collect();
+                    assert_eq!(square_morph_2d(&m, ni, nj, r, erode), brute, "r {r} erode {erode} seed {seed}");
+                }
+            }
+        }
+    }
+
+    #[test]
     fn label_2d_counts_components() {
         // Two blobs touching diagonally: one component with 8-connectivity, two with 4.
         let (ni, nj) = (5, 4);
@@ -638,6 +702,33 @@ mod tests {
             }
         }
         assert!(edt_2d(&[false; 4], 2, 2, 1.0, 1.0)[0].is_infinite());
+    }
+
+    #[test]
+    fn enclosed_fill_on_the_bounding_box_equals_the_full_image() {
+        // A random mask (its set pixels reach every edge, so no cropping) and the same mask inside an empty border
+        // (cropped to it): the same fill.
+        let (ni, nj, b) = (21, 16, 5);
+        for (seed, fill) in [(8u64, 0.2), (9, 0.4), (10, 0.6)] {
+            let mut m: Vec<bool> = random_mask(ni * nj, fill, seed).iter().map(|&v| v == 1).collect();
+            for p in [0, ni - 1, (nj - 1) * ni, nj * ni - 1] {
+                m[p] = true;
+            }
+            let direct = enclosed_fill_2d(&m, ni, nj, 3, 2);
+            let (wi, wj) = (ni + 2 * b, nj + 2 * b);
+            let mut padded = vec![false; wi * wj];
+            for j in 0..nj {
+                padded[(j + b) * wi + b..(j + b) * wi + b + ni].copy_from_slice(&m[j * ni..(j + 1) * ni]);
+            }
+            let f = enclosed_fill_2d(&padded, wi, wj, 3, 2);
+            for j in 0..wj {
+                for i in 0..wi {
+                    let inside = (b..b + ni).contains(&i) && (b..b + nj).contains(&j);
+                    let want = inside && direct[(j - b) * ni + i - b];
+                    assert_eq!(f[j * wi + i], want, "seed {seed} at ({i}, {j})");
+                }
+            }
+        }
     }
 
     #[test]

@@ -7,6 +7,7 @@
 
 use ndarray::Array3;
 use plotters::prelude::*;
+use rayon::prelude::*;
 
 use super::RibsReport;
 use crate::labels;
@@ -65,7 +66,7 @@ pub fn render(vol: &Volume, lab: &Array3<u8>, rep: &RibsReport) -> image::RgbIma
     let proj = |along_j: bool| -> (Vec<[u8; 3]>, usize) {
         let w = if along_j { ni } else { nj };
         let mut out = vec![[0u8; 3]; w * nk];
-        for k in 0..nk {
+        out.par_chunks_mut(w).enumerate().for_each(|(k, row)| {
             for a in 0..w {
                 let (mut best, mut bl) = (i16::MIN, 0u8);
                 let n = if along_j { nj } else { ni };
@@ -92,9 +93,9 @@ pub fn render(vol: &Volume, lab: &Array3<u8>, rep: &RibsReport) -> image::RgbIma
                     ],
                     None => [gray as u8; 3],
                 };
-                out[k * w + a] = c;
+                row[a] = c;
             }
-        }
+        });
         (out, w)
     };
     let (cor, wc) = proj(true);

@@ -113,11 +113,24 @@ pub fn mark_zone(cls: &mut [u8], f: &Frame, sp: &SpineTrace, p: &RibParams) {
 /// labelled in `front` (26-connected): competing fronts, each voxel goes to the first to reach it.
 fn grow(obj: &mut [u16], d: Dims, mut front: Vec<u32>, allowed: impl Fn(usize, u16) -> bool + Sync) {
     let offs = morph::neighbour_offsets(true);
+    // The same neighbours as flat-index steps, for voxels off the grid's faces (no bounds to check).
+    let steps: Vec<isize> = offs.iter().map(|&(a, b, c)| (c * d.nj as isize + b) * d.ni as isize + a).collect();
+    let mut next = Vec::new();
     while !front.is_empty() {
-        let mut next = Vec::new();
+        next.clear();
         for &p in &front {
             let id = obj[p as usize];
             let (i, j, k) = d.ijk(p as usize);
+            if i > 0 && j > 0 && k > 0 && i + 1 < d.ni && j + 1 < d.nj && k + 1 < d.nk {
+                for &s in &steps {
+                    let q = (p as isize + s) as usize;
+                    if obj[q] == 0 && allowed(q, id) {
+                        obj[q] = id;
+                        next.push(q as u32);
+                    }
+                }
+                continue;
+            }
             for &(a, b, c) in &offs {
                 let (x, y, z) = (i as isize + a, j as isize + b, k as isize + c);
                 if x < 0 || y < 0 || z < 0 || x >= d.ni as isize || y >= d.nj as isize || z >= d.nk as isize {
@@ -130,7 +143,7 @@ fn grow(obj: &mut [u16], d: Dims, mut front: Vec<u32>, allowed: impl Fn(usize, u
                 }
             }
         }
-        front = next;
+        std::mem::swap(&mut front, &mut next);
     }
 }
 

@@ -143,10 +143,11 @@ pub fn body(hu: &[i16], d: Dims, di: f64, cls: &mut [u8]) {
             }
         }
         morph::fill_holes_2d(&mut m, ci, cj, usize::MAX);
-        for j in 0..d.nj {
-            for i in 0..d.ni {
-                if m[(j / fct) * ci + i / fct] {
-                    c[j * d.ni + i] |= BODY;
+        for (j, row) in c.chunks_exact_mut(d.ni).enumerate() {
+            let mrow = &m[(j / fct) * ci..(j / fct + 1) * ci];
+            for (x, px) in row.chunks_mut(fct).enumerate() {
+                if mrow[x] {
+                    px.iter_mut().for_each(|v| *v |= BODY);
                 }
             }
         }

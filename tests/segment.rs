@@ -7,7 +7,9 @@
 //! midline or be the size of a scapula. On the chest series the anterior bony ribs must reach their costochondral
 //! junctions in front of the anterior axillary line with the calcified cartilage labelled as cartilage, right ribs 2-6
 //! must run from there to the spine (not lost to the scapula), the ICS mid-curves must continue between the
-//! calcified cartilages in front of the bony rib ends and be fitted, and the vertebral cross-check must agree (on the whole-body series only its left/right part is asserted). On the
+//! calcified cartilages in front of the bony rib ends and be fitted, and the vertebral cross-check must agree (on the whole-body series only its left/right part is asserted). On both,
+//! no numbered rib's label may lie beside its path (a piece of scapula or clavicle taken by a rib), but for the known
+//! defects listed in the tests. On the
 //! abdominal slab, TotalSegmentator's labels are the reference.
 
 mod common;
@@ -194,12 +196,60 @@ fn check_rib_cage(vol: &Volume, seg: &Segmentation, min_per_side: usize) -> [usi
     per_side
 }
 
+/// No rib label on the scapula, the clavicle or anything else beside the rib: a numbered rib's voxels lie within
+/// 20 mm of that rib's own centreline (its bony part, sternal end to head), but for at most 0.5% of them. A rib is
+/// at most about 15 mm across, so its own voxels lie within 10 mm of a centreline that runs through it; a piece of
+/// scapula (a plate lying on ribs 2-8) or clavicle that a rib label took lies beside the rib's path, farther out.
+/// Voxels whose nearest centreline point is an end point (beyond the sternal end or the head: a merged anterior
+/// fragment left off the centreline, the costal margin) are not judged. `known` lists the ribs where the check is
+/// known to fail, with the fraction measured when it was written: those must not get worse (and are reported).
+fn check_rib_voxels_beside_their_centreline(vol: &Volume, seg: &Segmentation, known: &[(Side, u8, f64)]) {
+    let g = &vol.geometry;
+    let lines: BTreeMap<u8, &Vec<[f64; 3]>> =
+        seg.report.ribs.iter().filter(|r| r.number.is_some()).map(|r| (r.label, &r.centreline)).collect();
+    let mut far: BTreeMap<u8, (usize, usize, f64)> = BTreeMap::new();
+    for ((k, j, i), &v) in seg.labels.indexed_iter() {
+        if let Some(cl) = lines.get(&v) {
+            let (d, beyond_end) = nearest_on_polyline(g.index_to_lps([i as f64, j as f64, k as f64]), cl);
+            let e = far.entry(v).or_insert((0, 0, 0.0));
+            e.0 += 1;
+            if !beyond_end {
+                e.1 += (d > 20.0) as usize;
+                e.2 = e.2.max(d);
+            }
+        }
+    }
+    for (l, (n, n_far, max)) in &far {
+        let (side, num) = labels::rib_of_label(*l).unwrap();
+        let frac = *n_far as f64 / *n as f64;
+        let bar = known.iter().find(|k| k.0 == side && k.1 == num).map_or(0.005, |k| k.2);
+        eprintln!(
+            "{} rib {num}: {n_far} of {n} voxels ({:.2}%) beside and more than 20 mm from its centreline (max {max:.1} \
+             mm){}",
+            side.name(),
+            100.0 * frac,
+            if bar > 0.005 { " KNOWN DEFECT" } else { "" }
+        );
+        assert!(
+            frac <= bar,
+            "{} rib {num}: {n_far} of {n} voxels ({:.2}%) more than 20 mm beside its centreline (max {max:.1} mm): \
+             something else is labelled as this rib",
+            side.name(),
+            100.0 * frac
+        );
+    }
+}
+
 #[test]
 fn segment_chest_series_ribs_numbered_from_rib_1() {
     let Some(vol) = load("chest-midrc-419639-000082") else { return };
     let seg = run(&vol, &SegmentConfig::default());
     // The series runs from the neck to the 11th/12th ribs.
     let n = check_rib_cage(&vol, &seg, 11);
+    // KNOWN DEFECTS, measured when the check was written: left rib 5's label covers part of the left scapula's blade
+    // and inferior angle (636 voxels, 2.04%, 487 of them within 3 mm of the scapula label; z -187 to -94 mm), right
+    // rib 6's a piece at the right scapula's inferior angle (384 voxels, 1.23%).
+    check_rib_voxels_beside_their_centreline(&vol, &seg, &[(Side::Left, 5, 0.021), (Side::Right, 6, 0.013)]);
     assert!(n.iter().all(|&x| x <= 12));
     // The vertebral cross-check agrees on this series: rib k+1 one vertebra below rib k, left and right alike.
     check_vertebral_levels(&seg, 20, true);
@@ -400,6 +450,10 @@ fn segment_wholebody_series_has_twelve_ribs_a_side() {
     let seg = run(&vol, &SegmentConfig::default());
     let n = check_rib_cage(&vol, &seg, 12);
     assert_eq!(n, [12, 12], "the whole rib cage is in the field of view");
+    // KNOWN DEFECTS, measured when the check was written: right rib 6's label covers a piece of the right scapula
+    // (144 voxels, 1.78%, 113 within 3 mm of the scapula label; z -958 to -858 mm); right rib 8 has 35 voxels
+    // (0.58%) in one slice (z -1046 mm) beside its path, not at the scapula (not looked into).
+    check_rib_voxels_beside_their_centreline(&vol, &seg, &[(Side::Right, 6, 0.018), (Side::Right, 8, 0.006)]);
     // Left/right agreement of the vertebral levels holds; the consecutive check does not here (low-dose, 5 mm thick
     // slices: the upper thoracic discs are barely seen, and rib 12's head lies two disc levels below rib 11's), so
     // the warnings and lowered confidence it gives are expected.
@@ -501,6 +555,27 @@ fn segment_abdomen_slab_refuses_unprovable_numbers_and_matches_totalsegmentator_
     eprintln!("Dice: median {median:.3}, min {:.3}; TS number - ours: {offsets:?}", sorted[0]);
     assert!(median >= 0.82, "median rib Dice {median:.3} < 0.82");
     assert!(offsets.iter().all(|&o| o == offsets[0]), "rib order differs from TotalSegmentator: {offsets:?}");
+}
+
+/// Distance from `p` to the polyline `l`, and whether the nearest point is beyond one of its ends.
+fn nearest_on_polyline(p: [f64; 3], l: &[[f64; 3]]) -> (f64, bool) {
+    let (mut best, mut beyond) = (f64::INFINITY, false);
+    let last = l.len().saturating_sub(2);
+    for (s, w) in l.windows(2).enumerate() {
+        let (a, b) = (w[0], w[1]);
+        let ab = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+        let ap = [p[0] - a[0], p[1] - a[1], p[2] - a[2]];
+        let l2 = ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2];
+        let t_raw = if l2 > 0.0 { (ap[0] * ab[0] + ap[1] * ab[1] + ap[2] * ab[2]) / l2 } else { 0.0 };
+        let t = t_raw.clamp(0.0, 1.0);
+        let q = [a[0] + t * ab[0] - p[0], a[1] + t * ab[1] - p[1], a[2] + t * ab[2] - p[2]];
+        let d = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt();
+        if d < best {
+            best = d;
+            beyond = (s == 0 && t_raw <= 0.0) || (s == last && t_raw >= 1.0);
+        }
+    }
+    (best, beyond)
 }
 
 /// Distance from `p` to the polyline `l`.

@@ -6,8 +6,9 @@
 //!   6th left ICS; sampled at `lima_points` evenly spaced points including both ends. Its provenance says so.
 //! - **Heart**: the segment stage's heart label when present; otherwise estimated by [`super::heart::estimate`]
 //!   (the soft tissue between the lungs above the diaphragm, ball-opened, its largest part, the great vessels cut).
-//! - **LAD**: along the anterior interventricular groove: per axial level, the deepest dent of the heart's anterior
-//!   outline (between the right ventricle in front and the left ventricle on the left); smoothed from base to apex
+//! - **LAD**: along the anterior interventricular groove: per axial level, the deepest concavity of the heart's
+//!   anterior outline near the geometric estimate (between the right ventricle in front and the left ventricle on the
+//!   left); smoothed from base to apex
 //!   (coronary calcium then pulls it through the deposits on it: [`super::coronary`]); its middle third is sampled at `lad_points`
 //!   points. Where no groove shows on at least 5 levels (a smooth heart), the groove is placed geometrically: 30
 //!   degrees left of anterior about the heart's long axis, on its surface.
@@ -272,6 +273,13 @@ pub fn heart(grid: &Grid, warnings: &mut Vec<String>) -> Option<HeartModel> {
     Some(model)
 }
 
+/// The groove is looked for this far (in x) either side of the geometric estimate at each level, mm.
+const GROOVE_WINDOW_MM: f64 = 25.0;
+/// Largest half-width of the chord the outline's concavity is measured against, mm.
+const GROOVE_CHORD_MM: f64 = 15.0;
+/// A level's groove is at least this far behind the chord, mm.
+const GROOVE_MIN_DEPTH_MM: f64 = 1.5;
+
 /// The typical long axis of the heart (base to apex) in LPS: 50 deg left of anterior, 30 deg below the axial plane.
 const TYPICAL_LONG_AXIS: Vec3 = [0.663_414, -0.556_670, -0.5];
 /// Beyond this angle from [`TYPICAL_LONG_AXIS`] the principal axis is not taken as the long axis.
@@ -324,10 +332,12 @@ fn anterior_surface(grid: &Grid, h: &HeartModel) -> Vec<Vec3> {
     out
 }
 
-/// The LAD estimate on a heart: per axial level, the anterior interventricular groove is the deepest dent of the
-/// heart's anterior outline (between the right ventricle in front and the left ventricle on the left), at least
-/// 2 mm deep within 40 mm either side; the LAD point lies 1 mm in front of the outline there. The points from the
-/// top of the mask to the apex are smoothed by a spline.
+/// The LAD estimate on a heart: per axial level, the anterior interventricular groove is the deepest concavity of the
+/// heart's anterior outline (between the right ventricle in front and the left ventricle on the left) within
+/// [`GROOVE_WINDOW_MM`] of the geometric estimate ([`lad_on_axis`], the prior), measured against chords of 3 to
+/// [`GROOVE_CHORD_MM`] half-width and at least [`GROOVE_MIN_DEPTH_MM`] deep, so that a notch in a sloping outline
+/// counts too; the LAD point lies 1 mm in front of the outline there. The points from the top of the mask to the
+/// apex are smoothed by a spline; with fewer than 5 levels the geometric estimate is used.
 pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<String>) -> Option<TargetCurve> {
     let g = grid.g;
     let [ni, _, nk] = g.dims;
@@ -338,7 +348,19 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
     let ks: Vec<usize> = (0..nk).filter(|&k| by_k[k].len() > 50).collect();
     let (&k_lo, &k_hi) = (ks.first()?, ks.last()?);
     let span = (k_hi - k_lo) as f64;
-    let win = (40.0 / g.spacing[0]).round() as isize;
+    // The geometric estimate is the prior: the groove is looked for within GROOVE_WINDOW_MM of it in x, level by
+    // level.
+    let prior = geometric_lad_points(grid, h);
+    let prior_x = |z: f64| -> Option<f64> {
+        prior
+            .iter()
+            .min_by(|a, b| (a[2] - z).abs().total_cmp(&(b[2] - z).abs()))
+            .filter(|p| (p[2] - z).abs() <= 10.0)
+            .map(|p| p[0])
+    };
+    let chords: Vec<isize> = (1..=((GROOVE_CHORD_MM / g.spacing[0]).round() as isize).max(1))
+        .filter(|w| *w as f64 * g.spacing[0] >= 3.0)
+        .collect();
     let mut pts: Vec<Vec3> = Vec::new();
     for &k in &ks {
         // Skip the top 10 % (atria, roots) and the bottom 5 % (diaphragmatic surface).
@@ -360,21 +382,28 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
                 (vals.len() >= 3 && front[i] != usize::MAX).then(|| vals.iter().sum::<f64>() / vals.len() as f64)
             })
             .collect();
+        let z = g.index_to_lps([0.0, 0.0, k as f64])[2];
+        let Some(x0) = prior_x(z) else { continue };
         let mut best: Option<(f64, usize)> = None;
         for i in 0..ni {
             let Some(ai) = a[i] else { continue };
-            let side_max = |r: std::ops::Range<isize>| -> Option<f64> {
-                r.filter(|&c| c >= 0 && (c as usize) < ni)
-                    .filter_map(|c| a[c as usize])
-                    .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))))
-            };
-            let (Some(l), Some(r)) =
-                (side_max(i as isize - win..i as isize), side_max(i as isize + 1..i as isize + 1 + win))
-            else {
+            let x = g.index_to_lps([i as f64, front[i] as f64, k as f64])[0];
+            if (x - x0).abs() > GROOVE_WINDOW_MM {
                 continue;
-            };
-            let depth = l.min(r) - ai;
-            if depth > 2.0 && best.is_none_or(|b| depth > b.0) {
+            }
+            // Concavity: how far the outline lies behind the chord between the points w either side, the largest
+            // over the chord half-widths.
+            let depth = chords
+                .iter()
+                .filter_map(|&w| {
+                    let (l, r) = (i as isize - w, i as isize + w);
+                    if l < 0 || r >= ni as isize {
+                        return None;
+                    }
+                    Some(0.5 * (a[l as usize]? + a[r as usize]?) - ai)
+                })
+                .fold(f64::NEG_INFINITY, f64::max);
+            if depth >= GROOVE_MIN_DEPTH_MM && best.is_none_or(|b| depth > b.0) {
                 best = Some((depth, i));
             }
         }
@@ -441,6 +470,28 @@ pub fn snap_to_anterior_surface(targets: &mut [Vec3], h: &HeartModel) {
 /// epicardial surface in the anterior direction turned 30 degrees to the patient's left (where the groove lies
 /// between the right ventricle in front and the left ventricle), from 20 % to 98 % of the axis.
 fn lad_on_axis(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<String>) -> Option<TargetCurve> {
+    let pts = geometric_lad_points(grid, h);
+    if pts.len() < 4 {
+        warnings.push("LAD: the anterior surface of the heart was not found".into());
+        return None;
+    }
+    warnings
+        .push("LAD: no interventricular groove visible; placed geometrically on the heart's anterior surface".into());
+    let curve = resample(&pts, 20, 0.0, 1.0)?;
+    let targets = resample(&curve, config.lad_points, 1.0 / 3.0, 2.0 / 3.0)?;
+    Some(TargetCurve {
+        name: "LAD".into(),
+        curve,
+        targets,
+        provenance: Provenance::Automatic(format!(
+            "geometric estimate: 30 degrees left of anterior about the heart's long axis ({}); no groove was visible",
+            h.source
+        )),
+    })
+}
+
+/// The geometric LAD's points, base to apex (see [`lad_on_axis`]).
+fn geometric_lad_points(grid: &Grid, h: &HeartModel) -> Vec<Vec3> {
     let set: std::collections::HashSet<[usize; 3]> = h.mask.iter().copied().collect();
     let g = grid.g;
     let a = h.long_axis;
@@ -474,21 +525,5 @@ fn lad_on_axis(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut V
             pts.push(add(p, scale(dir, 1.0)));
         }
     }
-    if pts.len() < 4 {
-        warnings.push("LAD: the anterior surface of the heart was not found".into());
-        return None;
-    }
-    warnings
-        .push("LAD: no interventricular groove visible; placed geometrically on the heart's anterior surface".into());
-    let curve = resample(&pts, 20, 0.0, 1.0)?;
-    let targets = resample(&curve, config.lad_points, 1.0 / 3.0, 2.0 / 3.0)?;
-    Some(TargetCurve {
-        name: "LAD".into(),
-        curve,
-        targets,
-        provenance: Provenance::Automatic(format!(
-            "geometric estimate: 30 degrees left of anterior about the heart's long axis ({}); no groove was visible",
-            h.source
-        )),
-    })
+    pts
 }

@@ -438,6 +438,44 @@ fn phantom_coronary_calcium_guides_the_lad() {
     assert!(format!("{:?}", lad.provenance).contains("calcium"), "{:?}", lad.provenance);
 }
 
+/// The groove search: a fat-filled groove 3 mm deep carved into the phantom's heart along the true LAD is found
+/// (the provenance says groove, not geometric) and the LAD targets lie within 4 mm of the truth.
+#[test]
+fn phantom_lad_follows_a_visible_groove() {
+    let mut ph = generate(&PhantomSpec { seed: 1, ..Default::default() });
+    let g = ph.volume.geometry.clone();
+    let (nk, nj, ni) = ph.labels.dim();
+    let lad = ph.truth.lad.clone();
+    let (lo, hi) = lad.iter().fold(([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]), |(lo, hi), p| {
+        (std::array::from_fn(|a| lo[a].min(p[a] - 5.0)), std::array::from_fn(|a| hi[a].max(p[a] + 5.0)))
+    });
+    let (a, b) = (g.lps_to_index(lo), g.lps_to_index(hi));
+    let r = |x: f64, y: f64, n: usize| (x.min(y).floor().max(0.0) as usize, (x.max(y).ceil() as usize).min(n - 1));
+    let ((i0, i1), (j0, j1), (k0, k1)) = (r(a[0], b[0], ni), r(a[1], b[1], nj), r(a[2], b[2], nk));
+    let mut carved = 0;
+    for k in k0..=k1 {
+        for j in j0..=j1 {
+            for i in i0..=i1 {
+                let p = g.index_to_lps([i as f64, j as f64, k as f64]);
+                if ph.labels[[k, j, i]] == labels::HEART && to_polyline(&lad, p) <= 3.0 {
+                    ph.volume.hu[[k, j, i]] = -100;
+                    carved += 1;
+                }
+            }
+        }
+    }
+    assert!(carved > 200, "the groove was carved ({carved} voxels)");
+    let seg = portplan::segment::run(&ph.volume, &Default::default(), &indicatif::ProgressBar::hidden()).unwrap();
+    let input = FitInput { volume: &ph.volume, labels: &seg.labels, ribs: &seg.report, targets: None, abdomen: None };
+    let a = fit::run(&input, &FitConfig::default(), &indicatif::ProgressBar::hidden()).unwrap();
+    let lad_fit = a.lad.as_ref().unwrap();
+    let how = format!("{:?}", lad_fit.provenance);
+    assert!(how.contains("groove (deepest concavity"), "the groove is found: {how}");
+    let mean = lad_fit.targets.iter().map(|p| to_polyline(&lad, *p)).sum::<f64>() / 5.0;
+    eprintln!("LAD along a carved groove: {mean:.1} mm from the truth ({how})");
+    assert!(mean <= 4.0, "LAD {mean:.1} mm from the truth");
+}
+
 /// End to end on the phantom: fit fed the segment stage's own output (not the truth), so the two stages' errors
 /// add up (measured: worst ICS mean 2.97 / 0.68 mm, LIMA 4.0 / 5.1 mm on seeds 1 / 2). Every space the
 /// segmentation gives is fitted within 3.5 mm of the true mid-curve (mean), no curve sample lies in a true bounding

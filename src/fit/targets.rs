@@ -278,7 +278,7 @@ const GROOVE_WINDOW_MM: f64 = 25.0;
 /// Largest half-width of the chord the outline's concavity is measured against, mm.
 const GROOVE_CHORD_MM: f64 = 15.0;
 /// A level's groove is at least this far behind the chord, mm.
-const GROOVE_MIN_DEPTH_MM: f64 = 1.5;
+const GROOVE_MIN_DEPTH_MM: f64 = 1.0;
 
 /// The typical long axis of the heart (base to apex) in LPS: 50 deg left of anterior, 30 deg below the axial plane.
 const TYPICAL_LONG_AXIS: Vec3 = [0.663_414, -0.556_670, -0.5];
@@ -361,6 +361,7 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
     let chords: Vec<isize> = (1..=((GROOVE_CHORD_MM / g.spacing[0]).round() as isize).max(1))
         .filter(|w| *w as f64 * g.spacing[0] >= 3.0)
         .collect();
+    let half = ((1.5 / g.spacing[0]).round() as usize).max(1);
     let mut pts: Vec<Vec3> = Vec::new();
     for &k in &ks {
         // Skip the top 10 % (atria, roots) and the bottom 5 % (diaphragmatic surface).
@@ -372,14 +373,14 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
         for &(i, j) in &by_k[k] {
             front[i] = front[i].min(j);
         }
-        // Anteriority a(i) = -j, smoothed over 5 columns.
+        // Anteriority a(i) = -j, smoothed over about 3 mm (a groove is 4-10 mm wide).
         let a: Vec<Option<f64>> = (0..ni)
             .map(|i| {
-                let vals: Vec<f64> = (i.saturating_sub(2)..=(i + 2).min(ni - 1))
+                let vals: Vec<f64> = (i.saturating_sub(half)..=(i + half).min(ni - 1))
                     .filter(|&c| front[c] != usize::MAX)
                     .map(|c| -(front[c] as f64) * g.spacing[1])
                     .collect();
-                (vals.len() >= 3 && front[i] != usize::MAX).then(|| vals.iter().sum::<f64>() / vals.len() as f64)
+                (vals.len() > half && front[i] != usize::MAX).then(|| vals.iter().sum::<f64>() / vals.len() as f64)
             })
             .collect();
         let z = g.index_to_lps([0.0, 0.0, k as f64])[2];
@@ -438,7 +439,7 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
         curve,
         targets,
         provenance: Provenance::Automatic(format!(
-            "anterior interventricular groove (deepest dent of the heart's anterior outline per level, {} levels) on the \
+            "anterior interventricular groove (deepest concavity of the heart's anterior outline per level, {} levels) on the \
              heart ({})",
             pts.len(),
             h.source

@@ -432,19 +432,20 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
         // A smooth heart (no fat in the groove, or a model): place the groove geometrically.
         return lad_on_axis(grid, h, config, warnings);
     }
-    let curve = resample(&pts, 20, 0.0, 1.0)?;
+    let how = format!(
+        "anterior interventricular groove (deepest concavity of the heart's anterior outline per level, {} levels) on \
+         the heart ({})",
+        pts.len(),
+        h.source
+    );
+    lad_curve(&pts, config, how)
+}
+
+/// The LAD curve through `pts` (base to apex), 20 samples, and its target points on the middle third.
+fn lad_curve(pts: &[Vec3], config: &FitConfig, how: String) -> Option<TargetCurve> {
+    let curve = resample(pts, 20, 0.0, 1.0)?;
     let targets = resample(&curve, config.lad_points, 1.0 / 3.0, 2.0 / 3.0)?;
-    Some(TargetCurve {
-        name: "LAD".into(),
-        curve,
-        targets,
-        provenance: Provenance::Automatic(format!(
-            "anterior interventricular groove (deepest concavity of the heart's anterior outline per level, {} levels) on the \
-             heart ({})",
-            pts.len(),
-            h.source
-        )),
-    })
+    Some(TargetCurve { name: "LAD".into(), curve, targets, provenance: Provenance::Automatic(how) })
 }
 
 /// `n` target points on the part [from, to] of a curve (the same rule for automatic and imported curves).
@@ -478,17 +479,11 @@ fn lad_on_axis(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut V
     }
     warnings
         .push("LAD: no interventricular groove visible; placed geometrically on the heart's anterior surface".into());
-    let curve = resample(&pts, 20, 0.0, 1.0)?;
-    let targets = resample(&curve, config.lad_points, 1.0 / 3.0, 2.0 / 3.0)?;
-    Some(TargetCurve {
-        name: "LAD".into(),
-        curve,
-        targets,
-        provenance: Provenance::Automatic(format!(
-            "geometric estimate: 30 degrees left of anterior about the heart's long axis ({}); no groove was visible",
-            h.source
-        )),
-    })
+    let how = format!(
+        "geometric estimate: 30 degrees left of anterior about the heart's long axis ({}); no groove was visible",
+        h.source
+    );
+    lad_curve(&pts, config, how)
 }
 
 /// The geometric LAD's points, base to apex (see [`lad_on_axis`]).

@@ -65,6 +65,46 @@ pub struct Manifest {
     pub metadata: serde_json::Value,
 }
 
+impl Manifest {
+    /// The manifest of a stage computed by this build: no files yet (the writer lists them when it commits), no
+    /// timings, warnings or metadata until they are added.
+    pub fn new(
+        stage: &str,
+        format_version: u32,
+        key: String,
+        upstream_keys: Vec<String>,
+        config: serde_json::Value,
+    ) -> Self {
+        Manifest {
+            stage: stage.into(),
+            format_version,
+            tool_version: TOOL_VERSION.into(),
+            key,
+            upstream_keys,
+            config,
+            files: vec![],
+            timings_s: BTreeMap::new(),
+            warnings: vec![],
+            metadata: serde_json::Value::Null,
+        }
+    }
+
+    pub fn with_timings(mut self, timings_s: BTreeMap<String, f64>) -> Self {
+        self.timings_s = timings_s;
+        self
+    }
+
+    pub fn with_warnings(mut self, warnings: Vec<String>) -> Self {
+        self.warnings = warnings;
+        self
+    }
+
+    pub fn with_metadata(mut self, metadata: serde_json::Value) -> Self {
+        self.metadata = metadata;
+        self
+    }
+}
+
 /// A stage's artifact together with the key and manifest it came with.
 #[derive(Debug)]
 pub struct Stage<T> {
@@ -318,6 +358,13 @@ pub fn progress_bar(verbosity: Verbosity, prefix: &str) -> indicatif::ProgressBa
 }
 
 impl Runner {
+    /// Echo a stage's warnings (unless quiet).
+    fn say_warnings(&self, warnings: &[String]) {
+        for w in warnings {
+            self.say(&format!("warning: {w}"));
+        }
+    }
+
     fn say(&self, msg: &str) {
         if self.verbosity == Verbosity::Normal {
             eprintln!("{msg}");
@@ -386,21 +433,13 @@ impl Runner {
         timings.insert("write_volume_bin".into(), t_bin);
         timings.insert("write_nifti".into(), t_nii);
         timings.insert("total".into(), t0.elapsed().as_secs_f64());
-        let manifest = w.commit(Manifest {
-            stage: "ingest".into(),
-            format_version: INGEST_FORMAT_VERSION,
-            tool_version: TOOL_VERSION.into(),
-            key,
-            upstream_keys: vec![fingerprint],
-            config: cfg,
-            files: vec![],
-            timings_s: timings,
-            warnings: ingested.warnings.clone(),
-            metadata,
-        })?;
-        for wmsg in &ingested.warnings {
-            self.say(&format!("warning: {wmsg}"));
-        }
+        let manifest = w.commit(
+            Manifest::new("ingest", INGEST_FORMAT_VERSION, key, vec![fingerprint], cfg)
+                .with_timings(timings)
+                .with_warnings(ingested.warnings.clone())
+                .with_metadata(metadata),
+        )?;
+        self.say_warnings(&ingested.warnings);
         self.say(&format!(
             "ingest: computed in {:.2} s: {} slices {}x{}, spacing {:.3} x {:.3} x {:.3} mm ({})",
             t0.elapsed().as_secs_f64(),
@@ -502,21 +541,13 @@ impl Runner {
         let mut timings = BTreeMap::new();
         timings.insert("segment".into(), t_run);
         timings.insert("total".into(), t0.elapsed().as_secs_f64());
-        let manifest = w.commit(Manifest {
-            stage: "segment".into(),
-            format_version: segment::RIBS_FORMAT_VERSION,
-            tool_version: TOOL_VERSION.into(),
-            key,
-            upstream_keys: vec![ing.manifest.key.clone()],
-            config: cfg,
-            files: vec![],
-            timings_s: timings,
-            warnings: seg.report.warnings.clone(),
-            metadata: serde_json::json!({ "ribs_found": seg.report.ribs.len(), "ribs_numbered": numbered, "ics": seg.report.ics.len() }),
-        })?;
-        for wmsg in &seg.report.warnings {
-            self.say(&format!("warning: {wmsg}"));
-        }
+        let manifest = w.commit(
+            Manifest::new("segment", segment::RIBS_FORMAT_VERSION, key, vec![ing.manifest.key.clone()], cfg)
+                .with_timings(timings)
+                .with_warnings(seg.report.warnings.clone())
+                .with_metadata(serde_json::json!({ "ribs_found": seg.report.ribs.len(), "ribs_numbered": numbered, "ics": seg.report.ics.len() })),
+        )?;
+        self.say_warnings(&seg.report.warnings);
         self.say(&format!(
             "segment: computed in {:.2} s: {} ribs found, {numbered} numbered, {} intercostal spaces",
             t0.elapsed().as_secs_f64(),
@@ -578,26 +609,18 @@ impl Runner {
         let mut timings = BTreeMap::new();
         timings.insert("fit".into(), t_run);
         timings.insert("total".into(), t0.elapsed().as_secs_f64());
-        let manifest = w.commit(Manifest {
-            stage: "fit".into(),
-            format_version: fit::ANATOMY_FORMAT_VERSION,
-            tool_version: TOOL_VERSION.into(),
-            key,
-            upstream_keys: vec![seg.manifest.key.clone()],
-            config: cfg,
-            files: vec![],
-            timings_s: timings,
-            warnings: anatomy.warnings.clone(),
-            metadata: serde_json::json!({
-                "ics_curves": anatomy.ics.len(),
-                "lima": anatomy.lima.as_ref().map(|t| &t.provenance),
-                "lad": anatomy.lad.as_ref().map(|t| &t.provenance),
-                "heart_ml": anatomy.heart.as_ref().map(|h| h.volume_ml),
-            }),
-        })?;
-        for wmsg in &anatomy.warnings {
-            self.say(&format!("warning: {wmsg}"));
-        }
+        let manifest = w.commit(
+            Manifest::new("fit", fit::ANATOMY_FORMAT_VERSION, key, vec![seg.manifest.key.clone()], cfg)
+                .with_timings(timings)
+                .with_warnings(anatomy.warnings.clone())
+                .with_metadata(serde_json::json!({
+                    "ics_curves": anatomy.ics.len(),
+                    "lima": anatomy.lima.as_ref().map(|t| &t.provenance),
+                    "lad": anatomy.lad.as_ref().map(|t| &t.provenance),
+                    "heart_ml": anatomy.heart.as_ref().map(|h| h.volume_ml),
+                })),
+        )?;
+        self.say_warnings(&anatomy.warnings);
         self.say(&format!(
             "fit: computed in {:.2} s: {} ICS curves, LIMA {}, LAD {}",
             t0.elapsed().as_secs_f64(),
@@ -672,28 +695,20 @@ impl Runner {
         timings.insert("optimise_and_verify".into(), t_run);
         timings.insert("total".into(), t0.elapsed().as_secs_f64());
         let best = result.best.map(|b| &result.pairs[b]);
-        let manifest = w.commit(Manifest {
-            stage: "plan".into(),
-            format_version: plan::PLAN_FORMAT_VERSION,
-            tool_version: TOOL_VERSION.into(),
-            key,
-            upstream_keys: vec![fit.manifest.key.clone()],
-            config: key_cfg,
-            files: vec![],
-            timings_s: timings,
-            warnings: result.warnings.clone(),
-            metadata: serde_json::json!({
-                "pairs": result.pairs.len(),
-                "feasible_pairs": result.pairs.iter().filter(|p| p.feasible).count(),
-                "best": best.map(|b| format!("right ICS {}, left ICS {}", b.right_ics, b.left_ics)),
-                "verified": result.verification.as_ref().map(|v| v.passed),
-                "starts": result.solver.n_starts,
-                "feasible_starts": result.solver.n_feasible_starts,
-            }),
-        })?;
-        for wmsg in &result.warnings {
-            self.say(&format!("warning: {wmsg}"));
-        }
+        let manifest = w.commit(
+            Manifest::new("plan", plan::PLAN_FORMAT_VERSION, key, vec![fit.manifest.key.clone()], key_cfg)
+                .with_timings(timings)
+                .with_warnings(result.warnings.clone())
+                .with_metadata(serde_json::json!({
+                    "pairs": result.pairs.len(),
+                    "feasible_pairs": result.pairs.iter().filter(|p| p.feasible).count(),
+                    "best": best.map(|b| format!("right ICS {}, left ICS {}", b.right_ics, b.left_ics)),
+                    "verified": result.verification.as_ref().map(|v| v.passed),
+                    "starts": result.solver.n_starts,
+                    "feasible_starts": result.solver.n_feasible_starts,
+                })),
+        )?;
+        self.say_warnings(&result.warnings);
         let summary = match best {
             Some(b) => format!(
                 "best pair right ICS {} / left ICS {} (U = {:.4}, clearance {:.1} mm), verification {}",
@@ -753,26 +768,18 @@ impl Runner {
         let mut timings = BTreeMap::new();
         timings.insert("nsga2".into(), result.nsga2_seconds);
         timings.insert("total".into(), t0.elapsed().as_secs_f64());
-        let manifest = w.commit(Manifest {
-            stage: "plan".into(),
-            format_version: plan::PLAN_FORMAT_VERSION,
-            tool_version: TOOL_VERSION.into(),
-            key,
-            upstream_keys: vec![fit.manifest.key.clone()],
-            config: key_cfg,
-            files: vec![],
-            timings_s: timings,
-            warnings: result.warnings.clone(),
-            metadata: serde_json::json!({
-                "front": result.front.len(),
-                "hypervolume": result.hypervolume,
-                "chosen": result.chosen.name,
-                "chosen_feasible": result.chosen.feasible,
-            }),
-        })?;
-        for wmsg in &result.warnings {
-            self.say(&format!("warning: {wmsg}"));
-        }
+        let manifest = w.commit(
+            Manifest::new("plan", plan::PLAN_FORMAT_VERSION, key, vec![fit.manifest.key.clone()], key_cfg)
+                .with_timings(timings)
+                .with_warnings(result.warnings.clone())
+                .with_metadata(serde_json::json!({
+                    "front": result.front.len(),
+                    "hypervolume": result.hypervolume,
+                    "chosen": result.chosen.name,
+                    "chosen_feasible": result.chosen.feasible,
+                })),
+        )?;
+        self.say_warnings(&result.warnings);
         self.say(&format!(
             "plan (abdominal): computed in {:.2} s: {} set-ups on the Pareto front, chosen: {}",
             t0.elapsed().as_secs_f64(),
@@ -897,18 +904,12 @@ impl Runner {
         timings.insert("build".into(), t_build);
         timings.insert("write".into(), t0.elapsed().as_secs_f64() - t_build);
         timings.insert("total".into(), t0.elapsed().as_secs_f64());
-        let manifest = w.commit(Manifest {
-            stage: "report".into(),
-            format_version: report::REPORT_FORMAT_VERSION,
-            tool_version: TOOL_VERSION.into(),
-            key,
-            upstream_keys: upstream,
-            config: cfg,
-            files: vec![],
-            timings_s: timings,
-            warnings,
-            metadata: serde_json::json!({ "pages": rep.summary["pages"], "figures": rep.figures.len() }),
-        })?;
+        let manifest = w.commit(
+            Manifest::new("report", report::REPORT_FORMAT_VERSION, key, upstream, cfg)
+                .with_timings(timings)
+                .with_warnings(warnings)
+                .with_metadata(serde_json::json!({ "pages": rep.summary["pages"], "figures": rep.figures.len() })),
+        )?;
         self.say(&format!(
             "report: computed in {:.2} s: {} page(s), {} figure(s) in {}",
             t0.elapsed().as_secs_f64(),

@@ -9,7 +9,7 @@
 //! must run from there to the spine (not lost to the scapula), the ICS mid-curves must continue between the
 //! calcified cartilages in front of the bony rib ends and be fitted, and the vertebral cross-check must agree (on the whole-body series only its left/right part is asserted). On both,
 //! no numbered rib's label may lie beside its path (a piece of scapula or clavicle taken by a rib), but for the known
-//! defects listed in the tests. On the
+//! defect listed in the whole-body test. On the
 //! abdominal slab, TotalSegmentator's labels are the reference.
 
 mod common;
@@ -246,10 +246,10 @@ fn segment_chest_series_ribs_numbered_from_rib_1() {
     let seg = run(&vol, &SegmentConfig::default());
     // The series runs from the neck to the 11th/12th ribs.
     let n = check_rib_cage(&vol, &seg, 11);
-    // KNOWN DEFECTS, measured when the check was written: left rib 5's label covers part of the left scapula's blade
-    // and inferior angle (636 voxels, 2.04%, 487 of them within 3 mm of the scapula label; z -187 to -94 mm), right
-    // rib 6's a piece at the right scapula's inferior angle (384 voxels, 1.23%).
-    check_rib_voxels_beside_their_centreline(&vol, &seg, &[(Side::Left, 5, 0.021), (Side::Right, 6, 0.013)]);
+    // Left rib 5's label covered part of the left scapula's blade and inferior angle (636 voxels, 2.04%; z -187 to
+    // -94 mm) and right rib 6's a piece at the right scapula's inferior angle (384 voxels, 1.23%), until the scapula
+    // got back what lies beside a rib's path (measured after: 0 voxels on every rib).
+    check_rib_voxels_beside_their_centreline(&vol, &seg, &[]);
     assert!(n.iter().all(|&x| x <= 12));
     // The vertebral cross-check agrees on this series: rib k+1 one vertebra below rib k, left and right alike.
     check_vertebral_levels(&seg, 20, true);
@@ -450,10 +450,10 @@ fn segment_wholebody_series_has_twelve_ribs_a_side() {
     let seg = run(&vol, &SegmentConfig::default());
     let n = check_rib_cage(&vol, &seg, 12);
     assert_eq!(n, [12, 12], "the whole rib cage is in the field of view");
-    // KNOWN DEFECTS, measured when the check was written: right rib 6's label covers a piece of the right scapula
-    // (144 voxels, 1.78%, 113 within 3 mm of the scapula label; z -958 to -858 mm); right rib 8 has 35 voxels
+    // Right rib 6's label covered a piece of the right scapula (144 voxels, 1.78%; z -958 to -858 mm) until the
+    // scapula got back what lies beside a rib's path (measured after: 0). KNOWN DEFECT: right rib 8 has 35 voxels
     // (0.58%) in one slice (z -1046 mm) beside its path, not at the scapula (not looked into).
-    check_rib_voxels_beside_their_centreline(&vol, &seg, &[(Side::Right, 6, 0.018), (Side::Right, 8, 0.006)]);
+    check_rib_voxels_beside_their_centreline(&vol, &seg, &[(Side::Right, 8, 0.006)]);
     // Left/right agreement of the vertebral levels holds; the consecutive check does not here (low-dose, 5 mm thick
     // slices: the upper thoracic discs are barely seen, and rib 12's head lies two disc levels below rib 11's), so
     // the warnings and lowered confidence it gives are expected.

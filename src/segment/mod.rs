@@ -197,7 +197,7 @@ pub fn run(
     let off = if cnt > 1000 { sj / cnt as f64 } else { 80.0 / f.dj * f.sy };
     let axis = ribs::Axis { off };
 
-    let objs = ribs::find_objects(&cls, &f, &sp, &rp);
+    let mut objs = ribs::find_objects(&cls, &f, &sp, &rp);
     tick("ribs::find_objects");
     progress.inc(1);
     let n_seeds = objs.obj.iter().filter(|&&o| o != SPINE_ID).copied().max().unwrap_or(0) as usize;
@@ -212,6 +212,36 @@ pub fn run(
         for o in info.iter_mut() {
             if o.kind == Kind::Scapula && o.centroid_z < top - 220.0 {
                 o.kind = Kind::Other;
+            }
+        }
+    }
+    // Scapula voxels a rib took beside its own path go back to the scapula (see
+    // [`ribs::return_scapula_beside_ribs`]); the objects are then described again, keeping their kinds.
+    {
+        let mut rib_ids = vec![false; objs.n + 1];
+        let mut scapula_ids = vec![false; objs.n + 1];
+        for o in &info {
+            rib_ids[o.id as usize] = o.kind == Kind::Rib;
+            scapula_ids[o.id as usize] = o.kind == Kind::Scapula;
+        }
+        // A piece of scapula the size of the rib's cross-section pulls the medians of its bins towards it, so that
+        // part of it lies within the distance of the first path; with the piece given back, the next path is clean.
+        let mut moved = 0;
+        for _ in 0..3 {
+            let m = ribs::return_scapula_beside_ribs(&mut objs, &rib_ids, &scapula_ids, &f, &sp, &axis);
+            if dbg {
+                eprintln!("scapula voxels given back from the ribs: {m}");
+            }
+            moved += m;
+            if m == 0 {
+                break;
+            }
+        }
+        if moved > 0 {
+            let kinds: std::collections::BTreeMap<u16, Kind> = info.iter().map(|o| (o.id, o.kind)).collect();
+            info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, objs.n);
+            for o in info.iter_mut() {
+                o.kind = kinds.get(&o.id).copied().unwrap_or(Kind::Other);
             }
         }
     }

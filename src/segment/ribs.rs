@@ -548,6 +548,148 @@ pub fn describe(
         .collect()
 }
 
+/// Distance (mm) from `p` to the polyline `l`, and whether the nearest point lies beyond one of its two ends.
+pub fn polyline_distance(p: Vec3, l: &[Vec3]) -> (f64, bool) {
+    let (mut best, mut beyond) = (f64::INFINITY, false);
+    let last = l.len().saturating_sub(2);
+    for (s, w) in l.windows(2).enumerate() {
+        let (a, b) = (w[0], w[1]);
+        let ab = sub(b, a);
+        let ap = sub(p, a);
+        let l2 = ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2];
+        let t_raw = if l2 > 0.0 { (ap[0] * ab[0] + ap[1] * ab[1] + ap[2] * ab[2]) / l2 } else { 0.0 };
+        let t = t_raw.clamp(0.0, 1.0);
+        let q = [a[0] + t * ab[0] - p[0], a[1] + t * ab[1] - p[1], a[2] + t * ab[2] - p[2]];
+        let d = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt();
+        if d < best {
+            best = d;
+            beyond = (s == 0 && t_raw <= 0.0) || (s == last && t_raw >= 1.0);
+        }
+    }
+    (best, beyond)
+}
+
+/// Rib voxels farther than this (mm) from the rib's own path may go back to a scapula they touch: a rib is at most
+/// about 15 mm across, so its own voxels lie within 8-10 mm of a centreline through it.
+pub const BESIDE_PATH_MM: f64 = 12.0;
+
+/// Give back to the scapulae what the rib growth took from them. Where a scapula lies within the near-lung distance
+/// of the pleura (a thin patient's blade and inferior angle, in slices where the lung is large), only ribs may grow
+/// there, so a rib that touches the blade floods it. Each rib's path is its robust centreline (per 3-degree bin
+/// round the chest axis, the component-wise median of its voxels, which the minority of scapula voxels in a bin
+/// cannot pull); rib voxels more than [`BESIDE_PATH_MM`] from that path (and not beyond its ends: the head, the
+/// sternal end) form connected pieces, and a piece that touches a scapula object becomes part of it. Pieces beside
+/// the path that touch no scapula stay with the rib. `rib_ids` and `scapula_ids` flag object ids (`objs.n + 1`
+/// entries). Returns the number of voxels moved.
+pub fn return_scapula_beside_ribs(
+    objs: &mut Objects,
+    rib_ids: &[bool],
+    scapula_ids: &[bool],
+    f: &Frame,
+    sp: &SpineTrace,
+    ax: &Axis,
+) -> usize {
+    let d = f.d;
+    let mut lists: Vec<Vec<u32>> = vec![Vec::new(); objs.n + 1];
+    for (q, &o) in objs.obj.iter().enumerate() {
+        if o != 0 && o != SPINE_ID && rib_ids[o as usize] {
+            lists[o as usize].push(q as u32);
+        }
+    }
+    let vox = f.di * f.dj * f.dk;
+    let obj = &objs.obj;
+    let offs = morph::neighbour_offsets(true);
+    let moves: Vec<(Vec<u32>, u16)> = lists
+        .par_iter()
+        .filter(|l| !l.is_empty())
+        .flat_map_iter(|l| {
+            let nb = 60;
+            let mut bins: Vec<Vec<Vec3>> = vec![Vec::new(); nb + 1];
+            let pts: Vec<Vec3> = l
+                .iter()
+                .map(|&q| {
+                    let (i, j, k) = d.ijk(q as usize);
+                    let p = f.lps(i as f64, j as f64, k as f64);
+                    let b = ((theta(f, sp, ax, i, j, k) / 3.0) as usize).min(nb);
+                    bins[b].push(p);
+                    p
+                })
+                .collect();
+            // Anterior to posterior, as the reported centrelines.
+            let mut path: Vec<Vec3> = Vec::new();
+            for b in bins.iter_mut().rev() {
+                if (b.len() as f64) * vox < 8.0 {
+                    continue;
+                }
+                let mut m = [0.0; 3];
+                for (a, v) in m.iter_mut().enumerate() {
+                    let mut c: Vec<f64> = b.iter().map(|p| p[a]).collect();
+                    c.sort_by(|x, y| x.total_cmp(y));
+                    *v = c[c.len() / 2];
+                }
+                path.push(m);
+            }
+            if path.len() < 2 {
+                return Vec::new();
+            }
+            let mut far: Vec<u32> = l
+                .iter()
+                .zip(&pts)
+                .filter(|(_, p)| {
+                    let (dist, beyond) = polyline_distance(**p, &path);
+                    dist > BESIDE_PATH_MM && !beyond
+                })
+                .map(|(&q, _)| q)
+                .collect();
+            far.sort_unstable();
+            // Connected pieces of the far voxels (26-connected), each given to the scapula it touches most.
+            let mut seen = vec![false; far.len()];
+            let mut out = Vec::new();
+            for s in 0..far.len() {
+                if seen[s] {
+                    continue;
+                }
+                seen[s] = true;
+                let mut piece = vec![far[s]];
+                let mut touch: std::collections::BTreeMap<u16, usize> = Default::default();
+                let mut n = 0;
+                while n < piece.len() {
+                    let (i, j, k) = d.ijk(piece[n] as usize);
+                    n += 1;
+                    for &(a, b, c) in &offs {
+                        let (x, y, z) = (i as isize + a, j as isize + b, k as isize + c);
+                        if x < 0 || y < 0 || z < 0 || x >= d.ni as isize || y >= d.nj as isize || z >= d.nk as isize {
+                            continue;
+                        }
+                        let q = d.idx(x as usize, y as usize, z as usize);
+                        let o = obj[q];
+                        if o != 0 && o != SPINE_ID && scapula_ids[o as usize] {
+                            *touch.entry(o).or_insert(0) += 1;
+                        } else if let Ok(t) = far.binary_search(&(q as u32)) {
+                            if !seen[t] {
+                                seen[t] = true;
+                                piece.push(q as u32);
+                            }
+                        }
+                    }
+                }
+                if let Some((&to, _)) = touch.iter().max_by_key(|(id, c)| (**c, std::cmp::Reverse(**id))) {
+                    out.push((piece, to));
+                }
+            }
+            out
+        })
+        .collect();
+    let mut moved = 0;
+    for (piece, to) in moves {
+        moved += piece.len();
+        for q in piece {
+            objs.obj[q as usize] = to;
+        }
+    }
+    moved
+}
+
 pub fn sub(a: Vec3, b: Vec3) -> Vec3 {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }

@@ -444,6 +444,163 @@ fn segment_chest_series_anterior_ribs_reach_the_costal_cartilage() {
     }
 }
 
+/// Convex hull (counter-clockwise, (i, j) pixels) of the lung-labelled pixels of slice `k`, and the mean row of
+/// those pixels; `None` without lung.
+fn lung_hull(seg: &Segmentation, k: usize) -> Option<(Vec<(f64, f64)>, f64)> {
+    let s = seg.labels.index_axis(ndarray::Axis(0), k);
+    let mut pts: Vec<(f64, f64)> = Vec::new();
+    let (mut sj, mut n) = (0.0, 0usize);
+    for ((j, i), &v) in s.indexed_iter() {
+        if v == labels::LUNG_LEFT || v == labels::LUNG_RIGHT {
+            pts.push((i as f64, j as f64));
+            sj += j as f64;
+            n += 1;
+        }
+    }
+    if pts.len() < 3 {
+        return None;
+    }
+    pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+    let cross = |o: (f64, f64), a: (f64, f64), b: (f64, f64)| (a.0 - o.0) * (b.1 - o.1) - (a.1 - o.1) * (b.0 - o.0);
+    let mut h: Vec<(f64, f64)> = Vec::new();
+    for pass in 0..2 {
+        let start = h.len();
+        let order: Vec<&(f64, f64)> = if pass == 0 { pts.iter().collect() } else { pts.iter().rev().collect() };
+        for &p in order {
+            while h.len() >= start + 2 && cross(h[h.len() - 2], h[h.len() - 1], p) <= 0.0 {
+                h.pop();
+            }
+            h.push(p);
+        }
+        h.pop();
+    }
+    Some((h, sj / n as f64))
+}
+
+fn in_hull(h: &[(f64, f64)], x: f64, y: f64) -> bool {
+    h.len() >= 3
+        && (0..h.len()).all(|n| {
+            let (a, b) = (h[n], h[(n + 1) % h.len()]);
+            (b.0 - a.0) * (y - a.1) - (b.1 - a.1) * (x - a.0) >= 0.0
+        })
+}
+
+#[test]
+fn segment_chest_series_coronary_and_aortic_calcium_are_not_bone() {
+    // Before: the right coronary artery's calcification at the right of the aortic root (193 mm3, up to 1129 HU) and
+    // two small ones beside it were labelled costal cartilage (231, 31 and 14 voxels within 5 mm), and aortic calcium
+    // behind the heart, left of the spine, was labelled spine (57 voxels within 5 mm). Measured after: body only.
+    let Some(vol) = load("chest-midrc-419639-000082") else { return };
+    let seg = run(&vol, &SegmentConfig::default());
+    let g = &vol.geometry;
+    let [ni, nj, nk] = g.dims;
+    let near = |c: [f64; 3], ok: &dyn Fn(u8) -> bool| -> (Vec<u8>, i16) {
+        let (mut bad, mut max_hu) = (Vec::new(), i16::MIN);
+        let ci = g.lps_to_index(c);
+        let r = [5.0 / g.spacing[0], 5.0 / g.spacing[1], 5.0 / g.spacing[2]];
+        let lo = |a: usize| (ci[a] - r[a]).floor().max(0.0) as usize;
+        let hi = |a: usize, n: usize| ((ci[a] + r[a]).ceil() as usize).min(n - 1);
+        for k in lo(2)..=hi(2, nk) {
+            for j in lo(1)..=hi(1, nj) {
+                for i in lo(0)..=hi(0, ni) {
+                    let p = g.index_to_lps([i as f64, j as f64, k as f64]);
+                    if (0..3).map(|a| (p[a] - c[a]).powi(2)).sum::<f64>().sqrt() > 5.0 {
+                        continue;
+                    }
+                    max_hu = max_hu.max(vol.hu[[k, j, i]]);
+                    let v = seg.labels[[k, j, i]];
+                    if !ok(v) {
+                        bad.push(v);
+                    }
+                }
+            }
+        }
+        (bad, max_hu)
+    };
+    let not_skeletal =
+        |v: u8| v != labels::COSTAL_CARTILAGE && labels::rib_of_label(v).is_none() && !labels::is_spine(v);
+    for (c, min_hu) in [([-17.0, -25.0, -196.0], 900), ([-23.0, -17.0, -199.0], 200), ([-4.0, -22.0, -206.0], 200)] {
+        let (bad, max_hu) = near(c, &not_skeletal);
+        eprintln!("calcification at {c:?}: max {max_hu} HU, {} voxels within 5 mm with a skeletal label", bad.len());
+        assert!(max_hu >= min_hu, "no calcification at {c:?} (max {max_hu} HU): the test's coordinates are wrong");
+        assert!(bad.is_empty(), "calcification at {c:?} labelled {:?} ({} voxels)", bad.first(), bad.len());
+    }
+    let (bad, max_hu) = near([20.0, 6.0, -228.0], &not_skeletal);
+    assert!(max_hu >= 300, "no calcification behind the heart (max {max_hu} HU)");
+    assert!(bad.is_empty(), "aortic calcium behind the heart labelled {:?} ({} voxels)", bad.first(), bad.len());
+}
+
+#[test]
+fn segment_chest_series_costal_cartilage_lies_in_the_anterior_chest_wall() {
+    // Costal cartilage runs from a rib's anterior end to the sternum, in the anterior chest wall: every voxel labelled
+    // 117 lies either outside the lungs' convex hull in its axial slice and in front of the lungs' mean row there, or
+    // within 15 mm of a rib or the sternum (a cartilage piece continuing its rib). A calcification in the
+    // mediastinum (coronary, aortic) is inside the hull and far from both (the right coronary deposit: 43 mm).
+    // Measured: 91.3k voxels, 178 inside the hull, all within 10.7 mm of a rib or the sternum (before, the right
+    // coronary deposit was cartilage).
+    let Some(vol) = load("chest-midrc-419639-000082") else { return };
+    let seg = run(&vol, &SegmentConfig::default());
+    let g = &vol.geometry;
+    let [ni, nj, nk] = g.dims;
+    let r = [15.0 / g.spacing[0], 15.0 / g.spacing[1], 15.0 / g.spacing[2]].map(|x| x.ceil() as isize);
+    let near_rib_or_sternum = |i: usize, j: usize, k: usize| -> bool {
+        for dk in -r[2]..=r[2] {
+            for dj in -r[1]..=r[1] {
+                for di in -r[0]..=r[0] {
+                    let (x, y, z) = (i as isize + di, j as isize + dj, k as isize + dk);
+                    if x < 0 || y < 0 || z < 0 || x >= ni as isize || y >= nj as isize || z >= nk as isize {
+                        continue;
+                    }
+                    let d = ((di as f64 * g.spacing[0]).powi(2)
+                        + (dj as f64 * g.spacing[1]).powi(2)
+                        + (dk as f64 * g.spacing[2]).powi(2))
+                    .sqrt();
+                    let v = seg.labels[[z as usize, y as usize, x as usize]];
+                    if d <= 15.0 && (labels::rib_of_label(v).is_some() || v == labels::STERNUM) {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
+    };
+    // Rows grow posteriorly on this series (the test below relies on it).
+    assert!(g.axes[1][1] > 0.0);
+    let (mut total, mut judged, mut bad) = (0usize, 0usize, Vec::new());
+    for k in 0..nk {
+        let hull = lung_hull(&seg, k);
+        for ((j, i), &v) in seg.labels.index_axis(ndarray::Axis(0), k).indexed_iter() {
+            if v != labels::COSTAL_CARTILAGE {
+                continue;
+            }
+            total += 1;
+            let in_front = match &hull {
+                Some((h, mean_j)) => !in_hull(h, i as f64, j as f64) && (j as f64) < *mean_j,
+                None => true,
+            };
+            if in_front {
+                continue;
+            }
+            judged += 1;
+            if !near_rib_or_sternum(i, j, k) {
+                bad.push(g.index_to_lps([i as f64, j as f64, k as f64]));
+            }
+        }
+    }
+    eprintln!(
+        "costal cartilage: {total} voxels, {judged} not in front of the lungs' hull, {} of those far from a rib or \
+         the sternum",
+        bad.len()
+    );
+    assert!(total > 10_000, "only {total} cartilage voxels: the calcified cartilages are not found");
+    assert!(
+        bad.is_empty(),
+        "{} cartilage voxels in the mediastinum or behind it, e.g. at {:.0?}",
+        bad.len(),
+        bad.first()
+    );
+}
+
 #[test]
 fn segment_wholebody_series_has_twelve_ribs_a_side() {
     let Some(vol) = load("wholebody-tcga-de-a4ma") else { return };
@@ -454,6 +611,19 @@ fn segment_wholebody_series_has_twelve_ribs_a_side() {
     // scapula got back what lies beside a rib's path (measured after: 0). KNOWN DEFECT: right rib 8 has 35 voxels
     // (0.58%) in one slice (z -1046 mm) beside its path, not at the scapula (not looked into).
     check_rib_voxels_beside_their_centreline(&vol, &seg, &[(Side::Right, 8, 0.006)]);
+    // No costal cartilage in the abdomen or pelvis: every cartilage voxel lies at most 30 mm below the lowest rib
+    // voxel (the costal margin). Before, vascular calcifications in the pelvis were cartilage, down to 175 mm below.
+    let z_of = |k: usize| vol.geometry.index_to_lps([0.0, 0.0, k as f64])[2];
+    let (mut rib_low, mut cart_low) = (f64::INFINITY, f64::INFINITY);
+    for ((k, _, _), &v) in seg.labels.indexed_iter() {
+        if labels::rib_of_label(v).is_some() {
+            rib_low = rib_low.min(z_of(k));
+        } else if v == labels::COSTAL_CARTILAGE {
+            cart_low = cart_low.min(z_of(k));
+        }
+    }
+    eprintln!("lowest rib voxel at z {rib_low:.0} mm, lowest costal cartilage voxel at z {cart_low:.0} mm");
+    assert!(cart_low >= rib_low - 30.0, "costal cartilage at z {cart_low:.0} mm, below the ribs (lowest {rib_low:.0})");
     // Left/right agreement of the vertebral levels holds; the consecutive check does not here (low-dose, 5 mm thick
     // slices: the upper thoracic discs are barely seen, and rib 12's head lies two disc levels below rib 11's), so
     // the warnings and lowered confidence it gives are expected.

@@ -7,6 +7,10 @@
 //! renumbers), [`ics`] (intercostal mid-curves, continued between the costal cartilages, and chest-wall regions) and [`qc`] (the quick-look picture). It does no file I/O: the pipeline runner writes
 //! `labels.nii.gz`, `ribs.json` and `qc.png` from the returned [`Segmentation`].
 //!
+//! Small bright groups that no seed reached are called costal cartilage or spine by their position; those in the
+//! mediastinum (inside the lungs' per-slice convex hull: coronary and aortic calcium) or below the rib cage (vascular
+//! calcium) are labelled body instead (see [`not_bone_calcifications`]).
+//!
 //! Deliberately not done: organs other than the lungs, per-vertebra labels, oblique (non axis-aligned) grids.
 
 use ndarray::Array3;
@@ -465,6 +469,12 @@ pub fn run(
         }
     }
 
+    // Small bright groups taken for costal cartilage or spine by their position alone: cartilage lies in the
+    // anterior chest wall, not in the mediastinum and not more than 30 mm below the lowest numbered rib (its
+    // lowest calcified cartilage at the costal margin); a spine fragment touches the spine.
+    let rib_bottom = numbered.iter().filter(|x| x.2.is_some()).map(|x| info[x.0].bbox_lps[0][2]).reduce(f64::min);
+    not_bone_calcifications(&mut info, &objs, &cls, &f, rib_bottom.map(|z| z - 30.0), dbg);
+
     // Label map.
     // Rib-shaped objects left out of the count (a fragment at no rib's level) are other bone, not background.
     let mut rib_label = vec![labels::OTHER_BONE; objs.n + 1];
@@ -533,6 +543,7 @@ pub fn run(
                             Side::Right => labels::SCAPULA_RIGHT,
                         },
                         Kind::Spine => labels::SPINE,
+                        Kind::Calcification => labels::BODY,
                         Kind::Other => labels::OTHER_BONE,
                     }
                 }
@@ -771,6 +782,136 @@ fn fill_rib_marrow(lab: &mut [u8], d: Dims) {
             }
         }
     });
+}
+
+/// Convex hull (counter-clockwise, in (i, j) pixel coordinates) of the lung pixels of one slice, from the first and
+/// last lung pixel of each row; empty without lung.
+fn lung_hull(c: &[u8], ni: usize) -> Vec<(f64, f64)> {
+    let mut pts: Vec<(f64, f64)> = Vec::new();
+    for (j, row) in c.chunks(ni).enumerate() {
+        let first = row.iter().position(|&v| v & LUNG != 0);
+        let last = row.iter().rposition(|&v| v & LUNG != 0);
+        if let (Some(a), Some(b)) = (first, last) {
+            pts.push((a as f64, j as f64));
+            if b != a {
+                pts.push((b as f64, j as f64));
+            }
+        }
+    }
+    pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+    if pts.len() < 3 {
+        return Vec::new();
+    }
+    let cross = |o: (f64, f64), a: (f64, f64), b: (f64, f64)| (a.0 - o.0) * (b.1 - o.1) - (a.1 - o.1) * (b.0 - o.0);
+    let mut h: Vec<(f64, f64)> = Vec::new();
+    for pass in 0..2 {
+        let start = h.len();
+        let it: Box<dyn Iterator<Item = &(f64, f64)>> =
+            if pass == 0 { Box::new(pts.iter()) } else { Box::new(pts.iter().rev()) };
+        for &p in it {
+            while h.len() >= start + 2 && cross(h[h.len() - 2], h[h.len() - 1], p) <= 0.0 {
+                h.pop();
+            }
+            h.push(p);
+        }
+        h.pop();
+    }
+    h
+}
+
+/// Whether pixel (x, y) lies inside (or on) the convex polygon `h` (counter-clockwise).
+fn in_hull(h: &[(f64, f64)], x: f64, y: f64) -> bool {
+    h.len() >= 3
+        && (0..h.len()).all(|n| {
+            let (a, b) = (h[n], h[(n + 1) % h.len()]);
+            (b.0 - a.0) * (y - a.1) - (b.1 - a.1) * (x - a.0) >= 0.0
+        })
+}
+
+/// Bright groups that [`classify`] called costal cartilage or spine by their position alone, but which are
+/// calcifications: a "cartilage" group with most of its voxels inside the lungs' per-slice convex hull (the
+/// mediastinum: coronary and aortic calcium; the costal cartilages lie in the anterior chest wall, in front of the
+/// lungs) or centred below the lowest rib (vascular calcium in the abdomen and pelvis), and a "spine" group mostly
+/// inside the hull that touches no spine voxel (aortic calcium beside the vertebral body). They become
+/// [`Kind::Calcification`] (labelled body). Seeded objects (ribs, sternum, scapulae, clavicles) are not touched.
+fn not_bone_calcifications(
+    info: &mut [ribs::ObjInfo],
+    objs: &ribs::Objects,
+    cls: &[u8],
+    f: &ribs::Frame,
+    rib_bottom: Option<f64>,
+    dbg: bool,
+) {
+    let d = f.d;
+    let n = d.slice_len();
+    let mut cand = vec![false; objs.n + 1];
+    for o in info.iter() {
+        cand[o.id as usize] = matches!(o.kind, Kind::Cartilage | Kind::Spine);
+    }
+    // Per candidate id: voxels, voxels inside the lung hull, voxels touching the spine (26-neighbourhood).
+    let offs = morph::neighbour_offsets(true);
+    let obj = &objs.obj;
+    let stats: Vec<(u16, usize, usize, usize)> = (0..d.nk)
+        .into_par_iter()
+        .flat_map_iter(|k| {
+            let c = &cls[k * n..(k + 1) * n];
+            let mut m: std::collections::BTreeMap<u16, (usize, usize, usize)> = Default::default();
+            let mut hull: Option<Vec<(f64, f64)>> = None;
+            for p in 0..n {
+                let o = obj[k * n + p];
+                if o == 0 || o == SPINE_ID || !cand[o as usize] {
+                    continue;
+                }
+                let (i, j) = (p % d.ni, p / d.ni);
+                let h = hull.get_or_insert_with(|| lung_hull(c, d.ni));
+                let e = m.entry(o).or_insert((0, 0, 0));
+                e.0 += 1;
+                e.1 += in_hull(h, i as f64, j as f64) as usize;
+                let touches = offs.iter().any(|&(a, b, cc)| {
+                    let (x, y, z) = (i as isize + a, j as isize + b, k as isize + cc);
+                    x >= 0
+                        && y >= 0
+                        && z >= 0
+                        && (x as usize) < d.ni
+                        && (y as usize) < d.nj
+                        && (z as usize) < d.nk
+                        && obj[d.idx(x as usize, y as usize, z as usize)] == SPINE_ID
+                });
+                e.2 += touches as usize;
+            }
+            m.into_iter().map(|(o, (a, b, c))| (o, a, b, c)).collect::<Vec<_>>()
+        })
+        .collect();
+    let mut tot = vec![(0usize, 0usize, 0usize); objs.n + 1];
+    for (o, a, b, c) in stats {
+        let t = &mut tot[o as usize];
+        t.0 += a;
+        t.1 += b;
+        t.2 += c;
+    }
+    for o in info.iter_mut() {
+        let (count, inside, touch) = tot[o.id as usize];
+        if count == 0 {
+            continue;
+        }
+        let mediastinal = 2 * inside > count;
+        let below = rib_bottom.is_some_and(|z| o.centroid_z < z);
+        let calc = match o.kind {
+            Kind::Cartilage => mediastinal || below,
+            Kind::Spine => mediastinal && touch == 0,
+            _ => false,
+        };
+        if dbg && calc {
+            eprintln!(
+                "calcification: obj {} was {:?}, {count} voxels ({inside} inside the lung hull, {touch} touching the \
+                 spine), bbox {:.0?}",
+                o.id, o.kind, o.bbox_lps
+            );
+        }
+        if calc {
+            o.kind = Kind::Calcification;
+        }
+    }
 }
 
 /// Decide what each object is from its shape and position.

@@ -386,6 +386,9 @@ pub enum Kind {
     Clavicle,
     Scapula,
     Spine,
+    /// A bright group in the mediastinum (coronary or aortic calcium) or below the rib cage (vascular calcium in the
+    /// abdomen and pelvis): not bone, labelled body.
+    Calcification,
     Other,
 }
 

@@ -949,6 +949,26 @@ fn classify(info: &mut [ribs::ObjInfo], objs: &ribs::Objects, vox: f64) {
 mod tests {
     use super::*;
 
+    #[test]
+    fn lung_hull_covers_the_mediastinum_between_the_lungs_but_not_the_chest_wall_in_front() {
+        // Two lungs (columns 10-39 and 60-89, rows 20-79) with the mediastinum (columns 40-59) between them.
+        let ni = 100;
+        let mut c = vec![0u8; ni * 100];
+        for j in 20..80 {
+            for i in (10..40).chain(60..90) {
+                c[j * ni + i] = LUNG;
+            }
+        }
+        let h = lung_hull(&c, ni);
+        assert!(h.len() >= 4, "{h:?}");
+        assert!(in_hull(&h, 50.0, 50.0), "the mediastinum is inside the hull");
+        assert!(in_hull(&h, 10.0, 20.0) && in_hull(&h, 89.0, 79.0), "the lungs' corners are on the hull");
+        assert!(!in_hull(&h, 50.0, 10.0), "the chest wall in front of the lungs is outside");
+        assert!(!in_hull(&h, 5.0, 50.0) && !in_hull(&h, 95.0, 50.0), "beside the lungs is outside");
+        assert!(lung_hull(&vec![0u8; ni * 100], ni).is_empty());
+        assert!(!in_hull(&[], 50.0, 50.0));
+    }
+
     fn discs() -> levels::Levels {
         // Discs every 20 mm from z = 0 down.
         levels::Levels { disc_z: (0..14).map(|n| -20.0 * n as f64).collect(), filled: vec![false; 14], spacing: 20.0 }

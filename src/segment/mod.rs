@@ -7,6 +7,10 @@
 //! renumbers), [`ics`] (intercostal mid-curves, continued between the costal cartilages, and chest-wall regions) and [`qc`] (the quick-look picture). It does no file I/O: the pipeline runner writes
 //! `labels.nii.gz`, `ribs.json` and `qc.png` from the returned [`Segmentation`].
 //!
+//! Small bright groups that no seed reached are called costal cartilage or spine by their position; those in the
+//! mediastinum (inside the lungs' per-slice convex hull: coronary and aortic calcium) or below the rib cage (vascular
+//! calcium) are labelled body instead (see [`not_bone_calcifications`]).
+//!
 //! Deliberately not done: organs other than the lungs, per-vertebra labels, oblique (non axis-aligned) grids.
 
 use ndarray::Array3;
@@ -197,7 +201,7 @@ pub fn run(
     let off = if cnt > 1000 { sj / cnt as f64 } else { 80.0 / f.dj * f.sy };
     let axis = ribs::Axis { off };
 
-    let objs = ribs::find_objects(&cls, &f, &sp, &rp);
+    let mut objs = ribs::find_objects(&cls, &f, &sp, &rp);
     tick("ribs::find_objects");
     progress.inc(1);
     let n_seeds = objs.obj.iter().filter(|&&o| o != SPINE_ID).copied().max().unwrap_or(0) as usize;
@@ -212,6 +216,36 @@ pub fn run(
         for o in info.iter_mut() {
             if o.kind == Kind::Scapula && o.centroid_z < top - 220.0 {
                 o.kind = Kind::Other;
+            }
+        }
+    }
+    // Scapula voxels a rib took beside its own path go back to the scapula (see
+    // [`ribs::return_scapula_beside_ribs`]); the objects are then described again, keeping their kinds.
+    {
+        let mut rib_ids = vec![false; objs.n + 1];
+        let mut scapula_ids = vec![false; objs.n + 1];
+        for o in &info {
+            rib_ids[o.id as usize] = o.kind == Kind::Rib;
+            scapula_ids[o.id as usize] = o.kind == Kind::Scapula;
+        }
+        // A piece of scapula the size of the rib's cross-section pulls the medians of its bins towards it, so that
+        // part of it lies within the distance of the first path; with the piece given back, the next path is clean.
+        let mut moved = 0;
+        for _ in 0..3 {
+            let m = ribs::return_scapula_beside_ribs(&mut objs, &rib_ids, &scapula_ids, &f, &sp, &axis);
+            if dbg {
+                eprintln!("scapula voxels given back from the ribs: {m}");
+            }
+            moved += m;
+            if m == 0 {
+                break;
+            }
+        }
+        if moved > 0 {
+            let kinds: std::collections::BTreeMap<u16, Kind> = info.iter().map(|o| (o.id, o.kind)).collect();
+            info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, objs.n);
+            for o in info.iter_mut() {
+                o.kind = kinds.get(&o.id).copied().unwrap_or(Kind::Other);
             }
         }
     }
@@ -435,6 +469,12 @@ pub fn run(
         }
     }
 
+    // Small bright groups taken for costal cartilage or spine by their position alone: cartilage lies in the
+    // anterior chest wall, not in the mediastinum and not more than 30 mm below the lowest numbered rib (its
+    // lowest calcified cartilage at the costal margin); a spine fragment touches the spine.
+    let rib_bottom = numbered.iter().filter(|x| x.2.is_some()).map(|x| info[x.0].bbox_lps[0][2]).reduce(f64::min);
+    not_bone_calcifications(&mut info, &objs, &cls, &f, rib_bottom.map(|z| z - 30.0), dbg);
+
     // Label map.
     // Rib-shaped objects left out of the count (a fragment at no rib's level) are other bone, not background.
     let mut rib_label = vec![labels::OTHER_BONE; objs.n + 1];
@@ -503,6 +543,7 @@ pub fn run(
                             Side::Right => labels::SCAPULA_RIGHT,
                         },
                         Kind::Spine => labels::SPINE,
+                        Kind::Calcification => labels::BODY,
                         Kind::Other => labels::OTHER_BONE,
                     }
                 }
@@ -743,6 +784,136 @@ fn fill_rib_marrow(lab: &mut [u8], d: Dims) {
     });
 }
 
+/// Convex hull (counter-clockwise, in (i, j) pixel coordinates) of the lung pixels of one slice, from the first and
+/// last lung pixel of each row; empty without lung.
+fn lung_hull(c: &[u8], ni: usize) -> Vec<(f64, f64)> {
+    let mut pts: Vec<(f64, f64)> = Vec::new();
+    for (j, row) in c.chunks(ni).enumerate() {
+        let first = row.iter().position(|&v| v & LUNG != 0);
+        let last = row.iter().rposition(|&v| v & LUNG != 0);
+        if let (Some(a), Some(b)) = (first, last) {
+            pts.push((a as f64, j as f64));
+            if b != a {
+                pts.push((b as f64, j as f64));
+            }
+        }
+    }
+    pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+    if pts.len() < 3 {
+        return Vec::new();
+    }
+    let cross = |o: (f64, f64), a: (f64, f64), b: (f64, f64)| (a.0 - o.0) * (b.1 - o.1) - (a.1 - o.1) * (b.0 - o.0);
+    let mut h: Vec<(f64, f64)> = Vec::new();
+    for pass in 0..2 {
+        let start = h.len();
+        let it: Box<dyn Iterator<Item = &(f64, f64)>> =
+            if pass == 0 { Box::new(pts.iter()) } else { Box::new(pts.iter().rev()) };
+        for &p in it {
+            while h.len() >= start + 2 && cross(h[h.len() - 2], h[h.len() - 1], p) <= 0.0 {
+                h.pop();
+            }
+            h.push(p);
+        }
+        h.pop();
+    }
+    h
+}
+
+/// Whether pixel (x, y) lies inside (or on) the convex polygon `h` (counter-clockwise).
+fn in_hull(h: &[(f64, f64)], x: f64, y: f64) -> bool {
+    h.len() >= 3
+        && (0..h.len()).all(|n| {
+            let (a, b) = (h[n], h[(n + 1) % h.len()]);
+            (b.0 - a.0) * (y - a.1) - (b.1 - a.1) * (x - a.0) >= 0.0
+        })
+}
+
+/// Bright groups that [`classify`] called costal cartilage or spine by their position alone, but which are
+/// calcifications: a "cartilage" group with most of its voxels inside the lungs' per-slice convex hull (the
+/// mediastinum: coronary and aortic calcium; the costal cartilages lie in the anterior chest wall, in front of the
+/// lungs) or centred below the lowest rib (vascular calcium in the abdomen and pelvis), and a "spine" group mostly
+/// inside the hull that touches no spine voxel (aortic calcium beside the vertebral body). They become
+/// [`Kind::Calcification`] (labelled body). Seeded objects (ribs, sternum, scapulae, clavicles) are not touched.
+fn not_bone_calcifications(
+    info: &mut [ribs::ObjInfo],
+    objs: &ribs::Objects,
+    cls: &[u8],
+    f: &ribs::Frame,
+    rib_bottom: Option<f64>,
+    dbg: bool,
+) {
+    let d = f.d;
+    let n = d.slice_len();
+    let mut cand = vec![false; objs.n + 1];
+    for o in info.iter() {
+        cand[o.id as usize] = matches!(o.kind, Kind::Cartilage | Kind::Spine);
+    }
+    // Per candidate id: voxels, voxels inside the lung hull, voxels touching the spine (26-neighbourhood).
+    let offs = morph::neighbour_offsets(true);
+    let obj = &objs.obj;
+    let stats: Vec<(u16, usize, usize, usize)> = (0..d.nk)
+        .into_par_iter()
+        .flat_map_iter(|k| {
+            let c = &cls[k * n..(k + 1) * n];
+            let mut m: std::collections::BTreeMap<u16, (usize, usize, usize)> = Default::default();
+            let mut hull: Option<Vec<(f64, f64)>> = None;
+            for p in 0..n {
+                let o = obj[k * n + p];
+                if o == 0 || o == SPINE_ID || !cand[o as usize] {
+                    continue;
+                }
+                let (i, j) = (p % d.ni, p / d.ni);
+                let h = hull.get_or_insert_with(|| lung_hull(c, d.ni));
+                let e = m.entry(o).or_insert((0, 0, 0));
+                e.0 += 1;
+                e.1 += in_hull(h, i as f64, j as f64) as usize;
+                let touches = offs.iter().any(|&(a, b, cc)| {
+                    let (x, y, z) = (i as isize + a, j as isize + b, k as isize + cc);
+                    x >= 0
+                        && y >= 0
+                        && z >= 0
+                        && (x as usize) < d.ni
+                        && (y as usize) < d.nj
+                        && (z as usize) < d.nk
+                        && obj[d.idx(x as usize, y as usize, z as usize)] == SPINE_ID
+                });
+                e.2 += touches as usize;
+            }
+            m.into_iter().map(|(o, (a, b, c))| (o, a, b, c)).collect::<Vec<_>>()
+        })
+        .collect();
+    let mut tot = vec![(0usize, 0usize, 0usize); objs.n + 1];
+    for (o, a, b, c) in stats {
+        let t = &mut tot[o as usize];
+        t.0 += a;
+        t.1 += b;
+        t.2 += c;
+    }
+    for o in info.iter_mut() {
+        let (count, inside, touch) = tot[o.id as usize];
+        if count == 0 {
+            continue;
+        }
+        let mediastinal = 2 * inside > count;
+        let below = rib_bottom.is_some_and(|z| o.centroid_z < z);
+        let calc = match o.kind {
+            Kind::Cartilage => mediastinal || below,
+            Kind::Spine => mediastinal && touch == 0,
+            _ => false,
+        };
+        if dbg && calc {
+            eprintln!(
+                "calcification: obj {} was {:?}, {count} voxels ({inside} inside the lung hull, {touch} touching the \
+                 spine), bbox {:.0?}",
+                o.id, o.kind, o.bbox_lps
+            );
+        }
+        if calc {
+            o.kind = Kind::Calcification;
+        }
+    }
+}
+
 /// Decide what each object is from its shape and position.
 fn classify(info: &mut [ribs::ObjInfo], objs: &ribs::Objects, vox: f64) {
     for o in info.iter_mut() {
@@ -777,6 +948,26 @@ fn classify(info: &mut [ribs::ObjInfo], objs: &ribs::Objects, vox: f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn lung_hull_covers_the_mediastinum_between_the_lungs_but_not_the_chest_wall_in_front() {
+        // Two lungs (columns 10-39 and 60-89, rows 20-79) with the mediastinum (columns 40-59) between them.
+        let ni = 100;
+        let mut c = vec![0u8; ni * 100];
+        for j in 20..80 {
+            for i in (10..40).chain(60..90) {
+                c[j * ni + i] = LUNG;
+            }
+        }
+        let h = lung_hull(&c, ni);
+        assert!(h.len() >= 4, "{h:?}");
+        assert!(in_hull(&h, 50.0, 50.0), "the mediastinum is inside the hull");
+        assert!(in_hull(&h, 10.0, 20.0) && in_hull(&h, 89.0, 79.0), "the lungs' corners are on the hull");
+        assert!(!in_hull(&h, 50.0, 10.0), "the chest wall in front of the lungs is outside");
+        assert!(!in_hull(&h, 5.0, 50.0) && !in_hull(&h, 95.0, 50.0), "beside the lungs is outside");
+        assert!(lung_hull(&vec![0u8; ni * 100], ni).is_empty());
+        assert!(!in_hull(&[], 50.0, 50.0));
+    }
 
     fn discs() -> levels::Levels {
         // Discs every 20 mm from z = 0 down.

@@ -12,8 +12,8 @@
 //! segmentation's cartilage, spine or bone label, because a classical segmentation calls every bright group
 //! something (on the chest series the right coronary deposits were labelled costal cartilage).
 //!
-//! **Use**: an automatic LAD curve is pulled through every deposit within [`LAD_CAPTURE_MM`] of it (a smooth local
-//! deformation, [`guide_lad`]); the other deposits
+//! **Use**: an automatic LAD curve is pulled through every deposit within [`LAD_CAPTURE_MM`] of it on the heart's
+//! front and left of the midline (a smooth local deformation, [`guide_lad`]); the other deposits
 //! are reported, with their distance to the LAD, as the other coronary arteries (the right coronary artery and the
 //! circumflex in the atrioventricular grooves). A surgeon's curve (`--targets`) is never moved.
 //!
@@ -40,6 +40,12 @@ pub const MIN_DEPOSIT_MM3: f64 = 3.0;
 pub const SHELL_MM: f64 = 15.0;
 /// A deposit's centroid this close to a vertebra is bone, mm.
 pub const SPINE_CLEARANCE_MM: f64 = 10.0;
+/// Deposits nearest the first BASE_END of the automatic LAD (from the base) do not guide it: the estimate's base end
+/// lies beside the aortic root, where the calcium of the root and of the right coronary ostium sits (on the chest
+/// series, 4-6 mm from it).
+pub const BASE_END: f64 = 0.2;
+/// A deposit on the LAD lies this close to the heart's anterior surface, mm.
+pub const ANTERIOR_MM: f64 = 10.0;
 /// Width of the pull towards a deposit, as a fraction of the LAD curve's length.
 pub const PULL_WIDTH: f64 = 0.15;
 /// The shell around a deposit whose air fraction is measured, mm.
@@ -312,9 +318,16 @@ fn to_polyline(p: Vec3, line: &[Vec3]) -> (f64, f64, Vec3) {
 }
 
 /// Measure every deposit's distance to the LAD; when the LAD is automatic, pull it through those within
-/// [`LAD_CAPTURE_MM`]: the curve moves by the offset from its nearest point to the deposit, fully there and fading
+/// [`LAD_CAPTURE_MM`] of it that lie within [`ANTERIOR_MM`] of the heart's anterior surface and no more than
+/// [`super::targets::LAD_MIDLINE_MARGIN_MM`] right of the midline (the right coronary artery and the aortic root lie
+/// right of it or deeper), beyond the curve's first [`BASE_END`]: the curve moves by the offset from its nearest point to the deposit, fully there and fading
 /// along the curve as a Gaussian of [`PULL_WIDTH`] of its length. Returns how many deposits guided the curve.
-pub fn guide_lad(lad: &mut TargetCurve, deposits: &mut [CalciumDeposit]) -> usize {
+pub fn guide_lad(
+    lad: &mut TargetCurve,
+    deposits: &mut [CalciumDeposit],
+    heart: &HeartModel,
+    midline_x: Option<f64>,
+) -> usize {
     for d in deposits.iter_mut() {
         d.distance_to_lad_mm = Some(to_polyline(d.centroid, &lad.curve).0);
     }
@@ -323,7 +336,12 @@ pub fn guide_lad(lad: &mut TargetCurve, deposits: &mut [CalciumDeposit]) -> usiz
     let mut used = 0;
     for d in deposits.iter_mut() {
         let (dist, t, q) = to_polyline(d.centroid, &lad.curve);
-        if dist > LAD_CAPTURE_MM {
+        // On the LAD's course: near the curve, on the heart's front (not the aortic root or an atrioventricular
+        // groove behind it), left of the midline (not the right coronary artery), and not at the curve's base end,
+        // which the estimate puts at the top of the heart, beside the aortic root and the coronary ostia.
+        let front = heart.anterior_surface.iter().map(|a| norm(sub(*a, d.centroid))).fold(f64::INFINITY, f64::min);
+        let left = midline_x.is_none_or(|m| d.centroid[0] >= m - super::targets::LAD_MIDLINE_MARGIN_MM);
+        if dist > LAD_CAPTURE_MM || front > ANTERIOR_MM || !left || t < BASE_END {
             continue;
         }
         let delta = sub(d.centroid, q);
@@ -375,14 +393,28 @@ mod tests {
             on_lad: false,
         };
         let mut ds = vec![dep([6.0, 0.0, -50.0]), dep([40.0, 0.0, -50.0])];
-        assert_eq!(guide_lad(&mut lad, &mut ds), 1);
+        let heart = HeartModel {
+            centroid: [20.0, 0.0, -50.0],
+            volume_ml: 100.0,
+            long_axis: [0.0, 0.0, -1.0],
+            apex: [0.0, 0.0, -100.0],
+            bbox: [[0.0; 3], [1.0; 3]],
+            anterior_surface: curve.clone(),
+            source: "test".into(),
+            mask: vec![],
+        };
+        // Right of the midline (x = 20): not the LAD, though near the curve.
+        let mut right = vec![dep([6.0, 0.0, -50.0])];
+        assert_eq!(guide_lad(&mut lad.clone(), &mut right, &heart, Some(20.0)), 0);
+        assert!(!right[0].on_lad);
+        assert_eq!(guide_lad(&mut lad, &mut ds, &heart, None), 1);
         assert!(ds[0].on_lad && !ds[1].on_lad);
         assert!(ds[0].distance_to_lad_mm.unwrap() < 1.5, "the curve passes by the deposit: {:?}", ds[0]);
         assert!(ds[1].distance_to_lad_mm.unwrap() > 30.0);
         // A surgeon's curve is not moved.
         let mut m = TargetCurve { provenance: Provenance::Markups("f.mrk.json".into()), curve: curve.clone(), ..lad };
         let mut ds = vec![dep([6.0, 0.0, -50.0])];
-        assert_eq!(guide_lad(&mut m, &mut ds), 0);
+        assert_eq!(guide_lad(&mut m, &mut ds, &heart, None), 0);
         assert_eq!(m.curve, curve);
         assert!((ds[0].distance_to_lad_mm.unwrap() - 6.0).abs() < 1e-9);
     }

@@ -273,8 +273,8 @@ pub fn run(input: &FitInput, config: &FitConfig, progress: &indicatif::ProgressB
         heart.as_ref().map(|h| coronary::calcium_threshold(&grid, h)).unwrap_or(coronary::CALCIUM_HU);
     let mut coronary_calcium =
         heart.as_ref().map(|h| coronary::deposits(&grid, h, coronary_calcium_threshold_hu)).unwrap_or_default();
-    if let Some(c) = lad.as_mut() {
-        coronary::guide_lad(c, &mut coronary_calcium);
+    if let (Some(c), Some(h)) = (lad.as_mut(), heart.as_ref()) {
+        coronary::guide_lad(c, &mut coronary_calcium, h, targets::midline_x(&grid, h));
     }
     if !coronary_calcium.is_empty() {
         let on = coronary_calcium.iter().filter(|d| d.on_lad).count();

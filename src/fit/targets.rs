@@ -275,10 +275,36 @@ pub fn heart(grid: &Grid, warnings: &mut Vec<String>) -> Option<HeartModel> {
 
 /// The groove is looked for this far (in x) either side of the geometric estimate at each level, mm.
 const GROOVE_WINDOW_MM: f64 = 25.0;
+/// Once found, the groove is followed up level by level within this distance (in x) of the level below, mm.
+const GROOVE_STEP_MM: f64 = 8.0;
 /// Largest half-width of the chord the outline's concavity is measured against, mm.
 const GROOVE_CHORD_MM: f64 = 15.0;
 /// A level's groove is at least this far behind the chord, mm.
 const GROOVE_MIN_DEPTH_MM: f64 = 1.0;
+
+/// The LAD (its groove points, the calcium that guides it) lies no further right of the midline than this, mm.
+pub const LAD_MIDLINE_MARGIN_MM: f64 = 5.0;
+
+/// The patient's midline at the heart: the mean x of the vertebral bodies' voxels over the heart's height (`None`
+/// without spine labels there).
+pub fn midline_x(grid: &Grid, h: &HeartModel) -> Option<f64> {
+    let g = grid.g;
+    let k0 = g.lps_to_index(h.bbox[0])[2].round();
+    let k1 = g.lps_to_index(h.bbox[1])[2].round();
+    let (k0, k1) = (k0.min(k1).max(0.0) as usize, (k0.max(k1) as usize).min(g.dims[2] - 1));
+    let (mut sum, mut n) = (0.0, 0usize);
+    for k in k0..=k1 {
+        for j in 0..g.dims[1] {
+            for i in 0..g.dims[0] {
+                if labels::is_spine(grid.labels[[k, j, i]]) {
+                    sum += g.index_to_lps([i as f64, j as f64, k as f64])[0];
+                    n += 1;
+                }
+            }
+        }
+    }
+    (n > 100).then(|| sum / n as f64)
+}
 
 /// The typical long axis of the heart (base to apex) in LPS: 50 deg left of anterior, 30 deg below the axial plane.
 const TYPICAL_LONG_AXIS: Vec3 = [0.663_414, -0.556_670, -0.5];
@@ -333,8 +359,10 @@ fn anterior_surface(grid: &Grid, h: &HeartModel) -> Vec<Vec3> {
 }
 
 /// The LAD estimate on a heart: per axial level, the anterior interventricular groove is the deepest concavity of the
-/// heart's anterior outline (between the right ventricle in front and the left ventricle on the left) within
-/// [`GROOVE_WINDOW_MM`] of the geometric estimate ([`lad_on_axis`], the prior), measured against chords of 3 to
+/// heart's anterior outline (between the right ventricle in front and the left ventricle on the left), traced from
+/// the apex up: the first level's within [`GROOVE_WINDOW_MM`] of the geometric estimate ([`lad_on_axis`], the
+/// prior), every next one's within [`GROOVE_STEP_MM`] of the last found (so that the trace does not jump to the
+/// atrioventricular groove at the base), measured against chords of 3 to
 /// [`GROOVE_CHORD_MM`] half-width and at least [`GROOVE_MIN_DEPTH_MM`] deep, so that a notch in a sloping outline
 /// counts too; the LAD point lies 1 mm in front of the outline there. The points from the top of the mask to the
 /// apex are smoothed by a spline; with fewer than 5 levels the geometric estimate is used.
@@ -362,6 +390,7 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
         .filter(|w| *w as f64 * g.spacing[0] >= 3.0)
         .collect();
     let half = ((1.5 / g.spacing[0]).round() as usize).max(1);
+    let mut last_x: Option<f64> = None;
     let mut pts: Vec<Vec3> = Vec::new();
     for &k in &ks {
         // Skip the top 10 % (atria, roots) and the bottom 5 % (diaphragmatic surface).
@@ -384,12 +413,18 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
             })
             .collect();
         let z = g.index_to_lps([0.0, 0.0, k as f64])[2];
-        let Some(x0) = prior_x(z) else { continue };
+        let Some(prior_x0) = prior_x(z) else { continue };
+        // From the apex up, the groove is traced: each level's search is centred on the last level's groove
+        // (GROOVE_STEP_MM either side), the first one on the prior (GROOVE_WINDOW_MM).
+        let (x0, window) = match last_x {
+            Some(x) => (x, GROOVE_STEP_MM),
+            None => (prior_x0, GROOVE_WINDOW_MM),
+        };
         let mut best: Option<(f64, usize)> = None;
         for i in 0..ni {
             let Some(ai) = a[i] else { continue };
             let x = g.index_to_lps([i as f64, front[i] as f64, k as f64])[0];
-            if (x - x0).abs() > GROOVE_WINDOW_MM {
+            if (x - x0).abs() > window {
                 continue;
             }
             // Concavity: how far the outline lies behind the chord between the points w either side, the largest
@@ -410,6 +445,7 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
         }
         let Some((_, i)) = best else { continue };
         let surf = g.index_to_lps([i as f64, front[i] as f64, k as f64]);
+        last_x = Some(surf[0]);
         let p = add(surf, [0.0, -1.0, 0.0]);
         pts.push(p);
     }
@@ -418,6 +454,14 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
     }
     // Base (superior) to apex (inferior); drop levels whose groove jumps more than 12 mm in x from the median of
     // their neighbours (a dent of another structure), the groove being continuous.
+    // The LAD runs left of the midline (levocardia): a notch right of it belongs to the right atrium or the aortic
+    // root.
+    if let Some(mx) = midline_x(grid, h) {
+        pts.retain(|p| p[0] >= mx - LAD_MIDLINE_MARGIN_MM);
+    }
+    if pts.len() < 5 {
+        return lad_on_axis(grid, h, config, warnings);
+    }
     pts.sort_by(|a, b| b[2].total_cmp(&a[2]));
     let xs: Vec<f64> = pts.iter().map(|p| p[0]).collect();
     let keep: Vec<bool> = (0..pts.len())

@@ -7,6 +7,7 @@ pub mod cli;
 pub mod edt;
 pub mod error;
 pub mod fit;
+pub mod hull;
 pub mod ingest;
 pub mod labels;
 pub mod nifti;

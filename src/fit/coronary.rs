@@ -210,11 +210,11 @@ fn in_lung_hull(grid: &Grid, v: [usize; 3]) -> bool {
     let pts: Vec<[f64; 2]> = (0..nj)
         .step_by(2)
         .flat_map(|j| (0..ni).step_by(2).map(move |i| (i, j)))
-        .filter(|&(i, j)| matches!(grid.labels[[k, j, i]], labels::LUNG_LEFT | labels::LUNG_RIGHT))
+        .filter(|&(i, j)| labels::is_lung(grid.labels[[k, j, i]]))
         .map(|(i, j)| [i as f64, j as f64])
         .collect();
-    let hull = super::heart::convex_hull(&pts);
-    super::heart::inside_hull(&hull, [v[0] as f64, v[1] as f64])
+    let hull = crate::hull::convex_hull(&pts);
+    crate::hull::inside_hull(&hull, [v[0] as f64, v[1] as f64])
 }
 
 /// Whether a vertebra-labelled voxel other than the deposit's own (`own`: the segmentation may call a deposit
@@ -288,9 +288,7 @@ fn air_fraction(grid: &Grid, vox: &[[usize; 3]]) -> f64 {
                 });
                 if near {
                     shell += 1;
-                    if grid.hu[[k, j, i]] < -400
-                        || matches!(grid.labels[[k, j, i]], labels::LUNG_LEFT | labels::LUNG_RIGHT)
-                    {
+                    if grid.hu[[k, j, i]] < -400 || labels::is_lung(grid.labels[[k, j, i]]) {
                         air += 1;
                     }
                 }

@@ -36,6 +36,7 @@ use rayon::prelude::*;
 
 use super::Grid;
 use crate::edt::edt_sq;
+use crate::hull::{convex_hull, inside_hull};
 use crate::labels;
 
 /// Target cell size, mm.
@@ -47,10 +48,6 @@ pub const BALL_MM: f64 = 15.0;
 pub const PERSISTENCE_MM: f64 = 8.0;
 /// The great-vessel cut: fraction of the largest cross-section.
 pub const VESSEL_CUT: f64 = 0.25;
-
-fn is_lung(l: u8) -> bool {
-    l == labels::LUNG_LEFT || l == labels::LUNG_RIGHT
-}
 
 fn is_bone(l: u8) -> bool {
     labels::rib_of_label(l).is_some()
@@ -105,7 +102,7 @@ impl Cells {
                             let c = row + i / f[0];
                             let l = grid.labels[[k, j, i]];
                             all_n[c] += 1;
-                            if is_lung(l) {
+                            if labels::is_lung(l) {
                                 lung_n[c] += 1;
                             } else if is_bone(l) {
                                 bone_n[c] += 1;
@@ -137,44 +134,6 @@ impl Cells {
         }
         cells
     }
-}
-
-/// Convex hull (Andrew's monotone chain), counter-clockwise.
-pub(crate) fn convex_hull(pts: &[[f64; 2]]) -> Vec<[f64; 2]> {
-    let mut p = pts.to_vec();
-    p.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
-    p.dedup();
-    if p.len() < 3 {
-        return p;
-    }
-    let cr = |o: [f64; 2], a: [f64; 2], b: [f64; 2]| (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
-    let mut lower: Vec<[f64; 2]> = Vec::new();
-    for &q in &p {
-        while lower.len() >= 2 && cr(lower[lower.len() - 2], lower[lower.len() - 1], q) <= 0.0 {
-            lower.pop();
-        }
-        lower.push(q);
-    }
-    let mut upper: Vec<[f64; 2]> = Vec::new();
-    for &q in p.iter().rev() {
-        while upper.len() >= 2 && cr(upper[upper.len() - 2], upper[upper.len() - 1], q) <= 0.0 {
-            upper.pop();
-        }
-        upper.push(q);
-    }
-    lower.pop();
-    upper.pop();
-    lower.extend(upper);
-    lower
-}
-
-/// Whether `q` lies inside (or on) a counter-clockwise convex polygon.
-pub(crate) fn inside_hull(h: &[[f64; 2]], q: [f64; 2]) -> bool {
-    h.len() >= 3
-        && (0..h.len()).all(|i| {
-            let (a, b) = (h[i], h[(i + 1) % h.len()]);
-            (b[0] - a[0]) * (q[1] - a[1]) - (b[1] - a[1]) * (q[0] - a[0]) >= 0.0
-        })
 }
 
 /// Per slice, the cells inside the hull of its lung cells, as a row-wise span test.
@@ -428,7 +387,7 @@ pub fn estimate(grid: &Grid) -> Vec<[usize; 3]> {
                     }
                     let l = grid.labels[[k, j, i]];
                     let hu = grid.hu[[k, j, i]];
-                    if !is_lung(l) && !is_bone(l) && (-30..=400).contains(&hu) {
+                    if !labels::is_lung(l) && !is_bone(l) && (-30..=400).contains(&hu) {
                         v.push([i, j, k]);
                     }
                 }
@@ -442,17 +401,6 @@ pub fn estimate(grid: &Grid) -> Vec<[usize; 3]> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn hull_contains_interior_not_exterior() {
-        let pts = vec![[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0], [5.0, 5.0], [2.0, 8.0]];
-        let h = convex_hull(&pts);
-        assert_eq!(h.len(), 4);
-        assert!(inside_hull(&h, [5.0, 5.0]));
-        assert!(inside_hull(&h, [0.0, 5.0]));
-        assert!(!inside_hull(&h, [11.0, 5.0]));
-        assert!(!inside_hull(&h, [-0.1, -0.1]));
-    }
 
     /// The opening against its definition, by brute force: a cell stays when some ball of the radius that lies
     /// wholly inside the mask covers it.

@@ -553,7 +553,7 @@ fn fit_one(
         let lung_within = |d: Vec3| {
             (1..=240).any(|t| {
                 let l = grid.label(add(p, scale(d, 0.25 * t as f64)));
-                l == labels::LUNG_LEFT || l == labels::LUNG_RIGHT
+                labels::is_lung(l)
             })
         };
         let (fwd_lung, back_lung) = (lung_within(nrm), lung_within(scale(nrm, -1.0)));

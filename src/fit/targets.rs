@@ -7,10 +7,9 @@
 //! - **Heart**: the segment stage's heart label when present; otherwise estimated by [`super::heart::estimate`]
 //!   (the soft tissue between the lungs above the diaphragm, ball-opened, its largest part, the great vessels cut).
 //! - **LAD**: along the anterior interventricular groove: per axial level, the deepest concavity of the heart's
-//!   anterior outline near the geometric estimate (between the right ventricle in front and the left ventricle on the
-//!   left); smoothed from base to apex
-//!   (coronary calcium then pulls it through the deposits on it: [`super::coronary`]); its middle third is sampled at `lad_points`
-//!   points. Where no groove shows on at least 5 levels (a smooth heart), the groove is placed geometrically: 30
+//!   anterior outline (between the right ventricle in front and the left ventricle on the left), traced from the
+//!   apex up from the geometric estimate; smoothed from base to apex (coronary calcium then pulls it through the
+//!   deposits on it: [`super::coronary`]); its middle third is sampled at `lad_points` points. Where no groove shows on at least 5 levels (a smooth heart), the groove is placed geometrically: 30
 //!   degrees left of anterior about the heart's long axis, on its surface.
 //!
 //! A surgeon's corrected curves (`--targets`, 3D Slicer markups named LIMA / LAD) replace either estimate. LAD
@@ -102,10 +101,6 @@ fn is_wall_bone(l: u8) -> bool {
     labels::rib_of_label(l).is_some() || l == labels::COSTAL_CARTILAGE || l == labels::STERNUM
 }
 
-fn is_lung(l: u8) -> bool {
-    l == labels::LUNG_LEFT || l == labels::LUNG_RIGHT
-}
-
 /// The LIMA estimate.
 pub fn lima(grid: &Grid, ics: &[IcsCurve], config: &FitConfig, warnings: &mut Vec<String>) -> Option<TargetCurve> {
     let left: Vec<&IcsCurve> = ics.iter().filter(|c| c.side == Side::Left && (1..=6).contains(&c.number)).collect();
@@ -155,7 +150,7 @@ pub fn lima(grid: &Grid, ics: &[IcsCurve], config: &FitConfig, warnings: &mut Ve
                     bone_end = Some(y);
                     break;
                 }
-                if is_lung(l) {
+                if labels::is_lung(l) {
                     lung = Some(y);
                     break;
                 }
@@ -168,7 +163,7 @@ pub fn lima(grid: &Grid, ics: &[IcsCurve], config: &FitConfig, warnings: &mut Ve
             _ => None,
         };
         // Never in the lung: the vessel runs on the endothoracic fascia, in front of the pleura.
-        if let Some(yi) = inner.filter(|&yi| !is_lung(grid.label([x, yi, z]))) {
+        if let Some(yi) = inner.filter(|&yi| !labels::is_lung(grid.label([x, yi, z]))) {
             pts.push([x, yi, z]);
         }
     }
@@ -194,7 +189,6 @@ pub fn lima(grid: &Grid, ics: &[IcsCurve], config: &FitConfig, warnings: &mut Ve
 /// Segment the heart (or take the segment stage's label).
 pub fn heart(grid: &Grid, warnings: &mut Vec<String>) -> Option<HeartModel> {
     let g = grid.g;
-    let [ni, nj, nk] = g.dims;
     let mut mask: Vec<[usize; 3]> = Vec::new();
     for ((k, j, i), &l) in grid.labels.indexed_iter() {
         if l == labels::HEART {
@@ -258,7 +252,6 @@ pub fn heart(grid: &Grid, warnings: &mut Vec<String>) -> Option<HeartModel> {
             hi[a] = hi[a].max(p[a]);
         }
     }
-    let _ = (ni, nj, nk);
     let mut model = HeartModel {
         centroid: c,
         volume_ml: n * g.voxel_volume_mm3() / 1000.0,

@@ -786,46 +786,24 @@ fn fill_rib_marrow(lab: &mut [u8], d: Dims) {
 
 /// Convex hull (counter-clockwise, in (i, j) pixel coordinates) of the lung pixels of one slice, from the first and
 /// last lung pixel of each row; empty without lung.
-fn lung_hull(c: &[u8], ni: usize) -> Vec<(f64, f64)> {
-    let mut pts: Vec<(f64, f64)> = Vec::new();
+fn lung_hull(c: &[u8], ni: usize) -> Vec<[f64; 2]> {
+    let mut pts: Vec<[f64; 2]> = Vec::new();
     for (j, row) in c.chunks(ni).enumerate() {
         let first = row.iter().position(|&v| v & LUNG != 0);
         let last = row.iter().rposition(|&v| v & LUNG != 0);
         if let (Some(a), Some(b)) = (first, last) {
-            pts.push((a as f64, j as f64));
+            pts.push([a as f64, j as f64]);
             if b != a {
-                pts.push((b as f64, j as f64));
+                pts.push([b as f64, j as f64]);
             }
         }
     }
-    pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
-    if pts.len() < 3 {
-        return Vec::new();
-    }
-    let cross = |o: (f64, f64), a: (f64, f64), b: (f64, f64)| (a.0 - o.0) * (b.1 - o.1) - (a.1 - o.1) * (b.0 - o.0);
-    let mut h: Vec<(f64, f64)> = Vec::new();
-    for pass in 0..2 {
-        let start = h.len();
-        let it: Box<dyn Iterator<Item = &(f64, f64)>> =
-            if pass == 0 { Box::new(pts.iter()) } else { Box::new(pts.iter().rev()) };
-        for &p in it {
-            while h.len() >= start + 2 && cross(h[h.len() - 2], h[h.len() - 1], p) <= 0.0 {
-                h.pop();
-            }
-            h.push(p);
-        }
-        h.pop();
-    }
-    h
+    crate::hull::convex_hull(&pts)
 }
 
 /// Whether pixel (x, y) lies inside (or on) the convex polygon `h` (counter-clockwise).
-fn in_hull(h: &[(f64, f64)], x: f64, y: f64) -> bool {
-    h.len() >= 3
-        && (0..h.len()).all(|n| {
-            let (a, b) = (h[n], h[(n + 1) % h.len()]);
-            (b.0 - a.0) * (y - a.1) - (b.1 - a.1) * (x - a.0) >= 0.0
-        })
+fn in_hull(h: &[[f64; 2]], x: f64, y: f64) -> bool {
+    crate::hull::inside_hull(h, [x, y])
 }
 
 /// Bright groups that [`classify`] called costal cartilage or spine by their position alone, but which are
@@ -856,7 +834,7 @@ fn not_bone_calcifications(
         .flat_map_iter(|k| {
             let c = &cls[k * n..(k + 1) * n];
             let mut m: std::collections::BTreeMap<u16, (usize, usize, usize)> = Default::default();
-            let mut hull: Option<Vec<(f64, f64)>> = None;
+            let mut hull: Option<Vec<[f64; 2]>> = None;
             for p in 0..n {
                 let o = obj[k * n + p];
                 if o == 0 || o == SPINE_ID || !cand[o as usize] {

@@ -104,7 +104,13 @@ fn check_vertebral_levels(seg: &Segmentation, min_ribs: usize, consecutive: bool
             "cross-check warning: {:?}",
             seg.report.warnings
         );
-        assert!(seg.report.ribs.iter().filter(|r| r.number.is_some()).all(|r| r.reason.ends_with("agrees")));
+        // Every numbered rib agrees, or says why it was not checked: its head at the top edge of the field (rib 1
+        // on both real series) or above the first level found (rib 2 there).
+        for r in seg.report.ribs.iter().filter(|r| r.number.is_some()) {
+            let skipped = r.reason.ends_with("not checked")
+                && (r.reason.contains("reaches the top of the field") || r.reason.contains("outside the levels found"));
+            assert!(r.reason.ends_with("agrees") || (skipped && r.number <= Some(2)), "{}", r.reason);
+        }
     }
 }
 
@@ -251,8 +257,9 @@ fn segment_chest_series_ribs_numbered_from_rib_1() {
     // got back what lies beside a rib's path (measured after: 0 voxels on every rib).
     check_rib_voxels_beside_their_centreline(&vol, &seg, &[]);
     assert!(n.iter().all(|&x| x <= 12));
-    // The vertebral cross-check agrees on this series: rib k+1 one vertebra below rib k, left and right alike.
-    check_vertebral_levels(&seg, 20, true);
+    // The vertebral cross-check agrees on this series: rib k+1 one vertebra below rib k, left and right alike
+    // (ribs 1, cut by the top of the field, and right rib 2, above the first foramen found, not checked).
+    check_vertebral_levels(&seg, 19, true);
     for r in seg.report.ribs.iter().filter(|r| r.number == Some(1)) {
         assert!(r.reason.contains("rib 1"), "reason: {}", r.reason);
         assert!(r.confidence >= 0.7);
@@ -624,10 +631,18 @@ fn segment_wholebody_series_has_twelve_ribs_a_side() {
     }
     eprintln!("lowest rib voxel at z {rib_low:.0} mm, lowest costal cartilage voxel at z {cart_low:.0} mm");
     assert!(cart_low >= rib_low - 30.0, "costal cartilage at z {cart_low:.0} mm, below the ribs (lowest {rib_low:.0})");
-    // Left/right agreement of the vertebral levels holds; the consecutive check does not here (low-dose, 5 mm thick
-    // slices: the upper thoracic discs are barely seen, and rib 12's head lies two disc levels below rib 11's), so
-    // the warnings and lowered confidence it gives are expected.
-    check_vertebral_levels(&seg, 22, false);
+    // The vertebral cross-check agrees here too, rib by rib, with the intervertebral foramina (5 mm thick slices every
+    // 2.5 mm: the disc profile missed two upper thoracic discs and put ribs 3-7 0.6-0.75 levels apart). Before the
+    // heads were followed into the spine label, the 12th ribs' heads were measured 8-11 mm too low and sat 1.7-1.9
+    // levels below rib 11; now 1.35 (left) and 1.40 (right). Ribs 1 (cut by the top of the field) and 2 (above
+    // the first foramen found) are not checked.
+    check_vertebral_levels(&seg, 20, true);
+    let v = vertebral_levels(&seg);
+    for side in Side::BOTH {
+        let (a, b) = (v[&(side, 11)].0, v[&(side, 12)].0);
+        assert!(b - a <= 1.5, "{} ribs 11 and 12: {:.2} levels apart", side.name(), b - a);
+    }
+    assert!(seg.report.ribs.iter().filter(|r| r.number.is_some()).all(|r| r.confidence >= 0.7));
 }
 
 /// TotalSegmentator's labels resampled (nearest) onto our grid.

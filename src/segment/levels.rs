@@ -1,26 +1,52 @@
-//! Vertebral levels along the traced spine, for an independent check of the rib numbers: the mean HU of a small
-//! box inside the vertebral body (just behind its anterior edge, on the midline) is profiled slice by slice, and the
-//! intervertebral discs are the clear dips of that profile (soft disc between the denser bodies and end plates).
-//! Discs a spacing apart are kept, a missing one (a gap of two spacings) is filled in, and every height gets a
-//! continuous level coordinate: disc `n` (counted from the top of the traced spine) at `n`, linear in between. A rib
-//! head then sits at a level; rib k attaches to vertebra `floor(level + 0.4)`, the vertebra under the disc at (or
-//! just above) its head (ribs 2-9 articulate across a disc, ribs 1, 10-12 high on their own body).
+//! Vertebral levels along the traced spine, for an independent check of the rib numbers. Two landmarks mark the
+//! levels: the intervertebral foramina ([`find_foramina`], used first), where the bone beside the spinal canal's front
+//! half (the pedicles) drops out between two vertebrae, and the intervertebral discs ([`find`], the fallback when no
+//! foramen pattern stands out), the dips or end-plate excursions of the mean HU in a small box inside the vertebral
+//! body. Levels a spacing apart are kept, a missing one (a gap of 1.6 spacings or more) is filled in, and every
+//! height gets a continuous level coordinate: level `n` (counted from the top of the levels found) at `n`, linear in
+//! between. A rib head then sits at a level; rib k attaches to vertebra `floor(level + 0.4)`, the vertebra under the
+//! disc at (or just above) its head (ribs 2-9 articulate across a disc, ribs 1, 10-12 high on their own body).
+//!
+//! The foramina come first because they are 10-15 mm tall: on the whole-body series (5 mm slices every 2.5 mm) the
+//! disc profile lost two upper thoracic discs, so the rib heads there sat 0.6-0.75 levels apart, while every
+//! foramen from T2/T3 to T12/L1 stands out (found spacings 15-32.5 mm, growing down the spine as they should).
 //!
 //! Deliberately not done: naming vertebrae (T1, L1: the top of the field is not known to be C7/T1), sacral or
-//! cervical level detection, fused or collapsed vertebrae (a missing dip is filled in from the spacing, a collapsed
+//! cervical level detection, fused or collapsed vertebrae (a missing level is filled in from the spacing, a collapsed
 //! body is not recognised).
+
+use rayon::prelude::*;
 
 use super::ribs::Frame;
 use super::spine::SpineTrace;
 
-/// The discs found along the spine.
+/// Which landmark of the intervertebral level was found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Marker {
+    /// The intervertebral foramina (gaps between consecutive pedicles), see [`find_foramina`].
+    Foramina,
+    /// The intervertebral discs in the vertebral bodies' HU profile, see [`find`].
+    Discs,
+}
+
+impl Marker {
+    pub fn name(self) -> &'static str {
+        match self {
+            Marker::Foramina => "intervertebral foramina",
+            Marker::Discs => "discs",
+        }
+    }
+}
+
+/// The intervertebral levels found along the spine (discs, or the foramina beside them).
 #[derive(Debug, Clone)]
 pub struct Levels {
-    /// LPS z of each disc, mm, top to bottom; `filled[n]` when disc n was not seen but inferred from the spacing.
+    /// LPS z of each level, mm, top to bottom; `filled[n]` when level n was not seen but inferred from the spacing.
     pub disc_z: Vec<f64>,
     pub filled: Vec<bool>,
-    /// Median disc-to-disc spacing, mm.
+    /// Median level-to-level spacing, mm.
     pub spacing: f64,
+    pub marker: Marker,
 }
 
 impl Levels {
@@ -109,7 +135,235 @@ pub fn find(hu: &[i16], f: &Frame, sp: &SpineTrace, zr: (f64, f64), debug: bool)
             eprintln!("levels: z {:.1} hu {:.0} det {:.0}", z[k], p[k], det[k]);
         }
     }
-    discs_from_profile(&z, &det, dz)
+    let lv = discs_from_profile(&z, &det, dz);
+    if debug {
+        if let Some(l) = &lv {
+            eprintln!("levels: discs {:?} filled {:?} spacing {:.1}", l.disc_z, l.filled, l.spacing);
+        }
+    }
+    lv
+}
+
+/// Bone fraction beside the spinal canal per slice, for [`find_foramina`]: `NaN` where no canal is found.
+///
+/// In each axial slice the canal is the first run of at least 6 mm with mean HU below 120 along the midline (|dx| <=
+/// 3 mm), starting 12-80 mm behind the vertebral body's front edge; its front and back are median-filtered over
+/// +-10 mm of z (a disc in front of the canal, or a lamina gap behind it, must not move it), which also gives a canal
+/// to the slices where none is seen (between two laminae the midline is soft for more than 80 mm). The pedicles lie beside
+/// the canal's front half: the profile is the fraction of voxels >= 180 HU in the boxes 7-15 mm either side of the
+/// midline, from 15 % to 60 % of the canal's depth.
+pub fn pedicle_profile(hu: &[i16], f: &Frame, sp: &SpineTrace) -> Vec<f64> {
+    let d = f.d;
+    let nk = d.nk;
+    let row = |k: usize, dp: f64| sp.ya[k] + dp / f.dj * f.sy;
+    let cols = |k: usize, a: f64, b: f64| {
+        let (c0, c1) = (sp.xs[k] + a / f.di, sp.xs[k] + b / f.di);
+        let (lo, hi) = (c0.min(c1).ceil().max(0.0) as usize, (c0.max(c1).floor() as isize).min(d.ni as isize - 1));
+        (lo, hi)
+    };
+    let canal: Vec<Option<(f64, f64)>> = (0..nk)
+        .into_par_iter()
+        .map(|k| {
+            if !sp.found[k] {
+                return None;
+            }
+            let (lo, hi) = cols(k, -3.0, 3.0);
+            if hi < lo as isize {
+                return None;
+            }
+            let need = (6.0 / f.dj).ceil() as usize;
+            let (mut run, mut start) = (0usize, None);
+            let steps = (80.0 / f.dj) as usize;
+            for s in (12.0 / f.dj) as usize..steps {
+                let j = row(k, s as f64 * f.dj).round();
+                if j < 0.0 || j >= d.nj as f64 {
+                    break;
+                }
+                let j = j as usize;
+                let m =
+                    (lo..=hi as usize).map(|i| hu[d.idx(i, j, k)] as f64).sum::<f64>() / (hi as usize + 1 - lo) as f64;
+                if m < 120.0 {
+                    run += 1;
+                } else {
+                    if let Some(st) = start {
+                        return Some((st as f64 * f.dj, s as f64 * f.dj));
+                    }
+                    run = 0;
+                }
+                if run >= need && start.is_none() {
+                    start = Some(s + 1 - run);
+                }
+            }
+            None
+        })
+        .collect();
+    // Median filter of the canal's front and back over +-10 mm.
+    let w = (10.0 / f.dk.abs().max(0.1)).round() as usize;
+    let med = |k: usize, pick: fn(&(f64, f64)) -> f64| -> Option<f64> {
+        let mut v: Vec<f64> = canal[k.saturating_sub(w)..(k + w + 1).min(nk)].iter().flatten().map(pick).collect();
+        if v.len() < 3 {
+            return None;
+        }
+        v.sort_by(|a, b| a.total_cmp(b));
+        Some(v[v.len() / 2])
+    };
+    (0..nk)
+        .into_par_iter()
+        .map(|k| {
+            let (Some(front), Some(back)) = (med(k, |c| c.0), med(k, |c| c.1)) else { return f64::NAN };
+            if back <= front {
+                return f64::NAN;
+            }
+            let (r0, r1) = (row(k, front + 0.15 * (back - front)), row(k, front + 0.6 * (back - front)));
+            let (j0, j1) = (r0.min(r1).ceil().max(0.0) as usize, (r0.max(r1).floor() as usize).min(d.nj - 1));
+            let (mut bone, mut all) = (0usize, 0usize);
+            for (a, b) in [(-15.0, -7.0), (7.0, 15.0)] {
+                let (lo, hi) = cols(k, a, b);
+                for j in j0..=j1 {
+                    for i in lo..=hi.max(0) as usize {
+                        if (i as isize) <= hi {
+                            all += 1;
+                            bone += (hu[d.idx(i, j, k)] >= 180) as usize;
+                        }
+                    }
+                }
+            }
+            if all < 10 {
+                f64::NAN
+            } else {
+                bone as f64 / all as f64
+            }
+        })
+        .collect()
+}
+
+/// The intervertebral foramina between the heights `zr` (LPS z, mm, low to high); `None` when fewer than four stand
+/// out.
+///
+/// A vertebra's pedicles flank the canal over the upper part of its height; between two vertebrae, behind the disc,
+/// the intervertebral foramen leaves the canal's side open. The pedicles are 10-15 mm tall and the foramina as tall,
+/// so the signal survives thick slices that blur a 4 mm disc away: on the whole-body series (5 mm slices every 2.5
+/// mm) the disc profile of [`find`] missed two upper thoracic discs and put three ribs' heads less than a level apart,
+/// while the pedicle profile falls from 0.6-0.8 to 0.03-0.2 at every foramen from T1/T2 to L1/L2. The rib heads of
+/// ribs 2-9 sit on the disc, a few mm below the foramen's middle; ribs 1 and 10-12 on their own body, below.
+pub fn find_foramina(hu: &[i16], f: &Frame, sp: &SpineTrace, zr: (f64, f64), debug: bool) -> Option<Levels> {
+    let prof = pedicle_profile(hu, f, sp);
+    let mut order: Vec<(f64, usize)> =
+        (0..f.d.nk).map(|k| (f.lps(0.0, 0.0, k as f64)[2], k)).filter(|(z, _)| *z >= zr.0 && *z <= zr.1).collect();
+    order.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let z: Vec<f64> = order.iter().map(|o| o.0).collect();
+    let p: Vec<f64> = order.iter().map(|o| prof[o.1]).collect();
+    if debug {
+        for (zz, pp) in z.iter().zip(&p) {
+            eprintln!("levels: z {zz:.1} pedicle bone {pp:.2}");
+        }
+    }
+    let lv = foramina_from_profile(&z, &p, f.dk.abs().max(0.1));
+    if debug {
+        if let Some(l) = &lv {
+            eprintln!("levels: foramina {:?} filled {:?} spacing {:.1}", l.disc_z, l.filled, l.spacing);
+        }
+    }
+    lv
+}
+
+/// The foramina from a pedicle profile `p` (bone fraction, top to bottom, at heights `z`, `dz` mm apart).
+///
+/// The profile is smoothed over +-2.5 mm (triangular weights). A foramen is a local minimum (over +-3 mm) whose
+/// flanking maxima, each the highest value before the profile falls below the minimum again or 25 mm away, both
+/// stand at least 0.2 above it, and which is at most half the lower of them (a dip inside a pedicle, where a rib's
+/// neck or a thin cortex lowers the fraction, is neither). Of two foramina closer than 10 mm the deeper is kept. A gap
+/// of at least 1.6 times the local spacing (the median of up to two gaps either side) gets evenly spaced inferred
+/// levels: the vertebrae grow from about 15 mm at T1 to 30 mm at L1, so one spacing for the whole spine will not do.
+pub fn foramina_from_profile(z: &[f64], p: &[f64], dz: f64) -> Option<Levels> {
+    let n = z.len();
+    let h = (2.5 / dz).round() as usize;
+    let e: Vec<f64> = (0..n)
+        .map(|k| {
+            if !p[k].is_finite() {
+                return f64::NAN;
+            }
+            let (mut s, mut w) = (0.0, 0.0);
+            for q in k.saturating_sub(h)..(k + h + 1).min(n) {
+                if p[q].is_finite() {
+                    let wq = (h + 1 - q.abs_diff(k)) as f64;
+                    s += wq * p[q];
+                    w += wq;
+                }
+            }
+            s / w
+        })
+        .collect();
+    let r = ((3.0 / dz).round() as usize).max(1);
+    let reach = (25.0 / dz).round() as usize;
+    // (height, smoothed value) of each foramen; a flat-bottomed minimum is taken at the middle of its flat run.
+    let mut mins: Vec<(f64, f64)> = Vec::new();
+    let mut k = 0;
+    while k < n {
+        if !e[k].is_finite() || (k..(k + r + 1).min(n)).chain(k.saturating_sub(r)..k).any(|q| e[q] < e[k]) {
+            k += 1;
+            continue;
+        }
+        let mut b = k;
+        while b + 1 < n && (e[b + 1] - e[k]).abs() < 1e-9 {
+            b += 1;
+        }
+        // Flanking maxima: walk out until the profile falls below the minimum, a gap, or 25 mm.
+        let flank = |from: usize, dir: isize| -> f64 {
+            let mut m = f64::NEG_INFINITY;
+            for s in 1..=reach as isize {
+                let q = from as isize + dir * s;
+                if q < 0 || q >= n as isize || !e[q as usize].is_finite() || e[q as usize] < e[k] {
+                    break;
+                }
+                m = m.max(e[q as usize]);
+            }
+            m
+        };
+        let low = flank(k, -1).min(flank(b, 1));
+        if low - e[k] >= 0.2 && e[k] <= 0.5 * low {
+            mins.push((0.5 * (z[k] + z[b]), e[k]));
+        }
+        k = b + 1;
+    }
+    // Two dips close together are one foramen: keep the deeper.
+    let mut kept: Vec<(f64, f64)> = Vec::new();
+    for m in mins {
+        match kept.last_mut() {
+            Some(l) if (l.0 - m.0).abs() < 10.0 => {
+                if m.1 < l.1 {
+                    *l = m;
+                }
+            }
+            _ => kept.push(m),
+        }
+    }
+    if kept.len() < 4 {
+        return None;
+    }
+    let zs: Vec<f64> = kept.iter().map(|m| m.0).collect();
+    let gaps: Vec<f64> = zs.windows(2).map(|w| w[0] - w[1]).collect();
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(|a, b| a.total_cmp(b));
+        v[v.len() / 2]
+    };
+    let spacing = median(&mut gaps.clone());
+    let mut disc_z = vec![zs[0]];
+    let mut filled = vec![false];
+    for (g_i, w) in zs.windows(2).enumerate() {
+        let g = w[0] - w[1];
+        let mut near: Vec<f64> =
+            (g_i.saturating_sub(2)..(g_i + 3).min(gaps.len())).filter(|&x| x != g_i).map(|x| gaps[x]).collect();
+        let local = if near.is_empty() { spacing } else { median(&mut near) };
+        let m = if g >= 1.6 * local { (g / local).round().max(2.0) as usize } else { 1 };
+        for s in 1..m {
+            disc_z.push(w[0] - g * s as f64 / m as f64);
+            filled.push(true);
+        }
+        disc_z.push(w[1]);
+        filled.push(false);
+    }
+    Some(Levels { disc_z, filled, spacing, marker: Marker::Foramina })
 }
 
 /// The discs from a detrended vertebral-body profile `det` (HU, top to bottom, at heights `z`, `dz` mm apart).
@@ -194,7 +448,7 @@ pub fn discs_from_profile(z: &[f64], det: &[f64], dz: f64) -> Option<Levels> {
         disc_z.push(w[1]);
         filled.push(false);
     }
-    Some(Levels { disc_z, filled, spacing })
+    Some(Levels { disc_z, filled, spacing, marker: Marker::Discs })
 }
 
 #[cfg(test)]
@@ -229,5 +483,53 @@ mod tests {
         assert_eq!(vertebra_of(l.coord(-81.5).unwrap()), 3);
         // A flat profile has no discs.
         assert!(discs_from_profile(&z, &vec![0.0; z.len()], 1.0).is_none());
+    }
+
+    #[test]
+    fn foramina_are_the_deep_gaps_between_pedicles_and_a_missing_one_is_filled_in() {
+        // 1 mm slices from z = 0 down; vertebrae growing from 16 to 30 mm (as from T1 to L1), each with pedicles
+        // (bone fraction 0.7) over its upper 60 % and a foramen (0.05) below; one foramen is hidden (the pedicles
+        // run on through it), and each pedicle has a shallow dip (0.45: a rib's neck) that is no foramen.
+        let mut tops = vec![-5.0];
+        for n in 0..12 {
+            let h = 16.0 + 14.0 * n as f64 / 11.0;
+            tops.push(tops[n] - h);
+        }
+        let z: Vec<f64> = (0..240).map(|k| -(k as f64)).collect();
+        let hidden = 6;
+        let p: Vec<f64> = z
+            .iter()
+            .map(|&zz| {
+                let Some(n) = (0..12).find(|&n| zz <= tops[n] && zz > tops[n + 1]) else { return 0.7 };
+                let h = tops[n] - tops[n + 1];
+                let r = (tops[n] - zz) / h;
+                if r < 0.6 {
+                    if (r - 0.3).abs() < 0.05 {
+                        0.45
+                    } else {
+                        0.7
+                    }
+                } else if n == hidden {
+                    0.7
+                } else {
+                    0.05
+                }
+            })
+            .collect();
+        let l = foramina_from_profile(&z, &p, 1.0).expect("levels");
+        assert_eq!(l.marker, Marker::Foramina);
+        // Foramen of vertebra n at 80 % of its height.
+        let truth: Vec<f64> =
+            (0..12).filter(|&n| tops[n + 1] > -239.0).map(|n| tops[n] - 0.8 * (tops[n] - tops[n + 1])).collect();
+        assert_eq!(l.disc_z.len(), truth.len(), "{:?} vs {truth:?}", l.disc_z);
+        for (n, (a, b)) in l.disc_z.iter().zip(&truth).enumerate() {
+            let tol = if l.filled[n] { 4.0 } else { 1.5 };
+            assert!((a - b).abs() <= tol, "foramen {n}: {a} vs {b}");
+            assert_eq!(l.filled[n], n == hidden, "foramen {n} filled {}", l.filled[n]);
+        }
+        // A flat profile has none; pedicles everywhere with shallow dips have none.
+        assert!(foramina_from_profile(&z, &vec![0.7; z.len()], 1.0).is_none());
+        let shallow: Vec<f64> = p.iter().map(|&v| if v < 0.1 { 0.5 } else { v }).collect();
+        assert!(foramina_from_profile(&z, &shallow, 1.0).is_none());
     }
 }

@@ -2,7 +2,7 @@
 //!
 //! The stage runs classical image processing only (see the submodules): [`tissue`] (body, lungs, bone masks),
 //! [`spine`] (the vertebral column traced per slice), [`ribs`] (rib objects split from the spine, sternum, scapulae
-//! and clavicles, and numbered by their level along the spine with explicit anchors), [`levels`] (intervertebral discs
+//! and clavicles, and numbered by their level along the spine with explicit anchors), [`levels`] (intervertebral foramina or discs
 //! along the spine, for an independent cross-check of the rib numbers that warns and lowers the confidence but never
 //! renumbers), [`ics`] (intercostal mid-curves, continued between the costal cartilages, and chest-wall regions) and [`qc`] (the quick-look picture). It does no file I/O: the pipeline runner writes
 //! `labels.nii.gz`, `ribs.json` and `qc.png` from the returned [`Segmentation`].
@@ -276,6 +276,8 @@ pub fn run(
     let mut numbered: Vec<(usize, Side, Option<u8>, f64, String)> = Vec::new();
     // Head height (LPS z, mm) of each numbered rib that reaches the spine.
     let mut heads: Vec<(Side, u8, f64)> = Vec::new();
+    // Ribs reaching the spine whose head may lie above the field of view (not cross-checked).
+    let mut cut_heads: Vec<(Side, u8)> = Vec::new();
     #[allow(clippy::type_complexity)]
     let mut side_levels: Vec<(Side, Vec<(u8, f64)>, f64)> = Vec::new();
     let all_cands: Vec<Vec<ribs::Cand>> =
@@ -388,8 +390,13 @@ pub fn run(
             let nb = if valid { Some(number as u8) } else { None };
             if let Some(nn) = nb {
                 lv.push((nn, c.level));
-                if c.reaches_spine {
-                    heads.push((side, nn, c.level));
+                // A rib that reaches the top slice may have its head above the field: its height is not known.
+                if c.reaches_spine && c.head_z.is_finite() {
+                    if c.z_top >= fov_top - 1.5 * f.dk.abs() {
+                        cut_heads.push((side, nn));
+                    } else {
+                        heads.push((side, nn, c.head_z));
+                    }
                 }
             }
             for &m in &c.members {
@@ -423,8 +430,24 @@ pub fn run(
     // The discs are looked for where the rib heads are (+-40 mm): the spacing of the thoracic discs, not the
     // taller lumbar or shorter cervical ones, sets the suppression and gap-filling distances.
     let zr = heads.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, h| (a.0.min(h.2), a.1.max(h.2)));
-    let vlevels = if heads.is_empty() { None } else { levels::find(hu, &f, &sp, (zr.0 - 40.0, zr.1 + 40.0), dbg) };
-    let vcheck = vertebral_cross_check(vlevels.as_ref(), &heads, &mut warnings);
+    // The foramina first (they survive thick slices); the discs when no foramen pattern stands out.
+    let vlevels = if heads.is_empty() {
+        None
+    } else {
+        let zr = (zr.0 - 40.0, zr.1 + 40.0);
+        levels::find_foramina(hu, &f, &sp, zr, dbg).or_else(|| levels::find(hu, &f, &sp, zr, dbg))
+    };
+    let mut vcheck = vertebral_cross_check(vlevels.as_ref(), &heads, &mut warnings);
+    for key in cut_heads {
+        vcheck.insert(
+            key,
+            (
+                "; vertebral cross-check: the rib reaches the top of the field, its head may lie above it: not checked"
+                    .to_string(),
+                1.0,
+            ),
+        );
+    }
     progress.inc(1);
 
     // Numbered ribs: members, centreline (merged fragments, the longest connected run) and the costochondral
@@ -640,8 +663,10 @@ pub fn run(
 
 /// Cross-check the rib numbers against the vertebral levels found along the spine (see [`levels`]): consecutive
 /// rib numbers on a side must have their heads one vertebra apart (0.5-1.6 levels), and left and right rib k within
-/// half a level of each other. Returns, per (side, number), the text for its `reason` and a confidence factor (0.6
-/// for every rib of a side where the check disagrees); disagreements are also warnings. Numbers are never changed.
+/// half a level of each other. The head heights are those of [`ribs::head_height`], followed into the spine label;
+/// a rib reaching the top slice is left out (its head may be above the field). Returns, per (side, number), the text
+/// for its `reason` and a confidence factor (0.6 for every rib of a side where the check disagrees); disagreements are
+/// also warnings. Numbers are never changed.
 fn vertebral_cross_check(
     lv: Option<&levels::Levels>,
     heads: &[(Side, u8, f64)],
@@ -704,12 +729,13 @@ fn vertebral_cross_check(
     for (&(side, n), c) in &at {
         let bad: Vec<&str> = issues.iter().filter(|(s, _)| s.contains(&side)).map(|(_, m)| m.as_str()).collect();
         let text = match c {
-            None => "; vertebral cross-check: head outside the discs found, not checked".to_string(),
+            None => "; vertebral cross-check: head outside the levels found, not checked".to_string(),
             Some(c) => format!(
                 "; vertebral cross-check: head at level {c:.2}, vertebra {} from the top of the traced spine ({} \
-                 discs, {n_inferred} inferred, {:.0} mm apart): {}",
+                 {}, {n_inferred} inferred, {:.0} mm apart): {}",
                 levels::vertebra_of(*c),
                 lv.disc_z.len(),
+                lv.marker.name(),
                 lv.spacing,
                 if bad.is_empty() { "agrees".to_string() } else { format!("CONFLICTS ({})", bad.join("; ")) }
             ),
@@ -949,7 +975,12 @@ mod tests {
 
     fn discs() -> levels::Levels {
         // Discs every 20 mm from z = 0 down.
-        levels::Levels { disc_z: (0..14).map(|n| -20.0 * n as f64).collect(), filled: vec![false; 14], spacing: 20.0 }
+        levels::Levels {
+            disc_z: (0..14).map(|n| -20.0 * n as f64).collect(),
+            filled: vec![false; 14],
+            spacing: 20.0,
+            marker: levels::Marker::Discs,
+        }
     }
 
     #[test]

@@ -409,6 +409,9 @@ pub struct ObjInfo {
     /// Mean z (LPS, mm) of the voxels within 5 mm of the object's most medial point: the rib head's height when the
     /// rib reaches the spine.
     pub medial_z: f64,
+    /// Height (LPS z, mm) of the rib's head, followed from its most medial voxels into the spine label (see
+    /// [`head_height`]); `medial_z` when nothing of the spine continues it.
+    pub head_z: f64,
     /// Centreline points with their angle (deg, 0 = posterior, 180 = anterior), ordered anterior to posterior.
     pub centreline: Vec<(f64, Vec3)>,
     /// Per centreline point: [bone volume in its 3-degree bin (mm3), mean HU, fraction of voxels >= 900 HU (calcified cartilage)].
@@ -513,6 +516,19 @@ pub fn describe(
                 }
             }
             let medial_z = if mn > 0 { f.lps(0.0, 0.0, mz / mn as f64)[2] } else { f64::NAN };
+            let head_z = if pmin < 60.0 {
+                let seeds: Vec<u32> = l
+                    .iter()
+                    .copied()
+                    .filter(|&q| {
+                        let (i, j, k) = d.ijk(q as usize);
+                        f.dp(sp, j, k) > -15.0 && f.dx(sp, i, k).abs() < pmin + 3.0
+                    })
+                    .collect();
+                head_height(&objs.obj, f, sp, &seeds).unwrap_or(medial_z)
+            } else {
+                medial_z
+            };
             let mut cl: Vec<(f64, Vec3)> = Vec::new();
             let mut profile: Vec<[f64; 3]> = Vec::new();
             for b in (0..=nb).rev() {
@@ -540,6 +556,7 @@ pub fn describe(
                 bbox_idx: [bmin, bmax],
                 centroid_z: f.lps(0.0, 0.0, sz / c)[2],
                 medial_z,
+                head_z,
                 centreline: cl,
                 profile,
                 arc_mm: arc,
@@ -697,6 +714,64 @@ pub fn sub(a: Vec3, b: Vec3) -> Vec3 {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }
 
+/// The height (LPS z, mm) of a rib's head, from `seeds`, the rib's most medial voxels.
+///
+/// The spine's growth takes the neck and head of a rib where they touch the transverse process and the vertebral
+/// body, so a rib object usually ends 30-40 mm from the midline, at the tubercle, and its most medial voxels sit lower
+/// than the head by the rib's descent over the neck: on the whole-body series 8-11 mm for the 12th ribs, whose shafts
+/// fall steeply from the spine. The neck is followed into the spine's voxels (`obj == SPINE_ID`) by a 6-connected
+/// growth that only moves medially and forwards (never more than half a voxel lateral or backward of the voxel it
+/// comes from, so it cannot run out along the transverse process or back into the lamina), stays within 10 mm of the
+/// seeds' height, and stops 15 mm medial of the seeds and 12 mm from the midline, short of the pedicles. The head is
+/// the mean height of the grown voxels within 4 mm of the most medial grown one. `None` when nothing is grown.
+pub fn head_height(obj: &[u16], f: &Frame, sp: &SpineTrace, seeds: &[u32]) -> Option<f64> {
+    if seeds.is_empty() {
+        return None;
+    }
+    let d = f.d;
+    let z_of = |k: usize| f.lps(0.0, 0.0, k as f64)[2];
+    let z0 = seeds.iter().map(|&q| z_of(d.ijk(q as usize).2)).sum::<f64>() / seeds.len() as f64;
+    let dmin = seeds.iter().map(|&q| {
+        let (i, _, k) = d.ijk(q as usize);
+        f.dx(sp, i, k).abs()
+    });
+    let floor = (dmin.fold(f64::INFINITY, f64::min) - 15.0).max(12.0);
+    let mut seen: std::collections::HashSet<u32> = seeds.iter().copied().collect();
+    let mut front: Vec<u32> = seeds.to_vec();
+    let mut grown: Vec<(f64, f64)> = Vec::new();
+    while let Some(q) = front.pop() {
+        let (i, j, k) = d.ijk(q as usize);
+        let (dc, pc) = (f.dx(sp, i, k).abs(), f.dp(sp, j, k));
+        let nb = [
+            (i.wrapping_sub(1), j, k),
+            (i + 1, j, k),
+            (i, j.wrapping_sub(1), k),
+            (i, j + 1, k),
+            (i, j, k.wrapping_sub(1)),
+            (i, j, k + 1),
+        ];
+        for (a, b, c) in nb {
+            if a >= d.ni || b >= d.nj || c >= d.nk {
+                continue;
+            }
+            let r = d.idx(a, b, c);
+            if obj[r] != SPINE_ID || seen.contains(&(r as u32)) {
+                continue;
+            }
+            let (dn, pn) = (f.dx(sp, a, c).abs(), f.dp(sp, b, c));
+            if dn > dc + 0.5 * f.di || pn > pc + 0.5 * f.dj || dn < floor || (z_of(c) - z0).abs() > 10.0 {
+                continue;
+            }
+            seen.insert(r as u32);
+            front.push(r as u32);
+            grown.push((dn, z_of(c)));
+        }
+    }
+    let gmin = grown.iter().map(|g| g.0).fold(f64::INFINITY, f64::min);
+    let head: Vec<f64> = grown.iter().filter(|g| g.0 <= gmin + 4.0).map(|g| g.1).collect();
+    (!head.is_empty()).then(|| head.iter().sum::<f64>() / head.len() as f64)
+}
+
 /// Is this object shaped like a rib (long, thin, curving round the chest away from the midline)?
 pub fn rib_like(o: &ObjInfo, vox_mm3: f64) -> bool {
     if o.centreline.len() < 3 || o.mean_dx.abs() < 25.0 {
@@ -721,6 +796,8 @@ pub struct Cand {
     pub theta_max: f64,
     /// z of the most anterior centreline point, mm.
     pub z_anterior: f64,
+    /// Height of the head (see [`head_height`]) when the rib reaches the spine, mm.
+    pub head_z: f64,
 }
 
 /// Slope (mm of descent per degree of angle) of the ribs, measured on the rib-like objects; default 0.55.
@@ -783,6 +860,7 @@ pub fn candidates(objs: &[ObjInfo], side: Side, slope: f64, fov_dx_spine: f64) -
             theta_min: o.centreline.last().unwrap().0,
             theta_max: o.centreline.first().unwrap().0,
             z_anterior: o.centreline.first().unwrap().1[2],
+            head_z: if reach { o.head_z } else { f64::NAN },
         })
         .collect();
     c.sort_by(|a, b| b.level.partial_cmp(&a.level).unwrap());
@@ -928,7 +1006,66 @@ mod tests {
             theta_min: 20.0,
             theta_max: 150.0,
             z_anterior: level - 80.0,
+            head_z: level,
         }
+    }
+
+    #[test]
+    fn a_head_is_followed_up_the_neck_into_the_spine_and_not_into_the_body_or_the_transverse_process() {
+        // 1 mm voxels, spine midline at i = 20, vertebral front at j = 10, z = k (origin 0).
+        let d = Dims { ni: 80, nj: 60, nk: 60 };
+        let geom = crate::volume::Geometry {
+            dims: [80, 60, 60],
+            spacing: [1.0; 3],
+            origin: [0.0; 3],
+            axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        };
+        let f = Frame { d, di: 1.0, dj: 1.0, dk: 1.0, sx: 1.0, sy: 1.0, geom };
+        let sp = SpineTrace { xs: vec![20.0; 60], ya: vec![10.0; 60], found: vec![true; 60] };
+        let mut obj = vec![0u16; d.len()];
+        let mut put = |i: usize, kc: usize, id: u16| {
+            for j in 29..=31 {
+                for k in kc - 1..=kc + 1 {
+                    obj[d.idx(i, j, k)] = id;
+                }
+            }
+        };
+        // The neck, in the spine label: level at z = 30 from dx 14 to 28, bending down to z = 24 at dx 34.
+        for i in 34..=54 {
+            put(i, if i <= 48 { 30 } else { 30 - (i - 48) }, SPINE_ID);
+        }
+        // The rib object, from dx 35 outwards, falling 1 mm per 2 mm.
+        for i in 55..75 {
+            put(i, 24 - (i - 55) / 2, 1);
+        }
+        // The vertebral body (|dx| < 14), touching the neck.
+        for k in 0..60 {
+            for j in 10..40 {
+                for i in 7..34 {
+                    obj[d.idx(i, j, k)] = SPINE_ID;
+                }
+            }
+        }
+        // Behind the neck, bone running down the back (a lamina): growing backwards would take it, at z 15-31.
+        for i in 40..45 {
+            for j in 32..45 {
+                for k in 15..32 {
+                    obj[d.idx(i, j, k)] = SPINE_ID;
+                }
+            }
+        }
+        let seeds: Vec<u32> = (0..d.len()).filter(|&q| obj[q] == 1 && d.ijk(q).0 < 58).map(|q| q as u32).collect();
+        let medial = seeds.iter().map(|&q| d.ijk(q as usize).2 as f64).sum::<f64>() / seeds.len() as f64;
+        let head = head_height(&obj, &f, &sp, &seeds).expect("grown");
+        assert!((medial - 24.0).abs() < 1.0, "medial end at {medial}");
+        assert!((head - 30.0).abs() < 0.5, "head at {head}, 30 expected");
+        // A rib end that touches no spine voxel has no head of its own.
+        let mut lone = vec![0u16; d.len()];
+        for &q in &seeds {
+            lone[q as usize] = 1;
+        }
+        assert!(head_height(&lone, &f, &sp, &seeds).is_none());
+        assert!(head_height(&obj, &f, &sp, &[]).is_none());
     }
 
     #[test]
@@ -984,6 +1121,7 @@ mod tests {
             bbox_idx: [[0; 3]; 2],
             centroid_z: -50.0,
             medial_z: -12.0,
+            head_z: -12.0,
             centreline: vec![(150.0, [0.0, 0.0, -100.0]), (90.0, [0.0, 0.0, -60.0]), (30.0, [0.0, 0.0, -20.0])],
             profile: vec![[100.0, 500.0, 0.5]; 3],
             arc_mm: 100.0,

@@ -60,6 +60,7 @@ fn truth_report(ph: &Phantom) -> RibsReport {
                 bbox: [lo, hi],
                 confidence: 1.0,
                 reason: "phantom truth".into(),
+                head_z: None,
             }
         })
         .collect();
@@ -70,7 +71,13 @@ fn truth_report(ph: &Phantom) -> RibsReport {
         .iter()
         .map(|c| IcsInfo { side: c.side, number: c.number, mid_curve: c.mid_curve[c.bony_from..].to_vec() })
         .collect();
-    RibsReport { format_version: portplan::segment::RIBS_FORMAT_VERSION, ribs, ics, warnings: vec![] }
+    RibsReport {
+        format_version: portplan::segment::RIBS_FORMAT_VERSION,
+        ribs,
+        ics,
+        vertebral_levels: None,
+        warnings: vec![],
+    }
 }
 
 fn fit_phantom(seed: u64) -> (Phantom, Anatomy) {

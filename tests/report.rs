@@ -76,6 +76,7 @@ fn synthetic() -> (Volume, Array3<u8>, RibsReport, StudyMeta) {
                 bbox: [[0.0; 3]; 2],
                 confidence: 0.9,
                 reason: format!("synthetic rib {n}"),
+                head_z: None,
             });
         }
     }
@@ -107,7 +108,13 @@ fn synthetic() -> (Volume, Array3<u8>, RibsReport, StudyMeta) {
         modality: "CT".into(),
         ..Default::default()
     };
-    let report = RibsReport { format_version: 1, ribs, ics: vec![], warnings: vec!["right rib 12 not found".into()] };
+    let report = RibsReport {
+        format_version: 1,
+        ribs,
+        ics: vec![],
+        vertebral_levels: None,
+        warnings: vec!["right rib 12 not found".into()],
+    };
     (Volume { geometry: g, hu }, lab, report, meta)
 }
 

@@ -114,6 +114,29 @@ fn check_vertebral_levels(seg: &Segmentation, min_ribs: usize, consecutive: bool
     }
 }
 
+/// The cross-check's vertebral levels are the foramina, seen (not inferred) at least `min_seen` times, and they get
+/// further apart down the spine as the vertebrae grow (the mean of the three lowest gaps exceeds that of the three
+/// highest); every numbered rib that reaches the spine below the top slice has its head height in ribs.json.
+fn check_foramina(seg: &Segmentation, min_seen: usize) {
+    let lv = seg.report.vertebral_levels.as_ref().expect("vertebral levels in ribs.json");
+    eprintln!("levels ({}): {:?} inferred {:?}", lv.marker, lv.z, lv.inferred);
+    assert_eq!(lv.marker, "intervertebral foramina");
+    assert!(lv.inferred.iter().filter(|&&i| !i).count() >= min_seen, "{:?}", lv.inferred);
+    let gaps: Vec<f64> = lv.z.windows(2).map(|w| w[0] - w[1]).collect();
+    assert!(gaps.iter().all(|&g| (12.0..=40.0).contains(&g)), "level gaps {gaps:?}");
+    let n = gaps.len();
+    let (top, low) = (gaps[..3].iter().sum::<f64>() / 3.0, gaps[n - 3..].iter().sum::<f64>() / 3.0);
+    assert!(low > top, "levels {top:.1} mm apart at the top, {low:.1} at the bottom");
+    for r in seg.report.ribs.iter().filter(|r| r.number.is_some()) {
+        let measured = r.reason.contains("head at level") || r.reason.contains("head outside the levels found");
+        let msg = format!("{} rib {:?}: head {:?}, {}", r.side.name(), r.number, r.head_z, r.reason);
+        assert_eq!(measured, r.head_z.is_some(), "{msg}");
+        if let Some(z) = r.head_z {
+            assert!(z >= r.bbox[0][2] - 15.0 && z <= r.bbox[1][2] + 15.0, "{msg}");
+        }
+    }
+}
+
 /// The checks every real chest series must pass. Returns the number of numbered ribs per side.
 fn check_rib_cage(vol: &Volume, seg: &Segmentation, min_per_side: usize) -> [usize; 2] {
     let g = &vol.geometry;
@@ -260,6 +283,7 @@ fn segment_chest_series_ribs_numbered_from_rib_1() {
     // The vertebral cross-check agrees on this series: rib k+1 one vertebra below rib k, left and right alike
     // (ribs 1, cut by the top of the field, and right rib 2, above the first foramen found, not checked).
     check_vertebral_levels(&seg, 19, true);
+    check_foramina(&seg, 9);
     for r in seg.report.ribs.iter().filter(|r| r.number == Some(1)) {
         assert!(r.reason.contains("rib 1"), "reason: {}", r.reason);
         assert!(r.confidence >= 0.7);
@@ -637,6 +661,7 @@ fn segment_wholebody_series_has_twelve_ribs_a_side() {
     // levels below rib 11; now 1.35 (left) and 1.40 (right). Ribs 1 (cut by the top of the field) and 2 (above
     // the first foramen found) are not checked.
     check_vertebral_levels(&seg, 20, true);
+    check_foramina(&seg, 10);
     let v = vertebral_levels(&seg);
     for side in Side::BOTH {
         let (a, b) = (v[&(side, 11)].0, v[&(side, 12)].0);

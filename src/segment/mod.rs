@@ -20,8 +20,9 @@ use crate::labels::Side;
 use crate::volume::Vec3;
 
 /// Format version of `ribs.json` (and the segment stage's cache key); bump when its schema or content changes (2: ICS
-/// mid-curves continued between the costal cartilages).
-pub const RIBS_FORMAT_VERSION: u32 = 2;
+/// mid-curves continued between the costal cartilages; 3: each rib's head height and the vertebral levels of the
+/// cross-check).
+pub const RIBS_FORMAT_VERSION: u32 = 3;
 
 /// Tunable settings of the stage (hashed into the cache key).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -62,6 +63,20 @@ pub struct RibInfo {
     pub confidence: f64,
     /// Why it got its number, in words.
     pub reason: String,
+    /// Height (LPS z, mm) of the rib's head as the vertebral cross-check measured it ([`ribs::head_height`]);
+    /// `None` when the rib does not reach the spine, is unnumbered, or reaches the top slice.
+    pub head_z: Option<f64>,
+}
+
+/// The vertebral levels the cross-check counted rib heads against (see [`levels`]).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct VertebralLevels {
+    /// The landmark: "intervertebral foramina" or "discs".
+    pub marker: String,
+    /// LPS z of each level, mm, top to bottom.
+    pub z: Vec<f64>,
+    /// Per level: inferred from the spacing of its neighbours rather than seen.
+    pub inferred: Vec<bool>,
 }
 
 /// One intercostal space as found.
@@ -81,6 +96,8 @@ pub struct RibsReport {
     pub format_version: u32,
     pub ribs: Vec<RibInfo>,
     pub ics: Vec<IcsInfo>,
+    /// The levels of the vertebral cross-check, when one was found.
+    pub vertebral_levels: Option<VertebralLevels>,
     pub warnings: Vec<String>,
 }
 
@@ -609,6 +626,7 @@ pub fn run(
                 bbox: o.bbox_lps,
                 confidence: *conf,
                 reason: reason.clone(),
+                head_z: None,
             });
         }
     }
@@ -648,13 +666,17 @@ pub fn run(
             bbox: bb,
             confidence: if lr_bad { conf * 0.4 } else { *conf } * vfactor,
             reason: format!("{reason}{junction}{vnote}"),
+            head_z: heads.iter().find(|h| h.0 == *side && h.1 == *nn).map(|h| h.2),
         });
     }
     ribs_out.sort_by_key(|r| (r.side, r.number.unwrap_or(99)));
     let mut labels_arr = Array3::from_shape_vec((nk, nj, ni), lab).expect("shape");
     let (ics_out, pairs) = ics::mid_curves(&tagged, &cartilages, &labels_arr, g);
     ics::paint_regions(&mut labels_arr, g, &pairs);
-    let report = RibsReport { format_version: RIBS_FORMAT_VERSION, ribs: ribs_out, ics: ics_out, warnings };
+    let vertebral_levels =
+        vlevels.map(|l| VertebralLevels { marker: l.marker.name().to_string(), z: l.disc_z, inferred: l.filled });
+    let report =
+        RibsReport { format_version: RIBS_FORMAT_VERSION, ribs: ribs_out, ics: ics_out, vertebral_levels, warnings };
     let qc = qc::render(volume, &labels_arr, &report);
     tick("qc::render");
     progress.inc(1);

@@ -1,7 +1,9 @@
 //! The quick-look picture: coronal (seen from the front, patient right on the left) and sagittal (anterior on the
 //! left) maximum-intensity projections of the bone, each rib coloured by its number (the same colour on both sides,
 //! so a left/right mismatch shows as two colours at one level), rib names written beside them, ICS mid-curves drawn,
-//! and the warnings printed at the top.
+//! the vertebral levels of the numbering cross-check as ticks at the sagittal panel's posterior edge with each rib
+//! head measured against them as a dot in its rib's colour (rib k's dots one tick below rib k-1's), and the warnings
+//! printed at the top.
 //!
 //! Deliberately not done: 3D rendering or per-slice overlays.
 
@@ -156,6 +158,25 @@ pub fn render(vol: &Volume, lab: &Array3<u8>, rep: &RibsReport) -> image::RgbIma
             }
         }
     }
+    // The vertebral levels of the cross-check, as ticks beside the sagittal panel's posterior edge (green: seen; grey:
+    // inferred), and each rib head measured against them as a dot in its rib's colour on the tick column.
+    if let Some(lv) = &rep.vertebral_levels {
+        let x1 = (pw_c + 10 + pw_s) as i32 - 4;
+        for (z, inferred) in lv.z.iter().zip(&lv.inferred) {
+            let y = to_px([0.0, 0.0, *z], false).1;
+            let c = if *inferred { [150, 150, 150] } else { [80, 255, 80] };
+            line(&mut img, (x1 - 26, y), (x1, y), c);
+        }
+        for r in &rep.ribs {
+            let (Some(num), Some(z)) = (r.number, r.head_z) else { continue };
+            let y = to_px([0.0, 0.0, z], false).1;
+            let x = x1 - if r.side == labels::Side::Left { 8 } else { 18 };
+            let c = PALETTE[(num - 1) as usize];
+            for d in -2..=2 {
+                line(&mut img, (x - 2, y + d), (x + 2, y + d), c);
+            }
+        }
+    }
     let (w, h) = img.dimensions();
     let mut buf = img.into_raw();
     {
@@ -166,8 +187,12 @@ pub fn render(vol: &Volume, lab: &Array3<u8>, rep: &RibsReport) -> image::RgbIma
         let nrib = rep.ribs.iter().filter(|r| r.number.is_some()).count();
         let _ = root.draw_text(
             &format!(
-                "portplan segment QC: {nrib} numbered ribs, {} ICS. Left: coronal MIP (patient right on the left); right: sagittal MIP (anterior on the left)",
-                rep.ics.len()
+                "portplan segment QC: {nrib} numbered ribs, {} ICS. Left: coronal MIP (patient right on the left); right: sagittal MIP (anterior on the left){}",
+                rep.ics.len(),
+                rep.vertebral_levels
+                    .as_ref()
+                    .map(|l| format!("; ticks at right: {}, dots: rib heads", l.marker))
+                    .unwrap_or_default()
             ),
             &title,
             (6, 4),

@@ -567,10 +567,26 @@ fn segment_chest_series_costal_cartilage_lies_in_the_anterior_chest_wall() {
     // 117 lies either outside the lungs' convex hull in its axial slice and in front of the lungs' mean row there, or
     // within 15 mm of a rib or the sternum (a cartilage piece continuing its rib). A calcification in the
     // mediastinum (coronary, aortic) is inside the hull and far from both (the right coronary deposit: 43 mm).
-    // Measured: 91.3k voxels, 178 inside the hull, all within 10.7 mm of a rib or the sternum (before, the right
-    // coronary deposit was cartilage).
+    // Measured: 148k voxels (92 ml; 56 ml before the uncalcified parts were grown from the rib ends), 178 inside
+    // the hull, all within 10.7 mm of a rib or the sternum (before, the right coronary deposit was cartilage).
     let Some(vol) = load("chest-midrc-419639-000082") else { return };
     let seg = run(&vol, &SegmentConfig::default());
+    check_cartilage_in_chest_wall(&vol, &seg, 40.0);
+}
+
+#[test]
+fn segment_wholebody_series_uncalcified_costal_cartilage_lies_in_the_anterior_chest_wall() {
+    // This patient's cartilages are barely calcified: before segment::cartilage grew them from the rib ends, 117 held
+    // 3.4 ml of specks; measured after: 55 ml (0.1-10 ml per rib), none in the mediastinum.
+    let Some(vol) = load("wholebody-tcga-de-a4ma") else { return };
+    let seg = run(&vol, &SegmentConfig::default());
+    check_cartilage_in_chest_wall(&vol, &seg, 30.0);
+}
+
+/// Every voxel labelled 117 lies in the anterior chest wall (see the chest test), and there are at least `min_ml` of
+/// them.
+fn check_cartilage_in_chest_wall(vol: &Volume, seg: &Segmentation, min_ml: f64) {
+    let g = &vol.geometry;
     let g = &vol.geometry;
     let [ni, nj, nk] = g.dims;
     let r = [15.0 / g.spacing[0], 15.0 / g.spacing[1], 15.0 / g.spacing[2]].map(|x| x.ceil() as isize);
@@ -623,7 +639,7 @@ fn segment_chest_series_costal_cartilage_lies_in_the_anterior_chest_wall() {
          the sternum",
         bad.len()
     );
-    assert!(total > 10_000, "only {total} cartilage voxels: the calcified cartilages are not found");
+    assert!(total as f64 * vol.geometry.voxel_volume_mm3() >= min_ml * 1000.0, "only {total} cartilage voxels");
     assert!(
         bad.is_empty(),
         "{} cartilage voxels in the mediastinum or behind it, e.g. at {:.0?}",
@@ -849,5 +865,33 @@ fn segment_phantom_every_rib_found_and_numbered() {
         eprintln!("seed {seed}: worst Dice {dice:.3}, worst centreline mean distance {md:.2} mm");
         assert!(dice >= 0.90, "seed {seed}: a rib has Dice {dice:.3} < 0.90");
         assert!(md <= 1.5, "seed {seed}: a rib centreline is {md:.2} mm from the truth on average");
+    }
+}
+
+#[test]
+fn segment_phantom_uncalcified_costal_cartilage_is_traced() {
+    // The phantom's cartilages (120-130 HU, below the bone thresholds) run from each rib's anterior end to the
+    // sternum (1-7) or the cartilage above (8-10); they are grown from the rib ends (segment::cartilage).
+    for seed in [1u64, 2] {
+        let ph = portplan::phantom::generate(&portplan::phantom::PhantomSpec { seed, ..Default::default() });
+        let seg = run(&ph.volume, &SegmentConfig::default());
+        let (mut a, mut b, mut ab) = (0usize, 0usize, 0usize);
+        for (x, y) in ph.labels.iter().zip(seg.labels.iter()) {
+            let (t, o) = (*x == labels::COSTAL_CARTILAGE, *y == labels::COSTAL_CARTILAGE);
+            a += t as usize;
+            b += o as usize;
+            ab += (t && o) as usize;
+        }
+        let dice = 2.0 * ab as f64 / (a + b).max(1) as f64;
+        let vox = ph.volume.geometry.voxel_volume_mm3() / 1000.0;
+        eprintln!(
+            "seed {seed}: costal cartilage Dice {dice:.3} (truth {:.1} ml, ours {:.1} ml, both {:.1} ml)",
+            a as f64 * vox,
+            b as f64 * vox,
+            ab as f64 * vox
+        );
+        assert!(seg.report.warnings.iter().all(|w| !w.contains("costal cartilage was not labelled")));
+        // Measured 0.889 on seed 1 (was 0: nothing of it was labelled before the growth).
+        assert!(dice >= 0.85, "seed {seed}: costal cartilage Dice {dice:.3}");
     }
 }

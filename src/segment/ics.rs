@@ -1,14 +1,15 @@
 //! Intercostal spaces: ICS k between rib k and rib k+1 on each side. The mid-curve pairs the two rib centrelines at
 //! equal angle around the chest axis and takes the midpoints, from the sternal (anterior) end of the shorter rib to
 //! the posterior angle of the ribs (the most posterior point of each centreline). Where a rib's bony part ends at
-//! its costochondral junction, its calcified costal cartilage's centreline stands in for it, so the mid-curve runs
+//! its costochondral junction, its costal cartilage's centreline stands in for it, so the mid-curve runs
 //! on between the cartilages towards the sternum or the costal margin; that continuation stops at the first angle
 //! where the two are less than 6 mm apart (the cartilages of the lower ribs meet), where the midpoint is in or next to
 //! bone (a rib, cartilage, the sternum) or after a gap of more than 9 degrees. The chest-wall region is the
 //! soft tissue on the straight segments between the paired points, thickened by a few mm.
 //!
 //! Deliberately not done: following the pleura exactly or the muscle layers; the region is a guide, not anatomy.
-//! Uncalcified cartilage is not seen by the bone threshold, so the continuation ends where the calcification does.
+//! The cartilage centreline is the calcified cartilage's, completed by the uncalcified cartilage grown from the rib's
+//! end ([`super::cartilage`]) at the angles the calcification does not cover.
 
 use ndarray::Array3;
 

@@ -111,6 +111,7 @@ pub struct Segmentation {
     pub qc: image::RgbImage,
 }
 
+pub mod cartilage;
 pub mod ics;
 pub mod levels;
 pub mod morph;
@@ -604,6 +605,37 @@ pub fn run(
     drop(cls);
     fill_rib_marrow(&mut lab, d);
     tick("drop");
+    // Uncalcified costal cartilage, grown from each numbered rib's anterior end (see [`cartilage`]).
+    let ends: Vec<cartilage::RibEnd> = groups
+        .iter()
+        .filter_map(|((side, nn), _, cl, _, _)| {
+            cl.first().map(|p| cartilage::RibEnd { side: *side, number: *nn, label: labels::rib(*side, *nn), end: p.1 })
+        })
+        .collect();
+    let grown = cartilage::grow(hu, &mut lab, &f, &sp, &axis, &ends);
+    for g in &grown {
+        if dbg {
+            eprintln!(
+                "cartilage {} rib {}: {} voxels ({:.1} ml), {} angle bins{}",
+                g.side.name(),
+                g.number,
+                g.voxels,
+                g.ml,
+                g.centreline.len(),
+                if g.leaked { ", LEAKED" } else { "" }
+            );
+        }
+        if g.leaked {
+            warnings.push(format!(
+                "{} rib {}: its costal cartilage was not labelled: the soft-tissue growth from its anterior end passed \
+                 {:.0} ml (leaked beyond the cartilage)",
+                g.side.name(),
+                g.number,
+                cartilage::MAX_ML
+            ));
+        }
+    }
+    tick("cartilage::grow");
 
     // Report.
     let mut ribs_out: Vec<RibInfo> = Vec::new();
@@ -643,6 +675,13 @@ pub fn run(
         }
         let label = labels::rib(*side, *nn);
         tagged.push((*side, *nn, cl.clone()));
+        // The calcified cartilage's own centroids, and the grown cartilage's at the angles they do not cover.
+        let mut cart = cart.clone();
+        if let Some(g) = grown.iter().find(|g| g.side == *side && g.number == *nn) {
+            let seen: Vec<f64> = cart.iter().map(|c| c.0).collect();
+            cart.extend(g.centreline.iter().filter(|c| !seen.iter().any(|&t| (t - c.0).abs() < 1.0)).cloned());
+            cart.sort_by(|a, b| b.0.total_cmp(&a.0));
+        }
         if !cart.is_empty() {
             cartilages.push((*side, *nn, cart.clone()));
         }

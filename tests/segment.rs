@@ -587,7 +587,6 @@ fn segment_wholebody_series_uncalcified_costal_cartilage_lies_in_the_anterior_ch
 /// them.
 fn check_cartilage_in_chest_wall(vol: &Volume, seg: &Segmentation, min_ml: f64) {
     let g = &vol.geometry;
-    let g = &vol.geometry;
     let [ni, nj, nk] = g.dims;
     let r = [15.0 / g.spacing[0], 15.0 / g.spacing[1], 15.0 / g.spacing[2]].map(|x| x.ceil() as isize);
     let near_rib_or_sternum = |i: usize, j: usize, k: usize| -> bool {
@@ -615,7 +614,7 @@ fn check_cartilage_in_chest_wall(vol: &Volume, seg: &Segmentation, min_ml: f64) 
     assert!(g.axes[1][1] > 0.0);
     let (mut total, mut judged, mut bad) = (0usize, 0usize, Vec::new());
     for k in 0..nk {
-        let hull = lung_hull(&seg, k);
+        let hull = lung_hull(seg, k);
         for ((j, i), &v) in seg.labels.index_axis(ndarray::Axis(0), k).indexed_iter() {
             if v != labels::COSTAL_CARTILAGE {
                 continue;

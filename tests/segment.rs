@@ -250,16 +250,24 @@ fn check_rib_voxels_beside_their_centreline(vol: &Volume, seg: &Segmentation, kn
 fn segment_chest_series_ribs_numbered_from_rib_1() {
     let Some(vol) = load("chest-midrc-419639-000082") else { return };
     let seg = run(&vol, &SegmentConfig::default());
-    // The series runs from the neck to the 11th/12th ribs.
-    let n = check_rib_cage(&vol, &seg, 11);
+    // The series runs from the neck to the 12th ribs, which are short: their lateral parts are small pieces beside
+    // the spine zone (about 0.6 ml left, 0.9 ml right), taken as rib 12 by `ribs::accept_rib12`.
+    let n = check_rib_cage(&vol, &seg, 12);
     // Left rib 5's label covered part of the left scapula's blade and inferior angle (636 voxels, 2.04%; z -187 to
     // -94 mm) and right rib 6's a piece at the right scapula's inferior angle (384 voxels, 1.23%), until the scapula
     // got back what lies beside a rib's path (measured after: 0 voxels on every rib).
     check_rib_voxels_beside_their_centreline(&vol, &seg, &[]);
-    assert!(n.iter().all(|&x| x <= 12));
+    assert_eq!(n, [12, 12]);
+    for r in seg.report.ribs.iter().filter(|r| r.number == Some(12)) {
+        assert!(r.reason.contains("short piece") && r.reason.contains("partner"), "reason: {}", r.reason);
+        assert!((r.confidence - segment::ribs::RIB12_SHORT_CONFIDENCE).abs() < 1e-9, "{}", r.confidence);
+        assert!(r.label == labels::rib(r.side, 12));
+    }
+    assert!(!seg.report.warnings.iter().any(|w| w.contains("rib 12")), "{:?}", seg.report.warnings);
     // The vertebral cross-check agrees on this series: rib k+1 one vertebra below rib k, left and right alike
-    // (ribs 1, cut by the top of the field, and right rib 2, above the first foramen found, not checked).
-    check_vertebral_levels(&seg, 19, true);
+    // (ribs 1, cut by the top of the field, and right rib 2, above the first foramen found, not checked; the 12th
+    // ribs' heads followed from the short pieces into the spine label).
+    check_vertebral_levels(&seg, 21, true);
     for r in seg.report.ribs.iter().filter(|r| r.number == Some(1)) {
         assert!(r.reason.contains("rib 1"), "reason: {}", r.reason);
         assert!(r.confidence >= 0.7);

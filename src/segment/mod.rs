@@ -2,7 +2,8 @@
 //!
 //! The stage runs classical image processing only (see the submodules): [`tissue`] (body, lungs, bone masks),
 //! [`spine`] (the vertebral column traced per slice), [`ribs`] (rib objects split from the spine, sternum, scapulae
-//! and clavicles, and numbered by their level along the spine with explicit anchors), [`levels`] (intervertebral foramina or discs
+//! and clavicles, and numbered by their level along the spine with explicit anchors; a 12th rib too short to look like
+//! a rib is taken only on the evidence of [`ribs::accept_rib12`]), [`levels`] (intervertebral foramina or discs
 //! along the spine, for an independent cross-check of the rib numbers that warns and lowers the confidence but never
 //! renumbers), [`ics`] (intercostal mid-curves, continued between the costal cartilages, and chest-wall regions) and [`qc`] (the quick-look picture). It does no file I/O: the pipeline runner writes
 //! `labels.nii.gz`, `ribs.json` and `qc.png` from the returned [`Segmentation`].
@@ -263,6 +264,18 @@ pub fn run(
                 o.bbox_lps
             );
         }
+        for o in info
+            .iter()
+            .filter(|o| o.kind != Kind::Rib && o.count as f64 * vox > 300.0 && o.count as f64 * vox <= 2000.0)
+        {
+            let span =
+                o.centreline.first().map(|a| a.0).unwrap_or(0.0) - o.centreline.last().map(|a| a.0).unwrap_or(0.0);
+            eprintln!(
+                "small {} {:?} {:?} ml {:.2} dx {:.0} mindx {:.0} dp {:.0} arc {:.0} span {:.0} area {:.0} medz {:.0} seeded {} bbox {:.0?} cl {:.0?}",
+                o.id, o.kind, o.side, o.count as f64 * vox / 1000.0, o.mean_dx, o.min_abs_dx, o.mean_dp, o.arc_mm, span,
+                o.count as f64 * vox / o.arc_mm.max(1.0), o.medial_z, o.seeded, o.bbox_lps, o.centreline
+            );
+        }
     }
     tick("ribs::rib_slope");
     progress.inc(1);
@@ -282,6 +295,31 @@ pub fn run(
     let mut side_levels: Vec<(Side, Vec<(u8, f64)>, f64)> = Vec::new();
     let all_cands: Vec<Vec<ribs::Cand>> =
         Side::BOTH.iter().map(|&s| ribs::candidates(&info, s, slope, rp.zone_half_width + 12.0)).collect();
+    // Short pieces that may be a side's lowest rib, cut from their neck and head at the spine zone's edge (see
+    // [`ribs::short_rib_shape`]), less than 100 mm below the side's lowest rib candidate: (object index, level).
+    let short_pieces: Vec<Vec<(usize, f64)>> = Side::BOTH
+        .iter()
+        .zip(&all_cands)
+        .map(|(&s, c)| {
+            let lowest = c.last().map_or(f64::INFINITY, |c| c.level);
+            info.iter()
+                .enumerate()
+                .filter(|(_, o)| o.side == s && matches!(o.kind, Kind::Spine | Kind::Other))
+                .map(|(m, o)| (m, ribs::level_of(o, slope, false)))
+                .filter(|&(m, l)| {
+                    let o = &info[m];
+                    let near = l < lowest - 5.0 && l > lowest - 100.0;
+                    let shape =
+                        if near { ribs::short_rib_shape(o, rp.zone_half_width, vox) } else { Err(String::new()) };
+                    if dbg && near && o.count as f64 * vox >= 300.0 {
+                        eprintln!("short piece? obj {} {:?} level {l:.0}: {shape:?}", o.id, o.side);
+                    }
+                    shape.is_ok()
+                })
+                .collect()
+        })
+        .collect();
+    let mut rib12_pieces: Vec<usize> = Vec::new();
     for (si, side) in Side::BOTH.into_iter().enumerate() {
         let cands = all_cands[si].clone();
         let other: Vec<f64> = all_cands[1 - si].iter().map(|c| c.level).collect();
@@ -346,6 +384,15 @@ pub fn run(
             ));
             (Anchor::Unverified, 12 - last)
         };
+        let rib1_proof = if by_space {
+            format!("the highest rib, head at the spine, {:.0} mm of field above it with no rib", fov_top - top.z_top)
+        } else {
+            format!(
+                "the highest rib reaching the spine; its anterior end meets the manubrium {:.0} mm below the jugular \
+                 notch",
+                objs.sternum_top.unwrap_or(0.0) - top.z_anterior
+            )
+        };
         let mut lv = Vec::new();
         for (c, &o) in cands.iter().zip(&ord) {
             let num = first_number + o;
@@ -353,21 +400,7 @@ pub fn run(
                 Anchor::Rib1 => (
                     num,
                     if by_space { 0.9 } else { 0.8 },
-                    if by_space {
-                        format!(
-                            "level {} counted down from rib 1 (the highest rib, head at the spine, {:.0} mm of field \
-                             above it with no rib)",
-                            o + 1,
-                            fov_top - top.z_top
-                        )
-                    } else {
-                        format!(
-                            "level {} counted down from rib 1 (the highest rib reaching the spine; its anterior end \
-                             meets the manubrium {:.0} mm below the jugular notch)",
-                            o + 1,
-                            objs.sternum_top.unwrap_or(0.0) - top.z_anterior
-                        )
-                    },
+                    format!("level {} counted down from rib 1 ({rib1_proof})", o + 1),
                 ),
                 Anchor::Rib12 => (
                     num,
@@ -403,7 +436,98 @@ pub fn run(
                 numbered.push((m, side, nb, conf, reason.clone()));
             }
         }
+        // Below rib 11 of a side counted from rib 1: a short piece may be rib 12 (see [`ribs::accept_rib12`]).
+        if anchor == Anchor::Rib1 && first_number + last == 11 && cands.len() >= 4 {
+            // The local spacing: the median of the last three gaps, each divided by the ribs it spans.
+            let mut g: Vec<f64> = cands
+                .windows(2)
+                .zip(ord.windows(2))
+                .map(|(c, o)| (c[0].level - c[1].level) / (o[1] - o[0]).max(1) as f64)
+                .collect();
+            g.drain(..g.len().saturating_sub(3));
+            g.sort_by(|a, b| a.total_cmp(b));
+            let spacing = g[g.len() / 2];
+            let mut accepted: Vec<(usize, f64, String)> = Vec::new();
+            let mut rejected: Vec<(usize, String)> = Vec::new();
+            for &(m, level) in &short_pieces[si] {
+                let o = &info[m];
+                let partner_level = short_pieces[1 - si]
+                    .iter()
+                    .map(|p| p.1)
+                    .chain(all_cands[1 - si].iter().skip(11).map(|c| c.level))
+                    .min_by(|a, b| (a - level).abs().total_cmp(&(b - level).abs()));
+                let e = ribs::Rib12Evidence {
+                    level,
+                    rib11_level: bot.level,
+                    spacing,
+                    partner_level,
+                    joined: ribs::joined_to_vertebra_in_plane(&objs, o, &cls, &f, &sp, rp.zone_half_width),
+                    above_fov_bottom: o.bbox_lps[0][2] - fov_bottom,
+                };
+                let r = ribs::accept_rib12(&e);
+                if dbg {
+                    eprintln!("{} rib 12? obj {} {e:?}: {r:?}", side.name(), o.id);
+                }
+                match r {
+                    Ok(why) => accepted.push((m, level, why)),
+                    Err(why) => {
+                        let below = (bot.level - level) / spacing;
+                        if (0.4..=2.0).contains(&below) {
+                            rejected.push((m, why));
+                        }
+                    }
+                }
+            }
+            let name = |m: usize| {
+                let o = &info[m];
+                format!(
+                    "{:.1} ml at z {:.0} to {:.0} mm",
+                    o.count as f64 * vox / 1000.0,
+                    o.bbox_lps[0][2],
+                    o.bbox_lps[1][2]
+                )
+            };
+            if accepted.len() == 1 {
+                let (m, level, why) = accepted.pop().unwrap();
+                let o = &info[m];
+                // The head as for every rib (followed from the medial end into the spine label), when it was found
+                // there; `head_z` falls back to the medial end's height otherwise, which is not the head.
+                let followed = o.head_z.is_finite() && o.head_z != o.medial_z;
+                let reason = format!(
+                    "level 12 counted down from rib 1 ({rib1_proof}): {why}{}",
+                    if followed {
+                        format!("; head followed from its medial end into the spine label, at z {:.0} mm", o.head_z)
+                    } else {
+                        "; its head was not found in the spine label".to_string()
+                    }
+                );
+                lv.push((12, level));
+                if followed {
+                    heads.push((side, 12, o.head_z));
+                }
+                numbered.push((m, side, Some(12), ribs::RIB12_SHORT_CONFIDENCE, reason));
+                rib12_pieces.push(m);
+            } else if accepted.len() > 1 {
+                warnings.push(format!(
+                    "{} side: {} short pieces below rib 11 could each be rib 12 ({}): rib 12 left unnumbered",
+                    side.name(),
+                    accepted.len(),
+                    accepted.iter().map(|a| name(a.0)).collect::<Vec<_>>().join("; ")
+                ));
+            } else {
+                for (m, why) in rejected {
+                    warnings.push(format!(
+                        "{} side: a short rib-like piece below rib 11 ({}) was not taken as rib 12: {why}",
+                        side.name(),
+                        name(m)
+                    ));
+                }
+            }
+        }
         side_levels.push((side, lv, gap));
+    }
+    for &m in &rib12_pieces {
+        info[m].kind = Kind::Rib;
     }
     // Left/right agreement: rib k on both sides at the same level.
     let mut lr_bad = false;

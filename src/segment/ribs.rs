@@ -7,10 +7,27 @@
 //! costochondral junction ([`costochondral_junction`]: where calcified cartilage starts); what lies beyond is
 //! costal cartilage.
 //!
-//! Numbering (see [`number_side`]): ribs are sorted by a level key (the height the rib would have at the spine,
-//! `z + s * theta`, with the rib slope `s` measured on the scan), gaps larger than 1.6 rib spacings count as missing
-//! ribs, and the count is anchored at rib 1 when the field of view shows the space above it, else at rib 12 when the
-//! field shows the space below it; otherwise the numbers are marked unverified.
+//! Numbering (see [`candidates`], [`ordinals`] and `segment::run`): ribs are sorted by a level key (the height of
+//! the head, or the height the rib would have at the spine, `z + s * theta`, with the rib slope `s` measured on the
+//! scan), a gap larger than 1.75 local rib spacings counts as missing ribs when the other side has a rib in it, and
+//! the count is anchored at rib 1 when the field of view shows the space above it (or the highest rib meets the
+//! manubrium), else at rib 12 when the field shows the space below it; otherwise the numbers are marked unverified.
+//!
+//! Short 12th ribs. A 12th rib can be too short for [`rib_like`]: on the chest series (elderly patient) both are
+//! 4-5 cm stubs with free, rounded ends 16-25 mm above the bottom of the field, and the spine zone takes their
+//! necks and heads, which leaves 0.6 and 0.9 ml pieces, 13 and 25 mm of arc, outside it. Loosening [`rib_like`]
+//! would take in the lumbar transverse processes, so such a piece is rib 12 only by the evidence of
+//! [`short_rib_shape`] (thin, starting at the zone's edge behind the vertebral front, running laterally and downwards
+//! like the ribs above; a transverse process is horizontal), [`joined_to_vertebra_in_plane`] (its medial end is not
+//! one piece with the vertebra in the axial plane, as a transverse process is) and [`accept_rib12`] (0.6-1.5 rib
+//! spacings below rib 11 of a side counted from rib 1, with a partner on the other side within half a spacing). It
+//! gets the lower confidence [`RIB12_SHORT_CONFIDENCE`] and a reason saying whether the field truncates it or it ends
+//! inside the field; two such pieces on a side, or a piece at that level failing a test, leave rib 12 unnumbered
+//! with a warning naming the piece. Its head is followed into the spine label like every rib's ([`head_height`]),
+//! for the vertebral cross-check; the neck and head stay labelled spine. Such a stub bounds no intercostal space
+//! (the ICS mid-curve pairs the two ribs at equal angles from their posterior angles forward, and the stub, whose
+//! most posterior point is its lateral end, pairs with rib 11 at one angle at most), so ICS 11 is left out on the
+//! chest series.
 //!
 //! Deliberately not done: per-vertebra labels, rib-fracture handling, cervical/lumbar rib variants (a warning only).
 
@@ -782,6 +799,163 @@ pub fn rib_like(o: &ObjInfo, vox_mm3: f64) -> bool {
     o.arc_mm >= 30.0 && span >= 12.0 && area <= 320.0
 }
 
+/// Shape test for a short piece of a lowest rib (see [`accept_rib12`]): the lateral part of a rib whose neck and head
+/// lie in the spine zone, where they went to the spine. `Ok` when the piece is 0.3-8 ml of bone, has at least three
+/// centreline points, is thin (cross-section <= 320 mm^2, as [`rib_like`]), starts at the zone's edge
+/// (`min_abs_dx` within 3 mm of `zone_half_width`: it was cut there, so it goes on towards the vertebra), lies behind
+/// the chest axis (vertebral end at <= 40 deg, mean 20 mm or more behind the vertebral front), runs at least 8 mm
+/// laterally from its medial end and descends while doing so, by at least 4 mm and 0.3 mm per mm of lateral run (a
+/// rib leaves its vertebra downwards; a transverse process is horizontal). `Err` says which test failed.
+pub fn short_rib_shape(o: &ObjInfo, zone_half_width: f64, vox_mm3: f64) -> Result<(), String> {
+    let ml = o.count as f64 * vox_mm3 / 1000.0;
+    if !(0.3..=8.0).contains(&ml) {
+        return Err(format!("{ml:.2} ml (0.3-8 ml wanted)"));
+    }
+    if o.centreline.len() < 3 {
+        return Err(format!("{} centreline points (3 wanted)", o.centreline.len()));
+    }
+    let area = o.count as f64 * vox_mm3 / o.arc_mm.max(1.0);
+    if area > 320.0 {
+        return Err(format!("cross-section {area:.0} mm^2 (<= 320 wanted)"));
+    }
+    if (o.min_abs_dx - zone_half_width).abs() > 3.0 {
+        return Err(format!("medial end {:.0} mm from the midline, not at the spine zone's edge", o.min_abs_dx));
+    }
+    let (lat, med) = (o.centreline.first().unwrap(), o.centreline.last().unwrap());
+    if med.0 > 40.0 || o.mean_dp < 20.0 {
+        return Err(format!(
+            "not posterior (vertebral end at {:.0} deg, {:.0} mm behind the vertebral front)",
+            med.0, o.mean_dp
+        ));
+    }
+    let run = (lat.1[0] - med.1[0]) * o.side.sign();
+    let drop = med.1[2] - lat.1[2];
+    if run < 8.0 {
+        return Err(format!("runs {run:.0} mm laterally (8 wanted)"));
+    }
+    if drop < 4.0 || drop < 0.3 * run {
+        return Err(format!(
+            "descends {drop:.0} mm over {run:.0} mm laterally (a rib descends as it leaves the spine)"
+        ));
+    }
+    Ok(())
+}
+
+/// In how many of the slices that hold the medial end of object `o` (its voxels within 1.5 mm of the zone's edge) that
+/// end is joined, inside the slice, through bone of the spine zone to the vertebra (bone less than 15 mm from the
+/// midline): a transverse process is one piece with its vertebra in the axial plane, a rib's neck is not (it meets
+/// its vertebra only at the costovertebral and costotransverse joints, above and behind). Returns (joined slices,
+/// slices with a medial end).
+pub fn joined_to_vertebra_in_plane(
+    objs: &Objects,
+    o: &ObjInfo,
+    cls: &[u8],
+    f: &Frame,
+    sp: &SpineTrace,
+    zone_half_width: f64,
+) -> (usize, usize) {
+    let d = f.d;
+    let n = d.slice_len();
+    let [lo, hi] = o.bbox_idx;
+    let (mut joined, mut slices) = (0, 0);
+    for k in lo[2]..=hi[2] {
+        let mut seen = vec![false; n];
+        let mut stack: Vec<(usize, usize)> = Vec::new();
+        for j in lo[1]..=hi[1] {
+            for i in lo[0]..=hi[0] {
+                let q = k * n + j * d.ni + i;
+                if objs.obj[q] == o.id && f.dx(sp, i, k).abs() <= zone_half_width + 1.5 {
+                    seen[j * d.ni + i] = true;
+                    stack.push((i, j));
+                }
+            }
+        }
+        if stack.is_empty() {
+            continue;
+        }
+        slices += 1;
+        let mut hit = false;
+        while let Some((i, j)) = stack.pop() {
+            if f.dx(sp, i, k).abs() < 15.0 {
+                hit = true;
+                break;
+            }
+            for (a, b) in [(-1isize, -1isize), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)] {
+                let (x, y) = (i as isize + a, j as isize + b);
+                if x < 0 || y < 0 || x >= d.ni as isize || y >= d.nj as isize {
+                    continue;
+                }
+                let (x, y) = (x as usize, y as usize);
+                let c = cls[k * n + y * d.ni + x];
+                if !seen[y * d.ni + x] && c & BONE != 0 && c & ZONE != 0 {
+                    seen[y * d.ni + x] = true;
+                    stack.push((x, y));
+                }
+            }
+        }
+        joined += hit as usize;
+    }
+    (joined, slices)
+}
+
+/// What is known about a short piece below a side's rib 11 (see [`accept_rib12`]); levels are level keys, mm.
+#[derive(Debug, Clone)]
+pub struct Rib12Evidence {
+    /// The piece's level: its medial end brought to 20 deg along the rib slope ([`level_of`] without the head).
+    pub level: f64,
+    /// The level of rib 11 on the same side.
+    pub rib11_level: f64,
+    /// The side's local rib spacing (median of its last three gaps), mm.
+    pub spacing: f64,
+    /// The nearest level, on the other side, of a piece that passes [`short_rib_shape`] or of a rib candidate.
+    pub partner_level: Option<f64>,
+    /// (joined, slices) from [`joined_to_vertebra_in_plane`].
+    pub joined: (usize, usize),
+    /// Height of the piece's lowest voxel above the bottom of the field, mm.
+    pub above_fov_bottom: f64,
+}
+
+/// Confidence given to a rib 12 accepted by [`accept_rib12`] (a rib counted from rib 1 gets 0.8-0.9).
+pub const RIB12_SHORT_CONFIDENCE: f64 = 0.6;
+
+/// Whether a short piece that passed [`short_rib_shape`] below rib 11 (the side counted from rib 1) is rib 12: its
+/// level lies 0.6-1.5 local rib spacings below rib 11's, the other side has a partner within half a spacing of it,
+/// and its medial end is not one piece with the vertebra in the axial plane (joined in at most a third of its
+/// slices). Its shortness is explained either by the field (its lowest voxel within 5 mm of the bottom: truncated)
+/// or by the anatomy (a free end inside the field: a short floating rib). `Ok` holds the reason for the report,
+/// `Err` why it was not accepted.
+pub fn accept_rib12(e: &Rib12Evidence) -> Result<String, String> {
+    let below = (e.rib11_level - e.level) / e.spacing.max(1.0);
+    if !(0.6..=1.5).contains(&below) {
+        return Err(format!("{below:.2} rib spacings below rib 11 (0.6-1.5 wanted)"));
+    }
+    let partner = match e.partner_level {
+        Some(p) if (p - e.level).abs() <= 0.5 * e.spacing => p,
+        Some(p) => return Err(format!("no partner on the other side (nearest {:.0} mm away)", (p - e.level).abs())),
+        None => return Err("no partner on the other side".into()),
+    };
+    let (joined, slices) = e.joined;
+    if slices == 0 || 3 * joined > slices {
+        return Err(format!(
+            "its medial end is one piece with the vertebra in {joined} of {slices} slices (a transverse process?)"
+        ));
+    }
+    let end = if e.above_fov_bottom <= 5.0 {
+        format!("truncated by the bottom of the field ({:.0} mm above it)", e.above_fov_bottom)
+    } else {
+        format!("short, its free end inside the field ({:.0} mm above the bottom)", e.above_fov_bottom)
+    };
+    Ok(format!(
+        "the lowest rib is a short piece ({end}) whose neck and head lie in the \
+         spine zone, taken as rib 12 because it leaves the spine downwards and laterally like the ribs above, lies \
+         {below:.2} rib spacings ({:.0} mm) below rib 11, has a partner on the other side {:.0} mm from its level, \
+         and is separate from the vertebra in {} of {slices} slices of its medial end (not a transverse process)",
+        e.rib11_level - e.level,
+        (partner - e.level).abs(),
+        slices - joined
+    ))
+}
+
 /// A rib candidate on one side for numbering.
 #[derive(Debug, Clone)]
 pub struct Cand {
@@ -1132,5 +1306,148 @@ mod tests {
         assert_eq!(level_of(&o, 0.5, true), -12.0);
         // Extrapolated from the vertebral end (theta 30 -> 20 with 0.5 mm/deg): -20 + 0.5 * 10.
         assert!((level_of(&o, 0.5, false) - (-15.0)).abs() < 1e-9);
+    }
+
+    /// The chest series' right 12th rib piece (0.9 ml, 1 mm^3 voxels here): medial end at the zone's edge (38 mm),
+    /// 56 mm behind the vertebral front, running 19 mm laterally while it descends 15 mm.
+    fn rib12_piece() -> ObjInfo {
+        ObjInfo {
+            id: 23,
+            count: 900,
+            mean_dx: -50.0,
+            mean_dp: 56.0,
+            min_abs_dx: 38.2,
+            bbox_lps: [[-78.0, 56.0, -333.0], [-53.0, 70.0, -308.0]],
+            bbox_idx: [[0; 3]; 2],
+            centroid_z: -320.0,
+            medial_z: -313.0,
+            head_z: -305.0,
+            centreline: vec![
+                (37.5, [-74.0, 67.0, -328.0]),
+                (34.5, [-67.0, 64.0, -322.0]),
+                (31.5, [-60.0, 62.0, -315.0]),
+                (28.5, [-55.0, 61.0, -313.0]),
+            ],
+            profile: vec![[100.0, 400.0, 0.0]; 4],
+            arc_mm: 25.0,
+            kind: Kind::Spine,
+            side: Side::Right,
+            seeded: true,
+        }
+    }
+
+    #[test]
+    fn a_short_rib_piece_leaves_the_zone_edge_downwards_and_a_transverse_process_does_not() {
+        let o = rib12_piece();
+        assert_eq!(short_rib_shape(&o, 38.0, 1.0), Ok(()));
+        // Horizontal (a transverse process' tip cut at the zone's edge): no descent.
+        let mut tp = rib12_piece();
+        for p in tp.centreline.iter_mut() {
+            p.1[2] = -313.0;
+        }
+        assert!(short_rib_shape(&tp, 38.0, 1.0).unwrap_err().contains("descends"));
+        // Rising laterally.
+        let mut up = rib12_piece();
+        for p in up.centreline.iter_mut() {
+            p.1[2] = -313.0 - 0.5 * (-313.0 - p.1[2]);
+        }
+        up.centreline[0].1[2] = -300.0;
+        assert!(short_rib_shape(&up, 38.0, 1.0).is_err());
+        // Barely lateral: runs 5 mm.
+        let mut stub = rib12_piece();
+        stub.centreline[0].1[0] = -60.0;
+        assert!(short_rib_shape(&stub, 38.0, 1.0).unwrap_err().contains("laterally"));
+        // Not at the zone's edge (a free fragment farther out), in front of the spine, too big or too small.
+        let mut far = rib12_piece();
+        far.min_abs_dx = 55.0;
+        assert!(short_rib_shape(&far, 38.0, 1.0).unwrap_err().contains("zone"));
+        let mut front = rib12_piece();
+        front.mean_dp = -10.0;
+        assert!(short_rib_shape(&front, 38.0, 1.0).unwrap_err().contains("posterior"));
+        assert!(short_rib_shape(&o, 38.0, 10.0).unwrap_err().contains("ml"));
+        assert!(short_rib_shape(&o, 38.0, 0.2).unwrap_err().contains("ml"));
+        // Thick for its length (a vertebral fragment).
+        let mut blob = rib12_piece();
+        blob.arc_mm = 2.5;
+        assert!(short_rib_shape(&blob, 38.0, 1.0).unwrap_err().contains("cross-section"));
+    }
+
+    #[test]
+    fn rib_12_needs_the_level_a_partner_and_a_medial_end_apart_from_the_vertebra() {
+        let good = Rib12Evidence {
+            level: -309.0,
+            rib11_level: -283.0,
+            spacing: 30.0,
+            partner_level: Some(-309.1),
+            joined: (0, 7),
+            above_fov_bottom: 16.0,
+        };
+        let why = accept_rib12(&good).expect("accepted");
+        assert!(why.contains("free end inside the field (16 mm above the bottom)"), "{why}");
+        assert!(why.contains("0.87 rib spacings (26 mm) below rib 11") && why.contains("7 of 7 slices"), "{why}");
+        let cut = Rib12Evidence { above_fov_bottom: 2.0, ..good.clone() };
+        assert!(accept_rib12(&cut).unwrap().contains("truncated by the bottom of the field"));
+        // One joined slice in seven is a neck touching its transverse process; three in seven is not a rib.
+        assert!(accept_rib12(&Rib12Evidence { joined: (1, 7), ..good.clone() }).is_ok());
+        let tp = accept_rib12(&Rib12Evidence { joined: (3, 7), ..good.clone() }).unwrap_err();
+        assert!(tp.contains("transverse process"), "{tp}");
+        assert!(accept_rib12(&Rib12Evidence { joined: (0, 0), ..good.clone() }).is_err());
+        // No partner, or one at another level.
+        assert!(accept_rib12(&Rib12Evidence { partner_level: None, ..good.clone() }).unwrap_err().contains("partner"));
+        let off = accept_rib12(&Rib12Evidence { partner_level: Some(-330.0), ..good.clone() }).unwrap_err();
+        assert!(off.contains("21 mm away"), "{off}");
+        // Too close under rib 11 (a piece of it), or two spacings down (rib 12 missed: an L1 transverse process).
+        assert!(accept_rib12(&Rib12Evidence { level: -292.0, partner_level: Some(-292.0), ..good.clone() }).is_err());
+        let low = accept_rib12(&Rib12Evidence { level: -343.0, partner_level: Some(-343.0), ..good.clone() });
+        assert!(low.unwrap_err().contains("2.00 rib spacings below rib 11"));
+    }
+
+    #[test]
+    fn a_medial_end_is_joined_to_its_vertebra_in_plane_only_through_bone_of_the_zone() {
+        // 1 mm voxels, midline at i = 40, vertebral front at j = 10; zone half width 20 mm.
+        let d = Dims { ni: 80, nj: 40, nk: 6 };
+        let geom = crate::volume::Geometry {
+            dims: [80, 40, 6],
+            spacing: [1.0; 3],
+            origin: [0.0; 3],
+            axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        };
+        let f = Frame { d, di: 1.0, dj: 1.0, dk: 1.0, sx: 1.0, sy: 1.0, geom };
+        let sp = SpineTrace { xs: vec![40.0; 6], ya: vec![10.0; 6], found: vec![true; 6] };
+        let mut cls = vec![0u8; d.len()];
+        let mut obj = vec![0u16; d.len()];
+        for k in 0..6 {
+            for j in 10..30 {
+                for i in 20..=60 {
+                    cls[d.idx(i, j, k)] |= ZONE;
+                }
+                for i in 31..=49 {
+                    cls[d.idx(i, j, k)] |= BONE;
+                }
+            }
+            // The piece outside the zone, 21-30 mm left of the midline, row 15.
+            for i in 61..=70 {
+                cls[d.idx(i, 15, k)] |= BONE;
+                obj[d.idx(i, 15, k)] = 5;
+            }
+            // Its neck inside the zone, 16-20 mm out, joined to the vertebra (edge at 9 mm) in slices 0-1 only.
+            let from = if k < 2 { 50 } else { 56 };
+            for i in from..=60 {
+                cls[d.idx(i, 15, k)] |= BONE;
+            }
+        }
+        let objs = Objects { obj, n: 5, sternum: None, clavicles: vec![], scapulae: vec![], sternum_top: None };
+        let mut o = rib12_piece();
+        o.id = 5;
+        o.bbox_idx = [[61, 15, 0], [70, 15, 5]];
+        assert_eq!(joined_to_vertebra_in_plane(&objs, &o, &cls, &f, &sp, 20.0), (2, 6));
+        // The same bone outside the spine zone does not join it (the flood stays in the zone).
+        let mut c2 = cls.clone();
+        for k in 0..2 {
+            for i in 50..=55 {
+                c2[d.idx(i, 15, k)] &= !ZONE;
+            }
+        }
+        assert_eq!(joined_to_vertebra_in_plane(&objs, &o, &c2, &f, &sp, 20.0), (0, 6));
     }
 }

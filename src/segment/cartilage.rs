@@ -16,7 +16,7 @@
 //! the cartilage from a contrast-enhanced internal mammary artery that touches it (that is left to the size cap).
 
 use std::cmp::Reverse;
-use std::collections::BinaryHeap;
+use std::collections::{BinaryHeap, HashMap};
 
 use rayon::prelude::*;
 
@@ -105,8 +105,9 @@ pub fn grow(hu: &[i16], lab: &mut [u8], f: &Frame, sp: &SpineTrace, axis: &Axis,
         z: f64,
     }
     let mut src: Vec<Src> = Vec::new();
-    let mut owner: Vec<u8> = vec![0; d.len()]; // 1 + index into `ends`
-    let mut dist: Vec<f32> = vec![f32::INFINITY; d.len()];
+    // Per reached voxel: (path length in mm, 1 + index into `ends`). Sparse: the growth reaches a few hundred
+    // thousand voxels of a volume of tens of millions (dense arrays would add 5 bytes per voxel to the stage's peak).
+    let mut reached: HashMap<u32, (f32, u8)> = HashMap::new();
     let mut heap: BinaryHeap<(Reverse<u32>, u32)> = BinaryHeap::new();
     let step = [f.di, f.dj, f.dk.abs()];
     for (e_i, e) in ends.iter().enumerate() {
@@ -127,9 +128,8 @@ pub fn grow(hu: &[i16], lab: &mut [u8], f: &Frame, sp: &SpineTrace, axis: &Axis,
                         continue;
                     }
                     let p = f.lps(i as f64, j as f64, k as f64);
-                    if crate::volume::norm(ribs::sub(p, e.end)) <= 8.0 && owner[q] == 0 {
-                        owner[q] = (e_i + 1) as u8;
-                        dist[q] = 0.0;
+                    if crate::volume::norm(ribs::sub(p, e.end)) <= 8.0 && !reached.contains_key(&(q as u32)) {
+                        reached.insert(q as u32, (0.0, (e_i + 1) as u8));
                         heap.push((Reverse(0), q as u32));
                     }
                 }
@@ -141,16 +141,16 @@ pub fn grow(hu: &[i16], lab: &mut [u8], f: &Frame, sp: &SpineTrace, axis: &Axis,
     let mut new_count = vec![0usize; ends.len()];
     let mut leaked = vec![false; ends.len()];
     while let Some((Reverse(dq), q)) = heap.pop() {
-        let q = q as usize;
         let dqf = dq as f32 / 100.0;
-        if dqf > dist[q] {
+        let (dcur, own) = reached[&q];
+        if dqf > dcur {
             continue;
         }
-        let o = owner[q] as usize - 1;
+        let o = own as usize - 1;
         if leaked[o] {
             continue;
         }
-        let (i, j, k) = d.ijk(q);
+        let (i, j, k) = d.ijk(q as usize);
         let nb = [
             (i.wrapping_sub(1), j, k, 0),
             (i + 1, j, k, 0),
@@ -165,7 +165,8 @@ pub fn grow(hu: &[i16], lab: &mut [u8], f: &Frame, sp: &SpineTrace, axis: &Axis,
             }
             let r = d.idx(a, b, c);
             let nd = dqf + step[ax] as f32;
-            if nd >= dist[r] || nd as f64 > MAX_PATH_MM {
+            let prev = reached.get(&(r as u32)).copied();
+            if prev.is_some_and(|p| nd >= p.0) || nd as f64 > MAX_PATH_MM {
                 continue;
             }
             let l = lab[r];
@@ -187,19 +188,24 @@ pub fn grow(hu: &[i16], lab: &mut [u8], f: &Frame, sp: &SpineTrace, axis: &Axis,
             if crate::hull::inside_hull(&hulls[c], [a as f64, b as f64]) {
                 continue;
             }
-            if owner[r] == 0 && soft {
-                new_count[o] += 1;
-                if new_count[o] > cap {
-                    leaked[o] = true;
+            if soft {
+                match prev {
+                    None => {
+                        new_count[o] += 1;
+                        if new_count[o] > cap {
+                            leaked[o] = true;
+                        }
+                    }
+                    // Taken over from a farther rib.
+                    Some((_, p)) if p as usize - 1 != o => {
+                        let p = p as usize - 1;
+                        new_count[p] = new_count[p].saturating_sub(1);
+                        new_count[o] += 1;
+                    }
+                    _ => {}
                 }
-            } else if owner[r] != 0 && owner[r] as usize - 1 != o && soft {
-                // Taken over from a farther rib.
-                let p = owner[r] as usize - 1;
-                new_count[p] = new_count[p].saturating_sub(1);
-                new_count[o] += 1;
             }
-            owner[r] = (o + 1) as u8;
-            dist[r] = nd;
+            reached.insert(r as u32, (nd, (o + 1) as u8));
             heap.push((Reverse((nd * 100.0) as u32), r as u32));
         }
     }
@@ -207,11 +213,11 @@ pub fn grow(hu: &[i16], lab: &mut [u8], f: &Frame, sp: &SpineTrace, axis: &Axis,
     let nb = 60;
     let mut bins = vec![vec![(0usize, [0.0f64; 3]); nb + 1]; ends.len()];
     let mut kept = vec![0usize; ends.len()];
-    for q in 0..d.len() {
-        if owner[q] == 0 || dist[q] == 0.0 {
-            continue;
-        }
-        let o = owner[q] as usize - 1;
+    let mut order: Vec<(u32, u8)> = reached.iter().filter(|(_, v)| v.0 > 0.0).map(|(&q, v)| (q, v.1)).collect();
+    order.sort_unstable();
+    for (q, own) in order {
+        let q = q as usize;
+        let o = own as usize - 1;
         if leaked[o] {
             continue;
         }

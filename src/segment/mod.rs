@@ -223,9 +223,7 @@ pub fn run(
     let mut objs = ribs::find_objects(&cls, &f, &sp, &rp);
     tick("ribs::find_objects");
     progress.inc(1);
-    let n_seeds = objs.obj.iter().filter(|&&o| o != SPINE_ID).copied().max().unwrap_or(0) as usize;
-    let _ = n_seeds;
-    let mut info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, objs.n);
+    let mut info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis);
     let vox = g.voxel_volume_mm3();
     classify(&mut info, &objs, vox);
     // Scapulae lie beside the upper ribs: nothing a hand's breadth below the lowest rib's top is a scapula (the iliac
@@ -262,7 +260,7 @@ pub fn run(
         }
         if moved > 0 {
             let kinds: std::collections::BTreeMap<u16, Kind> = info.iter().map(|o| (o.id, o.kind)).collect();
-            info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, objs.n);
+            info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis);
             for o in info.iter_mut() {
                 o.kind = kinds.get(&o.id).copied().unwrap_or(Kind::Other);
             }
@@ -289,9 +287,9 @@ pub fn run(
             let span =
                 o.centreline.first().map(|a| a.0).unwrap_or(0.0) - o.centreline.last().map(|a| a.0).unwrap_or(0.0);
             eprintln!(
-                "small {} {:?} {:?} ml {:.2} dx {:.0} mindx {:.0} dp {:.0} arc {:.0} span {:.0} area {:.0} medz {:.0} seeded {} bbox {:.0?} cl {:.0?}",
+                "small {} {:?} {:?} ml {:.2} dx {:.0} mindx {:.0} dp {:.0} arc {:.0} span {:.0} area {:.0} medz {:.0} bbox {:.0?} cl {:.0?}",
                 o.id, o.kind, o.side, o.count as f64 * vox / 1000.0, o.mean_dx, o.min_abs_dx, o.mean_dp, o.arc_mm, span,
-                o.count as f64 * vox / o.arc_mm.max(1.0), o.medial_z, o.seeded, o.bbox_lps, o.centreline
+                o.count as f64 * vox / o.arc_mm.max(1.0), o.medial_z, o.bbox_lps, o.centreline
             );
         }
     }

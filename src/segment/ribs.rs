@@ -436,7 +436,6 @@ pub struct ObjInfo {
     pub arc_mm: f64,
     pub kind: Kind,
     pub side: Side,
-    pub seeded: bool,
 }
 
 /// Chest axis for the angular parametrisation: spine midline per slice and a fixed row.
@@ -465,7 +464,6 @@ pub fn describe(
     f: &Frame,
     sp: &SpineTrace,
     ax: &Axis,
-    n_seeds: usize,
 ) -> Vec<ObjInfo> {
     let d = f.d;
     let mut lists: Vec<Vec<u32>> = vec![Vec::new(); objs.n + 1];
@@ -579,7 +577,6 @@ pub fn describe(
                 arc_mm: arc,
                 kind: Kind::Other,
                 side: if mean_dx >= 0.0 { Side::Left } else { Side::Right },
-                seeded: id <= n_seeds,
             }
         })
         .collect()
@@ -741,6 +738,9 @@ pub fn sub(a: Vec3, b: Vec3) -> Vec3 {
 /// comes from, so it cannot run out along the transverse process or back into the lamina), stays within 10 mm of the
 /// seeds' height, and stops 15 mm medial of the seeds and 12 mm from the midline, short of the pedicles. The head is
 /// the mean height of the grown voxels within 4 mm of the most medial grown one. `None` when nothing is grown.
+///
+/// The grown voxels are not given to the rib in the label map: near rib 1 (whose end lies 22 mm from the midline)
+/// they spread over the vertebra's side, 5 % of the rib's voxels more than 20 mm off its path on the chest series.
 pub fn head_height(obj: &[u16], f: &Frame, sp: &SpineTrace, seeds: &[u32]) -> Option<f64> {
     if seeds.is_empty() {
         return None;
@@ -786,7 +786,10 @@ pub fn head_height(obj: &[u16], f: &Frame, sp: &SpineTrace, seeds: &[u32]) -> Op
     }
     let gmin = grown.iter().map(|g| g.0).fold(f64::INFINITY, f64::min);
     let head: Vec<f64> = grown.iter().filter(|g| g.0 <= gmin + 4.0).map(|g| g.1).collect();
-    (!head.is_empty()).then(|| head.iter().sum::<f64>() / head.len() as f64)
+    if head.is_empty() {
+        return None;
+    }
+    Some(head.iter().sum::<f64>() / head.len() as f64)
 }
 
 /// Is this object shaped like a rib (long, thin, curving round the chest away from the midline)?
@@ -1301,7 +1304,6 @@ mod tests {
             arc_mm: 100.0,
             kind: Kind::Rib,
             side: Side::Left,
-            seeded: true,
         };
         assert_eq!(level_of(&o, 0.5, true), -12.0);
         // Extrapolated from the vertebral end (theta 30 -> 20 with 0.5 mm/deg): -20 + 0.5 * 10.
@@ -1332,7 +1334,6 @@ mod tests {
             arc_mm: 25.0,
             kind: Kind::Spine,
             side: Side::Right,
-            seeded: true,
         }
     }
 

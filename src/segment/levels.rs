@@ -277,23 +277,7 @@ pub fn find_foramina(hu: &[i16], f: &Frame, sp: &SpineTrace, zr: (f64, f64), deb
 /// levels: the vertebrae grow from about 15 mm at T1 to 30 mm at L1, so one spacing for the whole spine will not do.
 pub fn foramina_from_profile(z: &[f64], p: &[f64], dz: f64) -> Option<Levels> {
     let n = z.len();
-    let h = (2.5 / dz).round() as usize;
-    let e: Vec<f64> = (0..n)
-        .map(|k| {
-            if !p[k].is_finite() {
-                return f64::NAN;
-            }
-            let (mut s, mut w) = (0.0, 0.0);
-            for q in k.saturating_sub(h)..(k + h + 1).min(n) {
-                if p[q].is_finite() {
-                    let wq = (h + 1 - q.abs_diff(k)) as f64;
-                    s += wq * p[q];
-                    w += wq;
-                }
-            }
-            s / w
-        })
-        .collect();
+    let e = triangular_mean(p, (2.5 / dz).round() as usize, |x| x);
     let r = ((3.0 / dz).round() as usize).max(1);
     let reach = (25.0 / dz).round() as usize;
     // (height, smoothed value) of each foramen; a flat-bottomed minimum is taken at the middle of its flat run.
@@ -348,21 +332,15 @@ pub fn foramina_from_profile(z: &[f64], p: &[f64], dz: f64) -> Option<Levels> {
         v[v.len() / 2]
     };
     let spacing = median(&mut gaps.clone());
-    let mut disc_z = vec![zs[0]];
-    let mut filled = vec![false];
-    for (g_i, w) in zs.windows(2).enumerate() {
-        let g = w[0] - w[1];
+    let (disc_z, filled) = fill_gaps(&zs, |g_i| {
         let mut near: Vec<f64> =
             (g_i.saturating_sub(2)..(g_i + 3).min(gaps.len())).filter(|&x| x != g_i).map(|x| gaps[x]).collect();
-        let local = if near.is_empty() { spacing } else { median(&mut near) };
-        let m = if g >= 1.6 * local { (g / local).round().max(2.0) as usize } else { 1 };
-        for s in 1..m {
-            disc_z.push(w[0] - g * s as f64 / m as f64);
-            filled.push(true);
+        if near.is_empty() {
+            spacing
+        } else {
+            median(&mut near)
         }
-        disc_z.push(w[1]);
-        filled.push(false);
-    }
+    });
     Some(Levels { disc_z, filled, spacing, marker: Marker::Foramina })
 }
 
@@ -377,24 +355,8 @@ pub fn foramina_from_profile(z: &[f64], p: &[f64], dz: f64) -> Option<Levels> {
 /// which the cross-check does not mind: it compares level differences.)
 pub fn discs_from_profile(z: &[f64], det: &[f64], dz: f64) -> Option<Levels> {
     let n = z.len();
-    let h = (2.5 / dz).round() as usize;
     // Triangular weights, so that a flat-topped excursion peaks at its centre.
-    let e: Vec<f64> = (0..n)
-        .map(|k| {
-            if !det[k].is_finite() {
-                return f64::NAN;
-            }
-            let (mut s, mut w) = (0.0, 0.0);
-            for q in k.saturating_sub(h)..(k + h + 1).min(n) {
-                if det[q].is_finite() {
-                    let wq = (h + 1 - q.abs_diff(k)) as f64;
-                    s += wq * det[q].max(0.0);
-                    w += wq;
-                }
-            }
-            s / w
-        })
-        .collect();
+    let e = triangular_mean(det, (2.5 / dz).round() as usize, |x| x.max(0.0));
     // Spacing from the autocorrelation of the detrended profile.
     let (lo, hi) = ((14.0 / dz).floor() as usize, (34.0 / dz).ceil() as usize);
     let mut best = (f64::NEG_INFINITY, 0usize);
@@ -436,11 +398,39 @@ pub fn discs_from_profile(z: &[f64], det: &[f64], dz: f64) -> Option<Levels> {
     let mut gaps: Vec<f64> = zs.windows(2).map(|w| w[0] - w[1]).collect();
     gaps.sort_by(|a, b| a.total_cmp(b));
     let spacing = gaps[gaps.len() / 2];
+    let (disc_z, filled) = fill_gaps(&zs, |_| spacing);
+    Some(Levels { disc_z, filled, spacing, marker: Marker::Discs })
+}
+
+/// Mean of `f(v)` over +-`h` samples with triangular weights, skipping non-finite samples (`NaN` where `v` is).
+fn triangular_mean(v: &[f64], h: usize, f: impl Fn(f64) -> f64) -> Vec<f64> {
+    let n = v.len();
+    (0..n)
+        .map(|k| {
+            if !v[k].is_finite() {
+                return f64::NAN;
+            }
+            let (mut s, mut w) = (0.0, 0.0);
+            for q in k.saturating_sub(h)..(k + h + 1).min(n) {
+                if v[q].is_finite() {
+                    let wq = (h + 1 - q.abs_diff(k)) as f64;
+                    s += wq * f(v[q]);
+                    w += wq;
+                }
+            }
+            s / w
+        })
+        .collect()
+}
+
+/// The levels `zs` (top to bottom) with evenly spaced inferred ones in every gap of at least 1.6 times the spacing
+/// `local(gap index)` there; returns the heights and, per height, whether it was inferred.
+fn fill_gaps(zs: &[f64], local: impl Fn(usize) -> f64) -> (Vec<f64>, Vec<bool>) {
     let mut disc_z = vec![zs[0]];
     let mut filled = vec![false];
-    for w in zs.windows(2) {
-        let g = w[0] - w[1];
-        let m = if g >= 1.6 * spacing { (g / spacing).round().max(2.0) as usize } else { 1 };
+    for (g_i, w) in zs.windows(2).enumerate() {
+        let (g, sp) = (w[0] - w[1], local(g_i));
+        let m = if g >= 1.6 * sp { (g / sp).round().max(2.0) as usize } else { 1 };
         for s in 1..m {
             disc_z.push(w[0] - g * s as f64 / m as f64);
             filled.push(true);
@@ -448,7 +438,7 @@ pub fn discs_from_profile(z: &[f64], det: &[f64], dz: f64) -> Option<Levels> {
         disc_z.push(w[1]);
         filled.push(false);
     }
-    Some(Levels { disc_z, filled, spacing, marker: Marker::Discs })
+    (disc_z, filled)
 }
 
 #[cfg(test)]

@@ -87,7 +87,8 @@ pub struct IcsInfo {
     /// ICS k lies between rib k and rib k+1.
     pub number: u8,
     /// Mid-curve between the two rib centrelines, sternal end to the posterior angle, LPS mm. In front of a rib's
-    /// costochondral junction it runs between the (calcified) costal cartilages instead (see [`ics::mid_curves`]).
+    /// costochondral junction it runs between the costal cartilages instead, calcified or grown from the rib's end (see
+    /// [`ics::mid_curves`], [`cartilage`]).
     pub mid_curve: Vec<Vec3>,
 }
 

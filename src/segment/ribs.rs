@@ -739,8 +739,12 @@ pub fn sub(a: Vec3, b: Vec3) -> Vec3 {
 /// seeds' height, and stops 15 mm medial of the seeds and 12 mm from the midline, short of the pedicles. The head is
 /// the mean height of the grown voxels within 4 mm of the most medial grown one. `None` when nothing is grown.
 ///
-/// The grown voxels are not given to the rib in the label map: near rib 1 (whose end lies 22 mm from the midline)
-/// they spread over the vertebra's side, 5 % of the rib's voxels more than 20 mm off its path on the chest series.
+/// The grown voxels are not given to the rib in the label map, so the rib labels (and centrelines) stop where the
+/// spine's growth took the neck, 30-40 mm from the midline. Tried: as they are, near rib 1 (whose end lies 22 mm from
+/// the midline) they spread over the vertebra's side, 5 % of the rib's voxels more than 20 mm off its path on the
+/// chest series; held to 18 mm from the midline, 6 mm of height and 15 mm forward, they also take the transverse
+/// process, which runs medially and forwards to its pedicle as the neck does (on the phantom, 166 voxels of T12 in
+/// rib 12, its Dice 0.98 -> 0.91). Telling the neck from the transverse process needs more than this growth.
 pub fn head_height(obj: &[u16], f: &Frame, sp: &SpineTrace, seeds: &[u32]) -> Option<f64> {
     if seeds.is_empty() {
         return None;
@@ -1187,18 +1191,25 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_head_is_followed_up_the_neck_into_the_spine_and_not_into_the_body_or_the_transverse_process() {
-        // 1 mm voxels, spine midline at i = 20, vertebral front at j = 10, z = k (origin 0).
-        let d = Dims { ni: 80, nj: 60, nk: 60 };
+    /// A grid of 1 mm voxels with identity axes at the origin, and a straight spine at column `xs`, vertebral front
+    /// at row 10.
+    fn unit_frame(dims: [usize; 3], xs: f64) -> (Dims, Frame, SpineTrace) {
+        let d = Dims { ni: dims[0], nj: dims[1], nk: dims[2] };
         let geom = crate::volume::Geometry {
-            dims: [80, 60, 60],
+            dims,
             spacing: [1.0; 3],
             origin: [0.0; 3],
             axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
         };
         let f = Frame { d, di: 1.0, dj: 1.0, dk: 1.0, sx: 1.0, sy: 1.0, geom };
-        let sp = SpineTrace { xs: vec![20.0; 60], ya: vec![10.0; 60], found: vec![true; 60] };
+        let sp = SpineTrace { xs: vec![xs; dims[2]], ya: vec![10.0; dims[2]], found: vec![true; dims[2]] };
+        (d, f, sp)
+    }
+
+    #[test]
+    fn a_head_is_followed_up_the_neck_into_the_spine_and_not_into_the_body_or_the_transverse_process() {
+        // 1 mm voxels, spine midline at i = 20, vertebral front at j = 10, z = k (origin 0).
+        let (d, f, sp) = unit_frame([80, 60, 60], 20.0);
         let mut obj = vec![0u16; d.len()];
         let mut put = |i: usize, kc: usize, id: u16| {
             for j in 29..=31 {
@@ -1406,15 +1417,7 @@ mod tests {
     #[test]
     fn a_medial_end_is_joined_to_its_vertebra_in_plane_only_through_bone_of_the_zone() {
         // 1 mm voxels, midline at i = 40, vertebral front at j = 10; zone half width 20 mm.
-        let d = Dims { ni: 80, nj: 40, nk: 6 };
-        let geom = crate::volume::Geometry {
-            dims: [80, 40, 6],
-            spacing: [1.0; 3],
-            origin: [0.0; 3],
-            axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
-        };
-        let f = Frame { d, di: 1.0, dj: 1.0, dk: 1.0, sx: 1.0, sy: 1.0, geom };
-        let sp = SpineTrace { xs: vec![40.0; 6], ya: vec![10.0; 6], found: vec![true; 6] };
+        let (d, f, sp) = unit_frame([80, 40, 6], 40.0);
         let mut cls = vec![0u8; d.len()];
         let mut obj = vec![0u16; d.len()];
         for k in 0..6 {

@@ -743,8 +743,8 @@ pub fn sub(a: Vec3, b: Vec3) -> Vec3 {
 /// spine's growth took the neck, 30-40 mm from the midline. Tried: as they are, near rib 1 (whose end lies 22 mm from
 /// the midline) they spread over the vertebra's side, 5 % of the rib's voxels more than 20 mm off its path on the
 /// chest series; held to 18 mm from the midline, 6 mm of height and 15 mm forward, they also take the transverse
-/// process, which runs medially and forwards to its pedicle as the neck does (on the phantom, 166 voxels of T12 in
-/// rib 12, its Dice 0.98 -> 0.91). Telling the neck from the transverse process needs more than this growth.
+/// process, which runs medially and forwards to its pedicle as the neck does (phantom seed 2: 166 voxels of T12
+/// labelled rib 12, whose Dice fell to 0.91; every other rib gained). Telling the neck from the transverse process needs more than this growth.
 pub fn head_height(obj: &[u16], f: &Frame, sp: &SpineTrace, seeds: &[u32]) -> Option<f64> {
     if seeds.is_empty() {
         return None;

@@ -744,7 +744,10 @@ pub fn sub(a: Vec3, b: Vec3) -> Vec3 {
 /// the midline) they spread over the vertebra's side, 5 % of the rib's voxels more than 20 mm off its path on the
 /// chest series; held to 18 mm from the midline, 6 mm of height and 15 mm forward, they also take the transverse
 /// process, which runs medially and forwards to its pedicle as the neck does (phantom seed 2: 166 voxels of T12
-/// labelled rib 12, whose Dice fell to 0.91; every other rib gained). Telling the neck from the transverse process needs more than this growth.
+/// labelled rib 12, whose Dice fell to 0.91; every other rib gained). A third try kept, of the grown voxels away
+/// from the rib's end, only the axial-slice components at least 7 mm in front of the end (the transverse process
+/// lies behind the neck): it gave back only 2330 voxels on the whole-body series, about 100 per rib, and left the
+/// necks of ribs 9-11 there to the spine. Telling the neck from the transverse process needs more than this growth.
 pub fn head_height(obj: &[u16], f: &Frame, sp: &SpineTrace, seeds: &[u32]) -> Option<f64> {
     if seeds.is_empty() {
         return None;

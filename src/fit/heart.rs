@@ -65,7 +65,10 @@ type Slab = (Vec<bool>, Vec<bool>, Vec<bool>, Vec<f32>);
 
 /// The coarse grid: per cell, lung, bone and spine flags and the mean HU of the other voxels.
 struct Cells {
+    /// Cells per axis; in z only those from `k0` on (see [`Cells::new`]).
     n: [usize; 3],
+    /// The first cell slice held: the grid is cut in z to the lungs' extent plus one cell slice either side.
+    k0: usize,
     f: [usize; 3],
     size: [f64; 3],
     lung: Vec<bool>,
@@ -83,10 +86,22 @@ impl Cells {
         let g = grid.g;
         let [ni, nj, nk] = g.dims;
         let f: [usize; 3] = std::array::from_fn(|a| ((CELL_MM / g.spacing[a]).round() as usize).max(1));
-        let n = [ni.div_ceil(f[0]), nj.div_ceil(f[1]), nk.div_ceil(f[2])];
+        // Only the cell slices that hold lung, and one either side, can matter: every candidate lies inside a slice's
+        // lung hull, and one slice of non-candidate cells on each side keeps the distance transforms exact. On the
+        // whole-body series (shoulders to thighs, 2x2x1 voxels per cell) this is 113 of 269 slices.
+        let has_lung: Vec<bool> = (0..nk)
+            .into_par_iter()
+            .map(|k| (0..nj).any(|j| (0..ni).any(|i| labels::is_lung(grid.labels[[k, j, i]]))))
+            .collect();
+        let nz_all = nk.div_ceil(f[2]);
+        let (k_lo, k_hi) = match (has_lung.iter().position(|&x| x), has_lung.iter().rposition(|&x| x)) {
+            (Some(a), Some(b)) => ((a / f[2]).saturating_sub(1), (b / f[2] + 2).min(nz_all)),
+            _ => (0, nz_all),
+        };
+        let n = [ni.div_ceil(f[0]), nj.div_ceil(f[1]), k_hi - k_lo];
         let size = std::array::from_fn(|a| f[a] as f64 * g.spacing[a]);
         let plane = n[0] * n[1];
-        let slabs: Vec<Slab> = (0..n[2])
+        let slabs: Vec<Slab> = (k_lo..k_hi)
             .into_par_iter()
             .map(|ck| {
                 let mut lung_n = vec![0u32; plane];
@@ -125,7 +140,7 @@ impl Cells {
                 (lung, bone, spine, hu)
             })
             .collect();
-        let mut cells = Cells { n, f, size, lung: vec![], bone: vec![], spine: vec![], hu: vec![] };
+        let mut cells = Cells { n, k0: k_lo, f, size, lung: vec![], bone: vec![], spine: vec![], hu: vec![] };
         for (l, b, s, h) in slabs {
             cells.lung.extend(l);
             cells.bone.extend(b);
@@ -380,9 +395,13 @@ pub fn estimate(grid: &Grid) -> Vec<[usize; 3]> {
         .into_par_iter()
         .map(|k| {
             let mut v = Vec::new();
+            let ck = k / f[2];
+            if ck < c.k0 || ck >= c.k0 + nz {
+                return v;
+            }
             for j in 0..nj {
                 for i in 0..ni {
-                    if !heart[c.idx(i / f[0], j / f[1], k / f[2])] {
+                    if !heart[c.idx(i / f[0], j / f[1], ck - c.k0)] {
                         continue;
                     }
                     let l = grid.labels[[k, j, i]];

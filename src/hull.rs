@@ -1,6 +1,22 @@
 //! The 2-D convex hull (Andrew's monotone chain) and the point-in-hull test, for the lungs' per-slice hull that
 //! stands for the mediastinum: the segment stage's calcification rule, the fit stage's heart candidates and its
-//! calcium deposits. Deliberately only these two: no polygon clipping, areas or 3-D hulls.
+//! calcium deposits, the costal cartilage's growth. Deliberately only these: no polygon clipping, areas or 3-D hulls.
+
+/// Convex hull of a mask's rows in one axial slice (`slice` row-major, `ni` columns): the first and last pixel of each
+/// row where `inside` holds, in (column, row). With the lung labels this is the lungs' hull that stands for the
+/// mediastinum.
+pub fn row_extent_hull(slice: &[u8], ni: usize, inside: impl Fn(u8) -> bool) -> Vec<[f64; 2]> {
+    let mut pts: Vec<[f64; 2]> = Vec::new();
+    for (j, row) in slice.chunks(ni).enumerate() {
+        if let (Some(a), Some(b)) = (row.iter().position(|&v| inside(v)), row.iter().rposition(|&v| inside(v))) {
+            pts.push([a as f64, j as f64]);
+            if b != a {
+                pts.push([b as f64, j as f64]);
+            }
+        }
+    }
+    convex_hull(&pts)
+}
 
 /// Convex hull (Andrew's monotone chain), counter-clockwise.
 pub fn convex_hull(pts: &[[f64; 2]]) -> Vec<[f64; 2]> {

@@ -66,20 +66,7 @@ pub struct Grown {
 /// The lungs' per-slice convex hull in (i, j), from the label map.
 fn lung_hulls(lab: &[u8], d: Dims) -> Vec<Vec<[f64; 2]>> {
     let n = d.slice_len();
-    lab.par_chunks(n)
-        .map(|s| {
-            let mut pts: Vec<[f64; 2]> = Vec::new();
-            for (j, row) in s.chunks(d.ni).enumerate() {
-                let first = row.iter().position(|&v| labels::is_lung(v));
-                let last = row.iter().rposition(|&v| labels::is_lung(v));
-                if let (Some(a), Some(b)) = (first, last) {
-                    pts.push([a as f64, j as f64]);
-                    pts.push([b as f64, j as f64]);
-                }
-            }
-            crate::hull::convex_hull(&pts)
-        })
-        .collect()
+    lab.par_chunks(n).map(|s| crate::hull::row_extent_hull(s, d.ni, labels::is_lung)).collect()
 }
 
 /// Grow the uncalcified cartilage of every rib in `ends` and label it [`labels::COSTAL_CARTILAGE`] in `lab`.

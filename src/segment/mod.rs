@@ -997,18 +997,7 @@ fn fill_rib_marrow(lab: &mut [u8], d: Dims) {
 /// Convex hull (counter-clockwise, in (i, j) pixel coordinates) of the lung pixels of one slice, from the first and
 /// last lung pixel of each row; empty without lung.
 fn lung_hull(c: &[u8], ni: usize) -> Vec<[f64; 2]> {
-    let mut pts: Vec<[f64; 2]> = Vec::new();
-    for (j, row) in c.chunks(ni).enumerate() {
-        let first = row.iter().position(|&v| v & LUNG != 0);
-        let last = row.iter().rposition(|&v| v & LUNG != 0);
-        if let (Some(a), Some(b)) = (first, last) {
-            pts.push([a as f64, j as f64]);
-            if b != a {
-                pts.push([b as f64, j as f64]);
-            }
-        }
-    }
-    crate::hull::convex_hull(&pts)
+    crate::hull::row_extent_hull(c, ni, |v| v & LUNG != 0)
 }
 
 /// Whether pixel (x, y) lies inside (or on) the convex polygon `h` (counter-clockwise).

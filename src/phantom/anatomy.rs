@@ -290,6 +290,12 @@ pub(super) struct Model {
 
 /// Anterior-end x (mm, before scaling) of ribs 1-10 and the anterior-end angle of the floating ribs 11-12.
 const RIB_END_X: [f64; 10] = [38.0, 50.0, 58.0, 66.0, 74.0, 82.0, 90.0, 96.0, 100.0, 102.0];
+/// Width (mm) of the joint spaces where a rib meets its vertebra (costovertebral at the head, costotransverse at the
+/// tubercle): the vertebra keeps this far off the rib's surface (the rib tube's margin, see `raster`). Real joints
+/// are 1-2 mm of cartilage and fluid; at the phantom's 1.5 mm voxels 3 mm is what keeps a voxel of joint between
+/// the two bones along every diagonal, as a CT shows a dark line there.
+pub(super) const RIB_JOINT_MM: f64 = 3.0;
+
 /// Drop from the head to the anterior end, in level spacings.
 const RIB_DROP: [f64; 12] = [1.9, 2.6, 2.9, 3.0, 3.05, 3.15, 3.3, 3.4, 3.5, 3.6, 2.7, 1.3];
 /// Sternal end of cartilage k minus its rib end (z, mm): upper cartilages run down to the sternum, lower ones up.
@@ -406,7 +412,7 @@ impl Model {
                 }
                 (a, b)
             };
-            let t = Tube::new(labels::rib(r.side, r.number), 760, 280, 1.3, 0.0, &r.dense, radii);
+            let t = Tube::new(labels::rib(r.side, r.number), 760, 280, 1.3, RIB_JOINT_MM, &r.dense, radii);
             m.rib_tubes.push(t);
         }
 

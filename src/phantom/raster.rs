@@ -245,6 +245,49 @@ fn seg_dist2(px: f64, py: f64, ax: f64, ay: f64, bx: f64, by: f64) -> f64 {
     dx * dx + dy * dy
 }
 
+/// Hounsfield units of a synovial joint space (cartilage and fluid) between a rib and its vertebra.
+const JOINT_HU: i16 = 60;
+
+/// The spine at (x, y, z): canal and cord, vertebral body or disc, posterior elements; `None` elsewhere.
+fn spine_voxel(m: &Model, x: f64, y: f64, z: f64, c: &Ctx) -> Option<(i16, u8)> {
+    let s = m.s;
+    let v = &m.verts[c.vi];
+    let rc = (x * x + (y - c.y_canal).powi(2)).sqrt();
+    if rc <= m.canal_r {
+        return Some(if rc <= m.cord_r { (35, labels::SPINAL_CORD) } else { (12, labels::BODY) });
+    }
+    if ell(x, y - v.y, v.rx, v.ry) <= 1.0 {
+        if c.in_body_z {
+            let inner = ell(x, y - v.y, v.rx - 1.6, v.ry - 1.6) <= 1.0 && (z - v.z).abs() <= v.half_h - 1.6;
+            return Some((if inner { 220 } else { 700 }, v.label));
+        }
+        return Some((80, labels::BODY));
+    }
+    let dzv = z - v.z;
+    if dzv.abs() <= v.half_h * 0.9 && rc <= m.canal_r + 4.5 * s && y > m.y_cf - 1.0 {
+        return Some((620, v.label));
+    }
+    if dzv.abs() <= 5.5 {
+        let d2 = seg_dist2(x.abs(), y, 8.0 * s, m.y_cf + 10.0 * s, v.rx + 20.0 * s, m.y_cf + 22.0 * s);
+        if d2 <= (4.5 * s).powi(2) {
+            return Some((620, v.label));
+        }
+    }
+    // Spinous processes slope down: check this level and the one above.
+    for vj in [c.vi, c.vi.saturating_sub(1)] {
+        let w = &m.verts[vj];
+        let y0 = c.y_canal + m.canal_r + 3.0;
+        if x.abs() <= 3.5 * s && y >= y0 && y <= y0 + 32.0 * s {
+            let shift = 0.6 * (y - y0);
+            let zz = z - (w.z - shift);
+            if zz <= 0.55 * w.half_h && zz >= -w.half_h {
+                return Some((620, w.label));
+            }
+        }
+    }
+    None
+}
+
 fn voxel(m: &Model, x: f64, y: f64, z: f64, bone: &Stamp, soft: &Stamp, c: &Ctx) -> (i16, u8) {
     let s = m.s;
     // Outside the body: air or table.
@@ -261,40 +304,15 @@ fn voxel(m: &Model, x: f64, y: f64, z: f64, bone: &Stamp, soft: &Stamp, c: &Ctx)
         let t = &m.bone_tubes[(bone.tube - 1) as usize];
         return (bone.hu, t.label);
     }
-    // Spine: canal and cord, vertebral body or disc, posterior elements.
+    // Spine: canal and cord, vertebral body or disc, posterior elements. Where a rib's head or tubercle meets its
+    // vertebra, the vertebra leaves a joint space (the rib tube's margin, [`super::anatomy::RIB_JOINT_MM`]).
     let v = &m.verts[c.vi];
-    let rc = (x * x + (y - c.y_canal).powi(2)).sqrt();
-    if rc <= m.canal_r {
-        return if rc <= m.cord_r { (35, labels::SPINAL_CORD) } else { (12, labels::BODY) };
-    }
-    if ell(x, y - v.y, v.rx, v.ry) <= 1.0 {
-        if c.in_body_z {
-            let inner = ell(x, y - v.y, v.rx - 1.6, v.ry - 1.6) <= 1.0 && (z - v.z).abs() <= v.half_h - 1.6;
-            return (if inner { 220 } else { 700 }, v.label);
+    if let Some((h, l)) = spine_voxel(m, x, y, z, c) {
+        let joint = bone.tube > 0 && labels::rib_of_label(m.bone_tubes[(bone.tube - 1) as usize].label).is_some();
+        if joint && l != labels::SPINAL_CORD && l != labels::BODY {
+            return (JOINT_HU, labels::BODY);
         }
-        return (80, labels::BODY);
-    }
-    let dzv = z - v.z;
-    if dzv.abs() <= v.half_h * 0.9 && rc <= m.canal_r + 4.5 * s && y > m.y_cf - 1.0 {
-        return (620, v.label);
-    }
-    if dzv.abs() <= 5.5 {
-        let d2 = seg_dist2(x.abs(), y, 8.0 * s, m.y_cf + 10.0 * s, v.rx + 20.0 * s, m.y_cf + 22.0 * s);
-        if d2 <= (4.5 * s).powi(2) {
-            return (620, v.label);
-        }
-    }
-    // Spinous processes slope down: check this level and the one above.
-    for vj in [c.vi, c.vi.saturating_sub(1)] {
-        let w = &m.verts[vj];
-        let y0 = c.y_canal + m.canal_r + 3.0;
-        if x.abs() <= 3.5 * s && y >= y0 && y <= y0 + 32.0 * s {
-            let shift = 0.6 * (y - y0);
-            let zz = z - (w.z - shift);
-            if zz <= 0.55 * w.half_h && zz >= -w.half_h {
-                return (620, w.label);
-            }
-        }
+        return (h, l);
     }
     // Sternum.
     if c.st_hw > 0.0 {

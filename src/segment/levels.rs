@@ -144,22 +144,18 @@ pub fn find(hu: &[i16], f: &Frame, sp: &SpineTrace, zr: (f64, f64), debug: bool)
     lv
 }
 
-/// Bone fraction beside the spinal canal per slice, for [`find_foramina`]: `NaN` where no canal is found.
-///
-/// In each axial slice the canal is the first run of at least 6 mm with mean HU below 120 along the midline (|dx| <=
-/// 3 mm), starting 12-80 mm behind the vertebral body's front edge; its front and back are median-filtered over
-/// +-10 mm of z (a disc in front of the canal, or a lamina gap behind it, must not move it), which also gives a canal
-/// to the slices where none is seen (between two laminae the midline is soft for more than 80 mm). The pedicles lie beside
-/// the canal's front half: the profile is the fraction of voxels >= 180 HU in the boxes 7-15 mm either side of the
-/// midline, from 15 % to 60 % of the canal's depth.
-pub fn pedicle_profile(hu: &[i16], f: &Frame, sp: &SpineTrace) -> Vec<f64> {
+/// The spinal canal per slice: its front and back (mm behind the vertebral body's front edge, as [`Frame::dp`]),
+/// `None` where none is found. The canal is the first run of at least 6 mm with mean HU below 120 along the midline
+/// (|dx| <= 3 mm), starting 12-80 mm behind the vertebral body's front edge; its front and back are median-filtered
+/// over +-10 mm of z (a disc in front of the canal, or a lamina gap behind it, must not move it), which also gives a
+/// canal to the slices where none is seen (between two laminae the midline is soft for more than 80 mm).
+pub fn canal(hu: &[i16], f: &Frame, sp: &SpineTrace) -> Vec<Option<(f64, f64)>> {
     let d = f.d;
     let nk = d.nk;
     let row = |k: usize, dp: f64| sp.ya[k] + dp / f.dj * f.sy;
     let cols = |k: usize, a: f64, b: f64| {
         let (c0, c1) = (sp.xs[k] + a / f.di, sp.xs[k] + b / f.di);
-        let (lo, hi) = (c0.min(c1).ceil().max(0.0) as usize, (c0.max(c1).floor() as isize).min(d.ni as isize - 1));
-        (lo, hi)
+        (c0.min(c1).ceil().max(0.0) as usize, (c0.max(c1).floor() as isize).min(d.ni as isize - 1))
     };
     let canal: Vec<Option<(f64, f64)>> = (0..nk)
         .into_par_iter()
@@ -207,13 +203,26 @@ pub fn pedicle_profile(hu: &[i16], f: &Frame, sp: &SpineTrace) -> Vec<f64> {
         v.sort_by(|a, b| a.total_cmp(b));
         Some(v[v.len() / 2])
     };
+    (0..nk).map(|k| Some((med(k, |c| c.0)?, med(k, |c| c.1)?)).filter(|c| c.1 > c.0)).collect()
+}
+
+/// Bone fraction beside the spinal canal ([`canal`]) per slice, for [`find_foramina`]: `NaN` where no canal is found.
+/// The pedicles lie beside the canal's front half: the profile is the fraction of voxels >= 180 HU in the boxes 7-15
+/// mm either side of the midline, from 15 % to 60 % of the canal's depth.
+pub fn pedicle_profile(hu: &[i16], f: &Frame, sp: &SpineTrace) -> Vec<f64> {
+    let d = f.d;
+    let nk = d.nk;
+    let row = |k: usize, dp: f64| sp.ya[k] + dp / f.dj * f.sy;
+    let cols = |k: usize, a: f64, b: f64| {
+        let (c0, c1) = (sp.xs[k] + a / f.di, sp.xs[k] + b / f.di);
+        let (lo, hi) = (c0.min(c1).ceil().max(0.0) as usize, (c0.max(c1).floor() as isize).min(d.ni as isize - 1));
+        (lo, hi)
+    };
+    let canal = canal(hu, f, sp);
     (0..nk)
         .into_par_iter()
         .map(|k| {
-            let (Some(front), Some(back)) = (med(k, |c| c.0), med(k, |c| c.1)) else { return f64::NAN };
-            if back <= front {
-                return f64::NAN;
-            }
+            let Some((front, back)) = canal[k] else { return f64::NAN };
             let (r0, r1) = (row(k, front + 0.15 * (back - front)), row(k, front + 0.6 * (back - front)));
             let (j0, j1) = (r0.min(r1).ceil().max(0.0) as usize, (r0.max(r1).floor() as usize).min(d.nj - 1));
             let (mut bone, mut all) = (0usize, 0usize);

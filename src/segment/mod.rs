@@ -221,7 +221,12 @@ pub fn run(
     let off = if cnt > 1000 { sj / cnt as f64 } else { 80.0 / f.dj * f.sy };
     let axis = ribs::Axis { off };
 
-    let mut objs = ribs::find_objects(&cls, &f, &sp, &rp);
+    let canal_front = {
+        let c = levels::canal(hu, &f, &sp);
+        let known: Vec<(usize, f64)> = c.iter().enumerate().filter_map(|(k, c)| c.map(|c| (k, c.0))).collect();
+        (0..nk).map(|k| known.iter().min_by_key(|(q, _)| q.abs_diff(k)).map_or(25.0, |&(_, v)| v)).collect::<Vec<f64>>()
+    };
+    let mut objs = ribs::find_objects(&cls, hu, config.bone_weak_hu, &canal_front, &f, &sp, &rp);
     tick("ribs::find_objects");
     progress.inc(1);
     let mut info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis);

@@ -39,6 +39,11 @@ use super::tissue::{BONE, CLOSE, MEASURED, NEAR, ZONE};
 use crate::labels::Side;
 use crate::volume::{Geometry, Vec3};
 
+/// A rib whose most medial voxel lies nearer the midline than this (mm) has its head in its own label, and the head's
+/// height is that of its most medial voxels; a rib that ends further out (cut at the spine zone without reaching its
+/// head) has its head followed into the spine's voxels by [`head_height`].
+pub const HEAD_REACHED_DX: f64 = 25.0;
+
 /// Object id of the spine in the object map.
 pub const SPINE_ID: u16 = u16::MAX;
 
@@ -81,9 +86,22 @@ pub struct RibParams {
     pub seed_band: f64,
     pub seed_back: f64,
     pub core_half_width: f64,
-    /// Ribs grow into the spine zone only this far behind the vertebral front (heads and necks, not the transverse
-    /// processes behind them).
+    /// Bounds of a rib's growth into the spine zone (its neck and head; the brightness flood parts it from the
+    /// vertebra at the joints, these keep a fused joint or an osteophyte from leading it further): no more than this
+    /// far behind the vertebral front, mm (the transverse processes end 60-70 mm behind it) ...
     pub rib_head_back: f64,
+    /// ... nor more than this far in front of the spinal canal's front edge, mm (the heads' most medial voxels lie 8
+    /// mm in front of it to 21 mm behind it on the chest series; an osteophyte on the vertebral body's side lies further
+    /// forward) ...
+    pub head_front_of_canal: f64,
+    /// ... nor nearer the midline than this, mm (the heads end 11-24 mm from it) ...
+    pub head_min_dx: f64,
+    /// ... nor further in height than this from the slices where the rib meets the zone's edge, mm (the neck and head
+    /// lie at the rib's own height; a bridging osteophyte runs up and down the spine).
+    pub head_z_margin: f64,
+    /// Width (mm) of the band outside the zone, behind the vertebral body, where rib bone is released to the zone's
+    /// flood (a transverse process's tip reaches 45 mm from the midline).
+    pub release_band: f64,
     /// Ribs grow without the near-lung test this far in front of the vertebral front (negative: anterior), mm.
     pub free_front: f64,
 }
@@ -97,7 +115,11 @@ impl Default for RibParams {
             seed_band: 16.0,
             seed_back: 70.0,
             core_half_width: 8.0,
-            rib_head_back: 36.0,
+            rib_head_back: 75.0,
+            head_front_of_canal: 12.0,
+            head_min_dx: 10.0,
+            head_z_margin: 6.0,
+            release_band: 10.0,
             free_front: -50.0,
         }
     }
@@ -164,6 +186,50 @@ fn grow(obj: &mut [u16], d: Dims, mut front: Vec<u32>, allowed: impl Fn(usize, u
     }
 }
 
+/// Seeded flood in order of brightness: every voxel where `allowed` goes to the front that reaches it along the
+/// brightest path, the path whose darkest voxel is brightest (a marker-controlled watershed of the inverted HU);
+/// among equally bright paths, the shortest wins (first in, first out within a brightness step). Two bones that
+/// touch across a joint are split at the joint's dark line rather than half-way between their seeds.
+fn flood_by_brightness(
+    obj: &mut [u16],
+    d: Dims,
+    seeds: Vec<u32>,
+    hu: &[i16],
+    floor_hu: i16,
+    allowed: &impl Fn(usize, u16) -> bool,
+) {
+    const LO: i32 = 100;
+    const STEP: i32 = 10;
+    const NB: usize = 160;
+    let level = |q: usize| (((hu[q] as i32 - LO) / STEP).clamp(0, NB as i32 - 2)) as usize;
+    let offs = morph::neighbour_offsets(true);
+    let mut buckets: Vec<std::collections::VecDeque<u32>> = (0..NB).map(|_| Default::default()).collect();
+    buckets[NB - 1] = seeds.into();
+    let mut cur = NB - 1;
+    loop {
+        let Some(p) = buckets[cur].pop_front() else {
+            if cur == 0 {
+                break;
+            }
+            cur -= 1;
+            continue;
+        };
+        let id = obj[p as usize];
+        let (i, j, k) = d.ijk(p as usize);
+        for &(a, b, c) in &offs {
+            let (x, y, z) = (i as isize + a, j as isize + b, k as isize + c);
+            if x < 0 || y < 0 || z < 0 || x >= d.ni as isize || y >= d.nj as isize || z >= d.nk as isize {
+                continue;
+            }
+            let q = d.idx(x as usize, y as usize, z as usize);
+            if obj[q] == 0 && hu[q] >= floor_hu && allowed(q, id) {
+                obj[q] = id;
+                buckets[level(q).min(cur)].push_back(q as u32);
+            }
+        }
+    }
+}
+
 /// Result of the object search.
 #[derive(Debug)]
 pub struct Objects {
@@ -182,7 +248,16 @@ pub struct Objects {
 }
 
 /// Seed, grow and collect bone objects.
-pub fn find_objects(cls: &[u8], f: &Frame, sp: &SpineTrace, p: &RibParams) -> Objects {
+#[allow(clippy::too_many_arguments)]
+pub fn find_objects(
+    cls: &[u8],
+    hu: &[i16],
+    floor_hu: i16,
+    canal_front: &[f64],
+    f: &Frame,
+    sp: &SpineTrace,
+    p: &RibParams,
+) -> Objects {
     let d = f.d;
     let n = d.slice_len();
     // Seed band and sternum band.
@@ -344,34 +419,75 @@ pub fn find_objects(cls: &[u8], f: &Frame, sp: &SpineTrace, p: &RibParams) -> Ob
     };
     grow(&mut obj, d, front, allowed_rib);
     grow(&mut obj, d, stern_front, allowed_st);
-    // Phase B: into the spine zone, ribs against the spine core.
+    // Phase B: into the spine zone, where each rib meets its vertebra at two joints (the head on the vertebral body,
+    // the tubercle on the transverse process). Ribs and the spine's core flood the zone in order of brightness
+    // ([`flood_by_brightness`]), so that they part at the joints' dark lines, however far from the midline those lie;
+    // see [`RibParams`] for the bounds that keep a rib to its neck and head. Rib bone just outside the zone and behind
+    // the vertebral body (where a transverse process's tip can touch a rib) is released to the same flood, so that
+    // the tip goes back to its vertebra when only a joint joined it to the rib.
+    let band = p.zone_half_width + p.release_band;
+    let mut entry = vec![(usize::MAX, 0usize); id as usize + 1];
+    let mut released: Vec<u32> = Vec::new();
     let mut front: Vec<u32> = Vec::new();
-    for (q, o) in obj.iter_mut().enumerate() {
+    for q in 0..obj.len() {
         let c = cls[q];
         if c & BONE == 0 {
             continue;
         }
-        if *o != 0 {
-            front.push(q as u32);
-        } else if c & ZONE != 0 {
-            let (i, _, k) = d.ijk(q);
-            if f.dx(sp, i, k).abs() < p.core_half_width {
-                *o = SPINE_ID;
+        let (i, j, k) = d.ijk(q);
+        let ax = f.dx(sp, i, k).abs();
+        let o = obj[q];
+        if o != 0 {
+            if ax >= p.zone_half_width && ax < p.zone_half_width + 4.0 {
+                let e = &mut entry[o as usize];
+                e.0 = e.0.min(k);
+                e.1 = e.1.max(k);
+            }
+            if c & ZONE == 0 && ax < band && f.dp(sp, j, k) > canal_front[k] {
+                obj[q] = 0;
+                released.push(q as u32);
+            } else {
                 front.push(q as u32);
             }
+        } else if c & ZONE != 0 && ax < p.core_half_width {
+            obj[q] = SPINE_ID;
+            front.push(q as u32);
         }
     }
-    // Ribs enter the zone only in front of the transverse processes (their heads and necks lie there).
-    grow(&mut obj, d, front, |q, oid| {
-        if cls[q] & BONE == 0 || cls[q] & ZONE == 0 {
+    let is_released = |q: usize| released.binary_search(&(q as u32)).is_ok();
+    let mk = (p.head_z_margin / f.dk.abs()).round() as usize;
+    let allowed_b = |q: usize, oid: u16| {
+        let c = cls[q];
+        if c & BONE == 0 {
             return false;
+        }
+        if c & ZONE == 0 {
+            return is_released(q);
         }
         if oid == SPINE_ID {
             return true;
         }
-        let (_, j, k) = d.ijk(q);
-        f.dp(sp, j, k) < p.rib_head_back
-    });
+        let (i, j, k) = d.ijk(q);
+        let dp = f.dp(sp, j, k);
+        let (k0, k1) = entry[oid as usize];
+        dp < p.rib_head_back
+            && dp >= canal_front[k] - p.head_front_of_canal
+            && f.dx(sp, i, k).abs() >= p.head_min_dx
+            && k + mk >= k0
+            && k <= k1 + mk
+    };
+    flood_by_brightness(&mut obj, d, front, hu, floor_hu, &allowed_b);
+    // What the flood left (bone darker than `floor_hu`: marrow, and joint spaces the bone mask's fill closed) goes to
+    // the nearest object, so that a rib keeps the marrow inside its own cortex.
+    let front: Vec<u32> = (0..obj.len())
+        .into_par_iter()
+        .filter(|&q| {
+            let (i, _, k) = d.ijk(q);
+            obj[q] != 0 && cls[q] & BONE != 0 && f.dx(sp, i, k).abs() < band + 2.0
+        })
+        .map(|q| q as u32)
+        .collect();
+    grow(&mut obj, d, front, |q, _| cls[q] & BONE != 0 && (cls[q] & ZONE != 0 || is_released(q)));
     // Unreached zone bone is spine; unreached bone elsewhere gets new ids per component.
     for (q, o) in obj.iter_mut().enumerate() {
         if *o == 0 && cls[q] & BONE != 0 && cls[q] & ZONE != 0 {
@@ -531,7 +647,9 @@ pub fn describe(
                 }
             }
             let medial_z = if mn > 0 { f.lps(0.0, 0.0, mz / mn as f64)[2] } else { f64::NAN };
-            let head_z = if pmin < 60.0 {
+            let head_z = if pmin < HEAD_REACHED_DX {
+                medial_z
+            } else if pmin < 60.0 {
                 let seeds: Vec<u32> = l
                     .iter()
                     .copied()

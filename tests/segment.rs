@@ -273,8 +273,9 @@ fn check_rib_voxels_beside_their_centreline(vol: &Volume, seg: &Segmentation, kn
 fn segment_chest_series_ribs_numbered_from_rib_1() {
     let Some(vol) = load("chest-midrc-419639-000082") else { return };
     let seg = run(&vol, &SegmentConfig::default());
-    // The series runs from the neck to the 12th ribs, which are short: their lateral parts are small pieces beside
-    // the spine zone (about 0.6 ml left, 0.9 ml right), taken as rib 12 by `ribs::accept_rib12`.
+    // The series runs from the neck to the 12th ribs, which are short (4-5 cm from the head): cut at the spine zone,
+    // their lateral parts were small pieces (about 0.6 ml left, 0.9 ml right) that only `ribs::accept_rib12` took as
+    // rib 12; with their necks and heads given back by the zone's brightness flood they are ribs like the others.
     let n = check_rib_cage(&vol, &seg, 12);
     // Left rib 5's label covered part of the left scapula's blade and inferior angle (636 voxels, 2.04%; z -187 to
     // -94 mm) and right rib 6's a piece at the right scapula's inferior angle (384 voxels, 1.23%), until the scapula
@@ -282,8 +283,8 @@ fn segment_chest_series_ribs_numbered_from_rib_1() {
     check_rib_voxels_beside_their_centreline(&vol, &seg, &[]);
     assert_eq!(n, [12, 12]);
     for r in seg.report.ribs.iter().filter(|r| r.number == Some(12)) {
-        assert!(r.reason.contains("short piece") && r.reason.contains("partner"), "reason: {}", r.reason);
-        assert!((r.confidence - segment::ribs::RIB12_SHORT_CONFIDENCE).abs() < 1e-9, "{}", r.confidence);
+        assert!(r.reason.contains("counted down from rib 1") && r.reason.contains("agrees"), "reason: {}", r.reason);
+        assert!(r.confidence >= 0.7, "{}", r.confidence);
         assert!(r.label == labels::rib(r.side, 12));
     }
     assert!(!seg.report.warnings.iter().any(|w| w.contains("rib 12")), "{:?}", seg.report.warnings);

@@ -229,7 +229,7 @@ pub fn run(
     let mut objs = ribs::find_objects(&cls, hu, config.bone_weak_hu, &canal_front, &f, &sp, &rp);
     tick("ribs::find_objects");
     progress.inc(1);
-    let mut info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis);
+    let mut info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, rp.zone_half_width);
     let vox = g.voxel_volume_mm3();
     classify(&mut info, &objs, vox);
     // Scapulae lie beside the upper ribs: nothing a hand's breadth below the lowest rib's top is a scapula (the iliac
@@ -266,7 +266,7 @@ pub fn run(
         }
         if moved > 0 {
             let kinds: std::collections::BTreeMap<u16, Kind> = info.iter().map(|o| (o.id, o.kind)).collect();
-            info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis);
+            info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, rp.zone_half_width);
             for o in info.iter_mut() {
                 o.kind = kinds.get(&o.id).copied().unwrap_or(Kind::Other);
             }
@@ -609,10 +609,8 @@ pub fn run(
     let groups: Vec<((Side, u8), Vec<usize>, Vec<(f64, Vec3)>, Option<f64>, Vec<(f64, Vec3)>)> = by_key
         .into_iter()
         .map(|(key, members)| {
-            let mut cl: Vec<(f64, Vec3, [f64; 3])> = members
-                .iter()
-                .flat_map(|&m| info[m].centreline.iter().zip(&info[m].profile).map(|(c, p)| (c.0, c.1, *p)))
-                .collect();
+            let mut cl: Vec<(f64, Vec3, [f64; 3])> =
+                members.iter().flat_map(|&m| info[m].reported.iter().copied()).collect();
             cl.sort_by(|a, b| b.0.total_cmp(&a.0));
             let cl = longest_run(&cl, |c| c.1, 16.0);
             let ccj = ribs::costochondral_junction(&cl);

@@ -44,6 +44,12 @@ use crate::volume::{Geometry, Vec3};
 /// head) has its head followed into the spine's voxels by [`head_height`].
 pub const HEAD_REACHED_DX: f64 = 25.0;
 
+/// A fragment joins a rib only when one of its centreline's ends lies this near (mm) one of the rib's.
+const FRAGMENT_GAP_MM: f64 = 25.0;
+
+/// Width (mm, from the midline) of the centreline's bins inside the spine zone (see [`describe`]).
+const NECK_BIN_MM: f64 = 3.0;
+
 /// Object id of the spine in the object map.
 pub const SPINE_ID: u16 = u16::MAX;
 
@@ -427,7 +433,8 @@ pub fn find_objects(
     // the tip goes back to its vertebra when only a joint joined it to the rib.
     let band = p.zone_half_width + p.release_band;
     let mut entry = vec![(usize::MAX, 0usize); id as usize + 1];
-    let mut released: Vec<u32> = Vec::new();
+    // Released voxels with their owner: only the owner or the spine may take one back.
+    let mut released: Vec<(u32, u16)> = Vec::new();
     let mut front: Vec<u32> = Vec::new();
     for q in 0..obj.len() {
         let c = cls[q];
@@ -438,14 +445,15 @@ pub fn find_objects(
         let ax = f.dx(sp, i, k).abs();
         let o = obj[q];
         if o != 0 {
-            if ax >= p.zone_half_width && ax < p.zone_half_width + 4.0 {
+            let dp = f.dp(sp, j, k);
+            if ax >= p.zone_half_width && ax < p.zone_half_width + 4.0 && dp >= p.zone_front && dp <= p.zone_back {
                 let e = &mut entry[o as usize];
                 e.0 = e.0.min(k);
                 e.1 = e.1.max(k);
             }
-            if c & ZONE == 0 && ax < band && f.dp(sp, j, k) > canal_front[k] {
+            if c & ZONE == 0 && ax < band && dp > canal_front[k] {
                 obj[q] = 0;
-                released.push(q as u32);
+                released.push((q as u32, o));
             } else {
                 front.push(q as u32);
             }
@@ -454,7 +462,7 @@ pub fn find_objects(
             front.push(q as u32);
         }
     }
-    let is_released = |q: usize| released.binary_search(&(q as u32)).is_ok();
+    let owner = |q: usize| released.binary_search_by_key(&(q as u32), |r| r.0).ok().map(|n| released[n].1);
     let mk = (p.head_z_margin / f.dk.abs()).round() as usize;
     let allowed_b = |q: usize, oid: u16| {
         let c = cls[q];
@@ -462,7 +470,7 @@ pub fn find_objects(
             return false;
         }
         if c & ZONE == 0 {
-            return is_released(q);
+            return owner(q).is_some_and(|o| oid == o || oid == SPINE_ID);
         }
         if oid == SPINE_ID {
             return true;
@@ -487,7 +495,9 @@ pub fn find_objects(
         })
         .map(|q| q as u32)
         .collect();
-    grow(&mut obj, d, front, |q, _| cls[q] & BONE != 0 && (cls[q] & ZONE != 0 || is_released(q)));
+    grow(&mut obj, d, front, |q, oid| {
+        cls[q] & BONE != 0 && (cls[q] & ZONE != 0 || owner(q).is_some_and(|o| oid == o || oid == SPINE_ID))
+    });
     // Unreached zone bone is spine; unreached bone elsewhere gets new ids per component.
     for (q, o) in obj.iter_mut().enumerate() {
         if *o == 0 && cls[q] & BONE != 0 && cls[q] & ZONE != 0 {
@@ -549,6 +559,10 @@ pub struct ObjInfo {
     pub centreline: Vec<(f64, Vec3)>,
     /// Per centreline point: [bone volume in its 3-degree bin (mm3), mean HU, fraction of voxels >= 900 HU (calcified cartilage)].
     pub profile: Vec<[f64; 3]>,
+    /// The centreline as reported (angle, point, profile): the angle bins' points outside the spine zone, then, inside
+    /// it, bins of distance from the midline (the neck and head, lateral to medial; angle bins there mix the neck with
+    /// the shaft at its posterior angle). The shape tests and the numbering use `centreline`, as they were measured.
+    pub reported: Vec<(f64, Vec3, [f64; 3])>,
     pub arc_mm: f64,
     pub kind: Kind,
     pub side: Side,
@@ -572,6 +586,7 @@ pub fn theta(f: &Frame, sp: &SpineTrace, ax: &Axis, i: usize, j: usize, k: usize
 /// Collect the voxels of each object (bone only) and describe them.
 /// The centreline uses only the voxels at or above `trim_hu` (those that keep a rib label): faint cartilage at the
 /// anterior end is part of the object but not of the rib.
+#[allow(clippy::too_many_arguments)]
 pub fn describe(
     objs: &Objects,
     cls: &[u8],
@@ -580,6 +595,7 @@ pub fn describe(
     f: &Frame,
     sp: &SpineTrace,
     ax: &Axis,
+    neck_dx: f64,
 ) -> Vec<ObjInfo> {
     let d = f.d;
     let mut lists: Vec<Vec<u32>> = vec![Vec::new(); objs.n + 1];
@@ -603,6 +619,13 @@ pub fn describe(
             let mut bins = vec![(0usize, 0.0f64, 0.0f64, 0.0f64); nb + 1];
             // Per bin: voxels at or above the trim, their summed HU, those at or above 900 HU.
             let mut hstat = vec![(0usize, 0.0f64, 0usize); nb + 1];
+            // The same from the voxels outside the spine zone only, for the reported centreline.
+            let (mut bins_out, mut hstat_out) = (bins.clone(), hstat.clone());
+            // Inside the spine zone (the neck and head), bins of distance from the midline instead: the neck runs
+            // medially, so that angle bins there would mix it with the shaft at its posterior angle. Per bin: voxels,
+            // sums of i, j, k, angle and HU, and voxels >= 900 HU.
+            let mut neck =
+                vec![(0usize, 0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64, 0usize); (neck_dx / NECK_BIN_MM) as usize + 1];
             for &q in l {
                 let (i, j, k) = d.ijk(q as usize);
                 let dx = f.dx(sp, i, k);
@@ -618,16 +641,33 @@ pub fn describe(
                     continue;
                 }
                 let t = theta(f, sp, ax, i, j, k);
+                let in_zone = cls[q as usize] & ZONE != 0;
+                if in_zone {
+                    let last = neck.len() - 1;
+                    let n = &mut neck[((dx.abs() / NECK_BIN_MM) as usize).min(last)];
+                    n.0 += 1;
+                    n.1 += i as f64;
+                    n.2 += j as f64;
+                    n.3 += k as f64;
+                    n.4 += t;
+                    n.5 += hu[q as usize] as f64;
+                    n.6 += (hu[q as usize] >= 900) as usize;
+                }
                 let b = ((t / 3.0) as usize).min(nb);
-                let h = &mut hstat[b];
-                h.0 += 1;
-                h.1 += hu[q as usize] as f64;
-                h.2 += (hu[q as usize] >= 900) as usize;
-                let e = &mut bins[b];
-                e.0 += 1;
-                e.1 += i as f64;
-                e.2 += j as f64;
-                e.3 += k as f64;
+                for (bins, hstat, take) in [(&mut bins, &mut hstat, true), (&mut bins_out, &mut hstat_out, !in_zone)] {
+                    if !take {
+                        continue;
+                    }
+                    let h = &mut hstat[b];
+                    h.0 += 1;
+                    h.1 += hu[q as usize] as f64;
+                    h.2 += (hu[q as usize] >= 900) as usize;
+                    let e = &mut bins[b];
+                    e.0 += 1;
+                    e.1 += i as f64;
+                    e.2 += j as f64;
+                    e.3 += k as f64;
+                }
             }
             let c = l.len() as f64;
             // The head: the most medial voxels among the posterior ones (the anterior end is medial too).
@@ -673,6 +713,28 @@ pub fn describe(
                     profile.push([h.0 as f64 * vox, h.1 / h.0.max(1) as f64, h.2 as f64 / h.0.max(1) as f64]);
                 }
             }
+            // The neck and head, from the zone's edge to the midline; each point's angle is its voxels' mean angle,
+            // kept below the point before it so that the centreline stays ordered by angle.
+            let mut reported: Vec<(f64, Vec3, [f64; 3])> = Vec::new();
+            for b in (0..=nb).rev() {
+                let (e, h) = (bins_out[b], hstat_out[b]);
+                if (e.0 as f64) * vox >= 8.0 {
+                    let c = e.0 as f64;
+                    reported.push((
+                        (b as f64 + 0.5) * 3.0,
+                        f.lps(e.1 / c, e.2 / c, e.3 / c),
+                        [h.0 as f64 * vox, h.1 / h.0.max(1) as f64, h.2 as f64 / h.0.max(1) as f64],
+                    ));
+                }
+            }
+            for n in neck.iter().rev() {
+                if (n.0 as f64) * vox >= 8.0 {
+                    let c = n.0 as f64;
+                    let before = reported.last().map_or(f64::INFINITY, |p| p.0);
+                    let t = (n.4 / c).min(before - 0.01);
+                    reported.push((t, f.lps(n.1 / c, n.2 / c, n.3 / c), [c * vox, n.5 / c, n.6 as f64 / c]));
+                }
+            }
             let arc: f64 = cl.windows(2).map(|w| crate::volume::norm(sub(w[1].1, w[0].1))).sum();
             let a = f.lps(bmin[0] as f64, bmin[1] as f64, bmin[2] as f64);
             let b = f.lps(bmax[0] as f64, bmax[1] as f64, bmax[2] as f64);
@@ -692,6 +754,7 @@ pub fn describe(
                 head_z,
                 centreline: cl,
                 profile,
+                reported,
                 arc_mm: arc,
                 kind: Kind::Other,
                 side: if mean_dx >= 0.0 { Side::Left } else { Side::Right },
@@ -1173,9 +1236,23 @@ pub fn candidates(objs: &[ObjInfo], side: Side, slope: f64, fov_dx_spine: f64) -
         if backbone { c.into_iter().partition(|x| x.reaches_spine) } else { (Vec::new(), c) };
     for x in rest {
         let tol = if backbone { 11.0 } else { 7.0 };
+        // A fragment continues its rib: one of its ends lies near one of the rib's (a piece of the neighbouring rib's
+        // anterior end can sit at this rib's level key, but 25-50 mm above its anterior end).
+        let ends = |mm: &[usize]| -> Vec<Vec3> {
+            mm.iter()
+                .flat_map(|&i| [objs[i].centreline.first(), objs[i].centreline.last()])
+                .flatten()
+                .map(|p| p.1)
+                .collect()
+        };
+        let xe = ends(&x.members);
+        let near = |m: &Cand| {
+            ends(&m.members).iter().any(|a| xe.iter().any(|b| crate::volume::norm(sub(*a, *b)) < FRAGMENT_GAP_MM))
+        };
         let best = merged
             .iter_mut()
             .filter(|m| (m.theta_max.min(x.theta_max) - m.theta_min.max(x.theta_min)) < 8.0)
+            .filter(|m| !backbone || near(m))
             .min_by(|a, b| (a.level - x.level).abs().partial_cmp(&(b.level - x.level).abs()).unwrap());
         match best {
             Some(m) if (m.level - x.level).abs() < tol => {
@@ -1433,6 +1510,7 @@ mod tests {
             head_z: -12.0,
             centreline: vec![(150.0, [0.0, 0.0, -100.0]), (90.0, [0.0, 0.0, -60.0]), (30.0, [0.0, 0.0, -20.0])],
             profile: vec![[100.0, 500.0, 0.5]; 3],
+            reported: vec![],
             arc_mm: 100.0,
             kind: Kind::Rib,
             side: Side::Left,
@@ -1463,6 +1541,7 @@ mod tests {
                 (28.5, [-55.0, 61.0, -313.0]),
             ],
             profile: vec![[100.0, 400.0, 0.0]; 4],
+            reported: vec![],
             arc_mm: 25.0,
             kind: Kind::Spine,
             side: Side::Right,

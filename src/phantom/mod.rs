@@ -4,7 +4,9 @@
 //! skin, subcutaneous fat and muscle; lungs, diaphragm domes, a tilted ellipsoidal heart, aorta, trachea and main
 //! bronchi, oesophagus, liver, gallbladder, spleen, stomach (with an air cap) and kidneys; vertebrae C6-L2
 //! (cortical shell, trabecular core, discs, canal and cord, pedicles, laminae, transverse and spinous processes);
-//! twelve pairs of ribs with cortical shells, each articulating at its own vertebra and sweeping down and forward;
+//! twelve pairs of ribs with cortical shells, each articulating at its own vertebra across a joint space (3 mm of
+//! soft tissue where head or tubercle meets the vertebra, as a CT shows the joints' dark lines) and sweeping down and
+//! forward;
 //! costal cartilages (1-7 to the sternum, 8-10 to the cartilage above); sternum, clavicles, scapulae; an optional
 //! table; Gaussian noise. The label map is exact (HU are point samples at voxel centres, labels are the same
 //! tests), and [`GroundTruth`] holds the rib, cartilage and intercostal-space curves, the LIMA and LAD paths, the

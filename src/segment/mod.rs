@@ -22,8 +22,8 @@ use crate::volume::Vec3;
 
 /// Format version of `ribs.json` (and the segment stage's cache key); bump when its schema or content changes (2: ICS
 /// mid-curves continued between the costal cartilages; 3: each rib's head height and the vertebral levels of the
-/// cross-check).
-pub const RIBS_FORMAT_VERSION: u32 = 3;
+/// cross-check; 4: rib labels and centrelines include the neck and head, to the vertebral end).
+pub const RIBS_FORMAT_VERSION: u32 = 4;
 
 /// Tunable settings of the stage (hashed into the cache key).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

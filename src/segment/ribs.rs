@@ -1,8 +1,12 @@
 //! Ribs: cut the bone mask at the spine zone, seed one object per rib where ribs leave the spine (a paravertebral
 //! band), grow the seeds (and a sternum seed) through the bone by competing breadth-first fronts so that ribs joined
-//! by cartilage or touching the vertebrae are split where the fronts meet, then grow ribs and spine into the spine
-//! zone to recover rib necks and heads. Objects are described by a centreline (centroids of angular bins around the
-//! chest axis), kept as ribs when long and thin, and numbered per side by their level along the spine. Far in front
+//! by cartilage or touching the vertebrae are split where the fronts meet, then flood the spine zone from the ribs and
+//! the spine's core in order of brightness ([`flood_by_brightness`]), so that each rib keeps its neck and head and
+//! parts from its vertebra at the costovertebral and costotransverse joints' dark lines (see [`RibParams`] for the
+//! bounds that keep a fused joint or an osteophyte from leading a rib into the vertebra). Objects are described by a
+//! centreline (centroids of angular bins around the chest axis, and inside the spine zone of bins of distance from
+//! the midline, see [`ObjInfo::reported`]), kept as ribs when long and thin, and numbered per side by their level
+//! along the spine. Far in front
 //! of the vertebrae ribs grow without the near-lung test (the cardiac notch), and a rib's bony part ends at its
 //! costochondral junction ([`costochondral_junction`]: where calcified cartilage starts); what lies beyond is
 //! costal cartilage.
@@ -14,8 +18,10 @@
 //! manubrium), else at rib 12 when the field shows the space below it; otherwise the numbers are marked unverified.
 //!
 //! Short 12th ribs. A 12th rib can be too short for [`rib_like`]: on the chest series (elderly patient) both are
-//! 4-5 cm stubs with free, rounded ends 16-25 mm above the bottom of the field, and the spine zone takes their
-//! necks and heads, which leaves 0.6 and 0.9 ml pieces, 13 and 25 mm of arc, outside it. Loosening [`rib_like`]
+//! 4-5 cm stubs with free, rounded ends 16-25 mm above the bottom of the field. Before the zone's brightness flood
+//! the spine took their necks and heads, which left 0.6 and 0.9 ml pieces, 13 and 25 mm of arc, outside it; with
+//! neck and head they are ribs like the others there, and the rules below stay for a stub whose neck the flood
+//! cannot give back (a fused joint). Loosening [`rib_like`]
 //! would take in the lumbar transverse processes, so such a piece is rib 12 only by the evidence of
 //! [`short_rib_shape`] (thin, starting at the zone's edge behind the vertebral front, running laterally and downwards
 //! like the ribs above; a transverse process is horizontal), [`joined_to_vertebra_in_plane`] (its medial end is not
@@ -920,15 +926,18 @@ pub fn sub(a: Vec3, b: Vec3) -> Vec3 {
 /// seeds' height, and stops 15 mm medial of the seeds and 12 mm from the midline, short of the pedicles. The head is
 /// the mean height of the grown voxels within 4 mm of the most medial grown one. `None` when nothing is grown.
 ///
-/// The grown voxels are not given to the rib in the label map, so the rib labels (and centrelines) stop where the
-/// spine's growth took the neck, 30-40 mm from the midline. Tried: as they are, near rib 1 (whose end lies 22 mm from
+/// Used only for a rib that does not reach within [`HEAD_REACHED_DX`] of the midline: the zone's brightness flood
+/// (see [`find_objects`]) now gives most ribs their necks and heads. The grown voxels are not given to the rib in the
+/// label map. History: before that flood the spine took every neck and the rib labels stopped 30-40 mm from the
+/// midline, at the tubercle; three growths from the rib's end were tried to give the neck back. Tried: as they are, near rib 1 (whose end lies 22 mm from
 /// the midline) they spread over the vertebra's side, 5 % of the rib's voxels more than 20 mm off its path on the
 /// chest series; held to 18 mm from the midline, 6 mm of height and 15 mm forward, they also take the transverse
 /// process, which runs medially and forwards to its pedicle as the neck does (phantom seed 2: 166 voxels of T12
 /// labelled rib 12, whose Dice fell to 0.91; every other rib gained). A third try kept, of the grown voxels away
 /// from the rib's end, only the axial-slice components at least 7 mm in front of the end (the transverse process
 /// lies behind the neck): it gave back only 2330 voxels on the whole-body series, about 100 per rib, and left the
-/// necks of ribs 9-11 there to the spine. Telling the neck from the transverse process needs more than this growth.
+/// necks of ribs 9-11 there to the spine. Telling the neck from the transverse process needed more than this growth: the brightness flood does it, as the
+/// two part at the costotransverse joint's dark line.
 pub fn head_height(obj: &[u16], f: &Frame, sp: &SpineTrace, seeds: &[u32]) -> Option<f64> {
     if seeds.is_empty() {
         return None;

@@ -460,7 +460,8 @@ pub fn find_objects(
             if c & ZONE == 0 && ax < band && dp > canal_front[k] {
                 obj[q] = 0;
                 released.push((q as u32, o));
-            } else {
+            } else if ax < band + 2.0 {
+                // Voxels further out reach the zone only through these.
                 front.push(q as u32);
             }
         } else if c & ZONE != 0 && ax < p.core_half_width {
@@ -493,13 +494,19 @@ pub fn find_objects(
     flood_by_brightness(&mut obj, d, front, hu, floor_hu, &allowed_b);
     // What the flood left (bone darker than `floor_hu`: marrow, and joint spaces the bone mask's fill closed) goes to
     // the nearest object, so that a rib keeps the marrow inside its own cortex.
-    let front: Vec<u32> = (0..obj.len())
+    let n = d.slice_len();
+    let front: Vec<u32> = (0..d.nk)
         .into_par_iter()
-        .filter(|&q| {
-            let (i, _, k) = d.ijk(q);
-            obj[q] != 0 && cls[q] & BONE != 0 && f.dx(sp, i, k).abs() < band + 2.0
+        .flat_map_iter(|k| {
+            let hw = (band + 2.0) / f.di;
+            let i0 = (sp.xs[k] - hw).ceil().max(0.0) as usize;
+            let i1 = ((sp.xs[k] + hw).floor().max(-1.0) as isize + 1).clamp(0, d.ni as isize) as usize;
+            let obj = &obj;
+            (0..d.nj)
+                .flat_map(move |j| (i0..i1.max(i0)).map(move |i| k * n + j * d.ni + i))
+                .filter(move |&q| obj[q] != 0 && cls[q] & BONE != 0)
+                .map(|q| q as u32)
         })
-        .map(|q| q as u32)
         .collect();
     grow(&mut obj, d, front, |q, oid| {
         cls[q] & BONE != 0 && (cls[q] & ZONE != 0 || owner(q).is_some_and(|o| oid == o || oid == SPINE_ID))

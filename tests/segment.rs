@@ -217,6 +217,33 @@ fn check_rib_cage(vol: &Volume, seg: &Segmentation, min_per_side: usize) -> [usi
     for s in 0..2 {
         assert!(wrong[s] * 200 < total[s].max(1), "{} of {} rib voxels on the wrong side", wrong[s], total[s]);
     }
+    // Each rib's centreline runs to its head, beside the vertebral body: its vertebral end lies within 30 mm of the
+    // spine's mean x in the slices around it (measured 20-26 mm on both series; 40-43 mm while the spine label took
+    // the necks and the centrelines stopped at the tubercle).
+    let [_, _, nk] = g.dims;
+    let spine_x: Vec<(f64, usize)> = {
+        let mut v = vec![(0.0, 0usize); nk];
+        for ((k, j, i), &l) in seg.labels.indexed_iter() {
+            if l == labels::SPINE {
+                v[k].0 += g.index_to_lps([i as f64, j as f64, k as f64])[0];
+                v[k].1 += 1;
+            }
+        }
+        v
+    };
+    for r in seg.report.ribs.iter().filter(|r| r.number.is_some()) {
+        let end = *r.centreline.last().unwrap();
+        let k = g.lps_to_index(end)[2].round().clamp(0.0, (nk - 1) as f64) as usize;
+        let (sx, n) =
+            spine_x[k.saturating_sub(2)..(k + 3).min(nk)].iter().fold((0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+        let off = (end[0] - sx / n.max(1) as f64).abs();
+        assert!(
+            off <= 30.0,
+            "{} rib {:?}: centreline ends {off:.0} mm from the spine's midline",
+            r.side.name(),
+            r.number
+        );
+    }
     // Every ICS between two numbered ribs has a mid-curve.
     for r in &seg.report.ics {
         assert!(r.mid_curve.len() >= 2 && (1..=11).contains(&r.number));
@@ -827,9 +854,9 @@ fn dist_to_polyline(p: [f64; 3], l: &[[f64; 3]]) -> f64 {
     best
 }
 
-/// Per-rib Dice against the phantom's exact labels and mean centreline distance against its truth curves; returns
-/// (worst Dice, worst mean distance).
-fn phantom_scores(seed: u64) -> (f64, f64) {
+/// Per-rib Dice against the phantom's exact labels, mean centreline distance against its truth curves and distance
+/// of the centreline's vertebral end from the true head; returns the worst of each.
+fn phantom_scores(seed: u64) -> (f64, f64, f64) {
     let ph = portplan::phantom::generate(&portplan::phantom::PhantomSpec { seed, ..Default::default() });
     let seg = run(&ph.volume, &SegmentConfig::default());
     // The phantom's ribs are numbered right, so the vertebral cross-check must agree everywhere.
@@ -838,7 +865,7 @@ fn phantom_scores(seed: u64) -> (f64, f64) {
     let offsets: std::collections::BTreeSet<i32> =
         vertebral_levels(&seg).iter().map(|((_, n), (_, v))| v - *n as i32).collect();
     assert_eq!(offsets.len(), 1, "seed {seed}: vertebra - rib number varies: {offsets:?}");
-    let mut worst = (1.0f64, 0.0f64);
+    let mut worst = (1.0f64, 0.0f64, 0.0f64);
     for t in &ph.truth.ribs {
         let l = labels::rib(t.side, t.number);
         let (mut a, mut b, mut ab) = (0usize, 0usize, 0usize);
@@ -855,13 +882,19 @@ fn phantom_scores(seed: u64) -> (f64, f64) {
                     / r.centreline.len() as f64
             })
             .unwrap_or(f64::INFINITY);
+        // The centreline runs to the head: its vertebral end near the truth's (both run sternal end to head).
+        let head = *t.centreline.last().expect("truth centreline");
+        let end = ours.and_then(|r| r.centreline.last().copied()).unwrap_or([f64::INFINITY; 3]);
+        let he = ((end[0] - head[0]).powi(2) + (end[1] - head[1]).powi(2) + (end[2] - head[2]).powi(2)).sqrt();
         eprintln!(
-            "seed {seed} {} rib {:2}: Dice {dice:.3}, centreline mean distance {md:.2} mm",
+            "seed {seed} {} rib {:2}: Dice {dice:.3}, centreline mean distance {md:.2} mm, vertebral end {he:.1} mm from \
+             the head",
             t.side.name(),
             t.number
         );
         worst.0 = worst.0.min(dice);
         worst.1 = worst.1.max(md);
+        worst.2 = worst.2.max(he);
     }
     worst
 }
@@ -869,10 +902,16 @@ fn phantom_scores(seed: u64) -> (f64, f64) {
 #[test]
 fn segment_phantom_every_rib_found_and_numbered() {
     for seed in [1u64, 2, 3] {
-        let (dice, md) = phantom_scores(seed);
-        eprintln!("seed {seed}: worst Dice {dice:.3}, worst centreline mean distance {md:.2} mm");
-        assert!(dice >= 0.90, "seed {seed}: a rib has Dice {dice:.3} < 0.90");
+        let (dice, md, he) = phantom_scores(seed);
+        eprintln!(
+            "seed {seed}: worst Dice {dice:.3}, worst centreline mean distance {md:.2} mm, worst vertebral end {he:.1} \
+             mm from the head"
+        );
+        // The issue's bar is 0.90. Since the spine zone's brightness flood gives each rib its neck and head (the
+        // phantom's joints are 3 mm wide), every rib measures 0.996-1.000 on seeds 1-3; 0.98 keeps that.
+        assert!(dice >= 0.98, "seed {seed}: a rib has Dice {dice:.3} < 0.98");
         assert!(md <= 1.5, "seed {seed}: a rib centreline is {md:.2} mm from the truth on average");
+        assert!(he <= 10.0, "seed {seed}: a rib centreline ends {he:.1} mm from its head");
     }
 }
 

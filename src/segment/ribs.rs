@@ -1391,6 +1391,86 @@ pub fn ordinals(c: &[Cand], other: &[f64]) -> (Vec<i32>, f64) {
 mod tests {
     use super::*;
 
+    /// Widest-path bottleneck (the brightest path's darkest voxel) from `seed` to every voxel, by Bellman-Ford
+    /// relaxation over the 26-neighbourhood: independent of the flood's bucket queue.
+    fn bottleneck(hu: &[i16], d: Dims, seed: usize) -> Vec<i32> {
+        let mut b = vec![i32::MIN; d.len()];
+        b[seed] = i32::MAX;
+        let offs = morph::neighbour_offsets(true);
+        loop {
+            let mut changed = false;
+            for q in 0..d.len() {
+                let (i, j, k) = d.ijk(q);
+                for &(a, bb, c) in &offs {
+                    let (x, y, z) = (i as isize + a, j as isize + bb, k as isize + c);
+                    if x < 0 || y < 0 || z < 0 || x >= d.ni as isize || y >= d.nj as isize || z >= d.nk as isize {
+                        continue;
+                    }
+                    let p = d.idx(x as usize, y as usize, z as usize);
+                    if b[p] == i32::MIN {
+                        continue;
+                    }
+                    let v = b[p].min(hu[q] as i32);
+                    if q != seed && v > b[q] {
+                        b[q] = v;
+                        changed = true;
+                    }
+                }
+            }
+            if !changed {
+                return b;
+            }
+        }
+    }
+
+    #[test]
+    fn flood_by_brightness_gives_each_voxel_to_the_brightest_path() {
+        let d = Dims { ni: 9, nj: 7, nk: 4 };
+        // HU on the flood's 10 HU steps, 100-1500, so that its buckets are exact.
+        let mut state = 12345u64;
+        let hu: Vec<i16> = (0..d.len())
+            .map(|_| {
+                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                (100 + 10 * ((state >> 33) % 141)) as i16
+            })
+            .collect();
+        let (sa, sb) = (d.idx(0, 0, 0), d.idx(8, 6, 3));
+        let mut obj = vec![0u16; d.len()];
+        obj[sa] = 1;
+        obj[sb] = SPINE_ID;
+        flood_by_brightness(&mut obj, d, vec![sa as u32, sb as u32], &hu, i16::MIN, &|_, _| true);
+        let (ba, bb) = (bottleneck(&hu, d, sa), bottleneck(&hu, d, sb));
+        for q in 0..d.len() {
+            assert!(obj[q] != 0, "voxel {q} not reached");
+            if obj[q] == 1 {
+                assert!(ba[q] >= bb[q], "voxel {q}: to seed A by {} but seed B's path is brighter ({})", ba[q], bb[q]);
+            } else {
+                assert!(bb[q] >= ba[q], "voxel {q}: to seed B by {} but seed A's path is brighter ({})", bb[q], ba[q]);
+            }
+        }
+        // A dark joint between two bright bones: each bone goes whole to its own seed, wherever the seeds lie.
+        let d = Dims { ni: 20, nj: 3, nk: 3 };
+        let hu: Vec<i16> = (0..d.len()).map(|q| if d.ijk(q).0 == 14 { 150 } else { 700 }).collect();
+        let mut obj = vec![0u16; d.len()];
+        let (sa, sb) = (d.idx(0, 1, 1), d.idx(19, 1, 1));
+        obj[sa] = 1;
+        obj[sb] = SPINE_ID;
+        flood_by_brightness(&mut obj, d, vec![sa as u32, sb as u32], &hu, i16::MIN, &|_, _| true);
+        for q in 0..d.len() {
+            let i = d.ijk(q).0;
+            if i < 14 {
+                assert_eq!(obj[q], 1, "column {i}");
+            } else if i > 14 {
+                assert_eq!(obj[q], SPINE_ID, "column {i}");
+            }
+        }
+        // Below the floor nothing is taken.
+        let mut obj = vec![0u16; d.len()];
+        obj[sa] = 1;
+        flood_by_brightness(&mut obj, d, vec![sa as u32], &hu, 200, &|_, _| true);
+        assert!((0..d.len()).all(|q| (obj[q] != 0) == (d.ijk(q).0 < 14)));
+    }
+
     fn cand(level: f64) -> Cand {
         Cand {
             members: vec![],

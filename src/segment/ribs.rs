@@ -493,7 +493,7 @@ pub fn find_objects(
     };
     flood_by_brightness(&mut obj, d, front, hu, floor_hu, &allowed_b);
     // What the flood left (bone darker than `floor_hu`: marrow, and joint spaces the bone mask's fill closed) goes to
-    // the nearest object, so that a rib keeps the marrow inside its own cortex.
+    // the nearest object within the same bounds, so that a rib keeps the marrow inside its own cortex.
     let n = d.slice_len();
     let front: Vec<u32> = (0..d.nk)
         .into_par_iter()
@@ -508,9 +508,7 @@ pub fn find_objects(
                 .map(|q| q as u32)
         })
         .collect();
-    grow(&mut obj, d, front, |q, oid| {
-        cls[q] & BONE != 0 && (cls[q] & ZONE != 0 || owner(q).is_some_and(|o| oid == o || oid == SPINE_ID))
-    });
+    grow(&mut obj, d, front, allowed_b);
     // Unreached zone bone is spine; unreached bone elsewhere gets new ids per component.
     for (q, o) in obj.iter_mut().enumerate() {
         if *o == 0 && cls[q] & BONE != 0 && cls[q] & ZONE != 0 {

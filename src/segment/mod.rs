@@ -221,6 +221,8 @@ pub fn run(
     let off = if cnt > 1000 { sj / cnt as f64 } else { 80.0 / f.dj * f.sy };
     let axis = ribs::Axis { off };
 
+    // The spinal canal's front edge per slice (mm behind the vertebral front), for the bounds of the ribs' growth
+    // into the spine zone: the nearest slice's where none was found, 25 mm (a thoracic body's depth) without any.
     let canal_front = {
         let c = levels::canal(hu, &f, &sp);
         let known: Vec<(usize, f64)> = c.iter().enumerate().filter_map(|(k, c)| c.map(|c| (k, c.0))).collect();

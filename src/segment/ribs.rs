@@ -596,7 +596,8 @@ pub fn theta(f: &Frame, sp: &SpineTrace, ax: &Axis, i: usize, j: usize, k: usize
 
 /// Collect the voxels of each object (bone only) and describe them.
 /// The centreline uses only the voxels at or above `trim_hu` (those that keep a rib label): faint cartilage at the
-/// anterior end is part of the object but not of the rib.
+/// anterior end is part of the object but not of the rib. `neck_dx` is the spine zone's half width, which sizes the
+/// bins of distance from the midline that the reported centreline uses inside the zone.
 #[allow(clippy::too_many_arguments)]
 pub fn describe(
     objs: &Objects,

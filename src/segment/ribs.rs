@@ -1,7 +1,7 @@
 //! Ribs: cut the bone mask at the spine zone, seed one object per rib where ribs leave the spine (a paravertebral
 //! band), grow the seeds (and a sternum seed) through the bone by competing breadth-first fronts so that ribs joined
 //! by cartilage or touching the vertebrae are split where the fronts meet, then flood the spine zone from the ribs and
-//! the spine's core in order of brightness ([`flood_by_brightness`]), so that each rib keeps its neck and head and
+//! the spine's core in order of brightness (`flood_by_brightness`), so that each rib keeps its neck and head and
 //! parts from its vertebra at the costovertebral and costotransverse joints' dark lines (see [`RibParams`] for the
 //! bounds that keep a fused joint or an osteophyte from leading a rib into the vertebra). Objects are described by a
 //! centreline (centroids of angular bins around the chest axis, and inside the spine zone of bins of distance from

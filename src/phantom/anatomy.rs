@@ -129,7 +129,8 @@ pub(super) struct Tube {
     pub hu_shell: i16,
     pub hu_core: i16,
     pub shell_mm: f64,
-    /// Margin (mm) around the tube that keeps lung out (mediastinal structures); 0 for bones.
+    /// Margin (mm) around the tube: for soft tubes it keeps lung out (mediastinal structures); for rib tubes it is the
+    /// joint space that a vertebra keeps off the rib ([`RIB_JOINT_MM`]); 0 for the other bones.
     pub margin_mm: f64,
     pub pts: Vec<Vec3>,
     pub rh: Vec<f64>,

@@ -144,6 +144,18 @@ pub fn find(hu: &[i16], f: &Frame, sp: &SpineTrace, zr: (f64, f64), debug: bool)
     lv
 }
 
+/// Row (fractional j) `dp` mm behind the vertebral body's front edge in slice `k`.
+fn row(f: &Frame, sp: &SpineTrace, k: usize, dp: f64) -> f64 {
+    sp.ya[k] + dp / f.dj * f.sy
+}
+
+/// Columns from `a` to `b` mm (lateral, either order) of the midline in slice `k`: the first column and the last
+/// (below the first when the range holds none).
+fn cols(f: &Frame, sp: &SpineTrace, k: usize, a: f64, b: f64) -> (usize, isize) {
+    let (c0, c1) = (sp.xs[k] + a / f.di, sp.xs[k] + b / f.di);
+    (c0.min(c1).ceil().max(0.0) as usize, (c0.max(c1).floor() as isize).min(f.d.ni as isize - 1))
+}
+
 /// The spinal canal per slice: its front and back (mm behind the vertebral body's front edge, as [`Frame::dp`]),
 /// `None` where none is found. The canal is the first run of at least 6 mm with mean HU below 120 along the midline
 /// (|dx| <= 3 mm), starting 12-80 mm behind the vertebral body's front edge; its front and back are median-filtered
@@ -152,18 +164,13 @@ pub fn find(hu: &[i16], f: &Frame, sp: &SpineTrace, zr: (f64, f64), debug: bool)
 pub fn canal(hu: &[i16], f: &Frame, sp: &SpineTrace) -> Vec<Option<(f64, f64)>> {
     let d = f.d;
     let nk = d.nk;
-    let row = |k: usize, dp: f64| sp.ya[k] + dp / f.dj * f.sy;
-    let cols = |k: usize, a: f64, b: f64| {
-        let (c0, c1) = (sp.xs[k] + a / f.di, sp.xs[k] + b / f.di);
-        (c0.min(c1).ceil().max(0.0) as usize, (c0.max(c1).floor() as isize).min(d.ni as isize - 1))
-    };
     let canal: Vec<Option<(f64, f64)>> = (0..nk)
         .into_par_iter()
         .map(|k| {
             if !sp.found[k] {
                 return None;
             }
-            let (lo, hi) = cols(k, -3.0, 3.0);
+            let (lo, hi) = cols(f, sp, k, -3.0, 3.0);
             if hi < lo as isize {
                 return None;
             }
@@ -171,7 +178,7 @@ pub fn canal(hu: &[i16], f: &Frame, sp: &SpineTrace) -> Vec<Option<(f64, f64)>> 
             let (mut run, mut start) = (0usize, None);
             let steps = (80.0 / f.dj) as usize;
             for s in (12.0 / f.dj) as usize..steps {
-                let j = row(k, s as f64 * f.dj).round();
+                let j = row(f, sp, k, s as f64 * f.dj).round();
                 if j < 0.0 || j >= d.nj as f64 {
                     break;
                 }
@@ -209,25 +216,18 @@ pub fn canal(hu: &[i16], f: &Frame, sp: &SpineTrace) -> Vec<Option<(f64, f64)>> 
 /// Bone fraction beside the spinal canal ([`canal`]) per slice, for [`find_foramina`]: `NaN` where no canal is found.
 /// The pedicles lie beside the canal's front half: the profile is the fraction of voxels >= 180 HU in the boxes 7-15
 /// mm either side of the midline, from 15 % to 60 % of the canal's depth.
-pub fn pedicle_profile(hu: &[i16], f: &Frame, sp: &SpineTrace) -> Vec<f64> {
+pub fn pedicle_profile(hu: &[i16], f: &Frame, sp: &SpineTrace, canal: &[Option<(f64, f64)>]) -> Vec<f64> {
     let d = f.d;
     let nk = d.nk;
-    let row = |k: usize, dp: f64| sp.ya[k] + dp / f.dj * f.sy;
-    let cols = |k: usize, a: f64, b: f64| {
-        let (c0, c1) = (sp.xs[k] + a / f.di, sp.xs[k] + b / f.di);
-        let (lo, hi) = (c0.min(c1).ceil().max(0.0) as usize, (c0.max(c1).floor() as isize).min(d.ni as isize - 1));
-        (lo, hi)
-    };
-    let canal = canal(hu, f, sp);
     (0..nk)
         .into_par_iter()
         .map(|k| {
             let Some((front, back)) = canal[k] else { return f64::NAN };
-            let (r0, r1) = (row(k, front + 0.15 * (back - front)), row(k, front + 0.6 * (back - front)));
+            let (r0, r1) = (row(f, sp, k, front + 0.15 * (back - front)), row(f, sp, k, front + 0.6 * (back - front)));
             let (j0, j1) = (r0.min(r1).ceil().max(0.0) as usize, (r0.max(r1).floor() as usize).min(d.nj - 1));
             let (mut bone, mut all) = (0usize, 0usize);
             for (a, b) in [(-15.0, -7.0), (7.0, 15.0)] {
-                let (lo, hi) = cols(k, a, b);
+                let (lo, hi) = cols(f, sp, k, a, b);
                 for j in j0..=j1 {
                     for i in lo..=hi.max(0) as usize {
                         if (i as isize) <= hi {
@@ -255,8 +255,15 @@ pub fn pedicle_profile(hu: &[i16], f: &Frame, sp: &SpineTrace) -> Vec<f64> {
 /// mm) the disc profile of [`find`] missed two upper thoracic discs and put three ribs' heads less than a level apart,
 /// while the pedicle profile falls from 0.6-0.8 to 0.03-0.2 at every foramen from T1/T2 to L1/L2. The rib heads of
 /// ribs 2-9 sit on the disc, a few mm below the foramen's middle; ribs 1 and 10-12 on their own body, below.
-pub fn find_foramina(hu: &[i16], f: &Frame, sp: &SpineTrace, zr: (f64, f64), debug: bool) -> Option<Levels> {
-    let prof = pedicle_profile(hu, f, sp);
+pub fn find_foramina(
+    hu: &[i16],
+    f: &Frame,
+    sp: &SpineTrace,
+    canal: &[Option<(f64, f64)>],
+    zr: (f64, f64),
+    debug: bool,
+) -> Option<Levels> {
+    let prof = pedicle_profile(hu, f, sp, canal);
     let mut order: Vec<(f64, usize)> =
         (0..f.d.nk).map(|k| (f.lps(0.0, 0.0, k as f64)[2], k)).filter(|(z, _)| *z >= zr.0 && *z <= zr.1).collect();
     order.sort_by(|a, b| b.0.total_cmp(&a.0));

@@ -223,9 +223,9 @@ pub fn run(
 
     // The spinal canal's front edge per slice (mm behind the vertebral front), for the bounds of the ribs' growth
     // into the spine zone: the nearest slice's where none was found, 25 mm (a thoracic body's depth) without any.
+    let canal = levels::canal(hu, &f, &sp);
     let canal_front = {
-        let c = levels::canal(hu, &f, &sp);
-        let known: Vec<(usize, f64)> = c.iter().enumerate().filter_map(|(k, c)| c.map(|c| (k, c.0))).collect();
+        let known: Vec<(usize, f64)> = canal.iter().enumerate().filter_map(|(k, c)| c.map(|c| (k, c.0))).collect();
         (0..nk).map(|k| known.iter().min_by_key(|(q, _)| q.abs_diff(k)).map_or(25.0, |&(_, v)| v)).collect::<Vec<f64>>()
     };
     let mut objs = ribs::find_objects(&cls, hu, config.bone_weak_hu, &canal_front, &f, &sp, &rp);
@@ -583,7 +583,7 @@ pub fn run(
         None
     } else {
         let zr = (zr.0 - 40.0, zr.1 + 40.0);
-        levels::find_foramina(hu, &f, &sp, zr, dbg).or_else(|| levels::find(hu, &f, &sp, zr, dbg))
+        levels::find_foramina(hu, &f, &sp, &canal, zr, dbg).or_else(|| levels::find(hu, &f, &sp, zr, dbg))
     };
     let mut vcheck = vertebral_cross_check(vlevels.as_ref(), &heads, &mut warnings);
     for key in cut_heads {

@@ -714,31 +714,26 @@ pub fn describe(
             } else {
                 medial_z
             };
-            let mut cl: Vec<(f64, Vec3)> = Vec::new();
-            let mut profile: Vec<[f64; 3]> = Vec::new();
-            for b in (0..=nb).rev() {
-                let e = bins[b];
-                if (e.0 as f64) * vox >= 8.0 {
-                    let (i, j, k) = (e.1 / e.0 as f64, e.2 / e.0 as f64, e.3 / e.0 as f64);
-                    cl.push(((b as f64 + 0.5) * 3.0, f.lps(i, j, k)));
-                    let h = hstat[b];
-                    profile.push([h.0 as f64 * vox, h.1 / h.0.max(1) as f64, h.2 as f64 / h.0.max(1) as f64]);
-                }
-            }
-            // The neck and head, from the zone's edge to the midline; each point's angle is its voxels' mean angle,
-            // kept below the point before it so that the centreline stays ordered by angle.
-            let mut reported: Vec<(f64, Vec3, [f64; 3])> = Vec::new();
-            for b in (0..=nb).rev() {
-                let (e, h) = (bins_out[b], hstat_out[b]);
-                if (e.0 as f64) * vox >= 8.0 {
-                    let c = e.0 as f64;
-                    reported.push((
-                        (b as f64 + 0.5) * 3.0,
-                        f.lps(e.1 / c, e.2 / c, e.3 / c),
-                        [h.0 as f64 * vox, h.1 / h.0.max(1) as f64, h.2 as f64 / h.0.max(1) as f64],
-                    ));
-                }
-            }
+            // Centreline points of the angle bins holding at least 8 mm3, anterior to posterior: angle, centroid and
+            // profile.
+            let angle_points = |bins: &[(usize, f64, f64, f64)], hstat: &[(usize, f64, usize)]| {
+                (0..=nb)
+                    .rev()
+                    .filter(|&b| (bins[b].0 as f64) * vox >= 8.0)
+                    .map(|b| {
+                        let (e, h) = (bins[b], hstat[b]);
+                        let c = e.0 as f64;
+                        let prof = [h.0 as f64 * vox, h.1 / h.0.max(1) as f64, h.2 as f64 / h.0.max(1) as f64];
+                        ((b as f64 + 0.5) * 3.0, f.lps(e.1 / c, e.2 / c, e.3 / c), prof)
+                    })
+                    .collect::<Vec<(f64, Vec3, [f64; 3])>>()
+            };
+            let (cl, profile): (Vec<(f64, Vec3)>, Vec<[f64; 3]>) =
+                angle_points(&bins, &hstat).into_iter().map(|(t, p, h)| ((t, p), h)).unzip();
+            // The reported centreline: the angle bins outside the zone, then the neck and head, from the zone's edge
+            // to the midline; each of those points' angle is its voxels' mean angle, kept below the point before it
+            // so that the centreline stays ordered by angle.
+            let mut reported = angle_points(&bins_out, &hstat_out);
             for n in neck.iter().rev() {
                 if (n.0 as f64) * vox >= 8.0 {
                     let c = n.0 as f64;

@@ -72,6 +72,7 @@ fn truth_report(ph: &Phantom) -> RibsReport {
         .map(|c| IcsInfo { side: c.side, number: c.number, mid_curve: c.mid_curve[c.bony_from..].to_vec() })
         .collect();
     RibsReport {
+        numbering: None,
         format_version: portplan::segment::RIBS_FORMAT_VERSION,
         ribs,
         ics,

@@ -109,6 +109,7 @@ fn synthetic() -> (Volume, Array3<u8>, RibsReport, StudyMeta) {
         ..Default::default()
     };
     let report = RibsReport {
+        numbering: None,
         format_version: 1,
         ribs,
         ics: vec![],

@@ -22,8 +22,9 @@ use crate::volume::Vec3;
 
 /// Format version of `ribs.json` (and the segment stage's cache key); bump when its schema or content changes (2: ICS
 /// mid-curves continued between the costal cartilages; 3: each rib's head height and the vertebral levels of the
-/// cross-check; 4: rib labels and centrelines include the neck and head, to the vertebral end).
-pub const RIBS_FORMAT_VERSION: u32 = 4;
+/// cross-check; 4: rib labels and centrelines include the neck and head, to the vertebral end; 5: the numbering of
+/// the whole rib cage, [`NumberingReport`]).
+pub const RIBS_FORMAT_VERSION: u32 = 5;
 
 /// Tunable settings of the stage (hashed into the cache key).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -100,7 +101,56 @@ pub struct RibsReport {
     pub ics: Vec<IcsInfo>,
     /// The levels of the vertebral cross-check, when one was found.
     pub vertebral_levels: Option<VertebralLevels>,
+    /// How the ribs were numbered: the ladder of levels, the cues that agreed and those that did not.
+    #[serde(default)]
+    pub numbering: Option<NumberingReport>,
     pub warnings: Vec<String>,
+}
+
+/// How the rib cage was numbered (see [`numbering`]): one ladder of vertebral levels for both sides, and the anchors.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct NumberingReport {
+    /// The cues that fixed the numbers and any that conflict, in words.
+    pub summary: String,
+    /// Confidence of the numbers (below 0.5 when cues conflict: count the ribs on the CT).
+    pub confidence: f64,
+    /// Rib number of the ladder's top level; `None` when no cue fixes the count.
+    pub first_number: Option<i32>,
+    /// Median spacing of the levels along the spine, mm.
+    pub spacing_mm: f64,
+    /// Every anchor found, with whether the chosen numbering agrees with it.
+    pub cues: Vec<numbering::Cue>,
+    /// Anchors looked for and not found, with why.
+    pub not_found: Vec<String>,
+    /// What the ladder repaired (pieces of one rib, levels both sides miss).
+    pub repairs: Vec<String>,
+    /// The levels, top to bottom.
+    pub levels: Vec<LevelReport>,
+    /// Per side: which cues fixed its numbers, and the numbers it carries.
+    pub sides: Vec<SideNumbering>,
+}
+
+/// One level of the ladder.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct LevelReport {
+    pub number: Option<u8>,
+    /// Arc length along the spine's curve from the top of the field, mm.
+    pub s_mm: f64,
+    /// Head heights (LPS z, mm) of the level's left and right ribs, where present.
+    pub left_head_z: Option<f64>,
+    pub right_head_z: Option<f64>,
+    /// A level that neither side shows, inserted from the spacing.
+    pub inserted: bool,
+}
+
+/// One side's share of the numbering.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SideNumbering {
+    pub side: Side,
+    /// The cues that fixed this side's numbers (any cue numbers both sides: the levels are shared).
+    pub fixed_by: Vec<String>,
+    /// The numbers this side's ribs carry.
+    pub numbers: Vec<u8>,
 }
 
 /// Everything the stage produces; the pipeline runner writes it to disk.
@@ -117,6 +167,7 @@ pub mod cartilage;
 pub mod ics;
 pub mod levels;
 pub mod morph;
+pub mod numbering;
 pub mod qc;
 pub mod ribs;
 pub mod spine;
@@ -127,7 +178,7 @@ use rayon::prelude::*;
 use crate::labels;
 use crate::volume::Volume;
 use morph::Dims;
-use ribs::{Anchor, Kind, SPINE_ID};
+use ribs::{Kind, SPINE_ID};
 use tissue::{BODY, BONE, LUNG};
 
 /// Errors of the segment stage.
@@ -304,28 +355,253 @@ pub fn run(
     tick("ribs::rib_slope");
     progress.inc(1);
 
-    // Numbering per side.
+    // Numbering: both sides and the spine together (see [`numbering`]).
     let z_of = |k: f64| f.lps(0.0, 0.0, k)[2];
     let (fov_bottom, fov_top) = {
         let (a, b) = (z_of(0.0), z_of((nk - 1) as f64));
         (a.min(b), a.max(b))
     };
+    let all_cands: Vec<Vec<ribs::Cand>> =
+        Side::BOTH.iter().map(|&s| ribs::candidates(&info, s, slope, rp.zone_half_width + 12.0, nk)).collect();
+    // The spine's curve: the spinal canal's front edge, slice by slice, in the sagittal plane.
+    let curve = {
+        let samples: Vec<(f64, f64)> = (0..nk)
+            .map(|k| {
+                let p = f.lps(sp.xs[k], sp.ya[k] + canal_front[k] / f.dj * f.sy, k as f64);
+                (p[2], p[1])
+            })
+            .collect();
+        numbering::SpineCurve::new(&samples, 15.0)
+            .unwrap_or_else(|| numbering::SpineCurve::vertical(fov_top, fov_bottom))
+    };
+    // Bone beside the spine (45-62 mm from the midline, 0-65 mm behind the vertebral front: where every rib runs from
+    // its neck to its angle) per slice and side, by object: what lies there above the highest rib and belongs to no
+    // rib piece may be a rib merged into another object (the shoulder girdle).
+    let is_rib_obj: Vec<bool> = {
+        let mut v = vec![false; objs.n + 1];
+        for c in all_cands.iter().flatten() {
+            for &m in &c.members {
+                v[info[m].id as usize] = true;
+            }
+        }
+        v
+    };
+    let band_bone: Vec<[f64; 2]> = (0..nk)
+        .into_par_iter()
+        .map(|k| {
+            let mut out = [0.0f64; 2];
+            for j in 0..nj {
+                let dp = f.dp(&sp, j, k);
+                if !(0.0..=65.0).contains(&dp) {
+                    continue;
+                }
+                for i in 0..ni {
+                    let dx = f.dx(&sp, i, k);
+                    if !(45.0..=62.0).contains(&dx.abs()) {
+                        continue;
+                    }
+                    let q = d.idx(i, j, k);
+                    let o = objs.obj[q];
+                    if cls[q] & BONE != 0 && o != 0 && o != SPINE_ID && !is_rib_obj[o as usize] {
+                        out[(dx < 0.0) as usize] += vox / 1000.0;
+                    }
+                }
+            }
+            out
+        })
+        .collect();
+    let piece_of = |c: &ribs::Cand, side: Side| {
+        let at_manubrium = objs
+            .sternum_top
+            .is_some_and(|st| fov_top - st >= 8.0 && c.z_anterior >= st - 25.0 && c.z_anterior <= st + 15.0);
+        let head_z = if c.head_z.is_finite() { c.head_z } else { c.level };
+        // Two spacings of a typical upper thoracic spine (22 mm) above the head, from half a spacing up.
+        let bone_above_ml: f64 = (0..nk)
+            .filter(|&k| {
+                let z = z_of(k as f64);
+                z > head_z + 11.0 && z <= head_z + 44.0
+            })
+            .map(|k| band_bone[k][(side == Side::Right) as usize])
+            .sum();
+        numbering::Piece {
+            side,
+            s: if c.reaches_spine { curve.s_of(c.head_y, c.level) } else { curve.s_at_z(c.level) },
+            head_z,
+            reaches_spine: c.reaches_spine,
+            z_top: c.z_top,
+            z_bottom: c.z_bottom,
+            theta_span: c.theta_max - c.theta_min,
+            theta_max: c.theta_max,
+            voxels: c.voxels,
+            truncated: c.truncated,
+            at_manubrium,
+            bone_above_ml,
+        }
+    };
+    // Pieces of both sides, with (side index, candidate index).
+    let mut pieces: Vec<numbering::Piece> = Vec::new();
+    let mut piece_cand: Vec<(usize, usize)> = Vec::new();
+    for (si, side) in Side::BOTH.into_iter().enumerate() {
+        if all_cands[si].is_empty() {
+            warnings.push(format!("no {} ribs found", side.name()));
+        }
+        for (ci, c) in all_cands[si].iter().enumerate() {
+            pieces.push(piece_of(c, side));
+            piece_cand.push((si, ci));
+        }
+    }
+    let lad = numbering::ladder(&pieces);
+    let search = numbering::anchors(&pieces, &lad, &numbering::Field { z_top: fov_top, z_bottom: fov_bottom });
+    let choice = numbering::choose(search.cues.clone());
+    if dbg {
+        for (n, p) in pieces.iter().enumerate() {
+            let c = &all_cands[piece_cand[n].0][piece_cand[n].1];
+            eprintln!(
+                "piece {n} {:?} s {:.0} head z {:.0} ant z {:.0} bone above {:.2} ml {:?} {:?}",
+                p.side, p.s, p.head_z, c.z_anterior, p.bone_above_ml, lad.roles[n], c.members
+            );
+        }
+        eprintln!(
+            "numbering: {} (first {:?}, confidence {:.2}) sternum top {:?}",
+            choice.summary, choice.first, choice.confidence, objs.sternum_top
+        );
+        eprintln!("not found: {:?}", search.not_found);
+    }
+    warnings.extend(lad.notes.iter().cloned());
+    // Without an anchor the ladder may still be numbered up from its lowest level as 12, on request, UNVERIFIED.
+    let unverified = choice.first.is_none() && config.number_unanchored;
+    let first = match choice.first {
+        Some(f) => Some(f),
+        None if unverified => Some(12 - (lad.levels.len() as i32 - 1)),
+        None => None,
+    };
+    if choice.first.is_none() {
+        warnings.push(format!(
+            "rib numbers not proven: {}{}",
+            choice.summary,
+            if unverified {
+                "; numbered from the lowest rib seen as 12, UNVERIFIED"
+            } else {
+                "; ribs left unnumbered (neither rib 1 nor rib 12 is provably in the field of view)"
+            }
+        ));
+    } else if choice.confidence < numbering::CONFLICT_CONFIDENCE + 1e-9 {
+        warnings.push(format!("rib numbering is NOT reliable: {}", choice.summary));
+    }
+    let counted = if choice.cues.iter().any(|c| c.agrees && c.number == 1) {
+        "counted down from rib 1"
+    } else if choice.cues.iter().any(|c| c.agrees && c.number == 12) {
+        "counted up from rib 12"
+    } else {
+        "UNVERIFIED: counted up from the lowest rib seen, assumed 12"
+    };
+    let base_conf = if unverified { 0.25 } else { choice.confidence };
+    let number_of = |k: usize| first.map(|f| f + k as i32);
     let mut numbered: Vec<(usize, Side, Option<u8>, f64, String)> = Vec::new();
-    // Head height (LPS z, mm) of each numbered rib that reaches the spine.
+    // Head height (LPS z, mm) and arc level of each numbered rib that reaches the spine.
     let mut heads: Vec<(Side, u8, f64)> = Vec::new();
+    let mut heads_s: Vec<(Side, u8, f64)> = Vec::new();
     // Ribs reaching the spine whose head may lie above the field of view (not cross-checked).
     let mut cut_heads: Vec<(Side, u8)> = Vec::new();
     #[allow(clippy::type_complexity)]
-    let mut side_levels: Vec<(Side, Vec<(u8, f64)>, f64)> = Vec::new();
-    let all_cands: Vec<Vec<ribs::Cand>> =
-        Side::BOTH.iter().map(|&s| ribs::candidates(&info, s, slope, rp.zone_half_width + 12.0)).collect();
+    let mut side_levels: Vec<(Side, Vec<(u8, f64)>, f64)> =
+        Side::BOTH.iter().map(|&s| (s, Vec::new(), lad.spacing)).collect();
+    let cand_ends = |c: &ribs::Cand| -> Vec<Vec3> {
+        c.members
+            .iter()
+            .flat_map(|&i| [info[i].centreline.first(), info[i].centreline.last()])
+            .flatten()
+            .map(|p| p.1)
+            .collect()
+    };
+    let continues = |a: &ribs::Cand, b: &ribs::Cand| {
+        let (ea, eb) = (cand_ends(a), cand_ends(b));
+        ea.iter().any(|x| eb.iter().any(|y| crate::volume::norm(ribs::sub(*x, *y)) < ribs::FRAGMENT_GAP_MM))
+    };
+    for (n, role) in lad.roles.iter().enumerate() {
+        let (si, ci) = piece_cand[n];
+        let side = Side::BOTH[si];
+        let c = &all_cands[si][ci];
+        let pair = |k: usize| {
+            let lv = &lad.levels[k];
+            match (lv.left, lv.right) {
+                (Some(_), Some(_)) => "paired with the other side's rib at the same vertebra",
+                _ => "the other side has no rib at this level",
+            }
+        };
+        let (nb, conf, reason) = match *role {
+            numbering::Role::Main(k) | numbering::Role::Extra(k) => {
+                let main = if side == Side::Left { lad.levels[k].left } else { lad.levels[k].right };
+                let joins = match *role {
+                    numbering::Role::Extra(_) => {
+                        main.is_some_and(|m| continues(c, &all_cands[piece_cand[m].0][piece_cand[m].1]))
+                    }
+                    _ => true,
+                };
+                match number_of(k) {
+                    Some(num) if (1..=12).contains(&num) && joins => (
+                        Some(num as u8),
+                        base_conf,
+                        format!(
+                            "level {} of the rib ladder {counted} ({}, {:.0} mm along the spine); {}{}",
+                            k + 1,
+                            pair(k),
+                            lad.levels[k].s_mm,
+                            if unverified { "no anchor" } else { choice.summary.as_str() },
+                            if matches!(*role, numbering::Role::Extra(_)) {
+                                "; a second piece of this rib at its level, continuing it"
+                            } else {
+                                ""
+                            }
+                        ),
+                    ),
+                    Some(num) if joins => {
+                        warnings.push(format!(
+                            "{} rib at ladder level {} would be number {num}: left unnumbered",
+                            side.name(),
+                            k + 1
+                        ));
+                        (None, 0.0, format!("ladder level {} would be number {num}: unnumbered", k + 1))
+                    }
+                    Some(num) => (
+                        None,
+                        0.0,
+                        format!(
+                            "a second {} piece at the level of rib {num} that does not continue it: unnumbered",
+                            side.name()
+                        ),
+                    ),
+                    None => (None, 0.0, format!("level {} of the rib ladder; {}", k + 1, choice.summary)),
+                }
+            }
+            numbering::Role::Above => {
+                (None, 0.0, "a rib-like piece above the highest rib level: unnumbered".to_string())
+            }
+            numbering::Role::Stray => (None, 0.0, "a rib-like piece at no rib level: unnumbered".to_string()),
+        };
+        if let (Some(nn), numbering::Role::Main(_)) = (nb, *role) {
+            side_levels[si].1.push((nn, pieces[n].s));
+            // A rib that reaches the top slice may have its head above the field: its height is not known.
+            if c.reaches_spine && c.head_z.is_finite() {
+                if c.z_top >= fov_top - 1.5 * f.dk.abs() {
+                    cut_heads.push((side, nn));
+                } else {
+                    heads.push((side, nn, c.head_z));
+                    heads_s.push((side, nn, -curve.s_of(c.head_y, c.head_z)));
+                }
+            }
+        }
+        for &m in &c.members {
+            numbered.push((m, side, nb, conf, reason.clone()));
+        }
+    }
     // Short pieces that may be a side's lowest rib, cut from their neck and head at the spine zone's edge (see
     // [`ribs::short_rib_shape`]), less than 100 mm below the side's lowest rib candidate: (object index, level).
     let short_pieces: Vec<Vec<(usize, f64)>> = Side::BOTH
         .iter()
         .zip(&all_cands)
         .map(|(&s, c)| {
-            let lowest = c.last().map_or(f64::INFINITY, |c| c.level);
+            let lowest = c.iter().map(|c| c.level).fold(f64::INFINITY, f64::min);
             info.iter()
                 .enumerate()
                 .filter(|(_, o)| o.side == s && matches!(o.kind, Kind::Spine | Kind::Other))
@@ -344,211 +620,119 @@ pub fn run(
         })
         .collect();
     let mut rib12_pieces: Vec<usize> = Vec::new();
+    let from_rib1 = !unverified && choice.cues.iter().any(|c| c.agrees && c.number == 1);
     for (si, side) in Side::BOTH.into_iter().enumerate() {
-        let cands = all_cands[si].clone();
-        let other: Vec<f64> = all_cands[1 - si].iter().map(|c| c.level).collect();
-        if cands.is_empty() {
-            warnings.push(format!("no {} ribs found", side.name()));
+        // The side's numbered main pieces, top to bottom: (number, level key z).
+        let mut mains: Vec<(u8, f64)> = lad
+            .roles
+            .iter()
+            .enumerate()
+            .filter(|(n, r)| piece_cand[*n].0 == si && matches!(r, numbering::Role::Main(_)))
+            .filter_map(|(n, r)| {
+                let numbering::Role::Main(k) = *r else { return None };
+                let num = number_of(k)?;
+                (1..=12).contains(&num).then(|| (num as u8, all_cands[si][piece_cand[n].1].level))
+            })
+            .collect();
+        mains.sort_by_key(|m| m.0);
+        // Below rib 11 of a side counted from rib 1: a short piece may be rib 12 (see [`ribs::accept_rib12`]).
+        let Some(&(last, rib11_level)) = mains.last() else { continue };
+        if !(from_rib1 && last == 11 && mains.len() >= 4) {
             continue;
         }
-        let (ord, gap) = ribs::ordinals(&cands, &other);
-        let top = &cands[0];
-        let bot = cands.last().unwrap();
-        // Rib 1 is proven either by free field above the highest rib, or by the highest rib's anterior end meeting the
-        // manubrium just below the jugular notch (rib 2 meets the sternum at the sternal angle, 3-5 cm lower).
-        let by_space = top.reaches_spine && fov_top - top.z_top >= 25.0;
-        let by_manubrium = match (objs.sternum_top, cands.get(1)) {
-            (Some(st), Some(second)) => {
-                top.reaches_spine
-                    && fov_top - st >= 8.0
-                    && top.z_anterior >= st - 40.0
-                    && top.z_anterior <= st + 15.0
-                    && second.z_anterior < top.z_anterior - 5.0
+        // The local spacing: the median of the last three gaps, each divided by the ribs it spans.
+        let mut gaps: Vec<f64> =
+            mains.windows(2).map(|w| (w[0].1 - w[1].1) / (w[1].0 - w[0].0).max(1) as f64).collect();
+        gaps.drain(..gaps.len().saturating_sub(3));
+        gaps.sort_by(|a, b| a.total_cmp(b));
+        let spacing = gaps[gaps.len() / 2];
+        let other12: Vec<f64> = lad
+            .roles
+            .iter()
+            .enumerate()
+            .filter(|(n, r)| {
+                piece_cand[*n].0 != si && matches!(r, numbering::Role::Main(k) if number_of(*k) == Some(12))
+            })
+            .map(|(n, _)| all_cands[piece_cand[n].0][piece_cand[n].1].level)
+            .collect();
+        let mut accepted: Vec<(usize, f64, String)> = Vec::new();
+        let mut rejected: Vec<(usize, String)> = Vec::new();
+        for &(m, level) in &short_pieces[si] {
+            let o = &info[m];
+            let partner_level = short_pieces[1 - si]
+                .iter()
+                .map(|p| p.1)
+                .chain(other12.iter().copied())
+                .min_by(|a, b| (a - level).abs().total_cmp(&(b - level).abs()));
+            let e = ribs::Rib12Evidence {
+                level,
+                rib11_level,
+                spacing,
+                partner_level,
+                joined: ribs::joined_to_vertebra_in_plane(&objs, o, &cls, &f, &sp, rp.zone_half_width),
+                above_fov_bottom: o.bbox_lps[0][2] - fov_bottom,
+            };
+            let r = ribs::accept_rib12(&e);
+            if dbg {
+                eprintln!("{} rib 12? obj {} {e:?}: {r:?}", side.name(), o.id);
             }
-            _ => false,
-        };
-        if dbg {
-            eprintln!(
-                "{} top rib: by_space {by_space} by_manubrium {by_manubrium} (sternum top {:?}, anterior end {:.0})",
-                side.name(),
-                objs.sternum_top,
-                top.z_anterior
-            );
-        }
-        let top_ok = by_space || by_manubrium;
-        let bot_ok = bot.reaches_spine && bot.z_bottom - fov_bottom >= 30.0;
-        let last = *ord.last().unwrap();
-        let (anchor, first_number) = if top_ok {
-            if bot_ok && last + 1 != 12 {
-                warnings.push(format!(
-                    "{} side: counted {} rib levels from rib 1 to the lowest rib (12 expected): a rib may be missed \
-                     or merged, or the patient has {} ribs",
-                    side.name(),
-                    last + 1,
-                    last + 1
-                ));
-            }
-            (Anchor::Rib1, 1)
-        } else if bot_ok {
-            warnings.push(format!(
-                "{} side: rib 1 not provably in the field of view: numbered from the 12th rib upwards (assumes 12 \
-                 ribs)",
-                side.name()
-            ));
-            (Anchor::Rib12, 12 - last)
-        } else {
-            warnings.push(format!(
-                "{} side: neither rib 1 nor rib 12 is provably in the field of view{}",
-                side.name(),
-                if config.number_unanchored {
-                    ": numbered from the lowest rib seen as 12, UNVERIFIED"
-                } else {
-                    ": ribs left unnumbered"
+            match r {
+                Ok(why) => accepted.push((m, level, why)),
+                Err(why) => {
+                    let below = (rib11_level - level) / spacing;
+                    if (0.4..=2.0).contains(&below) {
+                        rejected.push((m, why));
+                    }
                 }
-            ));
-            (Anchor::Unverified, 12 - last)
-        };
-        let rib1_proof = if by_space {
-            format!("the highest rib, head at the spine, {:.0} mm of field above it with no rib", fov_top - top.z_top)
-        } else {
+            }
+        }
+        let name = |m: usize| {
+            let o = &info[m];
             format!(
-                "the highest rib reaching the spine; its anterior end meets the manubrium {:.0} mm below the jugular \
-                 notch",
-                objs.sternum_top.unwrap_or(0.0) - top.z_anterior
+                "{:.1} ml at z {:.0} to {:.0} mm",
+                o.count as f64 * vox / 1000.0,
+                o.bbox_lps[0][2],
+                o.bbox_lps[1][2]
             )
         };
-        let mut lv = Vec::new();
-        for (c, &o) in cands.iter().zip(&ord) {
-            let num = first_number + o;
-            let (number, conf, reason) = match anchor {
-                Anchor::Rib1 => (
-                    num,
-                    if by_space { 0.9 } else { 0.8 },
-                    format!("level {} counted down from rib 1 ({rib1_proof})", o + 1),
-                ),
-                Anchor::Rib12 => (
-                    num,
-                    0.6,
-                    format!(
-                        "counted up from the lowest rib taken as rib 12 ({:.0} mm of field below it)",
-                        bot.z_bottom - fov_bottom
-                    ),
-                ),
-                Anchor::Unverified => (num, 0.25, "UNVERIFIED: counted up from the lowest rib seen, assumed 12".into()),
-            };
-            let valid = (1..=12).contains(&number) && (anchor != Anchor::Unverified || config.number_unanchored);
-            if !(1..=12).contains(&number) {
-                warnings.push(format!(
-                    "{} rib at level {:.0} mm would be number {number}: left unnumbered",
-                    side.name(),
-                    c.level
-                ));
-            }
-            let nb = if valid { Some(number as u8) } else { None };
-            if let Some(nn) = nb {
-                lv.push((nn, c.level));
-                // A rib that reaches the top slice may have its head above the field: its height is not known.
-                if c.reaches_spine && c.head_z.is_finite() {
-                    if c.z_top >= fov_top - 1.5 * f.dk.abs() {
-                        cut_heads.push((side, nn));
-                    } else {
-                        heads.push((side, nn, c.head_z));
-                    }
-                }
-            }
-            for &m in &c.members {
-                numbered.push((m, side, nb, conf, reason.clone()));
-            }
-        }
-        // Below rib 11 of a side counted from rib 1: a short piece may be rib 12 (see [`ribs::accept_rib12`]).
-        if anchor == Anchor::Rib1 && first_number + last == 11 && cands.len() >= 4 {
-            // The local spacing: the median of the last three gaps, each divided by the ribs it spans.
-            let mut g: Vec<f64> = cands
-                .windows(2)
-                .zip(ord.windows(2))
-                .map(|(c, o)| (c[0].level - c[1].level) / (o[1] - o[0]).max(1) as f64)
-                .collect();
-            g.drain(..g.len().saturating_sub(3));
-            g.sort_by(|a, b| a.total_cmp(b));
-            let spacing = g[g.len() / 2];
-            let mut accepted: Vec<(usize, f64, String)> = Vec::new();
-            let mut rejected: Vec<(usize, String)> = Vec::new();
-            for &(m, level) in &short_pieces[si] {
-                let o = &info[m];
-                let partner_level = short_pieces[1 - si]
-                    .iter()
-                    .map(|p| p.1)
-                    .chain(all_cands[1 - si].iter().skip(11).map(|c| c.level))
-                    .min_by(|a, b| (a - level).abs().total_cmp(&(b - level).abs()));
-                let e = ribs::Rib12Evidence {
-                    level,
-                    rib11_level: bot.level,
-                    spacing,
-                    partner_level,
-                    joined: ribs::joined_to_vertebra_in_plane(&objs, o, &cls, &f, &sp, rp.zone_half_width),
-                    above_fov_bottom: o.bbox_lps[0][2] - fov_bottom,
-                };
-                let r = ribs::accept_rib12(&e);
-                if dbg {
-                    eprintln!("{} rib 12? obj {} {e:?}: {r:?}", side.name(), o.id);
-                }
-                match r {
-                    Ok(why) => accepted.push((m, level, why)),
-                    Err(why) => {
-                        let below = (bot.level - level) / spacing;
-                        if (0.4..=2.0).contains(&below) {
-                            rejected.push((m, why));
-                        }
-                    }
-                }
-            }
-            let name = |m: usize| {
-                let o = &info[m];
-                format!(
-                    "{:.1} ml at z {:.0} to {:.0} mm",
-                    o.count as f64 * vox / 1000.0,
-                    o.bbox_lps[0][2],
-                    o.bbox_lps[1][2]
-                )
-            };
-            if accepted.len() == 1 {
-                let (m, level, why) = accepted.pop().unwrap();
-                let o = &info[m];
-                // The head as for every rib (followed from the medial end into the spine label), when it was found
-                // there; `head_z` falls back to the medial end's height otherwise, which is not the head.
-                let followed = o.head_z.is_finite() && o.head_z != o.medial_z;
-                let reason = format!(
-                    "level 12 counted down from rib 1 ({rib1_proof}): {why}{}",
-                    if followed {
-                        format!("; head followed from its medial end into the spine label, at z {:.0} mm", o.head_z)
-                    } else {
-                        "; its head was not found in the spine label".to_string()
-                    }
-                );
-                lv.push((12, level));
+        if accepted.len() == 1 {
+            let (m, level, why) = accepted.pop().unwrap();
+            let o = &info[m];
+            // The head as for every rib (followed from the medial end into the spine label), when it was found
+            // there; `head_z` falls back to the medial end's height otherwise, which is not the head.
+            let followed = o.head_z.is_finite() && o.head_z != o.medial_z;
+            let reason = format!(
+                "level 12 counted down from rib 1 ({}): {why}{}",
+                choice.summary,
                 if followed {
-                    heads.push((side, 12, o.head_z));
+                    format!("; head followed from its medial end into the spine label, at z {:.0} mm", o.head_z)
+                } else {
+                    "; its head was not found in the spine label".to_string()
                 }
-                numbered.push((m, side, Some(12), ribs::RIB12_SHORT_CONFIDENCE, reason));
-                rib12_pieces.push(m);
-            } else if accepted.len() > 1 {
+            );
+            side_levels[si].1.push((12, curve.s_at_z(level)));
+            if followed {
+                heads.push((side, 12, o.head_z));
+                heads_s.push((side, 12, -curve.s_at_z(o.head_z)));
+            }
+            numbered.push((m, side, Some(12), ribs::RIB12_SHORT_CONFIDENCE.min(base_conf), reason));
+            rib12_pieces.push(m);
+        } else if accepted.len() > 1 {
+            warnings.push(format!(
+                "{} side: {} short pieces below rib 11 could each be rib 12 ({}): rib 12 left unnumbered",
+                side.name(),
+                accepted.len(),
+                accepted.iter().map(|a| name(a.0)).collect::<Vec<_>>().join("; ")
+            ));
+        } else {
+            for (m, why) in rejected {
                 warnings.push(format!(
-                    "{} side: {} short pieces below rib 11 could each be rib 12 ({}): rib 12 left unnumbered",
+                    "{} side: a short rib-like piece below rib 11 ({}) was not taken as rib 12: {why}",
                     side.name(),
-                    accepted.len(),
-                    accepted.iter().map(|a| name(a.0)).collect::<Vec<_>>().join("; ")
+                    name(m)
                 ));
-            } else {
-                for (m, why) in rejected {
-                    warnings.push(format!(
-                        "{} side: a short rib-like piece below rib 11 ({}) was not taken as rib 12: {why}",
-                        side.name(),
-                        name(m)
-                    ));
-                }
             }
         }
-        side_levels.push((side, lv, gap));
     }
     for &m in &rib12_pieces {
         info[m].kind = Kind::Rib;
@@ -585,7 +769,15 @@ pub fn run(
         let zr = (zr.0 - 40.0, zr.1 + 40.0);
         levels::find_foramina(hu, &f, &sp, &canal, zr, dbg).or_else(|| levels::find(hu, &f, &sp, zr, dbg))
     };
-    let mut vcheck = vertebral_cross_check(vlevels.as_ref(), &heads, &mut warnings);
+    // The cross-check counts levels along the spine's curve too: heads and foramina as (negated) arc lengths.
+    let vlevels_s = vlevels.as_ref().map(|l| {
+        let disc_z: Vec<f64> = l.disc_z.iter().map(|&z| -curve.s_at_z(z)).collect();
+        let mut gaps: Vec<f64> = disc_z.windows(2).map(|w| w[0] - w[1]).collect();
+        gaps.sort_by(|a, b| a.total_cmp(b));
+        let spacing = gaps.get(gaps.len() / 2).copied().unwrap_or(l.spacing);
+        levels::Levels { disc_z, filled: l.filled.clone(), spacing, marker: l.marker }
+    });
+    let mut vcheck = vertebral_cross_check(vlevels_s.as_ref(), &heads_s, &mut warnings);
     for key in cut_heads {
         vcheck.insert(
             key,
@@ -842,8 +1034,55 @@ pub fn run(
     ics::paint_regions(&mut labels_arr, g, &pairs);
     let vertebral_levels =
         vlevels.map(|l| VertebralLevels { marker: l.marker.name().to_string(), z: l.disc_z, inferred: l.filled });
-    let report =
-        RibsReport { format_version: RIBS_FORMAT_VERSION, ribs: ribs_out, ics: ics_out, vertebral_levels, warnings };
+    let numbering = NumberingReport {
+        summary: if unverified { format!("UNVERIFIED: {}", choice.summary) } else { choice.summary.clone() },
+        confidence: base_conf,
+        first_number: first,
+        spacing_mm: lad.spacing,
+        cues: choice.cues.clone(),
+        not_found: search.not_found.clone(),
+        repairs: lad.notes.clone(),
+        levels: lad
+            .levels
+            .iter()
+            .enumerate()
+            .map(|(k, l)| {
+                let hz = |p: Option<usize>| {
+                    p.map(|n| {
+                        let c = &all_cands[piece_cand[n].0][piece_cand[n].1];
+                        if c.head_z.is_finite() {
+                            c.head_z
+                        } else {
+                            c.level
+                        }
+                    })
+                };
+                LevelReport {
+                    number: number_of(k).filter(|n| (1..=12).contains(n)).map(|n| n as u8),
+                    s_mm: l.s_mm,
+                    left_head_z: hz(l.left),
+                    right_head_z: hz(l.right),
+                    inserted: l.inserted,
+                }
+            })
+            .collect(),
+        sides: Side::BOTH
+            .iter()
+            .map(|&side| SideNumbering {
+                side,
+                fixed_by: choice.cues.iter().filter(|c| c.agrees && !unverified).map(|c| c.name.clone()).collect(),
+                numbers: ribs_out.iter().filter(|r| r.side == side).filter_map(|r| r.number).collect(),
+            })
+            .collect(),
+    };
+    let report = RibsReport {
+        format_version: RIBS_FORMAT_VERSION,
+        ribs: ribs_out,
+        ics: ics_out,
+        vertebral_levels,
+        numbering: Some(numbering),
+        warnings,
+    };
     let qc = qc::render(volume, &labels_arr, &report);
     tick("qc::render");
     progress.inc(1);

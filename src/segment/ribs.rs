@@ -11,11 +11,9 @@
 //! costochondral junction ([`costochondral_junction`]: where calcified cartilage starts); what lies beyond is
 //! costal cartilage.
 //!
-//! Numbering (see [`candidates`], [`ordinals`] and `segment::run`): ribs are sorted by a level key (the height of
-//! the head, or the height the rib would have at the spine, `z + s * theta`, with the rib slope `s` measured on the
-//! scan), a gap larger than 1.75 local rib spacings counts as missing ribs when the other side has a rib in it, and
-//! the count is anchored at rib 1 when the field of view shows the space above it (or the highest rib meets the
-//! manubrium), else at rib 12 when the field shows the space below it; otherwise the numbers are marked unverified.
+//! Numbering: [`candidates`] groups each side's rib objects into rib pieces with a level key (the height of the
+//! head, or the height the rib would have at the spine, `z + s * theta`, with the rib slope `s` measured on the
+//! scan); [`super::numbering`] numbers both sides together from them.
 //!
 //! Short 12th ribs. A 12th rib can be too short for [`rib_like`]: on the chest series (elderly patient) both are
 //! 4-5 cm stubs with free, rounded ends 16-25 mm above the bottom of the field. Before the zone's brightness flood
@@ -51,7 +49,7 @@ use crate::volume::{Geometry, Vec3};
 pub const HEAD_REACHED_DX: f64 = 25.0;
 
 /// A fragment joins a rib only when one of its centreline's ends lies this near (mm) one of the rib's.
-const FRAGMENT_GAP_MM: f64 = 25.0;
+pub const FRAGMENT_GAP_MM: f64 = 25.0;
 
 /// Width (mm, from the midline) of the centreline's bins inside the spine zone (see [`describe`]).
 const NECK_BIN_MM: f64 = 3.0;
@@ -563,6 +561,9 @@ pub struct ObjInfo {
     /// Mean z (LPS, mm) of the voxels within 5 mm of the object's most medial point: the rib head's height when the
     /// rib reaches the spine.
     pub medial_z: f64,
+    /// Mean LPS y (mm) of the same voxels: with `medial_z`, the head's place in the sagittal plane, which the
+    /// numbering measures along the spine's curve ([`super::numbering::SpineCurve`]).
+    pub medial_y: f64,
     /// Height (LPS z, mm) of the rib's head, followed from its most medial voxels into the spine label (see
     /// [`head_height`]); `medial_z` when nothing of the spine continues it.
     pub head_z: f64,
@@ -690,15 +691,21 @@ pub fn describe(
                     pmin = pmin.min(f.dx(sp, i, k).abs());
                 }
             }
-            let (mut mz, mut mn) = (0.0, 0usize);
+            let (mut mz, mut my, mut mn) = (0.0, 0.0, 0usize);
             for &q in l {
                 let (i, j, k) = d.ijk(q as usize);
                 if f.dp(sp, j, k) > -15.0 && f.dx(sp, i, k).abs() < pmin + 5.0 {
                     mz += k as f64;
+                    my += j as f64;
                     mn += 1;
                 }
             }
-            let medial_z = if mn > 0 { f.lps(0.0, 0.0, mz / mn as f64)[2] } else { f64::NAN };
+            let (medial_z, medial_y) = if mn > 0 {
+                let p = f.lps(0.0, my / mn as f64, mz / mn as f64);
+                (p[2], p[1])
+            } else {
+                (f64::NAN, f64::NAN)
+            };
             let head_z = if pmin < HEAD_REACHED_DX {
                 medial_z
             } else if pmin < 60.0 {
@@ -758,6 +765,7 @@ pub fn describe(
                 bbox_idx: [bmin, bmax],
                 centroid_z: f.lps(0.0, 0.0, sz / c)[2],
                 medial_z,
+                medial_y,
                 head_z,
                 centreline: cl,
                 profile,
@@ -1173,6 +1181,14 @@ pub struct Cand {
     pub z_anterior: f64,
     /// Height of the head (see [`head_height`]) when the rib reaches the spine, mm.
     pub head_z: f64,
+    /// LPS y of the head's voxels (see [`ObjInfo::medial_y`]), mm; `NaN` when the rib does not reach the spine.
+    pub head_y: f64,
+    /// Voxels of all members.
+    pub voxels: usize,
+    /// The most anterior centreline point of the members, LPS mm.
+    pub anterior: Vec3,
+    /// Touches the first or last slice of the field.
+    pub truncated: bool,
 }
 
 /// Slope (mm of descent per degree of angle) of the ribs, measured on the rib-like objects; default 0.55.
@@ -1217,7 +1233,7 @@ pub fn level_of(o: &ObjInfo, slope: f64, reaches_spine: bool) -> f64 {
 
 /// Group the rib objects of one side into candidates (fragments at the same level with disjoint angle ranges are
 /// one rib) and sort them cranial to caudal.
-pub fn candidates(objs: &[ObjInfo], side: Side, slope: f64, fov_dx_spine: f64) -> Vec<Cand> {
+pub fn candidates(objs: &[ObjInfo], side: Side, slope: f64, fov_dx_spine: f64, nk: usize) -> Vec<Cand> {
     let mut c: Vec<Cand> = objs
         .iter()
         .enumerate()
@@ -1236,6 +1252,10 @@ pub fn candidates(objs: &[ObjInfo], side: Side, slope: f64, fov_dx_spine: f64) -
             theta_max: o.centreline.first().unwrap().0,
             z_anterior: o.centreline.first().unwrap().1[2],
             head_z: if reach { o.head_z } else { f64::NAN },
+            head_y: if reach { o.medial_y } else { f64::NAN },
+            voxels: o.count,
+            anterior: o.centreline.first().unwrap().1,
+            truncated: o.bbox_idx[0][2] == 0 || o.bbox_idx[1][2] + 1 >= nk,
         })
         .collect();
     c.sort_by(|a, b| b.level.partial_cmp(&a.level).unwrap());
@@ -1270,9 +1290,12 @@ pub fn candidates(objs: &[ObjInfo], side: Side, slope: f64, fov_dx_spine: f64) -
                 m.z_top = m.z_top.max(x.z_top);
                 m.z_bottom = m.z_bottom.min(x.z_bottom);
                 m.theta_min = m.theta_min.min(x.theta_min);
+                m.voxels += x.voxels;
+                m.truncated |= x.truncated;
                 if x.theta_max > m.theta_max {
                     m.theta_max = x.theta_max;
                     m.z_anterior = x.z_anterior;
+                    m.anterior = x.anterior;
                 }
             }
             _ if !backbone => merged.push(x),
@@ -1340,45 +1363,6 @@ pub fn costochondral_junction(cl: &[(f64, Vec3, [f64; 3])]) -> Option<f64> {
         }
     }
     None
-}
-
-/// How a side was numbered.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Anchor {
-    Rib1,
-    Rib12,
-    Unverified,
-}
-
-/// Ordinal positions (0-based, gaps counted) of the candidates, from their level gaps: a gap counts as a missing
-/// rib only when it exceeds 1.75 times the local spacing (the median of up to three gaps above it, or of all gaps),
-/// because the vertebrae, and so the rib spacing, grow towards the lumbar spine, and only when the other side shows a
-/// rib inside the gap (`other`: the other side's levels; both sides rarely lose the same rib, while a long gap on
-/// both sides is a tall vertebra).
-pub fn ordinals(c: &[Cand], other: &[f64]) -> (Vec<i32>, f64) {
-    if c.is_empty() {
-        return (vec![], 0.0);
-    }
-    let gaps: Vec<f64> = c.windows(2).map(|w| w[0].level - w[1].level).collect();
-    let median = |v: &[f64]| -> f64 {
-        let mut v = v.to_vec();
-        v.sort_by(|a, b| a.partial_cmp(b).unwrap());
-        v[v.len() / 2]
-    };
-    let g = if gaps.is_empty() { 24.0 } else { median(&gaps).clamp(12.0, 40.0) };
-    let mut ord = vec![0i32];
-    for (n, gap) in gaps.iter().enumerate() {
-        let local = if n >= 2 { median(&gaps[n.saturating_sub(3)..n]).clamp(12.0, 40.0) } else { g };
-        let (hi, lo) = (c[n].level - 0.5 * local, c[n + 1].level + 0.5 * local);
-        let seen_other = other.iter().any(|&l| l < hi && l > lo);
-        let steps = if *gap > 1.75 * local && (seen_other || other.is_empty()) {
-            (gap / local).round().max(2.0) as i32
-        } else {
-            1
-        };
-        ord.push(ord.last().unwrap() + steps);
-    }
-    (ord, g)
 }
 
 #[cfg(test)]
@@ -1465,20 +1449,6 @@ mod tests {
         assert!((0..d.len()).all(|q| (obj[q] != 0) == (d.ijk(q).0 < 14)));
     }
 
-    fn cand(level: f64) -> Cand {
-        Cand {
-            members: vec![],
-            level,
-            z_top: level,
-            z_bottom: level - 10.0,
-            reaches_spine: true,
-            theta_min: 20.0,
-            theta_max: 150.0,
-            z_anterior: level - 80.0,
-            head_z: level,
-        }
-    }
-
     /// A grid of 1 mm voxels with identity axes at the origin, and a straight spine at column `xs`, vertebral front
     /// at row 10.
     fn unit_frame(dims: [usize; 3], xs: f64) -> (Dims, Frame, SpineTrace) {
@@ -1545,17 +1515,6 @@ mod tests {
     }
 
     #[test]
-    fn a_long_gap_counts_as_a_missing_rib_only_if_the_other_side_has_one_there() {
-        let c: Vec<Cand> = [0.0, -20.0, -40.0, -60.0, -100.0].iter().map(|&l| cand(l)).collect();
-        let (ord, g) = ordinals(&c, &[1.0, -21.0, -39.0, -61.0, -80.0, -101.0]);
-        assert_eq!(ord, vec![0, 1, 2, 3, 5]);
-        assert!((g - 20.0).abs() < 1e-9);
-        // Both sides show the long gap: a tall vertebra, not a missing rib.
-        let (ord, _) = ordinals(&c, &[1.0, -21.0, -39.0, -61.0, -101.0]);
-        assert_eq!(ord, vec![0, 1, 2, 3, 4]);
-    }
-
-    #[test]
     fn costochondral_junction_is_where_calcified_cartilage_starts() {
         // Bony from 30 to 120 deg (no dense voxels), calcified from 126 deg on; one dense outlier at 105 deg alone.
         let mut cl: Vec<(f64, Vec3, [f64; 3])> = (10..=50)
@@ -1597,6 +1556,7 @@ mod tests {
             bbox_idx: [[0; 3]; 2],
             centroid_z: -50.0,
             medial_z: -12.0,
+            medial_y: 0.0,
             head_z: -12.0,
             centreline: vec![(150.0, [0.0, 0.0, -100.0]), (90.0, [0.0, 0.0, -60.0]), (30.0, [0.0, 0.0, -20.0])],
             profile: vec![[100.0, 500.0, 0.5]; 3],
@@ -1623,6 +1583,7 @@ mod tests {
             bbox_idx: [[0; 3]; 2],
             centroid_z: -320.0,
             medial_z: -313.0,
+            medial_y: 60.0,
             head_z: -305.0,
             centreline: vec![
                 (37.5, [-74.0, 67.0, -328.0]),

@@ -69,7 +69,13 @@ fn truth_report(ph: &Phantom) -> RibsReport {
         .truth
         .ics
         .iter()
-        .map(|c| IcsInfo { side: c.side, number: c.number, mid_curve: c.mid_curve[c.bony_from..].to_vec() })
+        .map(|c| IcsInfo {
+            side: c.side,
+            number: c.number,
+            mid_curve: c.mid_curve[c.bony_from..].to_vec(),
+            numbering_confidence: 1.0,
+            numbering_note: String::new(),
+        })
         .collect();
     RibsReport {
         numbering: None,

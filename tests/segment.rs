@@ -942,3 +942,206 @@ fn segment_phantom_uncalcified_costal_cartilage_is_traced() {
         assert!(dice >= 0.85, "seed {seed}: costal cartilage Dice {dice:.3}");
     }
 }
+
+/// How the numbering did on a phantom variant: per truth rib, the rib label most of its voxels got.
+#[derive(Debug, Default)]
+struct VariantScore {
+    right: usize,
+    /// Wrong numbers with confidence >= 0.5 (never allowed) and below it (flagged for the surgeon).
+    wrong_sure: Vec<String>,
+    wrong_flagged: Vec<String>,
+    unnumbered: usize,
+}
+
+/// Segment the phantom `spec`, its field cut to the slices below `top_z` when given, and score every truth rib.
+fn variant_run(spec: portplan::phantom::PhantomSpec, top_z: Option<f64>) -> (VariantScore, Segmentation) {
+    let mut ph = portplan::phantom::generate(&spec);
+    if let Some(zc) = top_z {
+        let g = &ph.volume.geometry;
+        let keep = (0..g.dims[2]).take_while(|&k| g.index_to_lps([0.0, 0.0, k as f64])[2] < zc).count();
+        ph.volume.geometry.dims[2] = keep;
+        ph.volume.hu = ph.volume.hu.slice_axis(ndarray::Axis(0), ndarray::Slice::from(..keep)).to_owned();
+        ph.labels = ph.labels.slice_axis(ndarray::Axis(0), ndarray::Slice::from(..keep)).to_owned();
+    }
+    let seg = run(&ph.volume, &SegmentConfig::default());
+    let mut sc = VariantScore::default();
+    for t in &ph.truth.ribs {
+        let l = labels::rib(t.side, t.number);
+        let mut votes: BTreeMap<u8, usize> = BTreeMap::new();
+        let mut n = 0usize;
+        for (x, y) in ph.labels.iter().zip(seg.labels.iter()) {
+            if *x == l {
+                n += 1;
+                if labels::rib_of_label(*y).is_some() {
+                    *votes.entry(*y).or_insert(0) += 1;
+                }
+            }
+        }
+        if n == 0 {
+            continue; // cut off by the field
+        }
+        let best = votes.iter().max_by_key(|v| *v.1).map(|(&v, &c)| (v, c));
+        match best {
+            Some((v, c)) if c * 5 >= n => {
+                if v == l {
+                    sc.right += 1;
+                } else {
+                    let (side, num) = labels::rib_of_label(v).unwrap();
+                    let conf = seg
+                        .report
+                        .ribs
+                        .iter()
+                        .find(|r| r.side == side && r.number == Some(num))
+                        .map_or(0.0, |r| r.confidence);
+                    let what = format!("{} rib {} labelled {num} (confidence {conf:.2})", t.side.name(), t.number);
+                    if conf >= 0.5 {
+                        sc.wrong_sure.push(what);
+                    } else {
+                        sc.wrong_flagged.push(what);
+                    }
+                }
+            }
+            _ => sc.unnumbered += 1,
+        }
+    }
+    eprintln!("{:?}: {sc:?}", spec.variant);
+    if let Some(nr) = &seg.report.numbering {
+        eprintln!("  numbering: {} ({:.2}); not found: {:?}", nr.summary, nr.confidence, nr.not_found);
+    }
+    (sc, seg)
+}
+
+fn variant(v: portplan::phantom::Variant) -> portplan::phantom::PhantomSpec {
+    portplan::phantom::PhantomSpec { seed: 2, variant: v, ..Default::default() }
+}
+
+#[test]
+fn segment_phantom_eleven_rib_pairs_numbered_from_rib_1_with_the_conflict_reported() {
+    let (sc, seg) = variant_run(variant(portplan::phantom::Variant { eleven_pairs: true, ..Default::default() }), None);
+    // A careful reader counts down from rib 1 and says that the lowest rib, floating, is the 11th: 11 pairs.
+    assert_eq!(sc.right, 22, "{sc:?}");
+    assert!(sc.wrong_sure.is_empty() && sc.wrong_flagged.is_empty(), "{sc:?}");
+    let nr = seg.report.numbering.as_ref().unwrap();
+    assert!(nr.cues.iter().any(|c| c.name == "rib 1 at the top of the rib cage" && c.agrees), "{nr:?}");
+    if let Some(c) = nr.cues.iter().find(|c| c.number == 12) {
+        // The rib-12 anchor at the lowest floating rib disagrees: that lowers the confidence below 0.5.
+        assert!(!c.agrees && nr.confidence < 0.5 && nr.summary.contains("CONFLICT"), "{nr:?}");
+    }
+}
+
+#[test]
+fn segment_phantom_cervical_rib_is_not_rib_1() {
+    let (sc, seg) =
+        variant_run(variant(portplan::phantom::Variant { cervical_rib: Some(Side::Left), ..Default::default() }), None);
+    assert!(sc.wrong_sure.is_empty(), "{sc:?}");
+    // Right numbers, or honestly none.
+    assert!(sc.right == 24 || (sc.right == 0 && sc.wrong_flagged.is_empty()), "{sc:?}");
+    assert!(seg.report.ribs.iter().filter(|r| r.number == Some(1)).count() <= 2);
+}
+
+#[test]
+fn segment_phantom_rib_in_two_pieces_keeps_the_numbers_below_it() {
+    let (sc, _) = variant_run(
+        variant(portplan::phantom::Variant { split_rib: Some((Side::Left, 6)), ..Default::default() }),
+        None,
+    );
+    assert!(sc.wrong_sure.is_empty() && sc.wrong_flagged.is_empty(), "{sc:?}");
+    assert!(sc.right >= 23, "{sc:?}");
+}
+
+#[test]
+fn segment_phantom_two_fused_ribs_are_never_numbered_wrong() {
+    let (sc, _) = variant_run(
+        variant(portplan::phantom::Variant { fused_ribs: Some((Side::Right, 4)), ..Default::default() }),
+        None,
+    );
+    assert!(sc.wrong_sure.is_empty(), "{sc:?}");
+    assert!(sc.right >= 22, "{sc:?}");
+}
+
+#[test]
+fn segment_phantom_field_starting_below_rib_1_is_numbered_from_below_or_not_at_all() {
+    let ph = portplan::phantom::generate(&variant(Default::default()));
+    let rib = |n: u8| ph.truth.ribs.iter().find(|r| r.side == Side::Left && r.number == n).unwrap().centreline.clone();
+    // The field starts below all of rib 1, and then just above rib 2's head (rib 1's anterior part in view).
+    let below_rib1 = rib(1).iter().map(|p| p[2]).fold(f64::INFINITY, f64::min) - 2.0;
+    let above_rib2 = rib(2).last().unwrap()[2] + 12.0;
+    for top in [below_rib1, above_rib2] {
+        let (sc, seg) = variant_run(variant(Default::default()), Some(top));
+        assert!(sc.wrong_sure.is_empty() && sc.wrong_flagged.is_empty(), "field top {top:.0}: {sc:?}");
+        let nr = seg.report.numbering.as_ref().unwrap();
+        assert!(!nr.cues.iter().any(|c| c.number == 1 && c.agrees), "field top {top:.0}: rib 1 claimed: {nr:?}");
+        if sc.right == 0 {
+            assert!(seg.report.warnings.iter().any(|w| w.contains("not proven")), "{:?}", seg.report.warnings);
+        }
+    }
+}
+
+#[test]
+fn segment_phantom_5_mm_slices_numbered_right() {
+    let spec = portplan::phantom::PhantomSpec { seed: 3, slice_mm: 5.0, ..Default::default() };
+    let (sc, _) = variant_run(spec, None);
+    assert!(sc.wrong_sure.is_empty() && sc.wrong_flagged.is_empty(), "{sc:?}");
+    assert_eq!(sc.right, 24, "{sc:?}");
+}
+
+/// Every reference rib of a shared chest (`reference/ribs.nii.gz`, numbers made independently and checked by eye)
+/// must carry the reference's number: most of its voxels labelled with it. Returns (right, wrong, unnumbered) and
+/// prints each rib.
+fn check_reference_numbers(name: &str) -> Option<(usize, Vec<String>, Vec<String>)> {
+    let vol = load(name)?;
+    let seg = run(&vol, &SegmentConfig::default());
+    let reference = common::shared_ct(name)?.join("reference/ribs.nii.gz");
+    let refl = reference_on(&vol, &reference);
+    let ours: Vec<u8> = seg.labels.iter().copied().collect();
+    let (mut right, mut wrong, mut unnumbered) = (0usize, Vec::new(), Vec::new());
+    for l in 92u8..=115 {
+        let (side, num) = labels::rib_of_label(l).unwrap();
+        let mut votes: BTreeMap<u8, usize> = BTreeMap::new();
+        let mut n = 0usize;
+        for (r, o) in refl.iter().zip(&ours) {
+            if *r == l {
+                n += 1;
+                if labels::rib_of_label(*o).is_some() {
+                    *votes.entry(*o).or_insert(0) += 1;
+                }
+            }
+        }
+        if n == 0 {
+            continue;
+        }
+        match votes.iter().max_by_key(|v| *v.1) {
+            Some((&v, &c)) if c * 2 >= n && v == l => right += 1,
+            Some((&v, &c)) if c * 5 >= n => {
+                let conf = seg.report.ribs.iter().find(|r| r.label == v).map_or(0.0, |r| r.confidence);
+                wrong.push(format!("{} rib {num} labelled {v} (confidence {conf:.2}; {c} of {n} voxels)", side.name()))
+            }
+            _ => unnumbered.push(format!("{} rib {num}", side.name())),
+        }
+    }
+    eprintln!("{name}: {right} right, wrong {wrong:?}, unnumbered {unnumbered:?}");
+    // No rib anywhere with a wrong number: every numbered rib's label is unique per (side, number).
+    let nr = seg.report.numbering.as_ref().expect("numbering report");
+    eprintln!("  numbering: {} ({:.2})", nr.summary, nr.confidence);
+    assert!(nr.sides.iter().all(|s| !s.fixed_by.is_empty()), "a side's numbers rest on no cue: {nr:?}");
+    Some((right, wrong, unnumbered))
+}
+
+#[test]
+fn segment_lungdx_chest_every_reference_rib_carries_its_number() {
+    // 5 mm slices, arms down, upper-thoracic kyphosis (heads of ribs 1 and 2 at nearly one height); the reference
+    // numbers left ribs 2-6 and 8-11 and right ribs 1-2 and 4-11 (19 ribs).
+    let Some((right, wrong, unnumbered)) = check_reference_numbers("chest-lungdx-a0001") else { return };
+    assert!(wrong.is_empty(), "wrong numbers: {wrong:?}");
+    assert!(unnumbered.is_empty(), "unnumbered: {unnumbered:?}");
+    assert_eq!(right, 19);
+}
+
+#[test]
+fn segment_rtplan_chest_every_reference_rib_carries_its_number() {
+    // Radiotherapy planning CT, arms up, wide bore, lung bases cut: the reference numbers ribs 1-11 a side (22).
+    let Some((right, wrong, unnumbered)) = check_reference_numbers("chest-rtplan-itkelastix") else { return };
+    assert!(wrong.is_empty(), "wrong numbers: {wrong:?}");
+    assert!(unnumbered.is_empty(), "unnumbered: {unnumbered:?}");
+    assert_eq!(right, 22);
+}

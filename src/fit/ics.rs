@@ -59,10 +59,20 @@ pub struct LineCrossing {
 pub struct IcsCurve {
     pub side: Side,
     pub number: u8,
+    /// How sure the space's number is, from segment (`IcsInfo::numbering_confidence`).
+    #[serde(default = "one")]
+    pub numbering_confidence: f64,
+    /// Why it is not sure, empty when it is.
+    #[serde(default)]
+    pub numbering_note: String,
     pub spline: Spline,
     pub length_mm: f64,
     pub samples: Vec<IcsSample>,
     pub crossings: Vec<LineCrossing>,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 /// A reference line: one skin point per level.
@@ -608,7 +618,16 @@ fn fit_one(
             crossings.push(LineCrossing { line: l.name.clone(), u, point: p, miss_mm: miss.max(0.0) });
         }
     }
-    Ok(IcsCurve { side, number: ics.number, spline, length_mm, samples, crossings })
+    Ok(IcsCurve {
+        side,
+        number: ics.number,
+        numbering_confidence: ics.numbering_confidence,
+        numbering_note: ics.numbering_note.clone(),
+        spline,
+        length_mm,
+        samples,
+        crossings,
+    })
 }
 
 /// The body's centroid (x, y) at the ring nearest `z`.
@@ -645,6 +664,8 @@ mod tests {
         let c = IcsCurve {
             side: Side::Left,
             number: 5,
+            numbering_confidence: 1.0,
+            numbering_note: String::new(),
             spline,
             length_mm: 100.0,
             samples: vec![],

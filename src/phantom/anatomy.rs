@@ -471,6 +471,7 @@ impl Model {
         m.bone_tubes = m.rib_tubes.clone();
         m.bone_tubes.extend(cart_tubes);
         m.bone_tubes.extend(clav_tubes);
+        m.apply_variant(&spec.variant);
 
         m.diaphragm_cage = m.cage(m.z_dome_right - 40.0);
         m.build_organs();
@@ -564,6 +565,75 @@ impl Model {
         }
         let t = ((r.phi_e - phi) / (r.phi_e - r.phi_s)).clamp(0.0, 1.0);
         self.cage_point(r.side.sign(), phi, r.z_e + (r.z_s - r.z_e) * t)
+    }
+
+    /// Change the rib tubes for the spec's variant (see [`super::Variant`]). The ribs' truth (`self.ribs`) keeps
+    /// every rib; `ground_truth` leaves out those the variant removes.
+    fn apply_variant(&mut self, v: &super::Variant) {
+        let rib_label = |side: Side, k: u8| labels::rib(side, k);
+        if v.eleven_pairs {
+            self.bone_tubes.retain(|t| t.label != rib_label(Side::Left, 12) && t.label != rib_label(Side::Right, 12));
+        }
+        let radii = |_: f64, _: f64| (3.2, 2.8);
+        if let Some(side) = v.cervical_rib {
+            // From C7's transverse process laterally, back and then forward, dropping 12 mm: a free end at 50 mm.
+            let sg = side.sign();
+            let c7 = &self.verts[1];
+            let z = c7.z + 0.25 * 0.75 * self.h;
+            let ctrl = [
+                [sg * (c7.rx * 0.87 + 6.5), self.y_cf - 0.5 * c7.ry, z],
+                [sg * (c7.rx + 18.0 * self.s), self.y_cf + 10.0 * self.s, z - 2.0],
+                [sg * (c7.rx + 34.0 * self.s), self.y_cf + 8.0 * self.s, z - 7.0],
+                [sg * (c7.rx + 44.0 * self.s), self.y_cf - 4.0 * self.s, z - 12.0],
+            ];
+            let p = catmull_rom(&ctrl, 0.5);
+            self.bone_tubes.push(Tube::new(labels::OTHER_BONE, 760, 280, 1.3, RIB_JOINT_MM, &p, radii));
+        }
+        if let Some((side, k)) = v.split_rib {
+            let r = self.ribs.iter().find(|r| r.side == side && r.number == k).expect("rib built").clone();
+            let label = rib_label(side, k);
+            if let Some(t) = self.bone_tubes.iter().position(|t| t.label == label) {
+                let old = self.bone_tubes.remove(t);
+                // Split at the lateral wall: the dense point furthest from the midline.
+                let mid =
+                    (0..r.dense.len()).max_by(|&a, &b| r.dense[a][0].abs().total_cmp(&r.dense[b][0].abs())).unwrap();
+                let mut cut = mid;
+                let mut gap = 0.0;
+                while cut + 1 < r.dense.len() && gap < 6.0 {
+                    gap += norm(sub(r.dense[cut + 1], r.dense[cut]));
+                    cut += 1;
+                }
+                // Each piece keeps the radii the whole rib had at the same place (nearest resampled point).
+                let near = |p: Vec3| {
+                    let n = (0..old.pts.len())
+                        .min_by(|&a, &b| norm(sub(old.pts[a], p)).total_cmp(&norm(sub(old.pts[b], p))))
+                        .unwrap();
+                    (old.rh[n], old.rt[n])
+                };
+                for part in [&r.dense[..=mid], &r.dense[cut..]] {
+                    let mut t =
+                        Tube::new(label, old.hu_shell, old.hu_core, old.shell_mm, old.margin_mm, part, |_, _| {
+                            (0.0, 0.0)
+                        });
+                    for (n, p) in t.pts.clone().iter().enumerate() {
+                        let (h, th) = near(*p);
+                        t.rh[n] = h;
+                        t.rt[n] = th;
+                    }
+                    self.bone_tubes.push(t);
+                }
+            }
+        }
+        if let Some((side, k)) = v.fused_ribs {
+            // A bar of bone from rib k down to rib k+1 where both lie 50 mm from the midline.
+            let at = |n: u8| {
+                let r = self.ribs.iter().find(|r| r.side == side && r.number == n).expect("rib built");
+                *r.dense.iter().min_by(|a, b| (a[0].abs() - 50.0).abs().total_cmp(&(b[0].abs() - 50.0).abs())).unwrap()
+            };
+            let (a, b) = (at(k), at(k + 1));
+            let p: Vec<Vec3> = (0..=10).map(|i| lerp3(a, b, i as f64 / 10.0)).collect();
+            self.bone_tubes.push(Tube::new(labels::OTHER_BONE, 760, 280, 1.3, 0.0, &p, |_, _| (4.0, 4.0)));
+        }
     }
 
     fn build_rib(&self, side: Side, k: u8, slope: f64) -> Rib {

@@ -51,12 +51,30 @@ pub struct PhantomSpec {
     pub slice_mm: f64,
     /// Matrix size (rows = columns).
     pub matrix: usize,
+    /// Anatomical variants of the rib cage (none by default).
+    #[serde(default)]
+    pub variant: Variant,
 }
 
 impl Default for PhantomSpec {
     fn default() -> Self {
-        PhantomSpec { seed: 1, table: true, pixel_mm: 1.5, slice_mm: 2.0, matrix: 256 }
+        PhantomSpec { seed: 1, table: true, pixel_mm: 1.5, slice_mm: 2.0, matrix: 256, variant: Variant::default() }
     }
+}
+
+/// Rib-cage variants that rib numbering must cope with, each with exact truth: the truth's ribs are the numbered
+/// ribs 1-12 that exist; a cervical rib and a fusion bridge are bone without a rib number.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Variant {
+    /// Eleven pairs of ribs: no 12th ribs (about 5 % of people).
+    pub eleven_pairs: bool,
+    /// A cervical rib on C7 on this side: a short rib (about 45 mm) from C7's transverse process, with a free end.
+    pub cervical_rib: Option<Side>,
+    /// This rib in two pieces: a 6 mm gap in its shaft at its lateral wall (a fracture, or a thin rib losing contrast).
+    pub split_rib: Option<(Side, u8)>,
+    /// Ribs k and k+1 on this side bridged by bone beside the spine, 45-55 mm from the midline (a posterior fusion).
+    pub fused_ribs: Option<(Side, u8)>,
 }
 
 /// One rib's ground truth.
@@ -142,6 +160,7 @@ pub fn generate(spec: &PhantomSpec) -> Phantom {
         pixel_mm: clamp(spec.pixel_mm, 0.2, 10.0, d.pixel_mm),
         slice_mm: clamp(spec.slice_mm, 0.2, 20.0, d.slice_mm),
         matrix: spec.matrix.clamp(16, 2048),
+        variant: spec.variant.clone(),
     };
     let model = anatomy::Model::new(spec);
     let geometry = phantom_geometry(spec, model.z_top);
@@ -154,9 +173,11 @@ pub fn generate(spec: &PhantomSpec) -> Phantom {
 }
 
 fn ground_truth(spec: &PhantomSpec, m: &anatomy::Model) -> GroundTruth {
+    let exists = |r: &&anatomy::Rib| !(spec.variant.eleven_pairs && r.number == 12);
     let ribs = m
         .ribs
         .iter()
+        .filter(exists)
         .map(|r| {
             let rev: Vec<Vec3> = r.dense.iter().rev().copied().collect();
             TruthRib { side: r.side, number: r.number, centreline: anatomy::resample(&rev, 2.0) }
@@ -164,7 +185,8 @@ fn ground_truth(spec: &PhantomSpec, m: &anatomy::Model) -> GroundTruth {
         .collect();
     let mut ics = vec![];
     for side in Side::BOTH {
-        for k in 1..=11u8 {
+        let last_ics = if spec.variant.eleven_pairs { 10 } else { 11 };
+        for k in 1..=last_ics {
             let find = |n: u8| m.ribs.iter().find(|r| r.side == side && r.number == n).expect("all ribs built");
             let (r1, r2) = (find(k), find(k + 1));
             // Corresponding points are those at the same cage angle phi; the curve runs from where both costal

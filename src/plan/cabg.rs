@@ -1202,6 +1202,26 @@ pub fn plan(anatomy: &Anatomy, robot: &RobotInput, cfg: &PlanConfig, procedure: 
             ));
         }
     }
+    // How sure the chosen ports' rib numbers are (see `segment::NUMBERING_SURE_CONFIDENCE`).
+    let rib_numbering = best.map(|b| {
+        let spaces: Vec<(String, f64, &str)> = [pairs[b].right_ics, pairs[b].left_ics]
+            .iter()
+            .zip(["robot's right instrument", "robot's left instrument"])
+            .filter_map(|(&k, arm)| {
+                anatomy.ics(Side::Left, k).map(|c| {
+                    (
+                        format!("{arm}'s port (patient's left ICS {k})"),
+                        c.numbering_confidence,
+                        c.numbering_note.as_str(),
+                    )
+                })
+            })
+            .collect();
+        super::RibNumberingFlag::of(&spaces)
+    });
+    if let Some(f) = rib_numbering.as_ref().filter(|f| !f.sure) {
+        warnings.push(f.message.clone());
+    }
     Ok(Plan {
         format_version: PLAN_FORMAT_VERSION,
         procedure: procedure.to_string(),
@@ -1222,6 +1242,7 @@ pub fn plan(anatomy: &Anatomy, robot: &RobotInput, cfg: &PlanConfig, procedure: 
         verification,
         solver,
         objective_definition: OBJECTIVE_DEFINITION.into(),
+        rib_numbering,
         warnings,
     })
 }

@@ -25,7 +25,7 @@ use crate::robot::model::{CollisionSpec, RobotRef};
 use crate::robot::TargetKind;
 
 /// Format version of `plan.json`; bump when the schema changes.
-pub const PLAN_FORMAT_VERSION: u32 = 2;
+pub const PLAN_FORMAT_VERSION: u32 = 3;
 
 /// The `[plan]` section of a CABG procedure file. Every field is documented in `pipelines/cabg.toml`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -182,7 +182,41 @@ pub struct Plan {
     pub solver: SolverRecord,
     /// Sign conventions and normalisations of the objective, in words.
     pub objective_definition: String,
+    /// How sure the rib numbers under the chosen ports are; `sure == false` tells the surgeon to count the ribs on
+    /// the CT before marking the ports.
+    #[serde(default)]
+    pub rib_numbering: Option<RibNumberingFlag>,
     pub warnings: Vec<String>,
+}
+
+/// The rib-numbering confidence of the chosen ports' intercostal spaces.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RibNumberingFlag {
+    /// The lower confidence of the ribs bounding the two ports' spaces.
+    pub confidence: f64,
+    /// The threshold (`segment::NUMBERING_SURE_CONFIDENCE`).
+    pub threshold: f64,
+    pub sure: bool,
+    /// What to do and why, in words a surgeon acts on (empty when sure).
+    pub message: String,
+}
+
+impl RibNumberingFlag {
+    /// The flag for ports in the spaces `ics` (each with its confidence and the reason it is low).
+    pub fn of(ics: &[(String, f64, &str)]) -> RibNumberingFlag {
+        let threshold = crate::segment::NUMBERING_SURE_CONFIDENCE;
+        let worst = ics.iter().min_by(|a, b| a.1.total_cmp(&b.1));
+        let confidence = worst.map_or(0.0, |w| w.1);
+        let sure = confidence >= threshold;
+        let message = match worst {
+            Some((name, c, why)) if !sure => format!(
+                "RIB NUMBERING NOT SURE: count the ribs on the CT before marking the ports. The {name} rests on rib                  numbers with confidence {c:.2} (below {threshold:.2}): {why}"
+            ),
+            None => "RIB NUMBERING NOT SURE: no port space to check".into(),
+            _ => String::new(),
+        };
+        RibNumberingFlag { confidence, threshold, sure, message }
+    }
 }
 
 /// The robot model used, with everything needed to rebuild it.

@@ -176,7 +176,13 @@ pub fn mid_curves(
                 pairs = ext_pairs;
             }
             if mid.len() >= 2 {
-                out.push(IcsInfo { side, number: k, mid_curve: mid });
+                out.push(IcsInfo {
+                    side,
+                    number: k,
+                    mid_curve: mid,
+                    numbering_confidence: 1.0,
+                    numbering_note: String::new(),
+                });
                 pairs_out.push(IcsPairs { side, number: k, pairs });
             }
         }

@@ -91,7 +91,23 @@ pub struct IcsInfo {
     /// costochondral junction it runs between the costal cartilages instead, calcified or grown from the rib's end (see
     /// [`ics::mid_curves`], [`cartilage`]).
     pub mid_curve: Vec<Vec3>,
+    /// How sure the space's number is: the lower confidence of its two ribs (see [`NUMBERING_SURE_CONFIDENCE`]).
+    #[serde(default = "one")]
+    pub numbering_confidence: f64,
+    /// Why the number is not sure (the cue that failed or conflicts), empty when it is.
+    #[serde(default)]
+    pub numbering_note: String,
 }
+
+fn one() -> f64 {
+    1.0
+}
+
+/// Rib numbers below this confidence are not sure enough to cut a port by: the report tells the surgeon to count the
+/// ribs on the CT first. Numbers counted down from rib 1 with every cue agreeing carry 0.8-0.9; anything less has
+/// a reason to doubt it: numbered only from rib 12 (0.6, which assumes 12 pairs), a vertebral cross-check that
+/// disagrees (x 0.6), anchors that conflict (at most 0.45).
+pub const NUMBERING_SURE_CONFIDENCE: f64 = 0.7;
 
 /// The content of `ribs.json`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -395,7 +411,11 @@ pub fn run(
                 if !(0.0..=65.0).contains(&dp) {
                     continue;
                 }
-                for i in 0..ni {
+                let (lo, hi) = (
+                    (sp.xs[k] - 62.0 / f.di).floor().max(0.0) as usize,
+                    ((sp.xs[k] + 62.0 / f.di).ceil().max(0.0) as usize).min(ni - 1),
+                );
+                for i in lo..=hi {
                     let dx = f.dx(&sp, i, k);
                     if !(45.0..=62.0).contains(&dx.abs()) {
                         continue;
@@ -1030,7 +1050,24 @@ pub fn run(
     }
     ribs_out.sort_by_key(|r| (r.side, r.number.unwrap_or(99)));
     let mut labels_arr = Array3::from_shape_vec((nk, nj, ni), lab).expect("shape");
-    let (ics_out, pairs) = ics::mid_curves(&tagged, &cartilages, &labels_arr, g);
+    let (mut ics_out, pairs) = ics::mid_curves(&tagged, &cartilages, &labels_arr, g);
+    for c in ics_out.iter_mut() {
+        let rib = |n: u8| ribs_out.iter().find(|r| r.side == c.side && r.number == Some(n));
+        let (a, b) = (rib(c.number), rib(c.number + 1));
+        c.numbering_confidence = a.map_or(0.0, |r| r.confidence).min(b.map_or(0.0, |r| r.confidence));
+        if c.numbering_confidence < NUMBERING_SURE_CONFIDENCE {
+            let low = [a, b].into_iter().flatten().min_by(|x, y| x.confidence.total_cmp(&y.confidence));
+            c.numbering_note = low.map_or_else(String::new, |r| {
+                format!(
+                    "{} rib {} has confidence {:.2}: {}",
+                    r.side.name(),
+                    r.number.unwrap_or(0),
+                    r.confidence,
+                    r.reason
+                )
+            });
+        }
+    }
     ics::paint_regions(&mut labels_arr, g, &pairs);
     let vertebral_levels =
         vlevels.map(|l| VertebralLevels { marker: l.marker.name().to_string(), z: l.disc_z, inferred: l.filled });

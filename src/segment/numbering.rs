@@ -30,6 +30,8 @@ pub const SAME_LEVEL_TOLERANCE: f64 = 0.45;
 /// and the smaller has this fraction of the larger's voxels.
 pub const LONG_RIB_SPAN_DEG: f64 = 60.0;
 pub const LIKE_SIZE_FRACTION: f64 = 0.5;
+/// A one-sided level nearer than this many spacings to both its neighbours, which lack its side, is no level.
+pub const BETWEEN_LEVELS: f64 = 0.75;
 /// A gap of at least this many local spacings between consecutive levels holds a level both sides miss.
 pub const MISSING_LEVEL_GAP: f64 = 1.6;
 /// A piece joins the nearest level within this many local spacings.
@@ -249,9 +251,13 @@ pub fn ladder(pieces: &[Piece]) -> Ladder {
     let weak = |p: &Piece| {
         p.theta_span < WEAK_SPAN_DEG && !p.truncated && (p.voxels as f64) < WEAK_VOXEL_FRACTION * med[si(p.side)]
     };
+    // Levels come from the pieces that reach the spine; a side with fewer than three of them (a thin slab, where
+    // the ribs are cut before they reach it) makes its levels from every piece, at their extrapolated levels.
+    let at_spine = |side: Side| pieces.iter().filter(|p| p.side == side && p.reaches_spine).count();
+    let thin = [at_spine(Side::Left) < 3, at_spine(Side::Right) < 3];
     let mut strong: [Vec<usize>; 2] = [Vec::new(), Vec::new()];
     for (n, p) in pieces.iter().enumerate() {
-        if p.reaches_spine && !weak(p) {
+        if (p.reaches_spine || thin[si(p.side)]) && !weak(p) {
             strong[si(p.side)].push(n);
         }
     }
@@ -353,6 +359,34 @@ pub fn ladder(pieces: &[Piece]) -> Ladder {
     }
     levels.reverse();
     levels.sort_by(|a, b| a.s_mm.total_cmp(&b.s_mm));
+    // A one-sided level squeezed between two levels that lack its side (both nearer than BETWEEN_LEVELS spacings) is
+    // one piece standing for two ribs (fused, or merged by thick slices) or a head measured between two levels: it
+    // makes no level, and its piece stays unnumbered, so that the numbers below it stay right.
+    let mut between: Vec<usize> = Vec::new();
+    let mut excluded = vec![false; pieces.len()];
+    for k in 1..levels.len().saturating_sub(1) {
+        let (a, m, b) = (&levels[k - 1], &levels[k], &levels[k + 1]);
+        let side_of = |l: &Level| (l.left.is_some(), l.right.is_some());
+        let (ml, mr) = side_of(m);
+        if ml == mr {
+            continue;
+        }
+        let lacks = |l: &Level| if ml { l.left.is_none() } else { l.right.is_none() };
+        if lacks(a) && lacks(b) && m.s_mm - a.s_mm < BETWEEN_LEVELS * sp0 && b.s_mm - m.s_mm < BETWEEN_LEVELS * sp0 {
+            let n = m.left.or(m.right).unwrap();
+            notes.push(format!(
+                "a {} rib piece lies between two levels ({:.0} and {:.0} mm from them along the spine) where that                  side has no other rib: one piece for two ribs (fused?), left unnumbered",
+                pieces[n].side.name(),
+                m.s_mm - a.s_mm,
+                b.s_mm - m.s_mm
+            ));
+            between.push(k);
+            excluded[n] = true;
+        }
+    }
+    for &k in between.iter().rev() {
+        levels.remove(k);
+    }
     // Levels both sides miss: a gap of MISSING_LEVEL_GAP local spacings or more.
     let gaps: Vec<f64> = levels.windows(2).map(|w| w[1].s_mm - w[0].s_mm).collect();
     let spacing = median(&gaps).unwrap_or(sp0).clamp(12.0, 40.0);
@@ -438,7 +472,7 @@ pub fn ladder(pieces: &[Piece]) -> Ladder {
     // top level, or stray.
     if let Some(top) = levels.first() {
         for (n, p) in pieces.iter().enumerate() {
-            if matches!(roles[n], Role::Main(_)) {
+            if matches!(roles[n], Role::Main(_)) || excluded[n] {
                 continue;
             }
             let (k, d) = levels
@@ -777,6 +811,20 @@ mod tests {
         let lad = ladder(&p);
         assert_eq!(lad.levels.len(), 10);
         assert!(matches!(lad.roles[p.len() - 1], Role::Extra(4)), "{:?}", lad.roles[p.len() - 1]);
+    }
+
+    #[test]
+    fn one_piece_between_two_levels_makes_no_level() {
+        let mut p = both(&(0..12).map(|k| 24.0 * k as f64).collect::<Vec<_>>());
+        // Right ribs 4 and 5 fused into one piece whose head sits half-way between their levels.
+        p.retain(|q| {
+            !(q.side == Side::Right && (q.s - 98.0).abs() < 1.0 || q.side == Side::Right && (q.s - 122.0).abs() < 1.0)
+        });
+        p.push(Piece { voxels: 9000, ..piece(Side::Right, 110.0) });
+        let lad = ladder(&p);
+        assert_eq!(lad.levels.len(), 12, "{:?}", lad.levels);
+        assert_eq!(lad.roles[p.len() - 1], Role::Stray);
+        assert!(lad.levels[4].right.is_none() && lad.levels[5].right.is_none() && lad.levels[6].right.is_some());
     }
 
     fn field() -> Field {

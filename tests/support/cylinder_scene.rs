@@ -50,7 +50,16 @@ pub fn phantom_anatomy() -> Anatomy {
             LineCrossing { line: "AAL".into(), u: 0.6, point: at(0.6), miss_mm: 0.0 },
             LineCrossing { line: "MAL".into(), u: 1.0, point: at(1.0), miss_mm: 0.0 },
         ];
-        ics.push(IcsCurve { side: Side::Left, number: k, spline, length_mm, samples, crossings });
+        ics.push(IcsCurve {
+            side: Side::Left,
+            number: k,
+            numbering_confidence: 1.0,
+            numbering_note: String::new(),
+            spline,
+            length_mm,
+            samples,
+            crossings,
+        });
     }
     let lima: Vec<[f64; 3]> = (0..10).map(|i| [25.0, -125.0, -150.0 - 10.0 * i as f64]).collect();
     let lad: Vec<[f64; 3]> = (0..5).map(|i| [35.0, -80.0, -220.0 - 8.0 * i as f64]).collect();

@@ -210,7 +210,7 @@ impl RibNumberingFlag {
         let sure = confidence >= threshold;
         let message = match worst {
             Some((name, c, why)) if !sure => format!(
-                "RIB NUMBERING NOT SURE: count the ribs on the CT before marking the ports. The {name} rests on rib                  numbers with confidence {c:.2} (below {threshold:.2}): {why}"
+                "RIB NUMBERING NOT SURE: count the ribs on the CT before marking the ports. The {name} rests on rib numbers with confidence {c:.2} (below {threshold:.2}): {why}"
             ),
             None => "RIB NUMBERING NOT SURE: no port space to check".into(),
             _ => String::new(),

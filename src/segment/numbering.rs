@@ -30,10 +30,14 @@ pub const SAME_LEVEL_TOLERANCE: f64 = 0.45;
 /// and the smaller has this fraction of the larger's voxels.
 pub const LONG_RIB_SPAN_DEG: f64 = 60.0;
 pub const LIKE_SIZE_FRACTION: f64 = 0.5;
+/// A piece with more than this many times the voxels of its side's ribs at the neighbouring levels, beside a level
+/// where its side has no rib, stands for two ribs.
+pub const TWO_RIBS_VOXELS: f64 = 1.6;
 /// A one-sided level nearer than this many spacings to both its neighbours, which lack its side, is no level.
 pub const BETWEEN_LEVELS: f64 = 0.75;
-/// A gap of at least this many local spacings between consecutive levels holds a level both sides miss.
-pub const MISSING_LEVEL_GAP: f64 = 1.6;
+/// A gap of at least this many local spacings between consecutive levels holds a level both sides miss (the vertebrae
+/// grow downwards, so the local spacing is that of the neighbouring gaps).
+pub const MISSING_LEVEL_GAP: f64 = 1.75;
 /// A piece joins the nearest level within this many local spacings.
 pub const ATTACH_TOLERANCE: f64 = 0.45;
 /// A piece spanning less than this angle round the chest (deg) that is not cut by the field is small ...
@@ -375,7 +379,7 @@ pub fn ladder(pieces: &[Piece]) -> Ladder {
         if lacks(a) && lacks(b) && m.s_mm - a.s_mm < BETWEEN_LEVELS * sp0 && b.s_mm - m.s_mm < BETWEEN_LEVELS * sp0 {
             let n = m.left.or(m.right).unwrap();
             notes.push(format!(
-                "a {} rib piece lies between two levels ({:.0} and {:.0} mm from them along the spine) where that                  side has no other rib: one piece for two ribs (fused?), left unnumbered",
+                "a {} rib piece lies between two levels ({:.0} and {:.0} mm from them along the spine) where that side has no other rib: one piece for two ribs (fused?), left unnumbered",
                 pieces[n].side.name(),
                 m.s_mm - a.s_mm,
                 b.s_mm - m.s_mm
@@ -402,7 +406,8 @@ pub fn ladder(pieces: &[Piece]) -> Ladder {
         }
         let loc = local(g);
         let gap = w[1].s_mm - w[0].s_mm;
-        if gap >= MISSING_LEVEL_GAP * loc {
+        // Only where both sides' levels are heads at the spine: extrapolated levels (a thin slab) are too rough.
+        if !thin[0] && !thin[1] && gap >= MISSING_LEVEL_GAP * loc {
             let m = (gap / loc).round().max(2.0) as usize;
             notes.push(format!(
                 "a gap of {gap:.0} mm along the spine between two rib levels ({:.1} local spacings of {loc:.0} mm) \
@@ -466,6 +471,44 @@ pub fn ladder(pieces: &[Piece]) -> Ladder {
     for (k, lv) in levels.iter().enumerate() {
         for n in [lv.left, lv.right].into_iter().flatten() {
             roles[n] = Role::Main(k);
+        }
+    }
+    // A piece much larger than its side's ribs at the neighbouring levels, beside a level where its side has no rib,
+    // stands for two ribs (fused, or merged by thick slices): it stays unnumbered rather than give one number to two.
+    for k in 0..levels.len() {
+        for side in Side::BOTH {
+            let at = |l: &Level| if side == Side::Left { l.left } else { l.right };
+            let Some(n) = at(&levels[k]) else { continue };
+            let empty_beside = [k.checked_sub(1), Some(k + 1)]
+                .into_iter()
+                .flatten()
+                .filter(|&q| q < levels.len())
+                .any(|q| at(&levels[q]).is_none() && !levels[q].inserted);
+            let near: Vec<f64> = (k.saturating_sub(2)..(k + 3).min(levels.len()))
+                .filter(|&q| q != k)
+                .filter_map(|q| at(&levels[q]))
+                .map(|m| pieces[m].voxels as f64)
+                .collect();
+            if let Some(m) = median(&near) {
+                if empty_beside && near.len() >= 2 && pieces[n].voxels as f64 > TWO_RIBS_VOXELS * m {
+                    notes.push(format!(
+                        "a {} rib piece of {} voxels ({:.1} times its side's ribs nearby) beside a level where that side \
+                         has no rib: one piece for two ribs (fused?), left unnumbered",
+                        side.name(),
+                        pieces[n].voxels,
+                        pieces[n].voxels as f64 / m
+                    ));
+                    excluded[n] = true;
+                }
+            }
+        }
+    }
+    for lv in levels.iter_mut() {
+        for slot in [&mut lv.left, &mut lv.right] {
+            if let Some(n) = slot.filter(|&n| excluded[n]) {
+                roles[n] = Role::Stray;
+                *slot = None;
+            }
         }
     }
     // Every other piece: at the nearest level within the tolerance (the side's rib there if it has none), above the
@@ -602,7 +645,7 @@ pub fn anchors(pieces: &[Piece], lad: &Ladder, field: &Field) -> AnchorSearch {
         ));
     } else if let Some((side, ml)) = bone_above.first() {
         out.not_found.push(format!(
-            "rib 1 at the top of the rib cage: {ml:.1} ml of bone beside the spine above the highest {} rib belongs              to no rib (a rib 1 merged into the shoulder girdle?)",
+            "rib 1 at the top of the rib cage: {ml:.1} ml of bone beside the spine above the highest {} rib belongs to no rib (a rib 1 merged into the shoulder girdle?)",
             side.name()
         ));
     } else if room < TOP_ROOM_SPACINGS * lad.spacing {

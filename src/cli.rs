@@ -40,6 +40,7 @@ pub struct StageArgs {
 pub enum Command {
     /// List every series under DIR and say which one `ingest` would pick and why.
     Info {
+        /// Folder to scan for DICOM files (recursively; files are recognised by content, not by name).
         dir: PathBuf,
         /// Print JSON instead of a table.
         #[arg(long)]
@@ -51,7 +52,8 @@ pub enum Command {
     Segment {
         #[command(flatten)]
         stage: StageArgs,
-        /// Procedure file (pipelines/*.toml); default: the built-in CABG procedure.
+        /// Procedure file (pipelines/*.toml) whose [segment] section to use; default: the built-in CABG
+        /// procedure (pipelines/cabg.toml).
         #[arg(long)]
         procedure: Option<PathBuf>,
     },
@@ -59,10 +61,11 @@ pub enum Command {
     Fit {
         #[command(flatten)]
         stage: StageArgs,
+        /// Procedure file (pipelines/*.toml) whose [segment] and [fit] sections to use; default: the built-in
+        /// CABG procedure (pipelines/cabg.toml).
         #[arg(long)]
         procedure: Option<PathBuf>,
-        /// 3D Slicer markups (.mrk.json) with corrected LIMA and/or LAD curves, used instead of the estimates.
-        #[arg(long)]
+        #[arg(long, help = TARGETS_HELP)]
         targets: Option<PathBuf>,
     },
     /// Write the synthetic phantom (a CT DICOM series with exact ground truth) to DIR/dicom and DIR/truth.
@@ -79,8 +82,10 @@ pub enum Command {
     },
     /// The demo: the phantom, then every stage on it, into OUT (phantom in OUT/phantom).
     Demo {
+        /// Output folder: the phantom in OUT/phantom, every stage in OUT/<stage>.
         #[arg(long)]
         out: PathBuf,
+        /// Seed of the phantom: varies body size, rib spacing and noise.
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// Recompute every stage.
@@ -91,18 +96,18 @@ pub enum Command {
     Plan {
         #[command(flatten)]
         stage: StageArgs,
-        #[arg(long)]
-        procedure: Option<PathBuf>,
-        #[arg(long)]
+        #[arg(long, help = PROCEDURE_HELP)]
+        procedure: PathBuf,
+        #[arg(long, help = TARGETS_HELP)]
         targets: Option<PathBuf>,
     },
     /// Every stage up to the report: OUT/report/report.pdf, one PNG per figure, summary.json.
     Report {
         #[command(flatten)]
         stage: StageArgs,
-        #[arg(long)]
-        procedure: Option<PathBuf>,
-        #[arg(long)]
+        #[arg(long, help = PROCEDURE_HELP)]
+        procedure: PathBuf,
+        #[arg(long, help = TARGETS_HELP)]
         targets: Option<PathBuf>,
         #[command(flatten)]
         report: ReportArgs,
@@ -112,14 +117,23 @@ pub enum Command {
     Run {
         #[command(flatten)]
         stage: StageArgs,
-        #[arg(long)]
-        procedure: Option<PathBuf>,
-        #[arg(long)]
+        #[arg(long, help = PROCEDURE_HELP)]
+        procedure: PathBuf,
+        #[arg(long, help = TARGETS_HELP)]
         targets: Option<PathBuf>,
         #[command(flatten)]
         report: ReportArgs,
     },
 }
+
+/// `--procedure` of plan, report and run: required, so that a plan is never made for a procedure nobody chose.
+const PROCEDURE_HELP: &str = "Procedure file (required): pipelines/cabg.toml or \
+    pipelines/cholecystectomy-appendectomy.toml; it decides every stage's settings and which planner runs";
+
+/// `--targets`.
+const TARGETS_HELP: &str = "3D Slicer markups file (.mrk.json, as Slicer saves it) with corrected LIMA and/or LAD \
+    curves, used instead of the estimates; a markup is named by its name, else the file name (LAD.mrk.json), else \
+    its point labels (LAD-1, LAD-2); names must be exactly LIMA or LAD";
 
 /// Options of the report.
 #[derive(Debug, clap::Args)]
@@ -199,6 +213,14 @@ fn info(dir: &Path, json: bool) -> Result<()> {
     Ok(())
 }
 
+/// Err([`crate::report::NotRecommended`], exit code 5) when the report recommends no ports.
+fn not_recommended(rep: &pipeline::ReportArtifact) -> Result<()> {
+    match crate::report::NotRecommended::from_summary(&rep.summary, &rep.dir.join("report.pdf")) {
+        Some(e) => Err(e.into()),
+        None => Ok(()),
+    }
+}
+
 /// Run the parsed command.
 pub fn run(cli: Cli) -> Result<()> {
     match &cli.command {
@@ -258,7 +280,7 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Plan { stage, procedure: p, targets } => {
-            let proc_ = procedure(p)?;
+            let proc_ = Procedure::load(p)?;
             let r = runner(stage, cli.quiet);
             let opts = FitOptions { targets: targets.clone() };
             match proc_.kind {
@@ -271,8 +293,8 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Report { stage, procedure: p, targets, report } => {
-            let proc_ = procedure(p)?;
-            runner(stage, cli.quiet)
+            let proc_ = Procedure::load(p)?;
+            let rep = runner(stage, cli.quiet)
                 .report(
                     &stage.dir,
                     &ingest_config(stage),
@@ -281,10 +303,10 @@ pub fn run(cli: Cli) -> Result<()> {
                     &report.config(),
                 )
                 .with_context(|| format!("report of {} failed", stage.dir.display()))?;
-            Ok(())
+            not_recommended(&rep.value)
         }
         Command::Run { stage, procedure: p, targets, report } => {
-            let proc_ = procedure(p)?;
+            let proc_ = Procedure::load(p)?;
             let fit_options = FitOptions { targets: targets.clone() };
             let r = runner(stage, cli.quiet);
             if let Some(studies) = pipeline::batch_studies(&stage.dir) {
@@ -302,9 +324,10 @@ pub fn run(cli: Cli) -> Result<()> {
                 }
                 return Ok(());
             }
-            r.report(&stage.dir, &ingest_config(stage), &proc_, &fit_options, &report.config())
+            let rep = r
+                .report(&stage.dir, &ingest_config(stage), &proc_, &fit_options, &report.config())
                 .with_context(|| format!("run of {} failed", stage.dir.display()))?;
-            Ok(())
+            not_recommended(&rep.value)
         }
         Command::Fit { stage, procedure: p, targets } => {
             let proc_ = procedure(p)?;

@@ -7,12 +7,18 @@
 pub const EXIT_INPUT: i32 = 3;
 /// Exit code: the output could not be written.
 pub const EXIT_OUTPUT: i32 = 4;
+/// Exit code: every file was written, but the report recommends no ports (the plan failed its verification or
+/// found no feasible set-up); batch mode marks such a study failed.
+pub const EXIT_NOT_RECOMMENDED: i32 = 5;
 /// Exit code: anything else (a bug, or a computation that failed).
 pub const EXIT_INTERNAL: i32 = 1;
 
 /// The exit code for an error chain: the first typed error in the chain decides.
 pub fn exit_code(err: &anyhow::Error) -> i32 {
     for cause in err.chain() {
+        if cause.downcast_ref::<crate::report::NotRecommended>().is_some() {
+            return EXIT_NOT_RECOMMENDED;
+        }
         if cause.downcast_ref::<crate::ingest::IngestError>().is_some()
             || cause.downcast_ref::<crate::nifti::NiftiError>().is_some()
             || cause.downcast_ref::<toml::de::Error>().is_some()

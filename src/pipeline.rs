@@ -535,6 +535,22 @@ impl Runner {
         );
         w.write("labels.nii.gz", &gz)?;
         drop(gz);
+        // Names and colours beside the label map (3D Slicer's colour table, TotalSegmentator's class map), and
+        // one label per intercostal space in a second map.
+        let values = crate::labels::known();
+        w.write("labels.ctbl", crate::labels::slicer_colour_table(&values, "portplan labels.nii.gz").as_bytes())?;
+        w.write("labels.json", &serde_json::to_vec_pretty(&crate::labels::class_map_json(&values))?)?;
+        let curves: Vec<_> = seg.report.ics.iter().map(|c| (c.side, c.number, c.mid_curve.clone())).collect();
+        let ics = crate::labels::split_ics(&seg.labels, &ing.value.volume.geometry, &curves);
+        w.write(
+            "ics_labels.nii.gz",
+            &crate::nifti::encode_nii_gz(
+                &ing.value.volume.geometry,
+                ics.as_slice().expect("contiguous"),
+                &format!("portplan {TOOL_VERSION} ICS labels"),
+            ),
+        )?;
+        w.write("ics_labels.ctbl", crate::labels::ics_colour_table().as_bytes())?;
         w.write("ribs.json", &serde_json::to_vec_pretty(&seg.report)?)?;
         w.write("qc.png", &crate::render::png_bytes(&seg.qc))?;
         let numbered = seg.report.ribs.iter().filter(|r| r.number.is_some()).count();
@@ -570,8 +586,8 @@ impl Runner {
             Some(p) => {
                 let text =
                     fs::read_to_string(p).with_context(|| format!("{}: cannot read the targets file", p.display()))?;
-                let items = fit::markups::parse(&p.display().to_string(), &text)?;
-                Some((p.display().to_string(), items, text))
+                let (items, skipped) = fit::markups::parse_with_warnings(&p.display().to_string(), &text)?;
+                Some((p.display().to_string(), items, text, skipped))
             }
             None => None,
         };
@@ -596,7 +612,9 @@ impl Runner {
             targets: targets.as_ref().map(|t| (t.0.clone(), t.1.clone())),
             abdomen,
         };
-        let anatomy = fit::run(&input, &procedure.fit, &pb)?;
+        let mut anatomy = fit::run(&input, &procedure.fit, &pb)?;
+        // The targets file's skipped (unplaced) points are the fit stage's warnings too.
+        anatomy.warnings.extend(targets.iter().flat_map(|t| t.3.iter().cloned()));
         pb.finish_and_clear();
         let t_run = t0.elapsed().as_secs_f64();
         let mut w = StageWriter::create(&self.out, "fit")?;
@@ -683,7 +701,9 @@ impl Runner {
             return Ok((ing, seg, fit, s));
         }
         let t0 = Instant::now();
-        let result = plan::cabg::plan(&fit.value, &robot, &cfg, &procedure.name)?;
+        let pb = progress_bar(self.verbosity, "plan");
+        let result = plan::cabg::plan_with_progress(&fit.value, &robot, &cfg, &procedure.name, &pb)?;
+        pb.finish_and_clear();
         let t_run = t0.elapsed().as_secs_f64();
         let mut w = StageWriter::create(&self.out, "plan")?;
         w.write("plan.json", &serde_json::to_vec_pretty(&result)?)?;
@@ -702,7 +722,10 @@ impl Runner {
                 .with_metadata(serde_json::json!({
                     "pairs": result.pairs.len(),
                     "feasible_pairs": result.pairs.iter().filter(|p| p.feasible).count(),
-                    "best": best.map(|b| format!("right ICS {}, left ICS {}", b.right_ics, b.left_ics)),
+                    "best": best.map(|b| format!(
+                        "robot's right instrument: patient's left ICS {}; robot's left instrument: patient's left ICS {}",
+                        b.right_ics, b.left_ics
+                    )),
                     "verified": result.verification.as_ref().map(|v| v.passed),
                     "starts": result.solver.n_starts,
                     "feasible_starts": result.solver.n_feasible_starts,
@@ -711,9 +734,10 @@ impl Runner {
         self.say_warnings(&result.warnings);
         let summary = match best {
             Some(b) => format!(
-                "best pair right ICS {} / left ICS {} (U = {:.4}, clearance {:.1} mm), verification {}",
-                b.right_ics,
-                b.left_ics,
+                "best pair: robot's right instrument in the patient's left {} ICS, robot's left instrument in the \
+                 patient's left {} ICS (U = {:.4}, clearance {:.1} mm), verification {}",
+                crate::fit::ics::ordinal(b.right_ics),
+                crate::fit::ics::ordinal(b.left_ics),
                 b.solution.as_ref().map(|s| s.objective).unwrap_or(f64::NAN),
                 b.solution.as_ref().map(|s| s.terms.clearance_mm).unwrap_or(f64::NAN),
                 if result.verification.as_ref().is_some_and(|v| v.passed) { "passed" } else { "FAILED" }
@@ -781,10 +805,11 @@ impl Runner {
         )?;
         self.say_warnings(&result.warnings);
         self.say(&format!(
-            "plan (abdominal): computed in {:.2} s: {} set-ups on the Pareto front, chosen: {}",
+            "plan (abdominal): computed in {:.2} s: {} set-ups on the Pareto front, chosen: {} ({})",
             t0.elapsed().as_secs_f64(),
             result.front.len(),
-            result.chosen.name
+            result.chosen.description,
+            if result.chosen.feasible { "satisfies its constraints" } else { "VIOLATES a constraint" }
         ));
         Ok((ing, seg, fit, Stage { value: result, manifest, reused: false }))
     }
@@ -839,8 +864,15 @@ impl Runner {
         fit_options: &FitOptions,
         config: &ReportConfig,
     ) -> Result<Stage<ReportArtifact>> {
-        let (ing, seg, fit) = self.fit(dir, ingest_cfg, procedure, fit_options)?;
+        // The plan first (it computes or loads every stage before it and says so once); the stages before it are
+        // loaded again quietly (when the plan failed, fit says what it does).
         let (plan_status, plan_record) = self.plan_for_report(dir, ingest_cfg, procedure, fit_options);
+        let quiet = match plan_record {
+            // Just computed or loaded by the plan: load them silently, never recompute (not even with --force).
+            Some(_) => Runner { verbosity: Verbosity::Quiet, force: false, ..self.clone() },
+            None => self.clone(),
+        };
+        let (ing, seg, fit) = quiet.fit(dir, ingest_cfg, procedure, fit_options)?;
         let mut warnings = Vec::new();
         let date = report_date(config, &ing.value.meta.study_date, &mut warnings)?;
         let upstream: Vec<String> =
@@ -987,15 +1019,47 @@ pub fn batch_studies(dir: &Path) -> Option<Vec<PathBuf>> {
 #[derive(Debug, Clone, Serialize)]
 pub struct BatchRow {
     pub study: String,
+    /// The study ran and its ports are recommended (false also when the plan failed its verification).
     pub ok: bool,
     pub seconds: f64,
     pub pages: Option<u64>,
     /// The recommended ports in words, or why there is no plan.
     pub plan: String,
+    /// The chosen pair ("2 / 7": ICS of the robot's right / left instrument), empty for the abdominal plan.
+    pub pair: String,
+    /// Whether the independent verification passed (None: no plan).
+    pub verified: Option<bool>,
+    pub objective: Option<f64>,
+    pub clearance_mm: Option<f64>,
+    /// Each port's role and skin incision (LPS mm).
+    pub ports: Vec<(String, Option<[f64; 3]>)>,
     pub warnings: usize,
     pub report: Option<String>,
-    /// Why the study failed (the error chain).
+    /// Why the study failed (the error chain), or why its ports are not recommended.
     pub error: Option<String>,
+}
+
+/// Port slots in `summary.csv` (the abdominal plan has three ports, the CABG two).
+pub const BATCH_PORT_COLUMNS: usize = 3;
+
+impl BatchRow {
+    fn failed(study: String, seconds: f64, error: String) -> BatchRow {
+        BatchRow {
+            study,
+            ok: false,
+            seconds,
+            pages: None,
+            plan: String::new(),
+            pair: String::new(),
+            verified: None,
+            objective: None,
+            clearance_mm: None,
+            ports: vec![],
+            warnings: 0,
+            report: None,
+            error: Some(error),
+        }
+    }
 }
 
 fn csv_field(s: &str) -> String {
@@ -1044,29 +1108,47 @@ pub fn run_batch(
                     .as_array()
                     .map(|a| a.iter().map(|w| w["warnings"].as_array().map(|x| x.len()).unwrap_or(0)).sum())
                     .unwrap_or(0);
+                let recommended = s["plan"]["recommended"].as_bool().unwrap_or(false);
+                let point = |v: &serde_json::Value| -> Option<[f64; 3]> {
+                    let a = v.as_array()?;
+                    Some([a.first()?.as_f64()?, a.get(1)?.as_f64()?, a.get(2)?.as_f64()?])
+                };
                 BatchRow {
                     study: name.clone(),
-                    ok: true,
+                    ok: recommended,
                     seconds,
                     pages: s["pages"].as_u64(),
                     plan,
+                    pair: s["plan"]["chosen_pair"].as_str().unwrap_or("").to_string(),
+                    verified: s["plan"]["verification"]["passed"].as_bool(),
+                    objective: s["plan"]["objective"].as_f64(),
+                    clearance_mm: s["plan"]["clearance_mm"].as_f64(),
+                    ports: s["plan"]["ports"]
+                        .as_array()
+                        .map(|a| {
+                            a.iter()
+                                .map(|p| {
+                                    (p["role"].as_str().unwrap_or("").to_string(), point(&p["skin_incision_lps_mm"]))
+                                })
+                                .collect()
+                        })
+                        .unwrap_or_default(),
                     warnings,
                     report: Some(format!("{name}/report/report.pdf")),
-                    error: None,
+                    error: (!recommended).then(|| {
+                        format!(
+                            "ports not recommended: {}",
+                            s["plan"]["not_recommended_because"]
+                                .as_str()
+                                .or(s["plan"]["absent"].as_str())
+                                .unwrap_or("no plan")
+                        )
+                    }),
                 }
             }
             Ok(Err(e)) => {
                 runner.say(&format!("study {name} failed: {e:#}"));
-                BatchRow {
-                    study: name.clone(),
-                    ok: false,
-                    seconds,
-                    pages: None,
-                    plan: String::new(),
-                    warnings: 0,
-                    report: None,
-                    error: Some(format!("{e:#}")),
-                }
+                BatchRow::failed(name.clone(), seconds, format!("{e:#}"))
             }
             Err(panic) => {
                 let msg = panic
@@ -1075,24 +1157,20 @@ pub fn run_batch(
                     .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
                     .unwrap_or_else(|| "unknown panic".into());
                 runner.say(&format!("study {name} failed (internal error): {msg}"));
-                BatchRow {
-                    study: name.clone(),
-                    ok: false,
-                    seconds,
-                    pages: None,
-                    plan: String::new(),
-                    warnings: 0,
-                    report: None,
-                    error: Some(format!("internal error: {msg}")),
-                }
+                BatchRow::failed(name.clone(), seconds, format!("internal error: {msg}"))
             }
         };
         rows.push(row);
     }
     fs::create_dir_all(&runner.out).with_context(|| format!("{}: cannot create", runner.out.display()))?;
-    let mut csv = String::from("study,status,seconds,pages,plan,warnings,report,error\n");
+    // summary.csv: one column per fact; the ports' skin incisions in DICOM LPS millimetres, named so.
+    let mut csv = String::from("study,status,seconds,pages,pair,verified,objective,clearance_mm");
+    for n in 1..=BATCH_PORT_COLUMNS {
+        csv.push_str(&format!(",port{n}_role,port{n}_skin_lps_x_mm,port{n}_skin_lps_y_mm,port{n}_skin_lps_z_mm"));
+    }
+    csv.push_str(",warnings,report,error\n");
     let mut md = format!(
-        "# portplan batch summary\n\n{} of {} studies reported; procedure {}.\n\n| study | status | s | pages | plan | warnings | report | why it failed |\n|---|---|---|---|---|---|---|---|\n",
+        "# portplan batch summary\n\n{} of {} studies reported with recommended ports; procedure {}. A pair \"2 / 7\" is the ICS of the robot's right / left instrument (both in the patient's left chest); skin points are DICOM LPS mm.\n\n| study | status | s | pages | plan | warnings | report | why it failed |\n|---|---|---|---|---|---|---|---|\n",
         rows.iter().filter(|r| r.ok).count(),
         rows.len(),
         procedure.name
@@ -1102,15 +1180,28 @@ pub fn run_batch(
         let pages = r.pages.map(|p| p.to_string()).unwrap_or_default();
         let report = r.report.clone().unwrap_or_default();
         let error = r.error.clone().unwrap_or_default();
+        let num = |v: Option<f64>, d: usize| v.map(|x| format!("{x:.d$}")).unwrap_or_default();
         csv.push_str(&format!(
-            "{},{status},{:.1},{pages},{},{},{},{}\n",
+            "{},{status},{:.1},{pages},{},{},{},{}",
             csv_field(&r.study),
             r.seconds,
-            csv_field(&r.plan),
-            r.warnings,
-            csv_field(&report),
-            csv_field(&error)
+            csv_field(&r.pair),
+            r.verified.map(|v| v.to_string()).unwrap_or_default(),
+            num(r.objective, 4),
+            num(r.clearance_mm, 1),
         ));
+        for n in 0..BATCH_PORT_COLUMNS {
+            match r.ports.get(n) {
+                Some((role, p)) => {
+                    csv.push_str(&format!(",{}", csv_field(role)));
+                    for a in 0..3 {
+                        csv.push_str(&format!(",{}", num(p.map(|p| p[a]), 1)));
+                    }
+                }
+                None => csv.push_str(",,,,"),
+            }
+        }
+        csv.push_str(&format!(",{},{},{}\n", r.warnings, csv_field(&report), csv_field(&error)));
         let cell = |s: &str| s.replace('|', "\\|").replace('\n', " ");
         md.push_str(&format!(
             "| {} | {status} | {:.1} | {pages} | {} | {} | {} | {} |\n",

@@ -312,6 +312,24 @@ fn batch_run_on_the_shared_chest_series_carries_on_past_a_broken_study() {
     let md = std::fs::read_to_string(out.join("summary.md")).expect("summary.md");
     assert!(csv.lines().any(|l| l.starts_with("broken,failed,")), "{csv}");
     assert!(csv.lines().any(|l| l.starts_with("chest,ok,")), "{csv}\n{log}");
+    // Issue 18.9: one column per fact, the skin incisions in LPS mm and named so.
+    let header = csv.lines().next().unwrap();
+    assert!(
+        header.starts_with(
+            "study,status,seconds,pages,pair,verified,objective,clearance_mm,port1_role,port1_skin_lps_x_mm"
+        ),
+        "{header}"
+    );
+    let chest: Vec<&str> = csv.lines().find(|l| l.starts_with("chest,")).unwrap().split(',').collect();
+    assert_eq!(chest.len(), header.split(',').count(), "{csv}");
+    assert!(chest[4].contains(" / ") && chest[5] == "true", "pair and verified: {chest:?}");
+    assert!(chest[6].parse::<f64>().is_ok() && chest[7].parse::<f64>().is_ok(), "objective, clearance: {chest:?}");
+    assert_eq!(chest[8], "robot's right instrument");
+    assert!(chest[9].parse::<f64>().is_ok(), "skin x: {chest:?}");
+    assert!(
+        !log.contains("fit: up to date, nothing to do (key") || log.matches("fit: up to date").count() <= 1,
+        "{log}"
+    );
     assert!(md.contains("| broken | failed |"), "{md}");
     let rep = out.join("chest/report");
     for f in ["report.pdf", "summary.json", "manifest.json", "coronal.png", "rib_cage_3d.png"] {
@@ -330,4 +348,160 @@ fn batch_run_on_the_shared_chest_series_carries_on_past_a_broken_study() {
     assert!(text.contains("MIDRC-RICORD-1A-419639-000082"), "the patient is named");
     assert!(text.contains("2002-08-02"), "the scan date");
     assert_eq!(pdf_pages(&rep.join("report.pdf")).unwrap(), summary["pages"].as_u64().unwrap() as usize);
+}
+
+/// Build with a procedure kind and an anatomy of the caller's.
+fn build_as(plan: &PlanStatus, kind: ProcedureKind, a: &Anatomy) -> report::Report {
+    let (v, lab, ribs, meta) = synthetic();
+    let mut o = options(false);
+    o.procedure_kind = kind;
+    let input = ReportInput {
+        volume: &v,
+        meta: &meta,
+        labels: &lab,
+        ribs: &ribs,
+        anatomy: a,
+        plan,
+        warnings: &[StageWarnings { stage: "fit".into(), warnings: vec!["LAD: groove traced over 3 levels".into()] }],
+        options: &o,
+    };
+    report::build(&input).expect("the report builds")
+}
+
+fn flat_text(r: &report::Report, name: &str) -> Option<String> {
+    let dir = tempfile::tempdir().unwrap();
+    let pdf = write_pdf(dir.path(), name, &r.pdf);
+    pdf_text(&pdf).map(|t| t.split_whitespace().collect::<Vec<_>>().join(" "))
+}
+
+/// Issue 18.1: every side word says whose side it is: the robot's instrument or the patient's side; no bare
+/// "right ICS" or "R3 / L6" that reads as the patient's right.
+#[test]
+fn side_words_name_the_robot_and_the_patient() {
+    let plan = PlanStatus::Present(Box::new(PlanView::example_cabg([0.0, -60.0, -20.0])));
+    let r = build(&plan, false);
+    let drawn = r.text.iter().flatten().cloned().collect::<Vec<_>>().join(" ");
+    assert!(drawn.contains("robot's right instrument: patient's left 3rd ICS"), "{drawn}");
+    assert!(drawn.contains("robot's left instrument: patient's left 6th ICS"), "{drawn}");
+    for bare in [" right ICS", " left ICS ", "R3 / L6", "right instrument port (left"] {
+        assert!(!drawn.contains(bare), "bare side word {bare:?} in the PDF:\n{drawn}");
+    }
+    let ports = r.summary["plan"]["ports"].as_array().unwrap();
+    assert_eq!(ports[0]["role"], "robot's right instrument");
+    assert!(ports[0]["description"].as_str().unwrap().starts_with("patient's left 3rd ICS"));
+    // summary.json names its positions with unit and frame, skin incision included.
+    assert!(ports[0]["skin_incision_lps_mm"].is_array() && ports[0]["deep_point_lps_mm"].is_array(), "{ports:?}");
+    assert_eq!(r.summary["plan"]["frame"], "DICOM LPS, mm");
+    if let Some(flat) = flat_text(&r, "sides.pdf") {
+        assert!(flat.contains("P1 robot's right instrument: patient's left 3rd ICS"), "{flat}");
+        assert!(flat.contains("Skin incision") && flat.contains("Deep point"), "{flat}");
+        assert!(flat.contains("the 3rd ICS: from the sternal angle"), "the ICS counted from the angle: {flat}");
+    }
+}
+
+/// Issue 18.2: a plan that fails its verification is not recommended, says which check failed with its values
+/// and what to do; summary.json says so (the runner turns it into exit code 5).
+#[test]
+fn failed_verification_is_not_recommended() {
+    let mut view = PlanView::example_cabg([0.0, -60.0, -20.0]);
+    let v = view.verification.as_mut().unwrap();
+    v.passed = false;
+    v.failed = vec!["robot's right arm at the gallbladder centre: theta6 -98.5 deg, outside the joint limits".into()];
+    v.advice = vec!["Do not place ports from this plan.".into()];
+    let plan = PlanStatus::Present(Box::new(view));
+    let r = build(&plan, false);
+    assert_eq!(r.summary["plan"]["recommended"], false);
+    let why = r.summary["plan"]["not_recommended_because"].as_str().unwrap();
+    assert!(why.contains("theta6 -98.5 deg"), "{why}");
+    let drawn = r.text[0].join(" ");
+    assert!(drawn.contains("PORTS NOT RECOMMENDED"), "{drawn}");
+    assert!(!drawn.contains("Recommended ports"), "a failed plan is never headed as recommended: {drawn}");
+    let err = report::NotRecommended::from_summary(&r.summary, Path::new("r.pdf")).expect("not recommended");
+    assert_eq!(portplan::error::exit_code(&anyhow::Error::new(err)), portplan::error::EXIT_NOT_RECOMMENDED);
+    if let Some(flat) = flat_text(&r, "failed.pdf") {
+        assert!(flat.contains("Not recommended: verification failed: robot's right arm at the gallbladder"), "{flat}");
+        assert!(flat.contains("What to do: Do not place ports from this plan."), "{flat}");
+    }
+    let ok = build(&PlanStatus::Present(Box::new(PlanView::example_cabg([0.0, -60.0, -20.0]))), false);
+    assert_eq!(ok.summary["plan"]["recommended"], true);
+    assert!(report::NotRecommended::from_summary(&ok.summary, Path::new("r.pdf")).is_none());
+}
+
+/// Issue 18.4: the angles chart's axis holds the negative angles (LAD elevations of -4 to -28 degrees in the
+/// example) and the preferred values.
+#[test]
+fn angles_chart_axis_holds_negative_angles() {
+    let p = PlanView::example_cabg([0.0, -60.0, -20.0]);
+    let lowest = p.pairs.iter().flat_map(|q| q.angles.iter()).map(|a| a.value_rad.to_degrees()).fold(0.0, f64::min);
+    assert!(lowest < -20.0, "the example has negative angles: {lowest}");
+    let (y0, y1) = report::charts::angle_axis_deg(&p);
+    assert!(y0 <= lowest - 5.0 + 1e-9 && y1 >= 75.0, "axis {y0}..{y1} against lowest {lowest}");
+}
+
+/// Issue 18.6: the abdominal report shows no LIMA, LAD, heart or coronary calcium, and its Pareto legend one
+/// "chosen".
+#[test]
+fn abdominal_report_shows_only_its_procedure() {
+    use portplan::report::view::{AbdominalView, SchemeView};
+    let mut view = PlanView::example_cabg([0.0, -60.0, -20.0]);
+    view.pairs.clear();
+    view.chosen_pair = None;
+    for p in &mut view.ports {
+        p.ics = None;
+    }
+    let scheme = |name: &str, gdi: f64| SchemeView {
+        name: name.into(),
+        values: vec![("GDI".into(), gdi), ("CI (deg)".into(), 40.0)],
+        ports: vec![],
+    };
+    view.abdominal = Some(AbdominalView {
+        objectives: ["GDI".into(), "CI (deg)".into()],
+        minimise: [true, true],
+        front: vec![[-8.0, 41.0], [-7.5, 39.0]],
+        chosen: Some([-8.0, 41.0]),
+        schemes: vec![scheme("chosen set-up", -8.0), scheme("Scheme I", -6.0)],
+    });
+    let mut a = anatomy();
+    let lad = portplan::fit::TargetCurve {
+        name: "LAD".into(),
+        curve: vec![[10.0, -40.0, -20.0], [20.0, -30.0, -40.0]],
+        targets: vec![[15.0, -35.0, -30.0]],
+        provenance: portplan::fit::Provenance::Automatic("test".into()),
+    };
+    a.lima = Some(portplan::fit::TargetCurve { name: "LIMA".into(), ..lad.clone() });
+    a.lad = Some(lad);
+    let r = build_as(&PlanStatus::Present(Box::new(view)), ProcedureKind::Abdominal, &a);
+    let drawn = r.text.iter().flatten().cloned().collect::<Vec<_>>().join(" ");
+    for word in ["LIMA", "LAD", "heart", "Heart", "coronary"] {
+        assert!(!drawn.contains(word), "{word:?} in the abdominal report:\n{drawn}");
+    }
+    assert!(drawn.contains("CABG targets"), "the left-out fit warning is counted: {drawn}");
+    assert!(r.figures.iter().any(|(n, _)| n == "pareto"));
+}
+
+/// Issue 18.7: plan, report and run refuse to guess the procedure, and every option of every command has help.
+#[test]
+fn procedure_is_required_and_every_option_has_help() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().to_str().unwrap();
+    for cmd in ["plan", "report", "run"] {
+        let o = common::portplan(&[cmd, d, "--out", d]);
+        assert_eq!(o.status.code(), Some(2), "{cmd} without --procedure: {}", common::text(&o));
+        assert!(common::text(&o).contains("--procedure"), "{}", common::text(&o));
+    }
+    for cmd in ["info", "ingest", "segment", "fit", "phantom", "demo", "plan", "report", "run"] {
+        let o = common::portplan(&["help", cmd]);
+        assert!(o.status.success());
+        let help = String::from_utf8_lossy(&o.stdout).to_string();
+        for line in help.lines() {
+            let t = line.trim();
+            let is_item = t.starts_with('-') || (t.starts_with('<') && line.starts_with("  "));
+            if !is_item {
+                continue;
+            }
+            // "--out <OUT>  Output folder ..." : a flag (and its value name), then two spaces and the help.
+            let has_text = t.split("  ").filter(|s| !s.trim().is_empty()).count() >= 2;
+            assert!(has_text, "`portplan {cmd}`: {t:?} has no help text:\n{help}");
+        }
+    }
 }

@@ -255,11 +255,16 @@ pub fn run(input: &FitInput, config: &FitConfig, progress: &indicatif::ProgressB
     if let Some((path, items)) = &input.targets {
         from_markups = targets::from_markups(path, items, config)?;
     }
-    let lima = match from_markups.0 {
+    let lima = match from_markups.0.clone() {
         Some(c) => Some(c),
         None => targets::lima(&grid, &ics, config, &mut warnings),
     };
     let heart = targets::heart(&grid, &mut warnings);
+    if let Some((path, _)) = &input.targets {
+        for c in [&from_markups.0, &from_markups.1].into_iter().flatten() {
+            targets::check_near_anatomy(path, c, &body, heart.as_ref())?;
+        }
+    }
     let mut lad = match from_markups.1 {
         Some(c) => Some(c),
         None => heart.as_ref().and_then(|h| {

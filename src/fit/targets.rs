@@ -67,13 +67,12 @@ pub fn from_markups(
     let mut lima = None;
     let mut lad = None;
     for it in items {
-        let name = it.name.to_ascii_uppercase();
-        let which = if name.contains("LIMA") {
-            1
-        } else if name.contains("LAD") {
-            2
-        } else {
-            continue;
+        // Exact names (case and surrounding space aside): "LIMA-LAD anastomosis" is neither.
+        let name = it.name.trim().to_ascii_uppercase();
+        let which = match name.as_str() {
+            "LIMA" => 1,
+            "LAD" => 2,
+            _ => continue,
         };
         if it.points_lps.len() < 2 {
             return Err(FitError::Targets {
@@ -92,9 +91,67 @@ pub fn from_markups(
         }
     }
     if lima.is_none() && lad.is_none() {
-        return Err(FitError::Targets { path: path.into(), reason: "no curve named LIMA or LAD".into() });
+        let names: Vec<String> = items.iter().map(|it| format!("\"{}\"", it.name)).collect();
+        return Err(FitError::Targets {
+            path: path.into(),
+            reason: format!(
+                "no curve named exactly LIMA or LAD (found {}); name the markup (or the file, LAD.mrk.json) LIMA or \
+                 LAD",
+                if names.is_empty() { "no markup".to_string() } else { names.join(", ") }
+            ),
+        });
     }
     Ok((lima, lad))
+}
+
+/// Farthest a surgeon's target point may lie outside the skin, mm (the skin model's radial error aside).
+pub const TARGET_OUTSIDE_BODY_MM: f64 = 10.0;
+/// Farthest an LAD point may lie from the heart's bounding box, mm.
+pub const LAD_FROM_HEART_MM: f64 = 30.0;
+
+/// Refuse a surgeon's curve whose points are far from the anatomy: outside the body (or the scanned range) by
+/// more than [`TARGET_OUTSIDE_BODY_MM`], or, for the LAD, farther than [`LAD_FROM_HEART_MM`] from the heart.
+pub fn check_near_anatomy(
+    path: &str,
+    curve: &TargetCurve,
+    body: &super::BodySurface,
+    heart: Option<&HeartModel>,
+) -> Result<(), FitError> {
+    let hint = "check the file's coordinate system (LPS or RAS) and units, and that it belongs to this CT";
+    let refuse = |n: usize, p: Vec3, what: String| FitError::Targets {
+        path: path.into(),
+        reason: format!(
+            "curve \"{}\" point {} at LPS ({:.1}, {:.1}, {:.1}) mm {what}; {hint}",
+            curve.name,
+            n + 1,
+            p[0],
+            p[1],
+            p[2]
+        ),
+    };
+    let (z0, z1) = body.z_range().unwrap_or((f64::NEG_INFINITY, f64::INFINITY));
+    for (n, p) in curve.curve.iter().enumerate() {
+        let dz = (z0 - p[2]).max(p[2] - z1);
+        if dz > TARGET_OUTSIDE_BODY_MM {
+            return Err(refuse(n, *p, format!("lies {dz:.0} mm beyond the scanned range (z {z0:.0} to {z1:.0} mm)")));
+        }
+        if let Some(d) = body.radial_clearance(*p) {
+            if d > TARGET_OUTSIDE_BODY_MM {
+                return Err(refuse(n, *p, format!("lies {d:.0} mm outside the body surface")));
+            }
+        }
+        if let (Some(h), true) = (heart, curve.name == "LAD") {
+            let d = (0..3)
+                .map(|a| (h.bbox[0][a] - p[a]).max(p[a] - h.bbox[1][a]).max(0.0))
+                .map(|x| x * x)
+                .sum::<f64>()
+                .sqrt();
+            if d > LAD_FROM_HEART_MM {
+                return Err(refuse(n, *p, format!("lies {d:.0} mm from the heart (limit {LAD_FROM_HEART_MM:.0} mm)")));
+            }
+        }
+    }
+    Ok(())
 }
 
 fn is_wall_bone(l: u8) -> bool {
@@ -559,4 +616,49 @@ fn geometric_lad_points(grid: &Grid, h: &HeartModel) -> Vec<Vec3> {
         }
     }
     pts
+}
+
+#[cfg(test)]
+mod markups_tests {
+    use super::*;
+    use crate::fit::surface::{BodySurface, SkinRing, RAYS};
+
+    fn named(name: &str, pts: Vec<Vec3>) -> NamedPoints {
+        NamedPoints { name: name.into(), kind: "Curve".into(), points_lps: pts }
+    }
+
+    #[test]
+    fn names_match_exactly() {
+        let pts = vec![[0.0, -50.0, 0.0], [5.0, -50.0, -20.0], [10.0, -45.0, -40.0]];
+        let cfg = FitConfig::default();
+        let e = from_markups("f.mrk.json", &[named("LIMA-LAD anastomosis", pts.clone())], &cfg).unwrap_err();
+        assert!(e.to_string().contains("\"LIMA-LAD anastomosis\""), "{e}");
+        let (lima, lad) = from_markups("f.mrk.json", &[named(" lad ", pts)], &cfg).unwrap();
+        assert!(lima.is_none() && lad.is_some(), "case and surrounding space aside, LAD is the LAD");
+    }
+
+    #[test]
+    fn targets_far_from_the_anatomy_are_refused_with_the_distance() {
+        let rings = (0..=20).map(|k| SkinRing {
+            z: -200.0 + 10.0 * k as f64,
+            centre: [0.0, 0.0],
+            radius_mm: vec![150.0; RAYS],
+        });
+        let body = BodySurface { rings: rings.collect(), posterior_y_mm: 150.0, anterior_y_mm: -150.0 };
+        let curve = |pts: Vec<Vec3>| TargetCurve {
+            name: "LAD".into(),
+            curve: pts,
+            targets: vec![],
+            provenance: Provenance::Markups("f".into()),
+        };
+        let inside = curve(vec![[10.0, -60.0, -50.0], [20.0, -50.0, -80.0]]);
+        assert!(check_near_anatomy("f", &inside, &body, None).is_ok());
+        // Moved 400 mm to the patient's left: 260 mm outside the skin.
+        let moved = curve(vec![[10.0, -60.0, -50.0], [410.0, 0.0, -80.0]]);
+        let e = check_near_anatomy("f", &moved, &body, None).unwrap_err().to_string();
+        assert!(e.contains("point 2") && e.contains("260 mm outside the body surface"), "{e}");
+        let above = curve(vec![[0.0, 0.0, 100.0]]);
+        let e = check_near_anatomy("f", &above, &body, None).unwrap_err().to_string();
+        assert!(e.contains("100 mm beyond the scanned range"), "{e}");
+    }
 }

@@ -892,8 +892,8 @@ pub struct AbdominalPlan {
 pub fn port_markups(plan: &AbdominalPlan) -> Vec<crate::fit::markups::NamedPoints> {
     let c = &plan.chosen;
     [
-        ("left instrument port", c.left.port_lps_mm),
-        ("right instrument port", c.right.port_lps_mm),
+        ("robot's left instrument port", c.left.port_lps_mm),
+        ("robot's right instrument port", c.right.port_lps_mm),
         ("endoscope port (umbilicus)", c.endoscope_port_lps_mm),
     ]
     .into_iter()

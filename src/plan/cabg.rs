@@ -905,6 +905,18 @@ struct RunOut {
 
 /// Plans a CABG procedure on `anatomy`: every candidate pair, ranked, the winner verified.
 pub fn plan(anatomy: &Anatomy, robot: &RobotInput, cfg: &PlanConfig, procedure: &str) -> Result<Plan, PlanError> {
+    plan_with_progress(anatomy, robot, cfg, procedure, &indicatif::ProgressBar::hidden())
+}
+
+/// [`plan`], counting the SQP starts on `progress` (its length is set to the number of starts; the result does
+/// not depend on it).
+pub fn plan_with_progress(
+    anatomy: &Anatomy,
+    robot: &RobotInput,
+    cfg: &PlanConfig,
+    procedure: &str,
+    progress: &indicatif::ProgressBar,
+) -> Result<Plan, PlanError> {
     let problem = Problem::new(anatomy, robot.model.clone(), cfg)?;
     let mut warnings = Vec::new();
     let fitted: Vec<u8> = anatomy.ics.iter().filter(|c| c.side == Side::Left).map(|c| c.number).collect();
@@ -934,9 +946,12 @@ pub fn plan(anatomy: &Anatomy, robot: &RobotInput, cfg: &PlanConfig, procedure: 
         pairs_ics.iter().map(|&(_, _, r, l)| PairScene { problem: &problem, right: r, left: l }).collect();
     let opts = sqp_options(cfg);
     let jobs: Vec<(usize, usize)> = (0..scenes.len()).flat_map(|p| (0..cfg.restarts).map(move |s| (p, s))).collect();
+    progress.set_length(jobs.len() as u64);
+    progress.set_message(format!("SQP starts ({} pairs x {})", scenes.len(), cfg.restarts));
     let runs: Vec<RunOut> = jobs
         .par_iter()
         .map(|&(p, s)| {
+            let _tick = Tick(progress);
             let scene = scenes[p];
             let stream = stream_of(p, s);
             let x0 = scene.start(cfg.seed, stream);
@@ -986,6 +1001,7 @@ pub fn plan(anatomy: &Anatomy, robot: &RobotInput, cfg: &PlanConfig, procedure: 
                 .min_by(|&a, &b| runs[a].restart.objective.total_cmp(&runs[b].restart.objective))
         })
         .collect();
+    progress.set_message("polishing the best start of each pair");
     if cfg.polish_iterations > 0 {
         let popts = SqpOptions { max_iterations: cfg.polish_iterations, ..opts.clone() };
         let polished: Vec<(usize, Option<(sqp::SqpResult, Values)>)> = best_of
@@ -1350,6 +1366,15 @@ fn guideline(arm: &str, from_aal: Option<f64>, from_mcl: Option<f64>, active: &s
     }
 }
 
+/// Counts one SQP start on the progress bar when dropped (whichever way the start ends).
+struct Tick<'a>(&'a indicatif::ProgressBar);
+
+impl Drop for Tick<'_> {
+    fn drop(&mut self) {
+        self.0.inc(1);
+    }
+}
+
 /// The full record of a solution at `x`.
 pub fn solution(scene: &PairScene, x: &[f64], tol: f64) -> Solution {
     let p = scene.problem;
@@ -1707,13 +1732,13 @@ pub fn port_markups(plan: &Plan) -> Vec<crate::fit::markups::NamedPoints> {
     let Some(sol) = plan.best.and_then(|b| plan.pairs[b].solution.as_ref()) else { return out };
     for p in &sol.ports {
         out.push(crate::fit::markups::NamedPoints {
-            name: format!("{} instrument port ({})", p.arm, p.description),
+            name: format!("robot's {} instrument port: patient's {}", p.arm, p.description),
             kind: "Fiducial".into(),
             points_lps: vec![p.position_mm],
         });
         if let Some(s) = p.skin_point_mm {
             out.push(crate::fit::markups::NamedPoints {
-                name: format!("{} instrument skin incision", p.arm),
+                name: format!("robot's {} instrument skin incision: patient's {}", p.arm, p.description),
                 kind: "Fiducial".into(),
                 points_lps: vec![s],
             });

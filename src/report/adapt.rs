@@ -15,8 +15,19 @@ fn role_of(arm: &str) -> String {
     format!("robot's {arm} instrument")
 }
 
+/// "2 / 7": the ICS of the robot's right instrument, then of its left (both in the patient's left chest; the
+/// charts' axes and the table's header say so).
 fn pair_label(p: &PairResult) -> String {
-    format!("R{} / L{}", p.right_ics, p.left_ics)
+    format!("{} / {}", p.right_ics, p.left_ics)
+}
+
+/// "left 3rd ICS, ..." (the ICS curve's own words, the side being the patient's) as "patient's left 3rd ICS, ...".
+pub fn patient_side(description: &str) -> String {
+    if description.starts_with("left ") || description.starts_with("right ") {
+        format!("patient's {description}")
+    } else {
+        description.to_string()
+    }
 }
 
 /// The port frame of a recorded port.
@@ -37,8 +48,10 @@ pub fn from_cabg(plan: &Plan, key: &str, robot: Option<&RobotModel>) -> PlanView
         for p in &s.ports {
             ports.push(PortView {
                 role: role_of(&p.arm),
-                description: format!("{} ({})", p.description, p.guideline),
+                description: format!("{} ({})", patient_side(&p.description), p.guideline),
                 position: p.position_mm,
+                skin: p.skin_point_mm,
+                ics: Some(p.ics),
                 inward: Some(p.inward_normal),
             });
         }
@@ -139,12 +152,32 @@ pub fn from_cabg(plan: &Plan, key: &str, robot: Option<&RobotModel>) -> PlanView
                     .map(|sp| [idx(sp.objective_max), idx(sp.objective_min)]),
                 clearance_mm: s.map(|s| s.indices.clearance_mm),
                 cgci: s.map(|s| s.indices.cgci),
+                objective: s.filter(|_| p.feasible).map(|s| s.objective),
                 angles,
             }
         })
         .collect();
     let verification = plan.verification.as_ref().map(|v| VerificationView {
         passed: v.passed,
+        failed: v
+            .checks
+            .iter()
+            .filter(|c| !c.passed)
+            .map(|c| format!("{}: worst {:.3} against the limit {:.3} ({})", c.name, c.worst, c.limit, c.detail))
+            .collect(),
+        advice: if v.passed {
+            vec![]
+        } else {
+            vec![
+                "Do not place ports from this plan.".into(),
+                "Check the LIMA and LAD targets on the CT (3D Slicer, fit/anatomy.mrk.json); correct them and \
+                 rerun with --targets FILE.mrk.json."
+                    .into(),
+                "Or widen the candidate spaces (right_ics, left_ics) or the robot's collision margins in the \
+                 procedure file and rerun; the table of candidate pairs shows what limits each pair."
+                    .into(),
+            ]
+        },
         details: v
             .checks
             .iter()
@@ -214,9 +247,11 @@ pub fn from_abdominal(p: &AbdominalPlan, key: &str) -> PlanView {
     let mut ports = Vec::new();
     for (arm, a) in [("left", &c.left), ("right", &c.right)] {
         ports.push(PortView {
-            role: format!("{arm} instrument arm"),
+            role: format!("robot's {arm} instrument arm"),
             description: relative_to_umbilicus(a.port_lps_mm, u),
             position: a.port_lps_mm,
+            skin: Some(a.port_lps_mm),
+            ics: None,
             inward: None,
         });
     }
@@ -224,6 +259,8 @@ pub fn from_abdominal(p: &AbdominalPlan, key: &str) -> PlanView {
         role: "endoscope".into(),
         description: "at the umbilicus".into(),
         position: u,
+        skin: Some(u),
+        ics: None,
         inward: None,
     });
     let mut paths = Vec::new();
@@ -238,7 +275,7 @@ pub fn from_abdominal(p: &AbdominalPlan, key: &str) -> PlanView {
     if let Some(j) = c.left.active.first() {
         paths.push(PathView { port: 2, target: j.target_lps_mm });
     }
-    let mut schemes = vec![SchemeView { name: "chosen".into(), ..scheme(c) }];
+    let mut schemes = vec![SchemeView { name: "chosen set-up".into(), ..scheme(c) }];
     if let Some(sc) = &p.schemes {
         schemes.push(scheme(&sc.scheme_i));
         schemes.push(scheme(&sc.scheme_ii));
@@ -266,9 +303,23 @@ pub fn from_abdominal(p: &AbdominalPlan, key: &str) -> PlanView {
         c.evaluation.constraints.iter().copied().fold(f64::NEG_INFINITY, f64::max)
     )];
     let mut all_within = true;
+    let mut failed = Vec::new();
+    if !c.feasible {
+        failed.push(format!(
+            "the chosen set-up violates a constraint (largest constraint value {:.1} mm, <= 0 is satisfied)",
+            c.evaluation.constraints.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+        ));
+    }
     for a in [&c.left, &c.right] {
         for j in &a.active {
             all_within &= j.within_limits;
+            if !j.within_limits {
+                failed.push(format!(
+                    "robot's {} arm at the {}: theta5 {:.1} deg, theta6 {:.1} deg, d7 {:.0} mm, outside the joint \
+                     limits",
+                    a.arm, j.target, j.theta5_deg, j.theta6_deg, j.d7_mm
+                ));
+            }
             details.push(format!(
                 "{} arm at the {}: theta5 {:.1} deg, theta6 {:.1} deg, d7 {:.0} mm, {}",
                 a.arm,
@@ -290,7 +341,24 @@ pub fn from_abdominal(p: &AbdominalPlan, key: &str) -> PlanView {
         capsules,
         paths,
         posed_at: "the set-up (link 4 of each arm, nominal 25 mm radius)".into(),
-        verification: Some(VerificationView { passed: c.feasible && all_within, details }),
+        verification: Some(VerificationView {
+            passed: c.feasible && all_within,
+            details,
+            advice: if failed.is_empty() {
+                vec![]
+            } else {
+                vec![
+                    "Do not place ports from this plan.".into(),
+                    "The joint limits of the procedure's robot are placeholders (Song et al. give none): check \
+                     them against the robot's manual, correct them in the robot file, and rerun."
+                        .into(),
+                    "Or place the ports by the standard scheme (Schemes I-III in the table below) and check the \
+                     reach at the gallbladder and the appendix on the patient."
+                        .into(),
+                ]
+            },
+            failed,
+        }),
         abdominal: Some(AbdominalView {
             objectives: ["GDI".into(), "CI (deg)".into()],
             minimise: [true, true],

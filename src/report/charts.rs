@@ -16,6 +16,10 @@ use crate::volume::Volume;
 pub const CHART_W: u32 = 1400;
 pub const CHART_H: u32 = 720;
 
+/// The pair axis: the labels are "2 / 7", the ICS of the robot's right instrument, then of its left.
+pub const PAIR_AXIS: &str =
+    "candidate pair: ICS of the robot's right instrument / of its left (both in the patient's left chest); best first";
+
 const FEASIBLE: RGBColor = RGBColor(60, 110, 190);
 const CHOSEN: RGBColor = RGBColor(20, 150, 60);
 const INFEASIBLE: RGBColor = RGBColor(175, 175, 175);
@@ -92,7 +96,7 @@ fn bar_chart(p: &PlanView, b: &Bars) -> RgbImage {
             .x_label_style(("sans-serif", 17))
             .y_label_style(("sans-serif", 18))
             .y_desc(b.y_label)
-            .x_desc("candidate pair: R = ICS of the robot's right instrument, L = of its left; ranked, best first")
+            .x_desc(PAIR_AXIS)
             .axis_desc_style(("sans-serif", 20))
             .draw();
         let mut legend_done = [false; 3];
@@ -235,6 +239,23 @@ pub fn cgci(p: &PlanView) -> RgbImage {
     )
 }
 
+/// The angles chart's y range, degrees: every value and every preferred value or band (negative angles included),
+/// with a margin, on 10-degree steps; at least 0 to 90.
+pub fn angle_axis_deg(p: &PlanView) -> (f64, f64) {
+    let (mut y0, mut y1) = (0.0f64, 90.0f64);
+    for q in &p.pairs {
+        for a in &q.angles {
+            for v in [a.value_rad, a.preferred_rad[0], a.preferred_rad[1]] {
+                if v.is_finite() {
+                    y0 = y0.min(v.to_degrees());
+                    y1 = y1.max(v.to_degrees());
+                }
+            }
+        }
+    }
+    (((y0 - 5.0) / 10.0).floor() * 10.0, ((y1 + 5.0) / 10.0).ceil() * 10.0)
+}
+
 /// Each angle per pair (points) against its preferred range (a band of the same colour), in degrees.
 pub fn angles(p: &PlanView) -> RgbImage {
     let pairs = ordered(p);
@@ -248,18 +269,19 @@ pub fn angles(p: &PlanView) -> RgbImage {
             }
         }
     }
+    let (y0, y1) = angle_axis_deg(p);
     let mut img = canvas();
     render::draw(&mut img, |area| {
         let _ = area.fill(&WHITE);
         let Ok(mut chart) = ChartBuilder::on(area)
             .caption(
-                "Angles per pair against their preferred ranges",
+                "Angles per pair against their preferred values",
                 ("sans-serif", 28).into_font().style(FontStyle::Bold),
             )
             .margin(16)
             .x_label_area_size(90)
             .y_label_area_size(90)
-            .build_cartesian_2d((0..(n - 1).max(1)).into_segmented(), 0.0..180.0)
+            .build_cartesian_2d((0..(n - 1).max(1)).into_segmented(), y0..y1)
         else {
             return;
         };
@@ -270,21 +292,42 @@ pub fn angles(p: &PlanView) -> RgbImage {
             .x_label_formatter(&|v| label_of(&labels, v))
             .x_label_style(("sans-serif", 17))
             .y_label_style(("sans-serif", 18))
-            .y_desc("angle (degrees)")
-            .x_desc("candidate pair (R / L instrument ICS), ranked")
+            .y_desc("angle (degrees; negative = below the horizontal)")
+            .x_desc(PAIR_AXIS)
             .axis_desc_style(("sans-serif", 20))
             .draw();
+        if y0 < 0.0 {
+            let _ = chart.draw_series(std::iter::once(PathElement::new(
+                vec![(SegmentValue::Exact(0), 0.0), (SegmentValue::Exact(n), 0.0)],
+                BLACK.stroke_width(2),
+            )));
+        }
         for (k, name) in names.iter().enumerate() {
             let c = render::palette(k + 3);
             let col = RGBColor(c[0], c[1], c[2]);
             // The preferred band (from the first pair that has this angle).
+            let mut preferred = String::new();
             if let Some(a) = pairs.iter().flat_map(|(_, q)| q.angles.iter()).find(|a| &a.name == name) {
                 let [lo, hi] = [a.preferred_rad[0].to_degrees(), a.preferred_rad[1].to_degrees()];
-                let (lo, hi) = if (hi - lo).abs() < 0.5 { (lo - 1.0, hi + 1.0) } else { (lo, hi) };
-                let _ = chart.draw_series(std::iter::once(Rectangle::new(
-                    [(SegmentValue::Exact(0), lo), (SegmentValue::Exact(n), hi)],
-                    col.mix(0.15).filled(),
-                )));
+                preferred = if (hi - lo).abs() < 0.5 {
+                    format!("preferred {lo:.0}\u{b0} (dashed)")
+                } else {
+                    format!("preferred {lo:.0}\u{2013}{hi:.0}\u{b0} (band)")
+                };
+                if (hi - lo).abs() < 0.5 {
+                    // A single preferred value: a dashed line of the angle's colour.
+                    let _ = chart.draw_series(DashedLineSeries::new(
+                        vec![(SegmentValue::Exact(0), lo), (SegmentValue::Exact(n), lo)],
+                        14,
+                        8,
+                        col.stroke_width(3),
+                    ));
+                } else {
+                    let _ = chart.draw_series(std::iter::once(Rectangle::new(
+                        [(SegmentValue::Exact(0), lo), (SegmentValue::Exact(n), hi)],
+                        col.mix(0.15).filled(),
+                    )));
+                }
             }
             let pts: Vec<(SegmentValue<i32>, f64)> = pairs
                 .iter()
@@ -298,8 +341,7 @@ pub fn angles(p: &PlanView) -> RgbImage {
                 .collect();
             let _ = chart.draw_series(LineSeries::new(pts.clone(), col.stroke_width(2)));
             if let Ok(s) = chart.draw_series(pts.iter().map(|(x, y)| Circle::new((x.clone(), *y), 7, col.filled()))) {
-                s.label(format!("{name} (band: preferred)"))
-                    .legend(move |(x, y)| Circle::new((x + 10, y), 7, col.filled()));
+                s.label(format!("{name}; {preferred}")).legend(move |(x, y)| Circle::new((x + 10, y), 7, col.filled()));
             }
         }
         let _ = chart
@@ -319,6 +361,8 @@ pub fn pareto(ab: &AbdominalView) -> RgbImage {
     let scheme_pts: Vec<(String, [f64; 2])> = ab
         .schemes
         .iter()
+        // The chosen set-up is drawn once, as the cross below (not also as a scheme triangle).
+        .filter(|s| !s.name.starts_with("chosen"))
         .filter_map(|s| {
             let get = |n: &str| s.values.iter().find(|(k, _)| k == n).map(|(_, v)| *v);
             Some((s.name.clone(), [get(&ab.objectives[0])?, get(&ab.objectives[1])?]))
@@ -371,7 +415,7 @@ pub fn pareto(ab: &AbdominalView) -> RgbImage {
         }
         if let Some(c) = ab.chosen {
             if let Ok(s) = chart.draw_series(std::iter::once(Cross::new((c[0], c[1]), 14, CHOSEN.stroke_width(4)))) {
-                s.label("chosen").legend(|(x, y)| Cross::new((x + 10, y), 8, CHOSEN.stroke_width(3)));
+                s.label("chosen set-up").legend(|(x, y)| Cross::new((x + 10, y), 8, CHOSEN.stroke_width(3)));
             }
         }
         let _ = chart

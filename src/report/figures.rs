@@ -278,9 +278,8 @@ pub fn coronal(v: &Volume, labels: &Array3<u8>, ribs: &RibsReport, a: &Anatomy, 
         ("left ICS curves".to_string(), ICS_L),
         ("right ICS curves".to_string(), ICS_R),
         ("MCL / AAL / MAL".to_string(), LINES),
-        ("LIMA (targets = dots)".to_string(), LIMA),
-        ("LAD (targets = dots)".to_string(), LAD),
     ];
+    legend.extend(target_legend(a, " (targets = dots)"));
     if let Some(plan) = plan {
         legend.extend(plan_legend(plan));
     }
@@ -292,6 +291,15 @@ pub fn coronal(v: &Volume, labels: &Array3<u8>, ribs: &RibsReport, a: &Anatomy, 
         50.0,
         &legend,
     )
+}
+
+/// Legend entries for the target curves the anatomy has (none for a procedure without LIMA and LAD).
+fn target_legend(a: &Anatomy, suffix: &str) -> Vec<(String, [u8; 3])> {
+    [(&a.lima, "LIMA", LIMA), (&a.lad, "LAD", LAD)]
+        .into_iter()
+        .filter(|(t, _, _)| t.is_some())
+        .map(|(_, name, c)| (format!("{name}{suffix}"), c))
+        .collect()
 }
 
 fn plan_legend(plan: &PlanView) -> Vec<(String, [u8; 3])> {
@@ -414,9 +422,8 @@ pub fn oblique(v: &Volume, labels: &Array3<u8>, ribs: &RibsReport, a: &Anatomy, 
         ("sternum".to_string(), [235, 235, 235]),
         ("costal cartilage".to_string(), [170, 200, 220]),
         ("left ICS curves".to_string(), ICS_L),
-        ("LIMA".to_string(), LIMA),
-        ("LAD".to_string(), LAD),
     ];
+    legend.extend(target_legend(a, ""));
     if let Some(plan) = plan {
         legend.extend(plan_legend(plan));
     }
@@ -506,9 +513,8 @@ pub fn axial(
         ("ribs (colour = number)".to_string(), rib_colour(4)),
         ("left ICS at this level".to_string(), ICS_L),
         ("right ICS at this level".to_string(), ICS_R),
-        ("LIMA".to_string(), LIMA),
-        ("LAD".to_string(), LAD),
     ];
+    legend.extend(target_legend(a, ""));
     if let Some(plan) = plan {
         legend.extend(plan.ports.iter().map(|p| (format!("port: {}", p.role), port_colour(&p.role))));
         if !plan.paths.is_empty() {
@@ -516,4 +522,116 @@ pub fn axial(
         }
     }
     frame(&img, title, Some((&ax_h, &ax_v)), None, 50.0, &legend)
+}
+
+/// The chest surface as the surgeon sees it, from the front and the patient's left (30 degrees): the skin
+/// (shaded), the ribs shown through it (tinted by number and numbered), the anterior midline and the sternal notch
+/// where the CT has them, and each port's skin incision (P1..); a scale bar at the incisions' depth.
+pub fn skin_surface(
+    v: &Volume,
+    labels: &Array3<u8>,
+    ribs: &RibsReport,
+    a: &Anatomy,
+    plan: &PlanView,
+    lm: &super::landmarks::Landmarks,
+) -> RgbImage {
+    let skins: Vec<Vec3> = plan.ports.iter().filter_map(|p| p.skin).collect();
+    let (lo, hi) = render::lps_bounds(v);
+    let n = skins.len().max(1) as f64;
+    let m = skins.iter().fold([0.0; 3], |s, p| [s[0] + p[0], s[1] + p[1], s[2] + p[2]]);
+    let mut centre = if skins.is_empty() {
+        [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0, (lo[2] + hi[2]) / 2.0]
+    } else {
+        [m[0] / n, m[1] / n, m[2] / n]
+    };
+    // Keep the midline in the picture: centre between the midline and the ports.
+    if let Some(x) = lm.midline_x_mm {
+        centre[0] = 0.5 * (centre[0] + x) + 20.0;
+    }
+    let w_px = max_image_w();
+    let span_x = 340.0;
+    let px_mm = span_x / w_px as f64;
+    let span_z = 300.0f64;
+    let h_px = (span_z / px_mm).round() as u32;
+    let coarse = ObliqueProjector::looking_at(centre, 30f64.to_radians(), 0.0, px_mm * 2.0, w_px / 2, h_px / 2);
+    let skin = |ii: [usize; 3]| {
+        let l = labels[[ii[2], ii[1], ii[0]]];
+        (l != labels::BACKGROUND && l != labels::TABLE).then_some([228, 190, 165])
+    };
+    let bone = |ii: [usize; 3]| {
+        let l = labels[[ii[2], ii[1], ii[0]]];
+        if let Some((_, n)) = labels::rib_of_label(l) {
+            return Some(rib_colour(n));
+        }
+        match l {
+            labels::STERNUM => Some([245, 245, 245]),
+            labels::COSTAL_CARTILAGE => Some([170, 200, 220]),
+            labels::CLAVICLE_LEFT | labels::CLAVICLE_RIGHT => Some([210, 210, 210]),
+            _ => None,
+        }
+    };
+    let (skin_img, _) = render::render_surface(v, &coarse, 1.0, &skin, [30, 30, 40]);
+    // Soften the voxel terraces of the skin's shading.
+    let skin_img = image::imageops::blur(&skin_img, 1.0);
+    let (bone_img, bone_depth) = render::render_surface(v, &coarse, 1.4, &bone, [0, 0, 0]);
+    let mut mixed = skin_img.clone();
+    for (k, px) in mixed.pixels_mut().enumerate() {
+        if bone_depth[k].is_finite() {
+            let b = bone_img.as_raw()[3 * k..3 * k + 3].to_vec();
+            for c in 0..3 {
+                px.0[c] = (px.0[c] as f64 * 0.6 + b[c] as f64 * 0.4) as u8;
+            }
+        }
+    }
+    let mut img = image::imageops::resize(&mixed, w_px, h_px, image::imageops::FilterType::Triangle);
+    let proj = ObliqueProjector { px_mm, width: w_px, height: h_px, ..coarse };
+    let to = |q: Vec3| proj.to_px(q);
+    render::draw(&mut img, |area| {
+        if let Some(x) = lm.midline_x_mm {
+            let pts: Vec<(i32, i32)> = a
+                .body
+                .rings
+                .iter()
+                .filter(|r| (r.z - centre[2]).abs() < span_z / 2.0)
+                .filter_map(|r| super::landmarks::onto_skin(&a.body, [x, r.centre[1] - 100.0, r.z]))
+                .map(to)
+                .collect();
+            render::polyline(area, &pts, [40, 40, 160], 2);
+            if let Some(first) = pts.first() {
+                render::label(area, "anterior midline", (first.0 + 6, first.1 - 24), 16, [40, 40, 160]);
+            }
+        }
+        if let Some(nq) = lm.sternal_notch_skin_mm {
+            let q = to(nq);
+            render::dot(area, q, 7, [40, 40, 160]);
+            render::label(area, "sternal notch", (q.0 + 10, q.1 - 12), 17, [40, 40, 160]);
+        }
+        for r in ribs.ribs.iter() {
+            let Some(num) = r.number else { continue };
+            let Some(p) = r.centreline.iter().copied().min_by(|x, y| proj.depth(*x).total_cmp(&proj.depth(*y))) else {
+                continue;
+            };
+            let (x, y) = to(p);
+            let name = format!("{}{num}", if r.side == Side::Left { "L" } else { "R" });
+            render::label(area, &name, (x - 10, y - 10), 16, [20, 20, 20]);
+        }
+        for (n, port) in plan.ports.iter().enumerate() {
+            let Some(sk) = port.skin else { continue };
+            let q = to(sk);
+            render::dot(area, q, 10, [255, 255, 255]);
+            render::dot(area, q, 7, port_colour(&port.role));
+            render::label(area, &format!("P{}", n + 1), (q.0 + 12, q.1 - 26), 22, [0, 0, 0]);
+        }
+        render::label(area, "seen from the front and the patient's left (30\u{b0})", (10, 10), 18, [240, 240, 240]);
+    });
+    let mut legend = vec![
+        ("skin".to_string(), [228, 190, 165]),
+        ("ribs (through the skin)".to_string(), rib_colour(4)),
+        ("costal cartilage".to_string(), [170, 200, 220]),
+        ("midline, sternal notch".to_string(), [40, 40, 160]),
+    ];
+    legend.extend(plan.ports.iter().enumerate().filter(|(_, p)| p.skin.is_some()).map(|(n, p)| {
+        (format!("P{}: {}", n + 1, p.role.replace(" instrument", "").replace(" arm", "")), port_colour(&p.role))
+    }));
+    frame(&img, "Skin incisions on the chest surface", None, Some(1.0 / px_mm), 50.0, &legend)
 }

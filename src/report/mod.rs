@@ -6,15 +6,22 @@
 //!
 //! What the PDF holds, in order:
 //! 1. **Summary** (page 1): patient and study (or nothing identifying with `anonymise`), procedure, scan date,
-//!    tool version, seed, configuration hash; the recommended ports in words and LPS mm and the verification
-//!    result, or a plain statement that no plan is available and why; every warning any stage raised.
+//!    tool version, seed, configuration hash; then the warning boxes (a red box: findings to read before the
+//!    ports; a plan that failed its verification is "not recommended" there, with the failed check's values and
+//!    what to do); the ports as a surgeon marks them (sides named: "robot's right instrument: patient's left 2nd
+//!    ICS"; the skin incision in LPS mm, its distances along the skin from the anterior midline and the sternal
+//!    notch ([`landmarks`]), the ICS counted from the sternal angle, the deep point) and the verification, or a
+//!    plain statement that no plan is available and why; every warning any stage raised (for a procedure other
+//!    than CABG, without the fit stage's LIMA/LAD/heart ones).
 //! 2. **Plan figures** (with a plan): the ranked ICS pairs (normalised overall index with the spread over restarts,
 //!    infeasible pairs marked), clearance against the acceptable minimum, angles against their preferred values,
-//!    CGCI per pair; for the abdominal procedure the Pareto front, the chosen scheme against schemes I and II, and
+//!    CGCI per pair (angles on an axis that holds the negative ones); for the abdominal procedure the Pareto front, the chosen scheme against schemes I and II, and
 //!    the port layout.
-//! 3. **CT figures**: the coronal bone MIP and a shaded 3D view of the rib cage with ribs numbered, ICS curves, LIMA,
+//! 3. **Incision sites** (CABG with a plan): the chest surface from the front-left, ribs through the skin, the
+//!    incisions, the midline and the notch, a scale bar.
+//! 4. **CT figures**: the coronal bone MIP and a shaded 3D view of the rib cage with ribs numbered, ICS curves, LIMA,
 //!    LAD, ports and the arms' capsules; an axial slice through each port (or through representative spaces).
-//! 4. **Anatomy tables**: ribs found and how each was numbered; the ICS curves with their width and depth.
+//! 5. **Anatomy tables**: ribs found (volumes in ml) and how each was numbered; the ICS curves with their width and depth.
 //!
 //! Determinism: the same inputs give the same bytes. The only date in the file is [`ReportOptions::date`] (the
 //! caller pins it: by default the scan date), and the PDF's document ID is derived from the configuration hash.
@@ -23,6 +30,7 @@
 pub mod adapt;
 pub mod charts;
 pub mod figures;
+pub mod landmarks;
 pub mod pdf;
 pub mod view;
 
@@ -40,7 +48,7 @@ use pdf::{Layout, PdfDate, BLACK, GREEN, RED};
 pub use view::{PlanStatus, PlanView};
 
 /// Format version of `OUT/report/` (the PDF's layout, figure names, `summary.json`); bump when any changes.
-pub const REPORT_FORMAT_VERSION: u32 = 1;
+pub const REPORT_FORMAT_VERSION: u32 = 2;
 
 /// Errors of the report stage.
 #[derive(Debug, thiserror::Error)]
@@ -49,6 +57,31 @@ pub enum ReportError {
     Pdf(String),
     #[error("bad report date {0:?}: expected YYYY-MM-DD or YYYYMMDD")]
     Date(String),
+}
+
+/// The run finished and wrote its report, but recommends no ports: the plan failed its verification, found no
+/// feasible set-up, or is absent. `run` and `report` end with this error (exit code
+/// [`crate::error::EXIT_NOT_RECOMMENDED`]) after writing every file.
+#[derive(Debug, thiserror::Error)]
+#[error("the report recommends no ports: {reason} (see {report})")]
+pub struct NotRecommended {
+    pub reason: String,
+    pub report: String,
+}
+
+impl NotRecommended {
+    /// From a report stage's `summary.json`; None when its ports are recommended.
+    pub fn from_summary(summary: &serde_json::Value, report: &std::path::Path) -> Option<NotRecommended> {
+        if summary["plan"]["recommended"].as_bool() == Some(true) {
+            return None;
+        }
+        let reason = summary["plan"]["not_recommended_because"]
+            .as_str()
+            .or(summary["plan"]["absent"].as_str())
+            .unwrap_or("no plan")
+            .to_string();
+        Some(NotRecommended { reason, report: report.display().to_string() })
+    }
 }
 
 /// How to render.
@@ -149,6 +182,16 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
             or_dash(&m.patient_id)
         )
     };
+    // Only what the procedure has: an abdominal report draws no LIMA, LAD, heart or coronary calcium (the fit
+    // stage estimates them whatever the procedure).
+    let abdominal_anatomy;
+    let anatomy: &Anatomy = if o.procedure_kind == ProcedureKind::Cabg {
+        input.anatomy
+    } else {
+        abdominal_anatomy =
+            Anatomy { lima: None, lad: None, heart: None, coronary_calcium: vec![], ..input.anatomy.clone() };
+        &abdominal_anatomy
+    };
     let mut l = Layout::new(&footer);
     let mut figures: Vec<(String, RgbImage)> = Vec::new();
     let mut timings = std::collections::BTreeMap::new();
@@ -208,18 +251,89 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
     rows.push(vec!["Report date".into(), o.date.iso_day()]);
     l.table(&["", ""], &rows, &[1.0, 3.6], 8.5);
 
-    l.heading("Recommended ports", 60.0);
+    // Page-1 warning boxes go here, right under the study table, above the ports: the plan's "not recommended"
+    // below, and any other finding a surgeon must see before the ports (e.g. a rib-numbering confidence flag).
+    let landmarks = landmarks::find(input.labels, &input.volume.geometry, &input.anatomy.body);
+    let port_marks: Vec<Option<landmarks::PortMarks>> = plan
+        .map(|p| p.ports.iter().map(|q| q.skin.map(|s| landmarks::marks(&input.anatomy.body, &landmarks, s))).collect())
+        .unwrap_or_default();
     match (plan, input.plan) {
         (Some(p), _) if !p.ports.is_empty() => {
-            let items: Vec<String> = p
-                .ports
-                .iter()
-                .enumerate()
-                .map(|(n, port)| {
-                    format!("P{}  {}: {}; LPS {} mm", n + 1, port.role, port.description, lps(port.position))
-                })
-                .collect();
-            l.bullets(&items, BLACK);
+            let recommended = p.recommended();
+            if let Some(why) = p.not_recommended_because() {
+                let mut items = vec![format!("Not recommended: {why}.")];
+                if let Some(v) = &p.verification {
+                    items.extend(v.advice.iter().map(|a| format!("What to do: {a}")));
+                }
+                l.warning_box("PORTS NOT RECOMMENDED", &items);
+                l.heading("Set-up found (NOT recommended; shown for review only)", 60.0);
+            } else {
+                l.heading("Recommended ports", 60.0);
+            }
+            if p.pairs.is_empty() {
+                l.paragraph("Sides: \"robot's left/right\" names the robot's instrument arm; \"patient's left/right\" and \"to the patient's left\" are the patient's sides.");
+            } else {
+                l.paragraph(
+                    "Sides: \"robot's right/left instrument\" names the robot's arm; \"patient's left\" is the \
+                     patient's side (both CABG ports are in the patient's left chest). Mark the skin incision; the \
+                     deep point is where the port's remote centre sits in the intercostal space.",
+                );
+            }
+            for (n, port) in p.ports.iter().enumerate() {
+                let colour = if recommended { BLACK } else { pdf::GREY };
+                l.paragraph_styled(
+                    &format!("P{}  {}: {}", n + 1, port.role, port.description),
+                    10.0,
+                    true,
+                    colour,
+                    0.0,
+                );
+                let mut rows = Vec::new();
+                match (&port.skin, port_marks.get(n).and_then(|m| m.as_ref())) {
+                    (Some(sk), Some(m)) => {
+                        let mut words = vec![format!("LPS {} mm", lps(*sk))];
+                        if let Some(d) = m.from_midline_along_skin_mm {
+                            words.push(format!("{d:.0} mm from the anterior midline along the skin"));
+                        }
+                        // Chest ports are measured from the notch too; abdominal ones are given from the umbilicus.
+                        match (m.from_sternal_notch_along_skin_mm, m.below_sternal_notch_mm) {
+                            _ if port.ics.is_none() => {}
+                            (Some(d), Some(b)) => words.push(format!(
+                                "{d:.0} mm from the sternal notch along the skin ({:.0} mm {} it)",
+                                b.abs(),
+                                if b >= 0.0 { "below" } else { "above" }
+                            )),
+                            _ => words.push(format!(
+                                "no distance from the sternal notch: {}",
+                                landmarks.sternal_notch_missing.as_deref().unwrap_or("not found")
+                            )),
+                        }
+                        rows.push(vec!["Skin incision".into(), words.join("; ")]);
+                    }
+                    _ => rows.push(vec![
+                        "Skin incision".into(),
+                        "not known (the port's line does not leave the skin model)".into(),
+                    ]),
+                }
+                if let Some(k) = port.ics {
+                    rows.push(vec!["Rib space".into(), landmarks::count_from_sternal_angle(k)]);
+                }
+                if port.ics.is_some() || port.skin.is_none() {
+                    let depth = port.skin.map(|s| {
+                        let d = port.position;
+                        ((s[0] - d[0]).powi(2) + (s[1] - d[1]).powi(2) + (s[2] - d[2]).powi(2)).sqrt()
+                    });
+                    rows.push(vec![
+                        "Deep point".into(),
+                        format!(
+                            "LPS {} mm (the remote centre of motion in the intercostal space){}",
+                            lps(port.position),
+                            depth.map(|d| format!(", {d:.1} mm deep to the incision")).unwrap_or_default()
+                        ),
+                    ]);
+                }
+                l.table(&["", ""], &rows, &[1.0, 4.6], 8.5);
+            }
             match &p.verification {
                 Some(v) => {
                     let (word, col) = if v.passed { ("PASSED", GREEN) } else { ("FAILED", RED) };
@@ -230,34 +344,36 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
             }
         }
         (Some(p), _) => {
-            l.paragraph_styled(
-                "The plan stage ran but found no feasible set-up: no ports are recommended.",
-                10.5,
-                true,
-                RED,
-                0.0,
+            l.warning_box(
+                "NO PORTS RECOMMENDED",
+                &["The plan stage ran but found no feasible set-up: no ports are recommended.".to_string()],
             );
             let why: Vec<String> =
                 p.pairs.iter().filter(|q| !q.reason.is_empty()).map(|q| format!("{}: {}", q.label, q.reason)).collect();
             if !why.is_empty() {
-                l.paragraph(&format!("What stopped each of the {} candidate pairs (most violated constraint of its least violating start):", p.pairs.len()));
+                l.paragraph(&format!("What stopped each of the {} candidate pairs (ICS of the robot's right / left instrument; most violated constraint of its least violating start):", p.pairs.len()));
                 l.bullets(&why, BLACK);
             }
         }
         (None, PlanStatus::Absent(why)) => {
+            l.heading("Ports", 60.0);
             l.paragraph_styled(&format!("No plan is available: {why}"), 10.5, true, RED, 0.0);
-            l.paragraph(
-                "The pages below show the anatomy the planner would work from (ribs, intercostal spaces, reference \
-                 lines, LIMA and LAD); no port is recommended.",
-            );
+            l.paragraph("The pages below show the anatomy the planner would work from; no port is recommended.");
         }
         (None, PlanStatus::Present(_)) => unreachable!("plan is Some when present"),
     }
 
     l.heading("Warnings", 30.0);
     let mut all: Vec<String> = Vec::new();
+    let mut cabg_only = 0;
     for s in input.warnings {
         for w in &s.warnings {
+            // The fit stage's CABG target warnings do not concern another procedure.
+            let cabg_words = ["LIMA", "LAD", "coronary calcium", "heart"];
+            if o.procedure_kind != ProcedureKind::Cabg && s.stage == "fit" && cabg_words.iter().any(|c| w.contains(c)) {
+                cabg_only += 1;
+                continue;
+            }
             all.push(format!("{}: {}", s.stage, w));
         }
     }
@@ -275,7 +391,15 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
         l.paragraph(&format!("{} warning(s), by stage:", all.len()));
         l.bullets(&all, [120, 40, 0]);
     }
-    provenance(&mut l, input.anatomy);
+    if cabg_only > 0 {
+        l.paragraph(&format!(
+            "({cabg_only} warning(s) of the fit stage about the CABG targets (LIMA, LAD, heart, coronary calcium) \
+             are left out: this procedure does not use them; they are in fit/manifest.json.)"
+        ));
+    }
+    if o.procedure_kind == ProcedureKind::Cabg {
+        provenance(&mut l, anatomy);
+    }
 
     // ---- Plan figures.
     if let Some(p) = plan {
@@ -300,9 +424,16 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
                 })
                 .collect();
             l.table(
-                &["pair (R / L ICS)", "feasible", "index", "clearance mm", "CGCI", "why infeasible"],
+                &[
+                    "pair: ICS of the robot's right / left instrument",
+                    "feasible",
+                    "index",
+                    "clearance mm",
+                    "CGCI",
+                    "why infeasible",
+                ],
                 &rows,
-                &[1.3, 0.8, 0.7, 1.0, 0.7, 4.0],
+                &[1.6, 0.8, 0.7, 1.0, 0.7, 3.7],
                 7.5,
             );
             l.ensure(300.0);
@@ -352,8 +483,11 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
                     .collect();
                 let widths: Vec<f32> = std::iter::once(1.6).chain(cols.iter().map(|_| 1.0)).collect();
                 l.table(&header, &rows, &widths, 8.5);
+                if ab.schemes.len() == 1 {
+                    l.paragraph("Schemes I-III could not be evaluated on this patient (see the warnings): only the chosen set-up is listed.");
+                }
             }
-            let f = charts::layout(input.volume, input.anatomy, p);
+            let f = charts::layout(input.volume, anatomy, p);
             l.figure(&f, 330.0, "Port layout (Song Fig. 9) on a coronal view of the body: the chosen scheme's ports, and schemes I and II for comparison.");
             figures.push(("port_layout".into(), f));
         }
@@ -361,26 +495,47 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
 
     lap("summary_and_charts");
     // ---- CT figures.
+    let cabg = o.procedure_kind == ProcedureKind::Cabg;
+    let targets_words = match (&anatomy.lima, &anatomy.lad) {
+        (Some(_), Some(_)) => " LIMA (green) and LAD (red) with their target points.",
+        (Some(_), None) => " the LIMA (green) with its target points.",
+        (None, Some(_)) => " the LAD (red) with its target points.",
+        (None, None) => "",
+    };
+    if let Some(p) = plan.filter(|p| p.ports.iter().any(|q| q.skin.is_some()) && cabg) {
+        l.page_break();
+        l.heading("Incision sites on the chest surface", 330.0);
+        let img = figures::skin_surface(input.volume, input.labels, input.ribs, anatomy, p, &landmarks);
+        l.figure(&img, 600.0, "The body surface seen from the front and the patient's left (30\u{b0}), with the ribs shown through the skin (numbered, patient's side) and the skin incisions P1.. (see page 1); the anterior midline and the sternal notch are marked where the CT shows them. The scale bar holds at the depth of the incisions.");
+        figures.push(("incisions_on_skin".into(), img));
+        lap("skin_surface");
+    }
     l.page_break();
-    l.heading("The rib cage, targets and ports on the CT", 330.0);
-    let cor = figures::coronal(input.volume, input.labels, input.ribs, input.anatomy, plan);
-    l.figure(&cor, 560.0, "Coronal maximum-intensity projection of the bone, ribs coloured by number (L = patient left, R = right, at each rib's lateral end), the fitted ICS curves from the sternal border to the mid-axillary line, the reference lines, and LIMA and LAD with their target points. With a plan: ports P1.. (see page 1), instrument paths and the arms' capsules.");
+    l.heading(
+        if cabg { "The rib cage, targets and ports on the CT" } else { "The bony thorax and the ports on the CT" },
+        330.0,
+    );
+    let cor = figures::coronal(input.volume, input.labels, input.ribs, anatomy, plan);
+    l.figure(&cor, 560.0, &format!("Coronal maximum-intensity projection of the bone, ribs coloured by number (L = patient left, R = patient right, at each rib's lateral end), the fitted ICS curves from the sternal border to the mid-axillary line and the reference lines.{targets_words} With a plan: ports P1.. (see page 1; for the CABG the deep points in the intercostal spaces), instrument paths and the arms' capsules."));
     figures.push(("coronal".into(), cor));
     lap("coronal");
-    let obl = figures::oblique(input.volume, input.labels, input.ribs, input.anatomy, plan);
-    l.figure(&obl, 560.0, "Shaded 3D rendering of the bony thorax from the front-left (35\u{b0} oblique, 15\u{b0} from above) with the same overlays; the scale bar holds at the depth of the rib cage's centre.");
+    let obl = figures::oblique(input.volume, input.labels, input.ribs, anatomy, plan);
+    l.figure(&obl, 560.0, "Shaded 3D rendering of the bony thorax from the front and the patient's left (35\u{b0} oblique, 15\u{b0} from above) with the same overlays; the scale bar holds at the depth of the rib cage's centre.");
     figures.push(("rib_cage_3d".into(), obl));
     lap("oblique");
-    for (name, z, title, focus) in axial_levels(input.anatomy, plan) {
-        let img = figures::axial(input.volume, input.labels, input.anatomy, plan, z, &title, focus);
-        l.figure(&img, 330.0, &format!("{title}. Ribs tinted by number; dots: ICS curve samples within 2.5 mm of the slice; LIMA green, LAD red; instrument paths projected onto the slice."));
+    for (name, z, title, focus) in axial_levels(anatomy, plan) {
+        let img = figures::axial(input.volume, input.labels, anatomy, plan, z, &title, focus);
+        let targets =
+            if targets_words.is_empty() { String::new() } else { format!(";{}", targets_words.trim_end_matches('.')) };
+        l.figure(&img, 330.0, &format!("{title}. Ribs tinted by number; dots: ICS curve samples within 2.5 mm of the slice{targets}; instrument paths projected onto the slice."));
         figures.push((name, img));
     }
 
     lap("axial");
     // ---- Anatomy tables.
     l.page_break();
-    anatomy_tables(&mut l, input.ribs, input.anatomy);
+    let g = &input.volume.geometry;
+    anatomy_tables(&mut l, input.ribs, anatomy, g.spacing[0] * g.spacing[1] * g.spacing[2] * 1e-3);
 
     let text = l.text();
     let pages = l.page_count();
@@ -400,12 +555,31 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
         "config_key": o.config_key,
         "pages": pages,
         "plan": match input.plan {
-            PlanStatus::Present(p) => serde_json::json!({
-                "ports": p.ports,
-                "verification": p.verification,
-                "chosen_pair": p.chosen_pair.and_then(|i| p.pairs.get(i)).map(|q| q.label.clone()),
-            }),
-            PlanStatus::Absent(why) => serde_json::json!({ "absent": why }),
+            PlanStatus::Present(p) => {
+                let chosen = p.chosen_pair.and_then(|i| p.pairs.get(i));
+                serde_json::json!({
+                    "recommended": p.recommended(),
+                    "not_recommended_because": p.not_recommended_because(),
+                    "ports": p.ports.iter().zip(port_marks.iter().chain(std::iter::repeat(&None))).map(|(q, m)| serde_json::json!({
+                        "role": q.role,
+                        "description": q.description,
+                        "ics": q.ics,
+                        "skin_incision_lps_mm": q.skin,
+                        "deep_point_lps_mm": q.position,
+                        "from_midline_along_skin_mm": m.as_ref().and_then(|m| m.from_midline_along_skin_mm),
+                        "from_sternal_notch_along_skin_mm": m.as_ref().and_then(|m| m.from_sternal_notch_along_skin_mm),
+                        "below_sternal_notch_mm": m.as_ref().and_then(|m| m.below_sternal_notch_mm),
+                    })).collect::<Vec<_>>(),
+                    "verification": p.verification,
+                    "chosen_pair": chosen.map(|q| q.label.clone()),
+                    "chosen_pair_meaning": chosen.map(|_| "ICS of the robot's right instrument / of its left instrument, both in the patient's left chest"),
+                    "objective": chosen.and_then(|q| q.objective),
+                    "clearance_mm": chosen.and_then(|q| q.clearance_mm),
+                    "sternal_notch_skin_lps_mm": landmarks.sternal_notch_skin_mm,
+                    "frame": "DICOM LPS, mm",
+                })
+            }
+            PlanStatus::Absent(why) => serde_json::json!({ "absent": why, "recommended": false }),
         },
         "warnings": input.warnings,
         "figures": figures.iter().map(|(n, i)| serde_json::json!({"name": format!("{n}.png"), "width": i.width(), "height": i.height()})).collect::<Vec<_>>(),
@@ -485,7 +659,7 @@ fn axial_levels(a: &Anatomy, plan: Option<&PlanView>) -> Vec<(String, f64, Strin
             out.push((
                 format!("axial_left_ics{k}"),
                 q[2],
-                format!("Axial slice through the left {} ICS (its middle)", crate::fit::ics::ordinal(k)),
+                format!("Axial slice through the patient's left {} ICS (its middle)", crate::fit::ics::ordinal(k)),
                 None,
             ));
         }
@@ -496,7 +670,11 @@ fn axial_levels(a: &Anatomy, plan: Option<&PlanView>) -> Vec<(String, f64, Strin
             out.push((
                 "axial_ics".into(),
                 q[2],
-                format!("Axial slice through the {} {} ICS", c.side.name(), crate::fit::ics::ordinal(c.number)),
+                format!(
+                    "Axial slice through the patient's {} {} ICS",
+                    c.side.name(),
+                    crate::fit::ics::ordinal(c.number)
+                ),
                 None,
             ));
         }
@@ -504,7 +682,8 @@ fn axial_levels(a: &Anatomy, plan: Option<&PlanView>) -> Vec<(String, f64, Strin
     out
 }
 
-fn anatomy_tables(l: &mut Layout, ribs: &RibsReport, a: &Anatomy) {
+/// `ml_per_voxel`: one voxel's volume in ml.
+fn anatomy_tables(l: &mut Layout, ribs: &RibsReport, a: &Anatomy, ml_per_voxel: f64) {
     l.heading("Ribs found", 60.0);
     let mut rs: Vec<_> = ribs.ribs.iter().collect();
     rs.sort_by_key(|r| (r.side, r.number.unwrap_or(99)));
@@ -515,7 +694,7 @@ fn anatomy_tables(l: &mut Layout, ribs: &RibsReport, a: &Anatomy) {
                 r.side.name().to_string(),
                 r.number.map(|n| n.to_string()).unwrap_or_else(|| "unnumbered".into()),
                 format!("{:.2}", r.confidence),
-                format!("{:.1}", r.voxel_count as f64 * 1e-3),
+                format!("{:.1}", r.voxel_count as f64 * ml_per_voxel),
                 r.reason.clone(),
             ]
         })
@@ -524,7 +703,7 @@ fn anatomy_tables(l: &mut Layout, ribs: &RibsReport, a: &Anatomy) {
         l.paragraph("No ribs were found.");
     } else {
         l.table(
-            &["side", "number", "confidence", "k voxels", "how it was numbered"],
+            &["side (patient's)", "number", "confidence", "volume ml", "how it was numbered"],
             &rows,
             &[0.7, 0.9, 0.9, 0.8, 5.0],
             7.5,
@@ -548,7 +727,7 @@ fn anatomy_tables(l: &mut Layout, ribs: &RibsReport, a: &Anatomy) {
             };
             let crossings: Vec<String> = c.crossings.iter().map(|x| format!("{} at u={:.2}", x.line, x.u)).collect();
             vec![
-                format!("{} {}", c.side.name(), crate::fit::ics::ordinal(c.number)),
+                format!("patient's {} {}", c.side.name(), crate::fit::ics::ordinal(c.number)),
                 format!("{:.0}", c.length_mm),
                 range(&widths),
                 range(&depths),

@@ -336,6 +336,35 @@ impl Layout {
         self.paragraph_styled(text, 10.5, true, BLACK, 0.0);
     }
 
+    /// A boxed warning across the column (a red bar on the left, a pale red tint): a bold title, then each item
+    /// as its own wrapped paragraph. Page 1 puts every finding that must be read before the ports in such boxes.
+    pub fn warning_box(&mut self, title: &str, items: &[String]) {
+        let (size, lead, pad) = (9.5f32, 9.5f32 * 1.3, 6.0f32);
+        let w = COLUMN_W - 2.0 * pad - 6.0;
+        let title_lines = self.wrap(title, 11.0, true, w);
+        let item_lines: Vec<Vec<String>> = items.iter().map(|t| self.wrap(t, size, false, w)).collect();
+        let n_item: usize = item_lines.iter().map(|v| v.len()).sum();
+        let h = 2.0 * pad + title_lines.len() as f32 * 11.0 * 1.3 + n_item as f32 * lead + 2.0 * items.len() as f32;
+        self.ensure(h + 6.0);
+        let top = self.y + 3.0;
+        self.rect(MARGIN, top, COLUMN_W, h, [252, 232, 232]);
+        self.rect(MARGIN, top, 4.0, h, RED);
+        let x = MARGIN + 6.0 + pad;
+        let mut y = top + pad;
+        for t in &title_lines {
+            y += 11.0 * 1.3;
+            self.text_at(x, y - 11.0 * 0.28, 11.0, true, RED, t);
+        }
+        for lines in &item_lines {
+            for t in lines {
+                y += lead;
+                self.text_at(x, y - size * 0.28, size, false, BLACK, t);
+            }
+            y += 2.0;
+        }
+        self.y = top + h + 6.0;
+    }
+
     /// A bulleted list; each item wraps under its own indent.
     pub fn bullets(&mut self, items: &[String], colour: Rgb8) {
         let size = 9.5;

@@ -10,12 +10,17 @@ use crate::volume::Vec3;
 /// One port of the recommended set-up.
 #[derive(Debug, Clone, Serialize)]
 pub struct PortView {
-    /// "left instrument arm", "right instrument arm", "endoscope", ...
+    /// Whose port, sides named unambiguously: "robot's right instrument", "endoscope", ...
     pub role: String,
-    /// In words: "left 3rd ICS, 1.5 cm medial to the anterior axillary line".
+    /// In words, with the patient's side: "patient's left 3rd ICS, 1.5 cm medial to the anterior axillary line".
     pub description: String,
-    /// Skin entry (or remote centre of motion), LPS mm.
+    /// The deep point (the remote centre of motion in the intercostal space; for the abdominal plan the port on
+    /// the abdominal wall), LPS mm.
     pub position: Vec3,
+    /// The skin incision: where the port's line leaves the skin, LPS mm (None when not known).
+    pub skin: Option<Vec3>,
+    /// The intercostal space of the port (patient's side in `description`), when it is in one.
+    pub ics: Option<u8>,
     /// Inward unit direction of the port (into the body), if known.
     pub inward: Option<Vec3>,
 }
@@ -43,6 +48,8 @@ pub struct PairView {
     /// Minimum arm-arm / arm-body clearance over the targets, mm.
     pub clearance_mm: Option<f64>,
     pub cgci: Option<f64>,
+    /// The planner's objective at the pair's best start (lower is better), if it has one.
+    pub objective: Option<f64>,
     pub angles: Vec<AngleView>,
 }
 
@@ -70,6 +77,11 @@ pub struct VerificationView {
     pub passed: bool,
     /// In words, one line per check.
     pub details: Vec<String>,
+    /// The failed checks only, each with its values ("right arm at the gallbladder: theta6 95.0 deg, outside
+    /// its limits [-90, 90] deg"); empty when passed.
+    pub failed: Vec<String>,
+    /// What to do when the verification failed, in words (one item each).
+    pub advice: Vec<String>,
 }
 
 /// One scheme of the abdominal comparison (Song Table 5).
@@ -117,6 +129,26 @@ pub struct PlanView {
     pub warnings: Vec<String>,
 }
 
+impl PlanView {
+    /// Whether the report recommends the ports: there are ports and the independent verification passed.
+    pub fn recommended(&self) -> bool {
+        !self.ports.is_empty() && self.verification.as_ref().is_some_and(|v| v.passed)
+    }
+
+    /// Why the ports are not recommended (None when they are): the failed checks, with their values.
+    pub fn not_recommended_because(&self) -> Option<String> {
+        if self.recommended() {
+            return None;
+        }
+        Some(match &self.verification {
+            _ if self.ports.is_empty() => "no feasible set-up was found".to_string(),
+            None => "the plan was not verified".to_string(),
+            Some(v) if v.failed.is_empty() => "the verification failed".to_string(),
+            Some(v) => format!("verification failed: {}", v.failed.join("; ")),
+        })
+    }
+}
+
 /// Whether there is a plan to show.
 #[derive(Debug, Clone)]
 pub enum PlanStatus {
@@ -130,21 +162,27 @@ impl PlanView {
     pub fn example_cabg(anchor: Vec3) -> PlanView {
         let ports = vec![
             PortView {
-                role: "left instrument arm".into(),
-                description: "left 3rd ICS, 1.5 cm medial to the anterior axillary line".into(),
+                role: "robot's right instrument".into(),
+                description: "patient's left 3rd ICS, 1.5 cm medial to the anterior axillary line".into(),
                 position: [anchor[0] + 60.0, anchor[1] - 60.0, anchor[2] + 40.0],
+                skin: Some([anchor[0] + 62.0, anchor[1] - 85.0, anchor[2] + 40.0]),
+                ics: Some(3),
                 inward: Some([-0.5, 0.85, -0.1]),
             },
             PortView {
-                role: "right instrument arm".into(),
-                description: "left 6th ICS, on the anterior axillary line".into(),
+                role: "robot's left instrument".into(),
+                description: "patient's left 6th ICS, on the anterior axillary line".into(),
                 position: [anchor[0] + 80.0, anchor[1] - 50.0, anchor[2] - 40.0],
+                skin: Some([anchor[0] + 90.0, anchor[1] - 70.0, anchor[2] - 40.0]),
+                ics: Some(6),
                 inward: Some([-0.6, 0.8, 0.1]),
             },
             PortView {
                 role: "endoscope".into(),
-                description: "left 5th ICS, 2.0 cm medial to the anterior axillary line".into(),
+                description: "patient's left 5th ICS, 2.0 cm medial to the anterior axillary line".into(),
                 position: [anchor[0] + 65.0, anchor[1] - 62.0, anchor[2] - 10.0],
+                skin: None,
+                ics: Some(5),
                 inward: Some([-0.55, 0.83, 0.0]),
             },
         ];
@@ -153,13 +191,14 @@ impl PlanView {
             let feasible = n < 6;
             let idx = 0.92 - 0.09 * n as f64;
             pairs.push(PairView {
-                label: format!("R{a} / L{b}"),
+                label: format!("{a} / {b}"),
                 feasible,
                 reason: if feasible { String::new() } else { "arms collide at the LAD targets".into() },
                 index: feasible.then_some(idx),
                 index_spread: feasible.then_some([idx - 0.02 - 0.005 * n as f64, idx + 0.015]),
                 clearance_mm: Some(48.0 - 6.0 * n as f64),
                 cgci: Some(0.42 - 0.03 * n as f64),
+                objective: feasible.then_some(-0.5 + 0.05 * n as f64),
                 angles: vec![
                     AngleView {
                         name: "manipulation".into(),
@@ -168,7 +207,7 @@ impl PlanView {
                     },
                     AngleView {
                         name: "elevation".into(),
-                        value_rad: (40.0 + 3.0 * n as f64).to_radians(),
+                        value_rad: (-4.0 - 3.0 * n as f64).to_radians(),
                         preferred_rad: [30f64.to_radians(), 60f64.to_radians()],
                     },
                 ],
@@ -181,7 +220,7 @@ impl PlanView {
             .map(|(i, p)| {
                 let out = p.inward.map(|d| [-d[0], -d[1], -d[2]]).unwrap_or([0.0, -1.0, 0.0]);
                 CapsuleView {
-                    arm: ["left", "right", "endoscope"][i].into(),
+                    arm: ["right", "left", "endoscope"][i].into(),
                     a: p.position,
                     b: [p.position[0] + 250.0 * out[0], p.position[1] + 250.0 * out[1], p.position[2] + 250.0 * out[2]],
                     radius_mm: 40.0,
@@ -201,6 +240,8 @@ impl PlanView {
             verification: Some(VerificationView {
                 passed: true,
                 details: vec!["every target reached by both arms within joint limits".into()],
+                failed: vec![],
+                advice: vec![],
             }),
             abdominal: None,
             warnings: vec![],

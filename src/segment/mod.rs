@@ -23,8 +23,9 @@ use crate::volume::Vec3;
 /// Format version of `ribs.json` (and the segment stage's cache key); bump when its schema or content changes (2: ICS
 /// mid-curves continued between the costal cartilages; 3: each rib's head height and the vertebral levels of the
 /// cross-check; 4: rib labels and centrelines include the neck and head, to the vertebral end; 5: the numbering of
-/// the whole rib cage, [`NumberingReport`]).
-pub const RIBS_FORMAT_VERSION: u32 = 5;
+/// the whole rib cage, [`NumberingReport`]; 6: the stage folder also holds labels.ctbl, labels.json,
+/// ics_labels.nii.gz and ics_labels.ctbl).
+pub const RIBS_FORMAT_VERSION: u32 = 6;
 
 /// Tunable settings of the stage (hashed into the cache key).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

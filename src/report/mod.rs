@@ -393,8 +393,8 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
     }
     if cabg_only > 0 {
         l.paragraph(&format!(
-            "({cabg_only} warning(s) of the fit stage about the CABG targets (LIMA, LAD, heart, coronary calcium) \
-             are left out: this procedure does not use them; they are in fit/manifest.json.)"
+            "({cabg_only} warning(s) of the fit stage about the CABG targets are left out: this procedure does not \
+             use them; they are in fit/manifest.json.)"
         ));
     }
     if o.procedure_kind == ProcedureKind::Cabg {

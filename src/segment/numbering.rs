@@ -498,7 +498,6 @@ pub fn ladder(pieces: &[Piece]) -> Ladder {
         }
     }
     // At a level with no main piece on a side, the largest extra piece of that side becomes the main piece.
-    let mut levels = levels;
     let mut order: Vec<usize> = (0..pieces.len()).collect();
     order.sort_by_key(|&n| std::cmp::Reverse(pieces[n].voxels));
     for n in order {

@@ -1,15 +1,21 @@
 //! Procedures are data: `pipelines/*.toml` say what to plan and with which settings; this module reads them.
 //!
-//! Each stage reads its own section (`[segment]`, `[fit]`, ...), and the pipeline runner hashes only that section
-//! (plus the upstream keys) into the stage's cache key, so editing one section reruns that stage and those after
-//! it. Unknown keys inside a known section are errors (a typo must not silently fall back to a default).
+//! Each stage reads its own section (`[segment]`, `[fit]`, `[plan]` or `[plan.abdominal]`, `[abdomen]`), and the
+//! pipeline runner hashes only that section (plus the upstream keys) into the stage's cache key, so editing one
+//! section reruns that stage and those after it.
+//!
+//! Every setting is read and every typo is an error naming the key and the file: the top level and every section
+//! refuse unknown keys (a misspelt section such as `[segmnet]` is an unknown top-level key), so a typo never
+//! silently falls back to a default. `[plan]` belongs to the CABG planner ([`PlanConfig`]) in a CABG procedure; in
+//! an abdominal one it holds only `[plan.abdominal]` ([`AbdominalConfig`]).
 
 use std::path::{Path, PathBuf};
 
-use serde::{Deserialize, Serialize};
+use serde::{de::Error as _, Deserialize, Deserializer, Serialize};
 
 use crate::fit::abdomen::BodyMeasurements;
 use crate::fit::FitConfig;
+use crate::plan::abdominal::AbdominalConfig;
 use crate::plan::PlanConfig;
 use crate::segment::SegmentConfig;
 
@@ -28,33 +34,49 @@ pub enum ProcedureKind {
     Abdominal,
 }
 
-/// A procedure file.
+/// A procedure file. Unknown keys anywhere are errors (see the module doc).
 #[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Procedure {
     pub name: String,
     pub kind: ProcedureKind,
     #[serde(default)]
     pub description: String,
-    #[serde(default)]
+    /// `[segment]`; its keys are checked against [`SegmentConfig`]'s fields ([`strict_segment`]).
+    #[serde(default, deserialize_with = "strict_segment")]
     pub segment: SegmentConfig,
     #[serde(default)]
     pub fit: FitConfig,
     /// Body measurements (abdominal procedures).
     #[serde(default)]
     pub abdomen: Option<BodyMeasurements>,
-    /// The `[plan]` section as written; for a CABG procedure its typed form is [`Procedure::plan`].
+    /// The `[plan]` section as written; its typed form is [`Procedure::plan`] (CABG) or [`Procedure::abdominal`].
     #[serde(default, rename = "plan", skip_serializing)]
     pub plan_table: Option<toml::Table>,
     /// The CABG planner's settings (`[plan]`, typed, unknown keys are errors; defaults when the section is absent).
     /// `None` for abdominal procedures, whose `[plan]` section belongs to `plan::abdominal`.
     #[serde(skip)]
     pub plan: Option<PlanConfig>,
+    /// The abdominal planner's settings (`[plan.abdominal]`, typed, unknown keys are errors; defaults when the
+    /// section is absent). `None` for CABG procedures.
+    #[serde(skip)]
+    pub abdominal: Option<AbdominalConfig>,
     /// Directory that relative paths in the file (robot models) are resolved against.
     #[serde(skip)]
     pub base_dir: Option<PathBuf>,
-    /// Later stages' sections, kept verbatim for them.
-    #[serde(flatten)]
-    pub rest: toml::Table,
+}
+
+/// `[segment]`, with unknown keys refused. [`SegmentConfig`] lives with the segment stage and does not deny unknown
+/// fields itself, so the keys are checked here against the fields its default serialises (every field: none is
+/// optional or skipped).
+fn strict_segment<'de, D: Deserializer<'de>>(d: D) -> Result<SegmentConfig, D::Error> {
+    let table = toml::Table::deserialize(d)?;
+    let known = toml::Table::try_from(SegmentConfig::default()).map_err(D::Error::custom)?;
+    if let Some(k) = table.keys().find(|k| !known.contains_key(*k)) {
+        let names: Vec<String> = known.keys().map(|n| format!("`{n}`")).collect();
+        return Err(D::Error::custom(format!("[segment]: unknown field `{k}`, expected one of {}", names.join(", "))));
+    }
+    toml::Value::Table(table).try_into().map_err(D::Error::custom)
 }
 
 /// Errors reading a procedure file.
@@ -66,6 +88,10 @@ pub enum ProcedureError {
     Toml { path: String, source: toml::de::Error },
     #[error("{path}: [plan]: {source}")]
     Plan { path: String, source: toml::de::Error },
+    #[error("{path}: [plan.abdominal]: {source}")]
+    Abdominal { path: String, source: toml::de::Error },
+    #[error("{path}: [plan]: unknown key `{key}` in an abdominal procedure (its settings go in [plan.abdominal])")]
+    AbdominalPlanKey { path: String, key: String },
     #[error("{path}: an abdominal procedure needs an [abdomen] section with the body measurements")]
     MissingAbdomen { path: String },
 }
@@ -78,13 +104,23 @@ impl Procedure {
         if p.kind == ProcedureKind::Abdominal && p.abdomen.is_none() {
             return Err(ProcedureError::MissingAbdomen { path: path.into() });
         }
-        if p.kind == ProcedureKind::Cabg {
-            let table = p.plan_table.clone().unwrap_or_default();
-            p.plan = Some(
-                toml::Value::Table(table)
-                    .try_into()
-                    .map_err(|source| ProcedureError::Plan { path: path.into(), source })?,
-            );
+        let table = p.plan_table.clone().unwrap_or_default();
+        match p.kind {
+            ProcedureKind::Cabg => {
+                p.plan = Some(
+                    toml::Value::Table(table)
+                        .try_into()
+                        .map_err(|source| ProcedureError::Plan { path: path.into(), source })?,
+                );
+            }
+            ProcedureKind::Abdominal => {
+                if let Some(key) = table.keys().find(|k| k.as_str() != "abdominal") {
+                    return Err(ProcedureError::AbdominalPlanKey { path: path.into(), key: key.clone() });
+                }
+                let section = table.get("abdominal").cloned().unwrap_or(toml::Value::Table(Default::default()));
+                p.abdominal =
+                    Some(section.try_into().map_err(|source| ProcedureError::Abdominal { path: path.into(), source })?);
+            }
         }
         Ok(p)
     }
@@ -132,5 +168,56 @@ mod tests {
         assert!(e.contains("[plan]") && e.contains("restart"), "{e}");
         let e = Procedure::parse("p.toml", "name = \"x\"\nkind = \"abdominal\"\n").unwrap_err().to_string();
         assert!(e.contains("[abdomen]"), "{e}");
+    }
+
+    /// Insert `line` just after the section header `header` (which must be in `text`).
+    fn with_line(text: &str, header: &str, line: &str) -> String {
+        assert!(text.contains(header), "{header} not in the procedure");
+        text.replacen(header, &format!("{header}{line}\n"), 1)
+    }
+
+    #[test]
+    fn a_typo_in_any_section_or_at_the_top_level_is_an_error_naming_key_and_file() {
+        let cabg = DEFAULT_CABG;
+        let abd = DEFAULT_ABDOMINAL;
+        let cases: Vec<(&str, String, &str)> = vec![
+            ("top level", format!("descripton = \"x\"\n{cabg}"), "descripton"),
+            ("top level, misspelt [segment]", format!("{cabg}\n[segmnet]\nbone_strong_hu = 250\n"), "segmnet"),
+            ("top level, misspelt [fit]", format!("{cabg}\n[fitt]\nlad_points = 4\n"), "fitt"),
+            ("top level, misspelt [plan]", format!("{abd}\n[pln]\nseed = 3\n"), "pln"),
+            ("top level, misspelt [report]", format!("{cabg}\n[reprot]\nanonymise = true\n"), "reprot"),
+            ("[segment]", with_line(cabg, "[segment]\n", "bone_strong = 250"), "bone_strong"),
+            ("[segment], abdominal", with_line(abd, "[segment]\n", "rib_trim = 1"), "rib_trim"),
+            ("[fit]", with_line(cabg, "[fit]\n", "lima_ofset_mm = 3.0"), "lima_ofset_mm"),
+            ("[plan]", with_line(cabg, "[plan]\n", "restart = 3"), "restart"),
+            ("[plan.robot]", with_line(cabg, "[plan.robot]\n", "fil = \"x.toml\""), "fil"),
+            ("[abdomen]", with_line(abd, "[abdomen]\n", "h_cm = 170.0"), "h_cm"),
+            ("[plan.abdominal]", with_line(abd, "[plan.abdominal]\n", "generation = 4"), "generation"),
+            ("[plan] of an abdominal procedure", format!("{abd}\n[plan.abdominl]\nseed = 2\n"), "abdominl"),
+            ("[plan.abdominal] in a CABG procedure", format!("{cabg}\n[plan.abdominal]\nseed = 2\n"), "abdominal"),
+        ];
+        for (what, text, key) in cases {
+            let e = match Procedure::parse("pipelines/bad.toml", &text) {
+                Ok(_) => panic!("{what}: `{key}` was accepted"),
+                Err(e) => e.to_string(),
+            };
+            assert!(e.contains("pipelines/bad.toml") && e.contains(key), "{what}: the error does not name it: {e}");
+        }
+    }
+
+    #[test]
+    fn plan_abdominal_is_read() {
+        let text = DEFAULT_ABDOMINAL.replacen("generations = 250", "generations = 4", 1).replacen(
+            "seed = 1 ",
+            "seed = 99 ",
+            1,
+        );
+        let p = Procedure::parse("x.toml", &text).unwrap();
+        let c = AbdominalConfig::from_procedure(&p).unwrap();
+        assert_eq!((c.generations, c.seed), (4, 99));
+        // Absent: the documented defaults.
+        let p = Procedure::parse("x.toml", &DEFAULT_ABDOMINAL[..DEFAULT_ABDOMINAL.find("[plan.abdominal]").unwrap()])
+            .unwrap();
+        assert_eq!(AbdominalConfig::from_procedure(&p).unwrap(), AbdominalConfig::default());
     }
 }

@@ -227,14 +227,8 @@ impl Default for AbdominalConfig {
 impl AbdominalConfig {
     /// The `[plan.abdominal]` table of a parsed procedure (defaults when absent).
     pub fn from_procedure(p: &crate::procedure::Procedure) -> Result<Self, AbdominalError> {
-        let t = p.rest.get("plan").and_then(|v| v.get("abdominal"));
-        let cfg: AbdominalConfig = match t {
-            Some(v) => v.clone().try_into().map_err(|e: toml::de::Error| AbdominalError::Config {
-                field: "plan.abdominal".into(),
-                reason: e.to_string(),
-            })?,
-            None => AbdominalConfig::default(),
-        };
+        // `Procedure::parse` has read `[plan.abdominal]` (unknown keys are errors there); absent: the defaults.
+        let cfg = p.abdominal.clone().unwrap_or_default();
         cfg.validate()?;
         Ok(cfg)
     }

@@ -34,6 +34,10 @@ pub struct StageArgs {
     /// SeriesInstanceUID to use instead of the automatic choice.
     #[arg(long)]
     pub series: Option<String>,
+    /// Skip damaged DICOM files (each named in a loud warning) instead of failing, even when the series then
+    /// loses its first or last slice; a gap inside the series is still an error.
+    #[arg(long)]
+    pub skip_damaged: bool,
 }
 
 #[derive(Debug, Subcommand)]
@@ -154,7 +158,7 @@ fn runner(args: &StageArgs, quiet: bool) -> Runner {
 }
 
 fn ingest_config(args: &StageArgs) -> IngestConfig {
-    IngestConfig { series: args.series.clone() }
+    IngestConfig { series: args.series.clone(), skip_damaged: args.skip_damaged, ..Default::default() }
 }
 
 fn info(dir: &Path, json: bool) -> Result<()> {
@@ -234,7 +238,13 @@ pub fn run(cli: Cli) -> Result<()> {
                     eprintln!("demo: phantom (seed {seed}) written to {}", ph_dir.display());
                 }
             }
-            let stage = StageArgs { dir: ph_dir.join("dicom"), out: out.clone(), force: *force, series: None };
+            let stage = StageArgs {
+                dir: ph_dir.join("dicom"),
+                out: out.clone(),
+                force: *force,
+                series: None,
+                skip_damaged: false,
+            };
             let proc_ = Procedure::default_cabg();
             // The phantom's report date is pinned (its scan date), so the demo's PDF is byte-for-byte repeatable.
             let report = ReportConfig { anonymise: false, date: None };

@@ -7,6 +7,15 @@
 //! (duplicates, gaps, uneven spacing, gantry tilt, matrix size), decodes the pixel data in parallel and applies
 //! RescaleSlope/Intercept into a signed 16-bit HU volume.
 //!
+//! Damage is named, never papered over: a file that holds DICOM but whose header cannot be read is an error naming
+//! it ("file X: header unreadable: ..."), not a gap between its neighbours; a file that has lost its DICOM marker
+//! but still holds the chosen series' UID is a damaged slice too; a lone slice that fits one spacing beyond either
+//! end of the chosen series but carries another SeriesInstanceUID (a damaged UID) is an error rather than a
+//! silently shorter volume. [`IngestConfig::skip_damaged`] accepts all three with a loud warning naming each file.
+//! Duplicates are judged by content (the same bytes, or the same pixel data and rescale), whatever their UIDs; the
+//! reference for a series' matrix, pixel spacing and modality is what most of its slices say, so the error names
+//! the odd file out.
+//!
 //! It deliberately does not resample: a tilted gantry is refused (the error says "tilt") rather than silently
 //! mis-placed, and non-uniform spacing beyond 1 % is an error, not an interpolation. It writes nothing; the
 //! pipeline runner serialises the result.
@@ -46,10 +55,20 @@ pub enum IngestError {
     TooFewSlices { uid: String, count: usize },
     #[error("{path}: unreadable DICOM slice: {reason}")]
     UnreadableSlice { path: PathBuf, reason: String },
-    #[error("{path}: {rows}x{cols} pixels, but the series is {want_rows}x{want_cols}")]
-    MatrixMismatch { path: PathBuf, rows: u32, cols: u32, want_rows: u32, want_cols: u32 },
-    #[error("{path}: PixelSpacing {got:?} differs from the series' {want:?}")]
-    PixelSpacingMismatch { path: PathBuf, got: [f64; 2], want: [f64; 2] },
+    #[error("file {path}: {reason} (--skip-damaged skips such files with a warning)")]
+    DamagedFile { path: PathBuf, reason: String },
+    #[error(
+        "file {path}: a slice one spacing beyond the {end} slice of series {uid} ({position_mm:.2} mm along the \
+         normal, the same matrix), but with SeriesInstanceUID {other_uid:?}: damaged? Without it the volume would \
+         not cover the series (--skip-damaged accepts the shorter volume with a warning)"
+    )]
+    LostEndSlice { path: PathBuf, end: &'static str, uid: String, other_uid: String, position_mm: f64 },
+    #[error(
+        "{path}: {rows}x{cols} pixels, but the series is {want_rows}x{want_cols} (as {reference} and most slices)"
+    )]
+    MatrixMismatch { path: PathBuf, rows: u32, cols: u32, want_rows: u32, want_cols: u32, reference: PathBuf },
+    #[error("{path}: PixelSpacing {got:?} differs from the series' {want:?} (as {reference} and most slices)")]
+    PixelSpacingMismatch { path: PathBuf, got: [f64; 2], want: [f64; 2], reference: PathBuf },
     #[error("{path}: pixel data has {got} bytes, Rows x Columns x BitsAllocated need {expected}")]
     PixelDataShort { path: PathBuf, got: usize, expected: usize },
     #[error("{path}: transfer syntax {uid} ({name}) is not supported{hint}")]
@@ -60,9 +79,11 @@ pub enum IngestError {
     DuplicatePosition { a: PathBuf, b: PathBuf, position_mm: f64 },
     #[error(
         "slice gap between {before} and {after} (slices {index} and {next}, at {at_mm:.2} mm): gap {gap_mm:.3} mm, \
-         expected {expected_mm:.3} mm: about {missing} slice(s) missing"
+         expected {expected_mm:.3} mm: about {missing} slice(s) missing{strays}"
     )]
     Gap {
+        /// Files that may be the missing slices (damaged, or in a stray one- or two-slice series), in words.
+        strays: String,
         before: PathBuf,
         after: PathBuf,
         index: usize,
@@ -74,9 +95,11 @@ pub enum IngestError {
     },
     #[error(
         "uneven slice spacing between {before} and {after} (slices {index} and {next}): {gap_mm:.3} mm against a \
-         median of {expected_mm:.3} mm ({deviation_pct:.1} % off, tolerance 1 %)"
+         median of {expected_mm:.3} mm ({deviation_pct:.1} % off, tolerance 1 %){more}"
     )]
     UnevenSpacing {
+        /// Other anomalies and stray files, in words (empty when none).
+        more: String,
         before: PathBuf,
         after: PathBuf,
         index: usize,
@@ -99,6 +122,14 @@ pub enum IngestError {
 pub struct IngestConfig {
     /// SeriesInstanceUID to load instead of the automatic choice.
     pub series: Option<String>,
+    /// Skip damaged files (an unreadable header, a slice of the series without its DICOM marker, a slice beyond
+    /// either end with a damaged SeriesInstanceUID) with a loud warning naming each, instead of failing. A gap
+    /// inside the series is still an error.
+    #[serde(default)]
+    pub skip_damaged: bool,
+    /// Record the study metadata without identifiers (see `pipeline`: set by `--anonymise`).
+    #[serde(default)]
+    pub anonymise: bool,
 }
 
 /// The header of one DICOM slice, as much as ingest needs.
@@ -189,6 +220,9 @@ pub struct Scan {
     pub series: Vec<SeriesGroup>,
     /// Files skipped, with the reason (not DICOM, empty, unreadable header).
     pub skipped: Vec<(PathBuf, String)>,
+    /// The damaged ones among them: DICOM files (with the marker) whose header cannot be read, and files that
+    /// cannot be read at all.
+    pub damaged: Vec<(PathBuf, String)>,
 }
 
 /// Which series [`choose`] picked and why.
@@ -391,22 +425,29 @@ pub fn scan(dir: &Path) -> Result<Scan, IngestError> {
     if files.is_empty() {
         return Err(IngestError::EmptyFolder(dir.to_path_buf()));
     }
-    let results: Vec<Result<SliceHeader, (PathBuf, String)>> = files
+    // (path, reason, damaged)
+    let results: Vec<Result<SliceHeader, (PathBuf, String, bool)>> = files
         .par_iter()
         .map(|p| match looks_like_dicom(p) {
-            Err(e) => Err((p.clone(), format!("cannot read: {e}"))),
-            Ok(Some(why)) => Err((p.clone(), why)),
-            Ok(None) => read_header(p).map_err(|e| (p.clone(), format!("unreadable DICOM header: {e}"))),
+            Err(e) => Err((p.clone(), format!("cannot be read: {e}"), true)),
+            Ok(Some(why)) => Err((p.clone(), why, false)),
+            Ok(None) => read_header(p).map_err(|e| (p.clone(), format!("header unreadable: {e}"), true)),
         })
         .collect();
     let mut skipped = Vec::new();
+    let mut damaged = Vec::new();
     let mut by_series: BTreeMap<(String, String), Vec<SliceHeader>> = BTreeMap::new();
     for r in results {
         match r {
             Ok(h) => {
                 by_series.entry((h.series_uid.clone(), orientation_key(h.orientation))).or_default().push(h);
             }
-            Err(s) => skipped.push(s),
+            Err((p, why, bad)) => {
+                if bad {
+                    damaged.push((p.clone(), why.clone()));
+                }
+                skipped.push((p, why));
+            }
         }
     }
     if by_series.is_empty() {
@@ -420,15 +461,18 @@ pub fn scan(dir: &Path) -> Result<Scan, IngestError> {
     }
     let mut series = Vec::new();
     for ((uid, _), slices) in by_series {
+        // What most slices say (one damaged slice must not relabel its series).
+        let modality = majority(slices.iter().map(|s| s.modality.clone()));
+        let image_type = majority(slices.iter().map(|s| s.image_type.clone()));
+        let series_description = majority(slices.iter().map(|s| s.series_description.clone()));
         let first = &slices[0];
-        let modality = first.modality.clone();
         let mut excluded = None;
         if slices.len() < largest[&uid] {
             excluded = Some(format!("other orientation within series ({} slices)", slices.len()));
         }
-        if first.image_type.to_uppercase().contains("LOCALIZER")
-            || first.series_description.to_lowercase().contains("scout")
-            || first.series_description.to_lowercase().contains("topogram")
+        if image_type.to_uppercase().contains("LOCALIZER")
+            || series_description.to_lowercase().contains("scout")
+            || series_description.to_lowercase().contains("topogram")
         {
             excluded = Some("localizer/scout".into());
         }
@@ -443,10 +487,19 @@ pub fn scan(dir: &Path) -> Result<Scan, IngestError> {
                 }
             }
         }
-        let description = first.series_description.clone();
-        series.push(SeriesGroup { uid, modality, description, slices, excluded });
+        series.push(SeriesGroup { uid, modality, description: series_description, slices, excluded });
     }
-    Ok(Scan { dir: dir.to_path_buf(), files_seen: files.len(), series, skipped })
+    Ok(Scan { dir: dir.to_path_buf(), files_seen: files.len(), series, skipped, damaged })
+}
+
+/// The most common value (the smallest of the most common on a tie); the default of `T` for none.
+fn majority<T: Ord + Clone + Default>(values: impl Iterator<Item = T>) -> T {
+    let mut counts: BTreeMap<T, usize> = BTreeMap::new();
+    for v in values {
+        *counts.entry(v).or_default() += 1;
+    }
+    let best = counts.values().copied().max().unwrap_or(0);
+    counts.into_iter().find(|(_, n)| *n == best).map(|(v, _)| v).unwrap_or_default()
 }
 
 fn seen_list(scan: &Scan) -> String {
@@ -498,12 +551,41 @@ struct Sorted {
     slices: Vec<SliceHeader>,
     geometry: Geometry,
     warnings: Vec<String>,
+    /// The slice normal and the median slice spacing.
+    normal: Vec3,
+    spacing: f64,
+}
+
+/// Two slice files hold the same slice: the same bytes, or the same pixel data, rescale and position (whatever
+/// their UIDs). A file that cannot be read is not a copy of anything.
+fn same_content(a: &Path, b: &Path) -> bool {
+    if let (Ok(x), Ok(y)) = (std::fs::read(a), std::fs::read(b)) {
+        if x == y {
+            return true;
+        }
+    }
+    let (Ok(x), Ok(y)) = (dicom_object::open_file(a), dicom_object::open_file(b)) else { return false };
+    let pixels = |o: &DefaultDicomObject| o.element_opt(tags::PIXEL_DATA).ok().flatten().map(|e| e.value().clone());
+    let px = pixels(&x);
+    px.is_some()
+        && px == pixels(&y)
+        && [tags::RESCALE_SLOPE, tags::RESCALE_INTERCEPT, tags::ROWS, tags::COLUMNS, tags::BITS_ALLOCATED]
+            .iter()
+            .all(|&t| text(&x, t) == text(&y, t))
 }
 
 /// Sort and check the geometry of a series' slices.
-fn sort_and_check(group: &SeriesGroup) -> Result<Sorted, IngestError> {
+fn sort_and_check(group: &SeriesGroup, strays: &str) -> Result<Sorted, IngestError> {
     let mut warnings = Vec::new();
-    let first = &group.slices[0];
+    // The reference slice: one whose matrix and pixel spacing are what most slices have.
+    let matrix = majority(group.slices.iter().map(|s| (s.rows, s.cols)));
+    let spacing_key = |s: &SliceHeader| s.pixel_spacing.map(|p| [p[0].to_bits(), p[1].to_bits()]);
+    let spacing = majority(group.slices.iter().filter(|s| (s.rows, s.cols) == matrix).map(spacing_key));
+    let first = group
+        .slices
+        .iter()
+        .find(|s| (s.rows, s.cols) == matrix && spacing_key(s) == spacing)
+        .unwrap_or(&group.slices[0]);
     let o = first
         .orientation
         .ok_or(IngestError::MissingField { path: first.path.clone(), field: "ImageOrientationPatient" })?;
@@ -512,26 +594,7 @@ fn sort_and_check(group: &SeriesGroup) -> Result<Sorted, IngestError> {
     let r = [o[0], o[1], o[2]];
     let c = [o[3], o[4], o[5]];
     let n = cross(r, c);
-    // De-duplicate identical copies (same SOPInstanceUID).
-    let mut seen: BTreeMap<String, PathBuf> = BTreeMap::new();
-    let mut slices = Vec::new();
-    let mut dup = 0usize;
-    for s in &group.slices {
-        if !s.sop_uid.is_empty() {
-            if seen.contains_key(&s.sop_uid) {
-                dup += 1;
-                continue;
-            }
-            seen.insert(s.sop_uid.clone(), s.path.clone());
-        }
-        slices.push(s.clone());
-    }
-    if dup > 0 {
-        warnings.push(format!("{dup} duplicate cop(ies) of slices (same SOPInstanceUID) ignored"));
-    }
-    if slices.len() < 3 {
-        return Err(IngestError::TooFewSlices { uid: group.uid.clone(), count: slices.len() });
-    }
+    let mut slices: Vec<SliceHeader> = group.slices.clone();
     for s in &slices {
         if s.frames > 1 {
             return Err(IngestError::UnsupportedPixelFormat {
@@ -546,36 +609,85 @@ fn sort_and_check(group: &SeriesGroup) -> Result<Sorted, IngestError> {
                 cols: s.cols,
                 want_rows: first.rows,
                 want_cols: first.cols,
+                reference: first.path.clone(),
             });
         }
         let sp = s.pixel_spacing.ok_or(IngestError::MissingField { path: s.path.clone(), field: "PixelSpacing" })?;
-        if (sp[0] - ps[0]).abs() > 1e-3 * ps[0] || (sp[1] - ps[1]).abs() > 1e-3 * ps[1] {
-            return Err(IngestError::PixelSpacingMismatch { path: s.path.clone(), got: sp, want: ps });
+        if !((sp[0] - ps[0]).abs() <= 1e-3 * ps[0] && (sp[1] - ps[1]).abs() <= 1e-3 * ps[1]) {
+            return Err(IngestError::PixelSpacingMismatch {
+                path: s.path.clone(),
+                got: sp,
+                want: ps,
+                reference: first.path.clone(),
+            });
         }
-        if s.position.is_none() {
-            return Err(IngestError::MissingField { path: s.path.clone(), field: "ImagePositionPatient" });
+        match s.position {
+            Some(p) if p.iter().all(|v| v.is_finite()) => {}
+            _ => return Err(IngestError::MissingField { path: s.path.clone(), field: "ImagePositionPatient" }),
         }
+    }
+    if !(n.iter().all(|v| v.is_finite()) && (dot(n, n) - 1.0).abs() < 0.01) {
+        return Err(IngestError::MissingField { path: first.path.clone(), field: "ImageOrientationPatient" });
     }
     let pos = |s: &SliceHeader| dot(n, s.position.expect("checked above"));
     slices.sort_by(|a, b| pos(a).total_cmp(&pos(b)).then_with(|| a.path.cmp(&b.path)));
-    let d: Vec<f64> = slices.iter().map(pos).collect();
-    for k in 1..slices.len() {
-        if (d[k] - d[k - 1]).abs() < 1e-3 {
-            return Err(IngestError::DuplicatePosition {
-                a: slices[k - 1].path.clone(),
-                b: slices[k].path.clone(),
-                position_mm: d[k],
-            });
+    // Copies of one slice (judged by content, whatever their UIDs) count once; two different slices at one
+    // position are an error.
+    let mut kept: Vec<SliceHeader> = Vec::with_capacity(slices.len());
+    let mut dup = Vec::new();
+    for s in slices {
+        if let Some(prev) = kept.last() {
+            if (pos(&s) - pos(prev)).abs() < 1e-3 {
+                if same_content(&prev.path, &s.path) {
+                    dup.push(s.path.display().to_string());
+                    continue;
+                }
+                return Err(IngestError::DuplicatePosition {
+                    a: prev.path.clone(),
+                    b: s.path.clone(),
+                    position_mm: pos(&s),
+                });
+            }
         }
+        kept.push(s);
     }
+    let slices = kept;
+    if !dup.is_empty() {
+        warnings.push(format!(
+            "{} duplicate cop(ies) of slices (the same content) ignored: {}",
+            dup.len(),
+            dup.join(", ")
+        ));
+    }
+    if slices.len() < 3 {
+        return Err(IngestError::TooFewSlices { uid: group.uid.clone(), count: slices.len() });
+    }
+    let d: Vec<f64> = slices.iter().map(pos).collect();
     let gaps: Vec<f64> = d.windows(2).map(|w| w[1] - w[0]).collect();
     let expected = median(&gaps).expect("at least 2 gaps");
-    for (k, &g) in gaps.iter().enumerate() {
+    let off = |g: f64| !((g - expected).abs() / expected <= SPACING_TOLERANCE);
+    let anomalies: Vec<usize> = (0..gaps.len()).filter(|&k| off(gaps[k])).collect();
+    // The first anomaly is the error; any others are named in it too (a slice moved away leaves a hole and a
+    // gap, and only the second names it).
+    let mut more = strays.to_string();
+    if anomalies.len() > 1 {
+        let others: Vec<String> = anomalies[1..]
+            .iter()
+            .take(8)
+            .map(|&k| {
+                format!("between {} and {} ({:.3} mm)", slices[k].path.display(), slices[k + 1].path.display(), gaps[k])
+            })
+            .collect();
+        more.push_str(&format!("; other spacing anomalies: {}", others.join(", ")));
+    }
+    if let Some(&k) = anomalies.first() {
+        let g = gaps[k];
         let dev = (g - expected).abs() / expected;
-        if dev > SPACING_TOLERANCE {
+        {
             let missing = (g / expected).round() as usize;
             if missing >= 2 && (g / expected - missing as f64).abs() < 0.1 {
                 return Err(IngestError::Gap {
+                    strays: more,
                     before: slices[k].path.clone(),
                     after: slices[k + 1].path.clone(),
                     index: k,
@@ -587,6 +699,7 @@ fn sort_and_check(group: &SeriesGroup) -> Result<Sorted, IngestError> {
                 });
             }
             return Err(IngestError::UnevenSpacing {
+                more,
                 before: slices[k].path.clone(),
                 after: slices[k + 1].path.clone(),
                 index: k,
@@ -626,7 +739,7 @@ fn sort_and_check(group: &SeriesGroup) -> Result<Sorted, IngestError> {
         origin: p0,
         axes: [r, c, n],
     };
-    Ok(Sorted { slices, geometry, warnings })
+    Ok(Sorted { slices, geometry, warnings, normal: n, spacing: expected })
 }
 
 /// Decode one slice into `out` (rows x cols HU). Returns the number of values clamped to the i16 range.
@@ -682,6 +795,7 @@ fn decode_slice(h: &SliceHeader, out: &mut [i16]) -> Result<usize, IngestError> 
             cols: cols as u32,
             want_rows: h.rows,
             want_cols: h.cols,
+            reference: h.path.clone(),
         });
     }
     let signed = decoded.pixel_representation() == dicom_pixeldata::PixelRepresentation::Signed;
@@ -739,13 +853,122 @@ fn study_meta(h: &SliceHeader, slices: usize) -> StudyMeta {
     }
 }
 
-/// Sort, check and decode the chosen series into a volume.
-pub fn assemble(scan: &Scan, choice: &Choice, progress: &indicatif::ProgressBar) -> Result<Ingested, IngestError> {
+/// The chosen series, sorted and checked, ready to decode (see [`check_series`]).
+#[derive(Debug, Clone)]
+pub struct CheckedSeries {
+    /// The slices in position order.
+    pub slices: Vec<SliceHeader>,
+    pub geometry: Geometry,
+    pub warnings: Vec<String>,
+}
+
+/// Everything [`assemble_with`] checks before decoding: damaged files, the series' geometry, slices lost at
+/// either end. Every refusal names the file it refuses.
+pub fn check_series(scan: &Scan, choice: &Choice, config: &IngestConfig) -> Result<CheckedSeries, IngestError> {
     let group = &scan.series[choice.index];
-    let Sorted { slices, geometry, mut warnings } = sort_and_check(group)?;
-    for (p, why) in &scan.skipped {
-        warnings.push(format!("skipped {}: {why}", p.display()));
+    let mut loud = Vec::new();
+    // Damaged files: DICOM whose header cannot be read, or files that cannot be read at all.
+    for (p, why) in &scan.damaged {
+        if !config.skip_damaged {
+            return Err(IngestError::DamagedFile { path: p.clone(), reason: why.clone() });
+        }
+        loud.push(format!("DAMAGED FILE SKIPPED (--skip-damaged): {}: {why}", p.display()));
     }
+    // Files without the DICOM marker that still hold the series' UID: slices that lost their preamble.
+    let uid = group.uid.as_bytes();
+    for (p, why) in &scan.skipped {
+        if uid.len() < 8 || scan.damaged.iter().any(|(d, _)| d == p) {
+            continue;
+        }
+        let holds_uid = std::fs::metadata(p).is_ok_and(|m| m.len() <= 1 << 26)
+            && std::fs::read(p).is_ok_and(|b| b.windows(uid.len()).any(|w| w == uid));
+        if holds_uid {
+            let reason = format!("{why}, yet it holds series {}'s SeriesInstanceUID: a damaged slice", group.uid);
+            if !config.skip_damaged {
+                return Err(IngestError::DamagedFile { path: p.clone(), reason });
+            }
+            loud.push(format!("DAMAGED FILE SKIPPED (--skip-damaged): {}: {reason}", p.display()));
+        }
+    }
+    // Files that may be missing slices, named in a gap error: every file skipped, and every file of a stray one-
+    // or two-slice series (a damaged UID or orientation puts a slice into a series of its own).
+    let tiny: Vec<&SliceHeader> = scan
+        .series
+        .iter()
+        .enumerate()
+        .filter(|(i, s)| *i != choice.index && s.slices.len() <= 2)
+        .flat_map(|(_, s)| s.slices.iter())
+        .collect();
+    let mut note: Vec<String> = scan.skipped.iter().map(|(p, w)| format!("{} ({w})", p.display())).collect();
+    note.extend(tiny.iter().map(|h| format!("{} (in series {:?})", h.path.display(), h.series_uid)));
+    let note = if note.is_empty() {
+        String::new()
+    } else {
+        format!("; files that may be the missing slices: {}", note.join(", "))
+    };
+    // Of those, the ones with the series' matrix are candidates for a slice lost beyond either end.
+    let matrix = majority(group.slices.iter().map(|h| (h.rows, h.cols)));
+    let strays: Vec<&SliceHeader> = tiny.into_iter().filter(|h| (h.rows, h.cols) == matrix).collect();
+    let Sorted { slices, geometry, mut warnings, normal, spacing } = sort_and_check(group, &note)?;
+    // A stray slice one spacing beyond either end: the series lost its first or last slice to damage.
+    let d0 = dot(normal, slices[0].position.expect("checked"));
+    let d1 = dot(normal, slices[slices.len() - 1].position.expect("checked"));
+    for h in &strays {
+        let Some(p) = h.position else { continue };
+        let d = dot(normal, p);
+        let end = if (d - (d0 - spacing)).abs() < 0.05 * spacing {
+            "first"
+        } else if (d - (d1 + spacing)).abs() < 0.05 * spacing {
+            "last"
+        } else {
+            continue;
+        };
+        if !config.skip_damaged {
+            return Err(IngestError::LostEndSlice {
+                path: h.path.clone(),
+                end,
+                uid: group.uid.clone(),
+                other_uid: h.series_uid.clone(),
+                position_mm: d,
+            });
+        }
+        loud.push(format!(
+            "DAMAGED FILE SKIPPED (--skip-damaged): {} lies one spacing beyond the {end} slice of the series but \
+             has SeriesInstanceUID {:?}: the volume does not cover it",
+            h.path.display(),
+            h.series_uid
+        ));
+    }
+    for (p, why) in &scan.skipped {
+        if !scan.damaged.iter().any(|(d, _)| d == p) {
+            warnings.push(format!("skipped {}: {why}", p.display()));
+        }
+    }
+    loud.extend(warnings);
+    Ok(CheckedSeries { slices, geometry, warnings: loud })
+}
+
+/// Decode one slice file of a checked series into HU (rows x cols); for tools and tests.
+pub fn decode_file(h: &SliceHeader) -> Result<Vec<i16>, IngestError> {
+    let mut out = vec![0i16; h.rows as usize * h.cols as usize];
+    decode_slice(h, &mut out)?;
+    Ok(out)
+}
+
+/// [`assemble_with`] with the default configuration.
+pub fn assemble(scan: &Scan, choice: &Choice, progress: &indicatif::ProgressBar) -> Result<Ingested, IngestError> {
+    assemble_with(scan, choice, &IngestConfig::default(), progress)
+}
+
+/// Sort, check and decode the chosen series into a volume.
+pub fn assemble_with(
+    scan: &Scan,
+    choice: &Choice,
+    config: &IngestConfig,
+    progress: &indicatif::ProgressBar,
+) -> Result<Ingested, IngestError> {
+    let group = &scan.series[choice.index];
+    let CheckedSeries { slices, geometry, mut warnings } = check_series(scan, choice, config)?;
     let [ni, nj, nk] = geometry.dims;
     let mut hu = Array3::<i16>::zeros((nk, nj, ni));
     progress.set_length(nk as u64);
@@ -779,8 +1002,15 @@ pub fn assemble(scan: &Scan, choice: &Choice, progress: &indicatif::ProgressBar)
     for (i, s) in scan.series.iter().enumerate() {
         if i != choice.index {
             series_seen.push(s.info());
+            // A small series is named by its files too (a damaged slice may have made it).
+            let files = if s.slices.len() <= 3 {
+                let names: Vec<String> = s.slices.iter().map(|h| h.path.display().to_string()).collect();
+                format!(": {}", names.join(", "))
+            } else {
+                String::new()
+            };
             warnings.push(format!(
-                "also found series {} ({} {}, {} slices{}), not used",
+                "also found series {:?} ({:?} {:?}, {} slices{}), not used{files}",
                 s.uid,
                 s.modality,
                 s.description,
@@ -801,7 +1031,7 @@ pub fn ingest_dir(
 ) -> Result<Ingested, IngestError> {
     let scan = scan(dir)?;
     let choice = choose(&scan, config.series.as_deref())?;
-    assemble(&scan, &choice, progress)
+    assemble_with(&scan, &choice, config, progress)
 }
 
 /// Load the automatically chosen series under `dir` as a volume, quietly.

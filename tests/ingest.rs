@@ -289,7 +289,11 @@ fn a_killed_ingest_is_never_trusted() {
         assert!(o.status.success(), "{}", text(&o));
         let v = read_volume_bin(&out.join("ingest/volume.bin")).expect("a complete artifact after the next run");
         assert_eq!(v.geometry.dims, [256, 256, 120]);
-        let leftovers: Vec<String> = entries(&out).into_iter().filter(|n| n.starts_with('.')).collect();
+        // Only the lock file (which stays) may be left, no temporary folder.
+        let leftovers: Vec<String> = entries(&out)
+            .into_iter()
+            .filter(|n| n.starts_with('.') && n != portplan::pipeline::LOCK_FILE)
+            .collect();
         assert!(leftovers.is_empty(), "{leftovers:?}");
     }
     // A partial artifact (truncated as by a crash mid-write) is recomputed, not trusted.
@@ -393,4 +397,211 @@ fn shared_wholebody_explicit_little_endian() {
 #[test]
 fn shared_abdomen_jpeg2000() {
     check_shared("abdomen-totalseg-example", "1.2.840.10008.1.2.4.90");
+}
+
+#[test]
+fn a_slice_with_an_unreadable_header_is_an_error_naming_it_not_a_gap() {
+    let tmp = tempfile::tempdir().unwrap();
+    write_series(tmp.path(), &series(6, 2.0, 16, 16));
+    let victim = tmp.path().join("s003");
+    let mut b = std::fs::read(&victim).unwrap();
+    b[132..180].fill(0xff);
+    std::fs::write(&victim, b).unwrap();
+    expect_input_error(tmp.path(), &["file", "s003", "header unreadable"]);
+}
+
+#[test]
+fn a_series_that_loses_its_last_slice_to_damage_is_an_error_unless_asked() {
+    // The DICOM marker of the last slice damaged: it still holds the series' UID.
+    let tmp = tempfile::tempdir().unwrap();
+    let specs = series(6, 2.0, 16, 16);
+    write_series(tmp.path(), &specs);
+    let victim = tmp.path().join("s005");
+    let mut b = std::fs::read(&victim).unwrap();
+    b[128..132].copy_from_slice(b"DICN");
+    std::fs::write(&victim, b).unwrap();
+    expect_input_error(tmp.path(), &["file", "s005", "damaged slice"]);
+    // Its SeriesInstanceUID damaged instead: a one-slice series one spacing beyond the end.
+    let tmp = tempfile::tempdir().unwrap();
+    let mut specs = series(6, 2.0, 16, 16);
+    specs[0].series_uid = "1.2.826.0.1.3680043.8.498.7".into();
+    write_series(tmp.path(), &specs);
+    expect_input_error(tmp.path(), &["file", "s000", "one spacing beyond the"]);
+    // Accepted when asked, with a loud warning naming the file.
+    let out = tempfile::tempdir().unwrap();
+    let o =
+        portplan(&["ingest", tmp.path().to_str().unwrap(), "--out", out.path().to_str().unwrap(), "--skip-damaged"]);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("DAMAGED FILE SKIPPED") && t.contains("s000"), "{t}");
+    assert_eq!(read_volume_bin(&out.path().join("ingest/volume.bin")).unwrap().geometry.dims[2], 5);
+}
+
+#[test]
+fn duplicates_are_judged_by_content_whatever_their_uids() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut specs = series(4, 2.0, 8, 8);
+    for s in &mut specs {
+        s.sop_uid = String::new();
+    }
+    write_series(tmp.path(), &specs);
+    // A byte-identical copy (empty SOPInstanceUIDs), and a re-export with a new SOPInstanceUID.
+    std::fs::copy(tmp.path().join("s002"), tmp.path().join("copy-of-2")).unwrap();
+    let mut other = specs[1].clone();
+    other.sop_uid = "1.2.826.0.1.3680043.8.498.77".into();
+    write_slice(&tmp.path().join("re-export-of-1"), &other);
+    let out = tempfile::tempdir().unwrap();
+    let o = portplan(&["ingest", tmp.path().to_str().unwrap(), "--out", out.path().to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("duplicate"), "{}", text(&o));
+    assert_eq!(read_volume_bin(&out.path().join("ingest/volume.bin")).unwrap().geometry.dims[2], 4);
+    // Different pixels at one position are still two different slices.
+    let mut changed = specs[1].clone();
+    changed.pixels[0] += 1;
+    write_slice(&tmp.path().join("different-1"), &changed);
+    expect_input_error(tmp.path(), &["different-1", "same position"]);
+}
+
+/// The fuzz run: seeded mutants of one slice file each (bytes overwritten, bits flipped, a run zeroed, or the
+/// file truncated after its first KiB; 70 % of the edits fall in the first 4 KiB, where the header is), read
+/// in-process exactly as ingest reads them (scan, choose, check, and the mutated slice decoded; the untouched
+/// slices decode as before). Each mutant is either read whole, with every slice, or refused with an error that
+/// names the mutated file; none panics.
+#[test]
+fn fuzzed_copies_are_read_whole_or_refused_naming_the_file() {
+    use rand::{Rng, SeedableRng};
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("series");
+    std::fs::create_dir_all(&dir).unwrap();
+    match shared_ct("abdomen-totalseg-example") {
+        Some(src) => {
+            for f in portplan::ingest::list_files(&src).unwrap() {
+                std::fs::copy(&f, dir.join(f.file_name().unwrap())).unwrap();
+            }
+        }
+        None => {
+            eprintln!("fuzz: a synthetic series instead of the abdominal one");
+            write_series(&dir, &series(20, 2.5, 64, 64));
+        }
+    }
+    let files = portplan::ingest::list_files(&dir).unwrap();
+    let read = |dir: &Path| -> Result<usize, portplan::ingest::IngestError> {
+        let scan = portplan::ingest::scan(dir)?;
+        let choice = portplan::ingest::choose(&scan, None)?;
+        Ok(portplan::ingest::check_series(&scan, &choice, &Default::default())?.slices.len())
+    };
+    let n_slices = read(&dir).expect("the unmodified series reads");
+    let originals: Vec<Vec<u8>> = files.iter().map(|f| std::fs::read(f).unwrap()).collect();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(15);
+    let (mut accepted, mut refused) = (0, 0);
+    let cfg = portplan::ingest::IngestConfig::default();
+    for m in 0..320 {
+        let k = rng.random_range(0..files.len());
+        let mut b = originals[k].clone();
+        let at = |rng: &mut rand_chacha::ChaCha8Rng, len: usize| {
+            if rng.random_bool(0.7) {
+                rng.random_range(0..len.min(4096))
+            } else {
+                rng.random_range(0..len)
+            }
+        };
+        let what = match rng.random_range(0..4) {
+            0 => {
+                for _ in 0..rng.random_range(1..=8) {
+                    let i = at(&mut rng, b.len());
+                    b[i] = rng.random();
+                }
+                "bytes overwritten"
+            }
+            1 => {
+                let i = at(&mut rng, b.len());
+                b[i] ^= 1 << rng.random_range(0..8);
+                "a bit flipped"
+            }
+            2 => {
+                let i = at(&mut rng, b.len());
+                let e = (i + rng.random_range(1..64)).min(b.len());
+                b[i..e].fill(0);
+                "a run zeroed"
+            }
+            _ => {
+                let cut = rng.random_range(1024..b.len());
+                b.truncate(cut);
+                "truncated"
+            }
+        };
+        std::fs::write(&files[k], &b).unwrap();
+        let name = files[k].file_name().unwrap().to_string_lossy().to_string();
+        let result = std::panic::catch_unwind(|| -> Result<usize, portplan::ingest::IngestError> {
+            let scan = portplan::ingest::scan(&dir)?;
+            let choice = portplan::ingest::choose(&scan, None)?;
+            let checked = portplan::ingest::check_series(&scan, &choice, &cfg)?;
+            if let Some(h) = checked.slices.iter().find(|h| h.path == files[k]) {
+                portplan::ingest::decode_file(h)?;
+            }
+            Ok(checked.slices.len())
+        });
+        match result {
+            Err(_) => panic!("mutant {m} ({what} in {name}) panicked"),
+            Ok(Ok(slices)) => {
+                assert_eq!(slices, n_slices, "mutant {m} ({what} in {name}) was read with a slice missing");
+                accepted += 1;
+            }
+            Ok(Err(e)) => {
+                let msg = e.to_string();
+                assert!(msg.contains(&name), "mutant {m} ({what} in {name}): the refusal does not name it: {msg}");
+                refused += 1;
+            }
+        }
+        std::fs::write(&files[k], &originals[k]).unwrap();
+    }
+    eprintln!("fuzz: {accepted} mutants read whole, {refused} refused naming the file");
+    assert!(accepted + refused >= 300);
+}
+
+mod header_scan_fuzz {
+    //! A bounded proptest harness for the DICOM header scan: a damaged slice (bytes overwritten, mostly in the
+    //! header, or truncation) never panics `scan`, and `scan` either reads it or lists it as skipped; a damaged
+    //! slice that is read and checked is decoded or refused, naming it. 192 cases per run.
+    use super::common::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 192, max_shrink_iters: 256, ..ProptestConfig::default() })]
+        #[test]
+        fn a_damaged_slice_never_panics_the_scan(
+            edits in prop::collection::vec((any::<prop::sample::Index>(), any::<u8>(), any::<bool>()), 1..10),
+            cut in prop::option::of(any::<prop::sample::Index>()),
+        ) {
+            let dir = tempfile::tempdir().unwrap();
+            let specs = series(4, 2.0, 8, 8);
+            write_series(dir.path(), &specs);
+            let victim = dir.path().join("s001");
+            let mut b = std::fs::read(&victim).unwrap();
+            for (at, v, in_header) in &edits {
+                let i = if *in_header { at.index(b.len().min(600)) } else { at.index(b.len()) };
+                b[i] = *v;
+            }
+            if let Some(c) = cut {
+                b.truncate(c.index(b.len()));
+            }
+            std::fs::write(&victim, &b).unwrap();
+            let scan = portplan::ingest::scan(dir.path()).unwrap();
+            let read = scan.series.iter().any(|s| s.slices.iter().any(|h| h.path == victim));
+            let skipped = scan.skipped.iter().any(|(p, _)| *p == victim);
+            prop_assert!(read != skipped, "s001 must be either read or skipped");
+            if let Ok(choice) = portplan::ingest::choose(&scan, None) {
+                match portplan::ingest::check_series(&scan, &choice, &Default::default()) {
+                    Ok(c) => {
+                        if let Some(h) = c.slices.iter().find(|h| h.path == victim) {
+                            if let Err(e) = portplan::ingest::decode_file(h) {
+                                prop_assert!(e.to_string().contains("s001"), "{}", e);
+                            }
+                        }
+                    }
+                    Err(e) => prop_assert!(e.to_string().contains("s001"), "{}", e),
+                }
+            }
+        }
+    }
 }

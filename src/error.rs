@@ -2,6 +2,10 @@
 //!
 //! The library returns typed errors (thiserror) from each module; the binary wraps them in an `anyhow` chain with
 //! context and prints `{:#}`. This module only classifies a chain; it defines no errors of its own.
+//!
+//! Codes: 0 success, 2 bad command line (clap), [`EXIT_INPUT`] 3, [`EXIT_OUTPUT`] 4, [`EXIT_BUSY`] 5,
+//! [`EXIT_INTERNAL`] 1. A stage that failed while the run carried on to write the report
+//! ([`crate::pipeline::StageFailed`]) exits with its own failure's code.
 
 /// Exit code: bad input (unreadable or inconsistent DICOM, bad procedure file, missing path).
 pub const EXIT_INPUT: i32 = 3;
@@ -9,10 +13,20 @@ pub const EXIT_INPUT: i32 = 3;
 pub const EXIT_OUTPUT: i32 = 4;
 /// Exit code: anything else (a bug, or a computation that failed).
 pub const EXIT_INTERNAL: i32 = 1;
+/// Exit code: the output folder is locked by another portplan run (the message names its PID).
+pub const EXIT_BUSY: i32 = 5;
 
 /// The exit code for an error chain: the first typed error in the chain decides.
 pub fn exit_code(err: &anyhow::Error) -> i32 {
     for cause in err.chain() {
+        if let Some(f) = cause.downcast_ref::<crate::pipeline::StageFailed>() {
+            return f.exit_code;
+        }
+        match cause.downcast_ref::<crate::pipeline::LockError>() {
+            Some(crate::pipeline::LockError::Held { .. }) => return EXIT_BUSY,
+            Some(crate::pipeline::LockError::Io { .. }) => return EXIT_OUTPUT,
+            None => {}
+        }
         if cause.downcast_ref::<crate::ingest::IngestError>().is_some()
             || cause.downcast_ref::<crate::nifti::NiftiError>().is_some()
             || cause.downcast_ref::<toml::de::Error>().is_some()
@@ -40,5 +54,14 @@ mod tests {
         let e = anyhow::Error::new(std::io::Error::other("disk full")).context("writing");
         assert_eq!(exit_code(&e), EXIT_OUTPUT);
         assert_eq!(exit_code(&anyhow::anyhow!("bug")), EXIT_INTERNAL);
+        let held = crate::pipeline::LockError::Held { out: "o".into(), pid: "12".into() };
+        assert_eq!(exit_code(&anyhow::Error::new(held).context("run")), EXIT_BUSY);
+        let failed = crate::pipeline::StageFailed {
+            stage: "plan".into(),
+            reason: "x: cannot read".into(),
+            report: "o/report".into(),
+            exit_code: EXIT_INPUT,
+        };
+        assert_eq!(exit_code(&anyhow::Error::new(failed)), EXIT_INPUT);
     }
 }

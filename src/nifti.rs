@@ -303,7 +303,7 @@ pub fn read_labels(path: &std::path::Path) -> Result<(Geometry, ndarray::Array3<
     let geometry = hdr.geometry().ok_or_else(|| fail(path, DecodeFail::Format("no sform or qform".into())))?;
     let off = f32::from_le_bytes([bytes[108], bytes[109], bytes[110], bytes[111]]) as usize;
     let n = geometry.len();
-    if bytes.len() < off + n {
+    if off.checked_add(n).is_none_or(|end| bytes.len() < end) {
         return Err(fail(
             path,
             DecodeFail::Format(format!("{} data bytes, {} needed", bytes.len().saturating_sub(off), n)),
@@ -345,7 +345,9 @@ fn decode(b: &[u8]) -> Result<NiftiImage, DecodeFail> {
             dims[a] = i16_at(42 + 2 * a).max(1) as usize;
         }
     }
-    let extra: usize = (3..ndim as usize).map(|a| i16_at(42 + 2 * a).max(1) as usize).product();
+    let extra: usize = (3..ndim as usize)
+        .try_fold(1usize, |n, a| n.checked_mul(i16_at(42 + 2 * a).max(1) as usize))
+        .ok_or_else(|| DecodeFail::Format("the dimensions overflow".into()))?;
     let datatype = i16_at(70);
     let pixdim = [f32_at(80), f32_at(84), f32_at(88)];
     let qfac = if f32_at(76) < 0.0 { -1.0 } else { 1.0 };
@@ -381,7 +383,6 @@ fn decode(b: &[u8]) -> Result<NiftiImage, DecodeFail> {
         m[3][3] = 1.0;
         m
     });
-    let n = dims[0] * dims[1] * dims[2] * extra;
     let size = match datatype {
         DT_UINT8 => 1,
         DT_INT16 | DT_UINT16 => 2,
@@ -389,14 +390,18 @@ fn decode(b: &[u8]) -> Result<NiftiImage, DecodeFail> {
         DT_FLOAT64 => 8,
         other => return Err(DecodeFail::DataType(other)),
     };
-    let need = vox_offset + n * size;
-    if b.len() < need {
+    // Every length checked (a damaged header must be an error, never an overflow or a slice out of range).
+    let n = dims.iter().try_fold(extra, |n, &d| n.checked_mul(d));
+    let bytes_needed = n.and_then(|n| n.checked_mul(size));
+    let need = bytes_needed.and_then(|m| m.checked_add(vox_offset));
+    if vox_offset < 348 || need.is_none_or(|need| b.len() < need) {
         return Err(DecodeFail::Format(format!(
-            "data are {} bytes, the header needs {}",
+            "data are {} bytes from offset {vox_offset}, the header needs {}",
             b.len().saturating_sub(vox_offset),
-            n * size
+            bytes_needed.map(|m| m.to_string()).unwrap_or_else(|| "more than can be addressed".into())
         )));
     }
+    let need = need.expect("checked");
     let d = &b[vox_offset..need];
     let mut data: Vec<f32> = match datatype {
         DT_UINT8 => d.iter().map(|&v| v as f32).collect(),

@@ -46,6 +46,53 @@ pub const INGEST_FORMAT_VERSION: u32 = 1;
 pub struct FileRecord {
     pub name: String,
     pub bytes: u64,
+    /// XXH3-128 of the file's content, as hex: checked when the stage is loaded from the cache, so that an edit
+    /// or damage that keeps the size is noticed. A manifest without it (written before it was recorded) does not
+    /// parse, and its stage is recomputed.
+    pub xxh3: String,
+}
+
+/// XXH3-128 of `bytes`, as hex (the content hash of [`FileRecord::xxh3`]).
+pub fn content_hash(bytes: &[u8]) -> String {
+    format!("{:032x}", xxhash_rust::xxh3::xxh3_128(bytes))
+}
+
+/// XXH3-128 of a file's content, as hex, read in 1 MiB pieces.
+pub fn file_hash(path: &Path) -> std::io::Result<String> {
+    let mut f = fs::File::open(path)?;
+    let mut h = xxhash_rust::xxh3::Xxh3::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(format!("{:032x}", h.digest128()))
+}
+
+/// A writer that hashes what goes through it (XXH3-128), so a stage's files are hashed as they are written.
+pub struct HashingWriter<W: Write> {
+    inner: W,
+    hasher: xxhash_rust::xxh3::Xxh3,
+}
+
+impl<W: Write> std::fmt::Debug for HashingWriter<W> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("HashingWriter")
+    }
+}
+
+impl<W: Write> Write for HashingWriter<W> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.inner.write(buf)?;
+        self.hasher.update(&buf[..n]);
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
 }
 
 /// `OUT/<stage>/manifest.json`.
@@ -177,21 +224,26 @@ impl StageWriter {
         self.write_with(name, |w| w.write_all(bytes))
     }
 
-    /// Write a file through a buffered writer.
+    /// Write a file through a buffered writer that hashes its content on the way.
     pub fn write_with(
         &mut self,
         name: &str,
-        f: impl FnOnce(&mut BufWriter<fs::File>) -> std::io::Result<()>,
+        f: impl FnOnce(&mut HashingWriter<BufWriter<fs::File>>) -> std::io::Result<()>,
     ) -> Result<()> {
         let path = self.tmp.join(name);
         let file = fs::File::create(&path).with_context(|| format!("{}: cannot create", path.display()))?;
-        let mut w = BufWriter::with_capacity(1 << 20, file);
+        let mut w =
+            HashingWriter { inner: BufWriter::with_capacity(1 << 20, file), hasher: xxhash_rust::xxh3::Xxh3::new() };
         f(&mut w).with_context(|| format!("{}: write failed", path.display()))?;
-        let file =
-            w.into_inner().map_err(|e| e.into_error()).with_context(|| format!("{}: write failed", path.display()))?;
-        file.sync_all().ok();
-        let bytes = file.metadata().map(|m| m.len()).unwrap_or(0);
-        self.files.push(FileRecord { name: name.to_string(), bytes });
+        let xxh3 = format!("{:032x}", w.hasher.digest128());
+        let file = w
+            .inner
+            .into_inner()
+            .map_err(|e| e.into_error())
+            .with_context(|| format!("{}: write failed", path.display()))?;
+        file.sync_all().with_context(|| format!("{}: write failed", path.display()))?;
+        let bytes = file.metadata().with_context(|| format!("{}: cannot stat", path.display()))?.len();
+        self.files.push(FileRecord { name: name.to_string(), bytes, xxh3 });
         Ok(())
     }
 
@@ -228,30 +280,182 @@ impl Drop for StageWriter {
     }
 }
 
-/// Remove temporary folders left by killed runs.
+/// True unless process `pid` is known to be gone. On Linux `/proc/<pid>` tells; where there is no `/proc`, only
+/// this process counts as alive (the lock on OUT keeps any other portplan out of the folder while it runs).
+fn process_alive(pid: u32) -> bool {
+    if pid == std::process::id() {
+        return true;
+    }
+    let proc_ = Path::new("/proc");
+    proc_.join("self").exists() && proc_.join(pid.to_string()).exists()
+}
+
+/// The writer's process of a temporary folder `.<stage>.tmp-<pid>` or `.<stage>.old-<pid>` (or of a batch
+/// summary's `.<name>.tmp-<pid>` file), if `name` is one.
+fn temporary_owner(name: &str) -> Option<u32> {
+    if !name.starts_with('.') {
+        return None;
+    }
+    let (_, pid) = name.rsplit_once(".tmp-").or_else(|| name.rsplit_once(".old-"))?;
+    pid.parse().ok()
+}
+
+/// Remove the temporary folders (and files) left in OUT by runs that were killed: only those whose writing process
+/// is gone, never a live run's. Called once per lock on OUT ([`OutLock::acquire`]).
 fn clean_stale(out: &Path) {
     let Ok(entries) = fs::read_dir(out) else { return };
     for e in entries.flatten() {
         let name = e.file_name().to_string_lossy().to_string();
-        if name.starts_with('.') && (name.contains(".tmp-") || name.contains(".old-")) {
-            fs::remove_dir_all(e.path()).ok();
+        match temporary_owner(&name) {
+            Some(pid) if !process_alive(pid) => {
+                let p = e.path();
+                if p.is_dir() {
+                    fs::remove_dir_all(&p).ok();
+                } else {
+                    fs::remove_file(&p).ok();
+                }
+            }
+            _ => {}
         }
     }
 }
 
-/// The cached manifest of a stage, if it is complete and matches `key` and `format_version`.
-pub fn cached_manifest(out: &Path, stage: &str, format_version: u32, key: &str) -> Option<Manifest> {
-    let dir = out.join(stage);
-    let m: Manifest = serde_json::from_slice(&fs::read(dir.join("manifest.json")).ok()?).ok()?;
-    if m.stage != stage || m.format_version != format_version || m.key != key {
-        return None;
+/// The lock file in OUT (it stays there; removing a lock file would race with a run that is opening it).
+pub const LOCK_FILE: &str = ".portplan.lock";
+
+/// Errors taking the lock on an output folder.
+#[derive(Debug, thiserror::Error)]
+pub enum LockError {
+    #[error(
+        "{out}: the output folder is in use by another portplan run (process {pid}); wait for it to finish, or \
+         use another --out"
+    )]
+    Held { out: PathBuf, pid: String },
+    #[error("{path}: cannot lock the output folder: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+}
+
+/// Output folders this process holds locked, with their lock file and how many [`OutLock`]s share each.
+static HELD: std::sync::Mutex<BTreeMap<PathBuf, (fs::File, usize)>> = std::sync::Mutex::new(BTreeMap::new());
+
+/// An advisory lock on an output folder (`OUT/.portplan.lock`, `flock`-style through `std::fs::File::try_lock`),
+/// held while a stage command runs. A second run on the same OUT does not wait: it fails at once with
+/// [`LockError::Held`], naming the holder's PID (written into the lock file). The lock is re-entrant within one
+/// process (`report` runs `fit`, which runs `segment`, ...), and the operating system releases it when the process
+/// ends, however it ends. Taking it first removes stale temporary folders of killed runs ([`clean_stale`]).
+#[derive(Debug)]
+pub struct OutLock {
+    key: PathBuf,
+}
+
+impl OutLock {
+    /// Lock `out` (created if absent).
+    pub fn acquire(out: &Path) -> Result<OutLock, LockError> {
+        use std::io::Seek;
+        let io = |path: &Path| {
+            let path = path.to_path_buf();
+            move |source| LockError::Io { path, source }
+        };
+        fs::create_dir_all(out).map_err(io(out))?;
+        let key = fs::canonicalize(out).map_err(io(out))?;
+        let mut held = HELD.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(entry) = held.get_mut(&key) {
+            entry.1 += 1;
+            return Ok(OutLock { key });
+        }
+        let path = key.join(LOCK_FILE);
+        let mut file = fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(io(&path))?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(fs::TryLockError::WouldBlock) => {
+                let mut pid = String::new();
+                file.read_to_string(&mut pid).ok();
+                let pid = pid.trim();
+                let pid = if pid.is_empty() { "unknown".to_string() } else { pid.to_string() };
+                return Err(LockError::Held { out: out.to_path_buf(), pid });
+            }
+            Err(fs::TryLockError::Error(e)) => return Err(io(&path)(e)),
+        }
+        file.set_len(0)
+            .and_then(|_| file.rewind())
+            .and_then(|_| writeln!(file, "{}", std::process::id()))
+            .map_err(io(&path))?;
+        clean_stale(&key);
+        held.insert(key.clone(), (file, 1));
+        Ok(OutLock { key })
     }
-    for f in &m.files {
-        if fs::metadata(dir.join(&f.name)).map(|md| md.len()).ok()? != f.bytes {
-            return None;
+}
+
+impl Drop for OutLock {
+    fn drop(&mut self) {
+        let mut held = HELD.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(entry) = held.get_mut(&self.key) {
+            entry.1 -= 1;
+            if entry.1 == 0 {
+                // Closing the file releases the lock.
+                held.remove(&self.key);
+            }
         }
     }
-    Some(m)
+}
+
+/// Why a cached stage folder is not used.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CacheMiss {
+    /// No stage folder, or one computed with other code, settings, inputs or format (a normal recompute).
+    Stale,
+    /// The folder is the right one but damaged or edited: the reason, naming the file.
+    Damaged(String),
+}
+
+/// The cached manifest of a stage, if it is complete, matches `key` and `format_version`, and every file it lists
+/// is there with the recorded size and content hash (XXH3-128, read in parallel).
+pub fn check_cache(out: &Path, stage: &str, format_version: u32, key: &str) -> Result<Manifest, CacheMiss> {
+    use rayon::prelude::*;
+    let dir = out.join(stage);
+    let Ok(bytes) = fs::read(dir.join("manifest.json")) else { return Err(CacheMiss::Stale) };
+    let Ok(v) = serde_json::from_slice::<serde_json::Value>(&bytes) else {
+        return Err(CacheMiss::Damaged(format!("{stage}/manifest.json is not valid JSON")));
+    };
+    if v["stage"] != stage || v["format_version"] != format_version || v["key"] != key {
+        return Err(CacheMiss::Stale);
+    }
+    // The right key but not a manifest of this layout (one written before content hashes were recorded).
+    let m: Manifest = serde_json::from_value(v).map_err(|_| CacheMiss::Stale)?;
+    let bad: Vec<String> = m
+        .files
+        .par_iter()
+        .filter_map(|f| {
+            let p = dir.join(&f.name);
+            let len = match fs::metadata(&p) {
+                Ok(md) => md.len(),
+                Err(_) => return Some(format!("{stage}/{} is missing", f.name)),
+            };
+            if len != f.bytes {
+                return Some(format!("{stage}/{} has {len} bytes, the manifest says {}", f.name, f.bytes));
+            }
+            match file_hash(&p) {
+                Ok(h) if h == f.xxh3 => None,
+                Ok(_) => Some(format!("{stage}/{} differs from its recorded content hash (edited or damaged)", f.name)),
+                Err(e) => Some(format!("{stage}/{}: cannot read: {e}", f.name)),
+            }
+        })
+        .collect();
+    match bad.into_iter().next() {
+        Some(why) => Err(CacheMiss::Damaged(why)),
+        None => Ok(m),
+    }
+}
+
+/// [`check_cache`] without the reason.
+pub fn cached_manifest(out: &Path, stage: &str, format_version: u32, key: &str) -> Option<Manifest> {
+    check_cache(out, stage, format_version, key).ok()
 }
 
 /// How the runner reports to the user.
@@ -303,9 +507,14 @@ pub fn write_volume_bin(w: &mut impl Write, v: &Volume) -> std::io::Result<()> {
     Ok(())
 }
 
-/// Read a volume written by [`write_volume_bin`].
+/// Largest JSON header [`read_volume_bin`] accepts (a real one is a few hundred bytes).
+const VOLUME_HEADER_MAX: u64 = 1 << 20;
+
+/// Read a volume written by [`write_volume_bin`]. Every length is checked against the file's size before anything
+/// is allocated: a damaged or foreign file is an error naming it, never a panic or a huge allocation.
 pub fn read_volume_bin(path: &Path) -> Result<Volume> {
     let f = fs::File::open(path).with_context(|| format!("{}: cannot open", path.display()))?;
+    let file_len = f.metadata().with_context(|| format!("{}: cannot stat", path.display()))?.len();
     let mut r = BufReader::with_capacity(1 << 20, f);
     let mut magic = [0u8; 8];
     r.read_exact(&mut magic).with_context(|| format!("{}: truncated", path.display()))?;
@@ -313,14 +522,32 @@ pub fn read_volume_bin(path: &Path) -> Result<Volume> {
         bail!("{}: not a portplan volume file", path.display());
     }
     let mut len = [0u8; 4];
-    r.read_exact(&mut len)?;
-    let mut header = vec![0u8; u32::from_le_bytes(len) as usize];
-    r.read_exact(&mut header)?;
+    r.read_exact(&mut len).with_context(|| format!("{}: truncated header", path.display()))?;
+    let header_len = u32::from_le_bytes(len) as u64;
+    if header_len > VOLUME_HEADER_MAX || 12 + header_len > file_len {
+        bail!("{}: header length {header_len} does not fit the file ({file_len} bytes)", path.display());
+    }
+    let mut header = vec![0u8; header_len as usize];
+    r.read_exact(&mut header).with_context(|| format!("{}: truncated header", path.display()))?;
     let h: VolumeHeader = serde_json::from_slice(&header).with_context(|| format!("{}: bad header", path.display()))?;
     if h.format_version != INGEST_FORMAT_VERSION || h.dtype != "int16-le" {
         bail!("{}: volume format {} ({}) is not {}", path.display(), h.format_version, h.dtype, INGEST_FORMAT_VERSION);
     }
     let g = h.geometry;
+    let samples = g.dims.iter().try_fold(1u64, |n, &d| n.checked_mul(d as u64)).filter(|&n| n > 0);
+    let data_len = file_len - 12 - header_len;
+    if samples.and_then(|n| n.checked_mul(2)) != Some(data_len) {
+        bail!(
+            "{}: the header's grid {:?} does not match the {data_len} bytes of samples in the file",
+            path.display(),
+            g.dims
+        );
+    }
+    if !(g.spacing.iter().chain(g.origin.iter()).chain(g.axes.iter().flatten()).all(|v| v.is_finite())
+        && g.spacing.iter().all(|&v| v > 0.0))
+    {
+        bail!("{}: the header's geometry has a non-finite or non-positive value", path.display());
+    }
     let mut data = vec![0i16; g.len()];
     let mut buf = vec![0u8; 1 << 20];
     for chunk in data.chunks_mut(1 << 19) {
@@ -376,30 +603,31 @@ impl Runner {
         if !dir.exists() {
             return Err(ingest::IngestError::PathNotFound(dir.to_path_buf()).into());
         }
-        clean_stale(&self.out);
+        let _lock = OutLock::acquire(&self.out)?;
         let fingerprint = folder_fingerprint(dir)?;
         let cfg = serde_json::to_value(config)?;
         let key = stage_key("ingest", INGEST_FORMAT_VERSION, &cfg, std::slice::from_ref(&fingerprint));
-        if !self.force {
-            if let Some(m) = cached_manifest(&self.out, "ingest", INGEST_FORMAT_VERSION, &key) {
-                let t = Instant::now();
-                let volume = read_volume_bin(&self.out.join("ingest/volume.bin"))?;
-                let meta: StudyMeta = serde_json::from_value(m.metadata["study"].clone()).unwrap_or_default();
-                self.say(&format!(
-                    "ingest: up to date, nothing to do (key {}, loaded in {:.2} s)",
-                    &key[..12],
-                    t.elapsed().as_secs_f64()
-                ));
-                return Ok(Stage { value: IngestArtifact { volume, meta }, manifest: m, reused: true });
-            }
+        if let Some(s) = self.load_cached("ingest", INGEST_FORMAT_VERSION, &key, |d, m| {
+            let volume = read_volume_bin(&d.join("volume.bin"))?;
+            let meta: StudyMeta = serde_json::from_value(m.metadata["study"].clone())
+                .context("ingest/manifest.json: the study metadata do not parse")?;
+            Ok(IngestArtifact { volume, meta })
+        }) {
+            return Ok(s);
         }
         let t0 = Instant::now();
         let pb = progress_bar(self.verbosity, "ingest");
         let scan = ingest::scan(dir)?;
         let t_scan = t0.elapsed().as_secs_f64();
         let choice = ingest::choose(&scan, config.series.as_deref())?;
-        let ingested = ingest::assemble(&scan, &choice, &pb)?;
+        let mut ingested = ingest::assemble_with(&scan, &choice, config, &pb)?;
         pb.finish_and_clear();
+        let scrub = Scrubber::new(config.anonymise, &ingested.meta, &scan);
+        if config.anonymise {
+            ingested.meta = anonymised(&ingested.meta);
+            ingested.choice_reason = scrub.text(&ingested.choice_reason);
+            ingested.warnings = ingested.warnings.iter().map(|w| scrub.text(w)).collect();
+        }
         let t_decode = t0.elapsed().as_secs_f64() - t_scan;
         let mut w = StageWriter::create(&self.out, "ingest")?;
         let t1 = Instant::now();
@@ -416,7 +644,7 @@ impl Runner {
         drop(gz);
         let t_nii = t2.elapsed().as_secs_f64();
         let g = &ingested.volume.geometry;
-        let metadata = serde_json::json!({
+        let mut metadata = serde_json::json!({
             "input": dir.display().to_string(),
             "input_fingerprint": fingerprint,
             "study": ingested.meta,
@@ -426,7 +654,11 @@ impl Runner {
             "series_seen": ingested.series_seen,
             "files_seen": scan.files_seen,
             "files_skipped": scan.skipped.len(),
+            "anonymised": config.anonymise,
         });
+        scrub.json(&mut metadata);
+        let mut manifest_cfg = cfg.clone();
+        scrub.json(&mut manifest_cfg);
         let mut timings = BTreeMap::new();
         timings.insert("scan_headers".into(), t_scan);
         timings.insert("decode".into(), t_decode);
@@ -434,7 +666,7 @@ impl Runner {
         timings.insert("write_nifti".into(), t_nii);
         timings.insert("total".into(), t0.elapsed().as_secs_f64());
         let manifest = w.commit(
-            Manifest::new("ingest", INGEST_FORMAT_VERSION, key, vec![fingerprint], cfg)
+            Manifest::new("ingest", INGEST_FORMAT_VERSION, key, vec![fingerprint], manifest_cfg)
                 .with_timings(timings)
                 .with_warnings(ingested.warnings.clone())
                 .with_metadata(metadata),
@@ -452,6 +684,70 @@ impl Runner {
             ingested.choice_reason
         ));
         Ok(Stage { value: IngestArtifact { volume: ingested.volume, meta: ingested.meta }, manifest, reused: false })
+    }
+}
+
+/// The study metadata with every identifier left out (`--anonymise`): the patient's name, ID, age and sex, and
+/// the study and series UIDs are empty; what the plan and the report need (dates, scanner, slices) stays.
+pub fn anonymised(meta: &StudyMeta) -> StudyMeta {
+    StudyMeta {
+        patient_name: String::new(),
+        patient_id: String::new(),
+        patient_sex: String::new(),
+        patient_age: String::new(),
+        study_uid: String::new(),
+        series_uid: String::new(),
+        ..meta.clone()
+    }
+}
+
+/// Removes a study's identifiers from the text the ingest stage records (`--anonymise`): the patient's name (and
+/// its parts of three letters or more), ID, the study UID and every series and SOP instance UID seen (file
+/// names are often UIDs), wherever they occur, are replaced by `[anonymised]`.
+#[derive(Debug)]
+struct Scrubber {
+    needles: Vec<String>,
+}
+
+impl Scrubber {
+    fn new(active: bool, meta: &StudyMeta, scan: &ingest::Scan) -> Scrubber {
+        if !active {
+            return Scrubber { needles: vec![] };
+        }
+        let mut needles: Vec<String> =
+            vec![meta.patient_name.clone(), meta.patient_id.clone(), meta.study_uid.clone(), meta.series_uid.clone()];
+        needles.extend(meta.patient_name.split(['^', ' ']).filter(|p| p.len() >= 3).map(str::to_string));
+        for g in &scan.series {
+            needles.push(g.uid.clone());
+            needles.extend(g.slices.iter().map(|h| h.sop_uid.clone()));
+        }
+        needles.retain(|n| n.trim().len() >= 3);
+        // Longest first, so that a UID is replaced whole before any UID it starts with.
+        needles.sort_by_key(|n| std::cmp::Reverse(n.len()));
+        needles.dedup();
+        Scrubber { needles }
+    }
+
+    fn text(&self, s: &str) -> String {
+        let mut s = s.to_string();
+        for n in &self.needles {
+            if s.contains(n.as_str()) {
+                s = s.replace(n.as_str(), "[anonymised]");
+            }
+        }
+        s
+    }
+
+    fn json(&self, v: &mut serde_json::Value) {
+        if self.needles.is_empty() {
+            return;
+        }
+        match v {
+            serde_json::Value::String(s) => *s = self.text(s),
+            serde_json::Value::Array(a) => a.iter_mut().for_each(|x| self.json(x)),
+            serde_json::Value::Object(o) => o.values_mut().for_each(|x| self.json(x)),
+            _ => {}
+        }
     }
 }
 
@@ -474,22 +770,33 @@ fn json_value<T: Serialize>(v: &T) -> Result<serde_json::Value> {
 }
 
 impl Runner {
+    /// The stage from the cache, if [`check_cache`] accepts it and `load` can read it; otherwise None (after
+    /// saying why, when the folder was damaged or unreadable), and the caller recomputes the stage.
     fn load_cached<T>(
         &self,
         stage: &str,
         version: u32,
         key: &str,
-        load: impl FnOnce(&Path) -> Result<T>,
+        load: impl FnOnce(&Path, &Manifest) -> Result<T>,
     ) -> Option<Stage<T>> {
         if self.force {
             return None;
         }
-        let m = cached_manifest(&self.out, stage, version, key)?;
         let t = Instant::now();
-        match load(&self.out.join(stage)) {
+        let m = match check_cache(&self.out, stage, version, key) {
+            Ok(m) => m,
+            Err(CacheMiss::Stale) => return None,
+            Err(CacheMiss::Damaged(why)) => {
+                self.say(&format!("{stage}: cached artifact damaged ({why}); recomputing"));
+                return None;
+            }
+        };
+        let t_check = t.elapsed().as_secs_f64();
+        match load(&self.out.join(stage), &m) {
             Ok(value) => {
                 self.say(&format!(
-                    "{stage}: up to date, nothing to do (key {}, loaded in {:.2} s)",
+                    "{stage}: up to date, nothing to do (key {}, content hashes checked in {t_check:.3} s, loaded in \
+                     {:.2} s)",
                     &key[..12],
                     t.elapsed().as_secs_f64()
                 ));
@@ -509,10 +816,11 @@ impl Runner {
         ingest_cfg: &IngestConfig,
         procedure: &Procedure,
     ) -> Result<(Stage<IngestArtifact>, Stage<SegmentArtifact>)> {
+        let _lock = OutLock::acquire(&self.out)?;
         let ing = self.ingest(dir, ingest_cfg)?;
         let cfg = json_value(&procedure.segment)?;
         let key = stage_key("segment", segment::RIBS_FORMAT_VERSION, &cfg, std::slice::from_ref(&ing.manifest.key));
-        if let Some(s) = self.load_cached("segment", segment::RIBS_FORMAT_VERSION, &key, |d| {
+        if let Some(s) = self.load_cached("segment", segment::RIBS_FORMAT_VERSION, &key, |d, _| {
             let (_, labels) = crate::nifti::read_labels(&d.join("labels.nii.gz"))?;
             let report: RibsReport = serde_json::from_slice(&fs::read(d.join("ribs.json"))?)?;
             if labels.dim() != ing.value.volume.hu.dim() {
@@ -565,6 +873,7 @@ impl Runner {
         procedure: &Procedure,
         options: &FitOptions,
     ) -> Result<(Stage<IngestArtifact>, Stage<SegmentArtifact>, Stage<Anatomy>)> {
+        let _lock = OutLock::acquire(&self.out)?;
         let (ing, seg) = self.segment(dir, ingest_cfg, procedure)?;
         let targets = match &options.targets {
             Some(p) => {
@@ -582,7 +891,7 @@ impl Runner {
             "targets_sha256": targets.as_ref().map(|t| hash_parts(&[t.2.as_bytes()])),
         });
         let key = stage_key("fit", fit::ANATOMY_FORMAT_VERSION, &cfg, std::slice::from_ref(&seg.manifest.key));
-        if let Some(s) = self.load_cached("fit", fit::ANATOMY_FORMAT_VERSION, &key, |d| {
+        if let Some(s) = self.load_cached("fit", fit::ANATOMY_FORMAT_VERSION, &key, |d, _| {
             Ok(serde_json::from_slice::<Anatomy>(&fs::read(d.join("anatomy.json"))?)?)
         }) {
             return Ok((ing, seg, s));
@@ -669,6 +978,7 @@ impl Runner {
             return Err(PlanError::AbdominalNotHere.into());
         }
         let cfg = procedure.plan.clone().ok_or(PlanError::NoPlanSection)?;
+        let _lock = OutLock::acquire(&self.out)?;
         let (ing, seg, fit) = self.fit(dir, ingest_cfg, procedure, options)?;
         let robot = plan_robot(procedure, &cfg)?;
         let key_cfg = serde_json::json!({
@@ -677,7 +987,7 @@ impl Runner {
             "robot_sha256": hash_parts(&[robot.toml.as_bytes()]),
         });
         let key = stage_key("plan", plan::PLAN_FORMAT_VERSION, &key_cfg, std::slice::from_ref(&fit.manifest.key));
-        if let Some(s) = self.load_cached("plan", plan::PLAN_FORMAT_VERSION, &key, |d| {
+        if let Some(s) = self.load_cached("plan", plan::PLAN_FORMAT_VERSION, &key, |d, _| {
             Ok(serde_json::from_slice::<Plan>(&fs::read(d.join("plan.json"))?)?)
         }) {
             return Ok((ing, seg, fit, s));
@@ -745,13 +1055,14 @@ impl Runner {
         procedure: &Procedure,
         options: &FitOptions,
     ) -> Result<AbdominalPlanStages> {
+        let _lock = OutLock::acquire(&self.out)?;
         let (ing, seg, fit) = self.fit(dir, ingest_cfg, procedure, options)?;
         let cfg = plan::abdominal::AbdominalConfig::from_procedure(procedure)?;
         let base = procedure.base_dir.clone().unwrap_or_else(|| PathBuf::from("."));
         let robot = cfg.load_robot(&base)?;
         let key_cfg = serde_json::json!({ "config": cfg, "procedure": procedure.name, "robot": format!("{robot:?}") });
         let key = stage_key("plan", plan::PLAN_FORMAT_VERSION, &key_cfg, std::slice::from_ref(&fit.manifest.key));
-        if let Some(s) = self.load_cached("plan", plan::PLAN_FORMAT_VERSION, &key, |d| {
+        if let Some(s) = self.load_cached("plan", plan::PLAN_FORMAT_VERSION, &key, |d, _| {
             Ok(serde_json::from_slice::<plan::abdominal::AbdominalPlan>(&fs::read(d.join("plan.json"))?)?)
         }) {
             return Ok((ing, seg, fit, s));
@@ -821,6 +1132,20 @@ pub fn report_date(
     }))
 }
 
+/// A stage failed, and the run carried on to write the report, which says why: the run still fails, with the
+/// failure's own exit code (see [`crate::error`]).
+#[derive(Debug, thiserror::Error)]
+#[error("the {stage} stage failed: {reason} (the report in {report} says so)")]
+pub struct StageFailed {
+    pub stage: String,
+    /// The failure's error chain, `{:#}`.
+    pub reason: String,
+    /// The report folder written despite the failure.
+    pub report: PathBuf,
+    /// The exit code of the failure itself.
+    pub exit_code: i32,
+}
+
 /// The report stage's summary as the runner returns it.
 #[derive(Debug, Clone)]
 pub struct ReportArtifact {
@@ -829,8 +1154,9 @@ pub struct ReportArtifact {
 }
 
 impl Runner {
-    /// Run (or reuse) the report, computing every stage before it if needed. A plan that is missing or failed does
-    /// not stop the report: it says so on page 1.
+    /// Run (or reuse) the report, computing every stage before it if needed. A plan stage that fails does not stop
+    /// the report, which says why on page 1; the run then fails all the same, with [`StageFailed`] (after the report
+    /// is written). A plan that finds no feasible set-up is not a failure.
     pub fn report(
         &self,
         dir: &Path,
@@ -839,8 +1165,24 @@ impl Runner {
         fit_options: &FitOptions,
         config: &ReportConfig,
     ) -> Result<Stage<ReportArtifact>> {
+        let _lock = OutLock::acquire(&self.out)?;
+        // `--anonymise` reaches back to ingest, so that no manifest holds an identifier either.
+        let ingest_cfg = &IngestConfig { anonymise: ingest_cfg.anonymise || config.anonymise, ..ingest_cfg.clone() };
         let (ing, seg, fit) = self.fit(dir, ingest_cfg, procedure, fit_options)?;
-        let (plan_status, plan_record) = self.plan_for_report(dir, ingest_cfg, procedure, fit_options);
+        let (plan_status, plan_record, plan_failure) = self.plan_for_report(dir, ingest_cfg, procedure, fit_options);
+        let report_dir = self.out.join("report");
+        let failed = |stage: Stage<ReportArtifact>| -> Result<Stage<ReportArtifact>> {
+            match &plan_failure {
+                None => Ok(stage),
+                Some((reason, exit_code)) => Err(StageFailed {
+                    stage: "plan".into(),
+                    reason: reason.clone(),
+                    report: report_dir.clone(),
+                    exit_code: *exit_code,
+                }
+                .into()),
+            }
+        };
         let mut warnings = Vec::new();
         let date = report_date(config, &ing.value.meta.study_date, &mut warnings)?;
         let upstream: Vec<String> =
@@ -852,13 +1194,13 @@ impl Runner {
             "plan_absent": match &plan_status { report::PlanStatus::Absent(w) => Some(w.clone()), _ => None },
         });
         let key = stage_key("report", report::REPORT_FORMAT_VERSION, &cfg, &upstream);
-        if let Some(s) = self.load_cached("report", report::REPORT_FORMAT_VERSION, &key, |d| {
+        if let Some(s) = self.load_cached("report", report::REPORT_FORMAT_VERSION, &key, |d, _| {
             Ok(ReportArtifact {
                 summary: serde_json::from_slice(&fs::read(d.join("summary.json"))?)?,
                 dir: d.to_path_buf(),
             })
         }) {
-            return Ok(s);
+            return failed(s);
         }
         let t0 = Instant::now();
         let mut stage_warnings = vec![
@@ -917,45 +1259,48 @@ impl Runner {
             rep.figures.len(),
             self.out.join("report").display()
         ));
-        Ok(Stage {
+        failed(Stage {
             value: ReportArtifact { summary: rep.summary, dir: self.out.join("report") },
             manifest,
             reused: false,
         })
     }
 
-    /// The plan as the report sees it: present (with its key and warnings) or absent with the reason in words. A
-    /// failed plan stage is not an error here: the report says why there is no plan.
+    /// The plan as the report sees it: present (with its key and warnings) or absent with the reason in words, and
+    /// the failure (its error chain and exit code) when the plan stage failed. A failed plan stage is not an error
+    /// here: the report says why there is no plan, and [`Runner::report`] fails the run after writing it.
     fn plan_for_report(
         &self,
         dir: &Path,
         ingest_cfg: &IngestConfig,
         procedure: &Procedure,
         fit_options: &FitOptions,
-    ) -> (report::PlanStatus, Option<(String, Vec<String>)>) {
+    ) -> (report::PlanStatus, Option<(String, Vec<String>)>, Option<(String, i32)>) {
         use report::PlanStatus;
+        let failure = |e: anyhow::Error, what: &str| {
+            self.say(&format!("{what} failed ({e:#}); the report says so"));
+            (
+                PlanStatus::Absent(format!("the {what} stage failed: {e:#}")),
+                None,
+                Some((format!("{e:#}"), crate::error::exit_code(&e))),
+            )
+        };
         match procedure.kind {
             ProcedureKind::Cabg => match self.plan(dir, ingest_cfg, procedure, fit_options) {
                 Ok((_, _, _, stage)) => {
                     let robot =
                         procedure.plan.as_ref().and_then(|cfg| plan_robot(procedure, cfg).ok()).map(|r| r.model);
                     let view = report::adapt::from_cabg(&stage.value, &stage.manifest.key, robot.as_ref());
-                    (PlanStatus::Present(Box::new(view)), Some((stage.manifest.key, stage.manifest.warnings)))
+                    (PlanStatus::Present(Box::new(view)), Some((stage.manifest.key, stage.manifest.warnings)), None)
                 }
-                Err(e) => {
-                    self.say(&format!("plan failed ({e:#}); the report says so"));
-                    (PlanStatus::Absent(format!("the plan stage failed: {e:#}")), None)
-                }
+                Err(e) => failure(e, "plan"),
             },
             ProcedureKind::Abdominal => match self.plan_abdominal(dir, ingest_cfg, procedure, fit_options) {
                 Ok((_, _, _, stage)) => {
                     let view = report::adapt::from_abdominal(&stage.value, &stage.manifest.key);
-                    (PlanStatus::Present(Box::new(view)), Some((stage.manifest.key, stage.manifest.warnings)))
+                    (PlanStatus::Present(Box::new(view)), Some((stage.manifest.key, stage.manifest.warnings)), None)
                 }
-                Err(e) => {
-                    self.say(&format!("abdominal plan failed ({e:#}); the report says so"));
-                    (PlanStatus::Absent(format!("the abdominal plan failed: {e:#}")), None)
-                }
+                Err(e) => failure(e, "abdominal plan"),
             },
         }
     }
@@ -1016,6 +1361,7 @@ pub fn run_batch(
     fit_options: &FitOptions,
     config: &ReportConfig,
 ) -> Result<Vec<BatchRow>> {
+    let _lock = OutLock::acquire(&runner.out)?;
     let mut rows = Vec::new();
     for dir in studies {
         let name =
@@ -1057,6 +1403,8 @@ pub fn run_batch(
             }
             Ok(Err(e)) => {
                 runner.say(&format!("study {name} failed: {e:#}"));
+                // A stage that failed after which the report was still written: the row links it.
+                let reported = e.downcast_ref::<StageFailed>().is_some();
                 BatchRow {
                     study: name.clone(),
                     ok: false,
@@ -1064,7 +1412,7 @@ pub fn run_batch(
                     pages: None,
                     plan: String::new(),
                     warnings: 0,
-                    report: None,
+                    report: reported.then(|| format!("{name}/report/report.pdf")),
                     error: Some(format!("{e:#}")),
                 }
             }

@@ -290,10 +290,8 @@ fn a_killed_ingest_is_never_trusted() {
         let v = read_volume_bin(&out.join("ingest/volume.bin")).expect("a complete artifact after the next run");
         assert_eq!(v.geometry.dims, [256, 256, 120]);
         // Only the lock file (which stays) may be left, no temporary folder.
-        let leftovers: Vec<String> = entries(&out)
-            .into_iter()
-            .filter(|n| n.starts_with('.') && n != portplan::pipeline::LOCK_FILE)
-            .collect();
+        let leftovers: Vec<String> =
+            entries(&out).into_iter().filter(|n| n.starts_with('.') && n != portplan::pipeline::LOCK_FILE).collect();
         assert!(leftovers.is_empty(), "{leftovers:?}");
     }
     // A partial artifact (truncated as by a crash mid-write) is recomputed, not trusted.

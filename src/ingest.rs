@@ -83,7 +83,7 @@ pub enum IngestError {
     )]
     Gap {
         /// Files that may be the missing slices (damaged, or in a stray one- or two-slice series), in words.
-        strays: String,
+        strays: Box<str>,
         before: PathBuf,
         after: PathBuf,
         index: usize,
@@ -99,7 +99,7 @@ pub enum IngestError {
     )]
     UnevenSpacing {
         /// Other anomalies and stray files, in words (empty when none).
-        more: String,
+        more: Box<str>,
         before: PathBuf,
         after: PathBuf,
         index: usize,
@@ -687,7 +687,7 @@ fn sort_and_check(group: &SeriesGroup, strays: &str) -> Result<Sorted, IngestErr
             let missing = (g / expected).round() as usize;
             if missing >= 2 && (g / expected - missing as f64).abs() < 0.1 {
                 return Err(IngestError::Gap {
-                    strays: more,
+                    strays: more.into(),
                     before: slices[k].path.clone(),
                     after: slices[k + 1].path.clone(),
                     index: k,
@@ -699,7 +699,7 @@ fn sort_and_check(group: &SeriesGroup, strays: &str) -> Result<Sorted, IngestErr
                 });
             }
             return Err(IngestError::UnevenSpacing {
-                more,
+                more: more.into(),
                 before: slices[k].path.clone(),
                 after: slices[k + 1].path.clone(),
                 index: k,

@@ -6,9 +6,14 @@
 //! never those before; a format bump makes stale caches rebuild instead of being misread.
 //!
 //! Atomicity: a stage is written into `OUT/.<stage>.tmp-<pid>/`, its manifest last, and the folder is renamed into
-//! place only when complete. A killed run therefore leaves at most a temporary folder (removed by the next run), and
-//! a stage folder is trusted only if its manifest parses, its format version and key match, and every file it lists
-//! is there with the recorded size.
+//! place only when complete. A killed run therefore leaves at most a temporary folder (removed by the next run that
+//! locks OUT, once its writer's process is gone), and a stage folder is trusted only if its manifest parses, its
+//! format version and key match, and every file it lists is there with the recorded size and XXH3-128 content hash
+//! ([`check_cache`]); otherwise, or when its artifact does not read, the stage is recomputed with a message.
+//!
+//! Locking: every stage command holds [`OutLock`] on OUT; a second run on the same OUT fails at once, naming the
+//! holder's PID. Failures: a failed plan stage still lets the report be written, then fails the run
+//! ([`StageFailed`]).
 //!
 //! Stages themselves (`ingest`, `segment`, ...) are pure functions of typed artifacts; this module loads their inputs,
 //! calls them, and serialises their outputs.
@@ -417,6 +422,19 @@ pub enum CacheMiss {
 /// The cached manifest of a stage, if it is complete, matches `key` and `format_version`, and every file it lists
 /// is there with the recorded size and content hash (XXH3-128, read in parallel).
 pub fn check_cache(out: &Path, stage: &str, format_version: u32, key: &str) -> Result<Manifest, CacheMiss> {
+    check_cache_deferring(out, stage, format_version, key, &[])
+}
+
+/// [`check_cache`], with the content hash of the files named in `deferred` left to their loader, which reads them
+/// whole anyway and checks the hash as it reads (`volume.bin`: [`read_volume_bin_hashed`]); their sizes are still
+/// checked here.
+pub fn check_cache_deferring(
+    out: &Path,
+    stage: &str,
+    format_version: u32,
+    key: &str,
+    deferred: &[&str],
+) -> Result<Manifest, CacheMiss> {
     use rayon::prelude::*;
     let dir = out.join(stage);
     let Ok(bytes) = fs::read(dir.join("manifest.json")) else { return Err(CacheMiss::Stale) };
@@ -439,6 +457,9 @@ pub fn check_cache(out: &Path, stage: &str, format_version: u32, key: &str) -> R
             };
             if len != f.bytes {
                 return Some(format!("{stage}/{} has {len} bytes, the manifest says {}", f.name, f.bytes));
+            }
+            if deferred.contains(&f.name.as_str()) {
+                return None;
             }
             match file_hash(&p) {
                 Ok(h) if h == f.xxh3 => None,
@@ -513,9 +534,29 @@ const VOLUME_HEADER_MAX: u64 = 1 << 20;
 /// Read a volume written by [`write_volume_bin`]. Every length is checked against the file's size before anything
 /// is allocated: a damaged or foreign file is an error naming it, never a panic or a huge allocation.
 pub fn read_volume_bin(path: &Path) -> Result<Volume> {
+    Ok(read_volume_bin_hashed(path)?.0)
+}
+
+/// A reader that hashes what it reads (XXH3-128).
+struct HashingReader<R: Read> {
+    inner: R,
+    hasher: xxhash_rust::xxh3::Xxh3,
+}
+
+impl<R: Read> Read for HashingReader<R> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let n = self.inner.read(buf)?;
+        self.hasher.update(&buf[..n]);
+        Ok(n)
+    }
+}
+
+/// [`read_volume_bin`], also returning the file's content hash ([`content_hash`]'s form), computed while reading
+/// (the whole file is read: its size is checked against the header's grid).
+pub fn read_volume_bin_hashed(path: &Path) -> Result<(Volume, String)> {
     let f = fs::File::open(path).with_context(|| format!("{}: cannot open", path.display()))?;
     let file_len = f.metadata().with_context(|| format!("{}: cannot stat", path.display()))?.len();
-    let mut r = BufReader::with_capacity(1 << 20, f);
+    let mut r = BufReader::with_capacity(1 << 20, HashingReader { inner: f, hasher: xxhash_rust::xxh3::Xxh3::new() });
     let mut magic = [0u8; 8];
     r.read_exact(&mut magic).with_context(|| format!("{}: truncated", path.display()))?;
     if &magic != VOLUME_MAGIC {
@@ -558,7 +599,10 @@ pub fn read_volume_bin(path: &Path) -> Result<Volume> {
         }
     }
     let hu = ndarray::Array3::from_shape_vec(g.shape(), data)?;
-    Ok(Volume { geometry: g, hu })
+    let mut rest = Vec::new();
+    r.read_to_end(&mut rest)?;
+    let hash = format!("{:032x}", r.get_ref().hasher.digest128());
+    Ok((Volume { geometry: g, hu }, hash))
 }
 
 /// The ingest artifact as later stages see it.
@@ -607,12 +651,16 @@ impl Runner {
         let fingerprint = folder_fingerprint(dir)?;
         let cfg = serde_json::to_value(config)?;
         let key = stage_key("ingest", INGEST_FORMAT_VERSION, &cfg, std::slice::from_ref(&fingerprint));
-        if let Some(s) = self.load_cached("ingest", INGEST_FORMAT_VERSION, &key, |d, m| {
-            let volume = read_volume_bin(&d.join("volume.bin"))?;
+        let load = |d: &Path, m: &Manifest| {
+            let (volume, hash) = read_volume_bin_hashed(&d.join("volume.bin"))?;
+            if !m.files.iter().any(|f| f.name == "volume.bin" && f.xxh3 == hash) {
+                bail!("ingest/volume.bin differs from its recorded content hash (edited or damaged)");
+            }
             let meta: StudyMeta = serde_json::from_value(m.metadata["study"].clone())
                 .context("ingest/manifest.json: the study metadata do not parse")?;
             Ok(IngestArtifact { volume, meta })
-        }) {
+        };
+        if let Some(s) = self.load_cached_deferring("ingest", INGEST_FORMAT_VERSION, &key, &["volume.bin"], load) {
             return Ok(s);
         }
         let t0 = Instant::now();
@@ -779,11 +827,24 @@ impl Runner {
         key: &str,
         load: impl FnOnce(&Path, &Manifest) -> Result<T>,
     ) -> Option<Stage<T>> {
+        self.load_cached_deferring(stage, version, key, &[], load)
+    }
+
+    /// [`Runner::load_cached`], leaving the content hashes of `deferred` files to `load`
+    /// ([`check_cache_deferring`]).
+    fn load_cached_deferring<T>(
+        &self,
+        stage: &str,
+        version: u32,
+        key: &str,
+        deferred: &[&str],
+        load: impl FnOnce(&Path, &Manifest) -> Result<T>,
+    ) -> Option<Stage<T>> {
         if self.force {
             return None;
         }
         let t = Instant::now();
-        let m = match check_cache(&self.out, stage, version, key) {
+        let m = match check_cache_deferring(&self.out, stage, version, key, deferred) {
             Ok(m) => m,
             Err(CacheMiss::Stale) => return None,
             Err(CacheMiss::Damaged(why)) => {
@@ -803,7 +864,7 @@ impl Runner {
                 Some(Stage { value, manifest: m, reused: true })
             }
             Err(e) => {
-                self.say(&format!("{stage}: cached artifact unreadable ({e:#}); recomputing"));
+                self.say(&format!("{stage}: cached artifact damaged or unreadable ({e:#}); recomputing"));
                 None
             }
         }

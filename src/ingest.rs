@@ -665,7 +665,10 @@ fn sort_and_check(group: &SeriesGroup, strays: &str) -> Result<Sorted, IngestErr
     let d: Vec<f64> = slices.iter().map(pos).collect();
     let gaps: Vec<f64> = d.windows(2).map(|w| w[1] - w[0]).collect();
     let expected = median(&gaps).expect("at least 2 gaps");
-    let off = |g: f64| !((g - expected).abs() / expected <= SPACING_TOLERANCE);
+    let off = |g: f64| {
+        let dev = (g - expected).abs() / expected;
+        dev.is_nan() || dev > SPACING_TOLERANCE
+    };
     let anomalies: Vec<usize> = (0..gaps.len()).filter(|&k| off(gaps[k])).collect();
     // The first anomaly is the error; any others are named in it too (a slice moved away leaves a hole and a
     // gap, and only the second names it).

@@ -1336,7 +1336,7 @@ impl Runner {
         ingest_cfg: &IngestConfig,
         procedure: &Procedure,
         fit_options: &FitOptions,
-    ) -> (report::PlanStatus, Option<(String, Vec<String>)>, Option<(String, i32)>) {
+    ) -> PlanForReport {
         use report::PlanStatus;
         let failure = |e: anyhow::Error, what: &str| {
             self.say(&format!("{what} failed ({e:#}); the report says so"));
@@ -1366,6 +1366,10 @@ impl Runner {
         }
     }
 }
+
+/// What [`Runner::report`] learns of the plan: its status for the report, its key and warnings when present, and
+/// the failure (error chain, exit code) when the plan stage failed.
+type PlanForReport = (report::PlanStatus, Option<(String, Vec<String>)>, Option<(String, i32)>);
 
 /// True when `path` is a DICOM Part-10 file ("DICM" after the 128-byte preamble).
 fn is_dicom_file(path: &Path) -> bool {

@@ -107,6 +107,25 @@ pub enum Command {
         #[command(flatten)]
         report: ReportArgs,
     },
+    /// Pull a study's CT series from a DICOMweb server (QIDO-RS, WADO-RS) into OUT, one sub-folder per series.
+    /// Credentials from PORTPLAN_DICOMWEB_TOKEN (bearer) or PORTPLAN_DICOMWEB_USER / _PASSWORD (basic).
+    Pull {
+        /// The server's DICOMweb root, e.g. http://pacs:8042/dicom-web.
+        url: String,
+        /// StudyInstanceUID.
+        #[arg(long)]
+        study: String,
+        /// Destination folder (written only once the whole study is there).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Store OUT/dicom/ (report.dcm, seg.dcm, sc/*.dcm) on a DICOMweb server (STOW-RS).
+    Push {
+        /// The server's DICOMweb root, e.g. http://pacs:8042/dicom-web.
+        url: String,
+        /// The output folder of `portplan run` (or any folder of .dcm files).
+        out: PathBuf,
+    },
     /// Every stage, DICOM to report. When DIR holds no DICOM itself but its sub-folders do, each sub-folder is a
     /// study: OUT/<study>/ per study and OUT/summary.csv + summary.md, carrying on past a study that fails.
     Run {
@@ -283,8 +302,44 @@ pub fn run(cli: Cli) -> Result<()> {
                 .with_context(|| format!("report of {} failed", stage.dir.display()))?;
             Ok(())
         }
+        Command::Pull { url, study, out } => {
+            let mut client = crate::dicomweb::Client::new(url);
+            client.verbose = !cli.quiet;
+            let rec = crate::dicomweb::pull(&client, study, out)
+                .with_context(|| format!("pull of study {study} failed; nothing was written to {}", out.display()))?;
+            if !cli.quiet {
+                let n: usize = rec.series.iter().map(|s| s.2).sum();
+                eprintln!("pull: {} series, {n} instance(s) in {}", rec.series.len(), out.display());
+            }
+            Ok(())
+        }
+        Command::Push { url, out } => {
+            let mut client = crate::dicomweb::Client::new(url);
+            client.verbose = !cli.quiet;
+            let files = crate::dicomweb::files_to_push(out)?;
+            let n = client.store(&files).with_context(|| format!("push of {} failed", out.display()))?;
+            if !cli.quiet {
+                eprintln!("push: {n} object(s) stored on {}", crate::dicomweb::redact(url));
+            }
+            Ok(())
+        }
         Command::Run { stage, procedure: p, targets, report } => {
             let proc_ = procedure(p)?;
+            // A DICOMweb study URL: pull it into OUT/source first (atomically), then run on that folder.
+            let pulled;
+            let stage = match stage.dir.to_str().filter(|s| crate::dicomweb::is_url(s)) {
+                Some(url) => {
+                    let (base, study) = crate::dicomweb::parse_study_url(url)?;
+                    let dest = stage.out.join("source");
+                    let mut client = crate::dicomweb::Client::new(&base);
+                    client.verbose = !cli.quiet;
+                    crate::dicomweb::pull(&client, &study, &dest)
+                        .with_context(|| format!("pull of study {study} failed"))?;
+                    pulled = StageArgs { dir: dest, out: stage.out.clone(), force: stage.force, series: stage.series.clone() };
+                    &pulled
+                }
+                None => stage,
+            };
             let fit_options = FitOptions { targets: targets.clone() };
             let r = runner(stage, cli.quiet);
             if let Some(studies) = pipeline::batch_studies(&stage.dir) {
@@ -302,7 +357,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 }
                 return Ok(());
             }
-            r.report(&stage.dir, &ingest_config(stage), &proc_, &fit_options, &report.config())
+            r.dicom(&stage.dir, &ingest_config(stage), &proc_, &fit_options, &report.config())
                 .with_context(|| format!("run of {} failed", stage.dir.display()))?;
             Ok(())
         }

@@ -4,6 +4,8 @@
 //! output artifact; [`pipeline`] owns all disk I/O and caching. See `ARCHITECTURE.md` for the map.
 
 pub mod cli;
+pub mod dicom_out;
+pub mod dicomweb;
 pub mod edt;
 pub mod error;
 pub mod fit;

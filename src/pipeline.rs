@@ -184,6 +184,9 @@ impl StageWriter {
         f: impl FnOnce(&mut BufWriter<fs::File>) -> std::io::Result<()>,
     ) -> Result<()> {
         let path = self.tmp.join(name);
+        if let Some(parent) = path.parent() {
+            fs::create_dir_all(parent).with_context(|| format!("{}: cannot create", parent.display()))?;
+        }
         let file = fs::File::create(&path).with_context(|| format!("{}: cannot create", path.display()))?;
         let mut w = BufWriter::with_capacity(1 << 20, file);
         f(&mut w).with_context(|| format!("{}: write failed", path.display()))?;
@@ -365,7 +368,7 @@ impl Runner {
         }
     }
 
-    fn say(&self, msg: &str) {
+    pub(crate) fn say(&self, msg: &str) {
         if self.verbosity == Verbosity::Normal {
             eprintln!("{msg}");
         }
@@ -926,7 +929,7 @@ impl Runner {
 
     /// The plan as the report sees it: present (with its key and warnings) or absent with the reason in words. A
     /// failed plan stage is not an error here: the report says why there is no plan.
-    fn plan_for_report(
+    pub(crate) fn plan_for_report(
         &self,
         dir: &Path,
         ingest_cfg: &IngestConfig,

@@ -335,7 +335,12 @@ pub fn run(cli: Cli) -> Result<()> {
                     client.verbose = !cli.quiet;
                     crate::dicomweb::pull(&client, &study, &dest)
                         .with_context(|| format!("pull of study {study} failed"))?;
-                    pulled = StageArgs { dir: dest, out: stage.out.clone(), force: stage.force, series: stage.series.clone() };
+                    pulled = StageArgs {
+                        dir: dest,
+                        out: stage.out.clone(),
+                        force: stage.force,
+                        series: stage.series.clone(),
+                    };
                     &pulled
                 }
                 None => stage,

@@ -34,7 +34,9 @@ pub const PULL_MARKER: &str = "portplan-pull.json";
 /// Errors of the DICOMweb client. Messages name the URL (without credentials) and what to do.
 #[derive(Debug, thiserror::Error)]
 pub enum DicomWebError {
-    #[error("{url}: the server refused the credentials (HTTP {status}); set {ENV_TOKEN}, or {ENV_USER} and {ENV_PASSWORD}")]
+    #[error(
+        "{url}: the server refused the credentials (HTTP {status}); set {ENV_TOKEN}, or {ENV_USER} and {ENV_PASSWORD}"
+    )]
     Unauthorised { url: String, status: u16 },
     #[error("{url}: study {study} not found on the server")]
     StudyNotFound { url: String, study: String },
@@ -84,7 +86,10 @@ impl Auth {
         }
         if let Ok(u) = std::env::var(ENV_USER) {
             let p = std::env::var(ENV_PASSWORD).unwrap_or_default();
-            return Auth::Basic(format!("Basic {}", base64::engine::general_purpose::STANDARD.encode(format!("{u}:{p}"))));
+            return Auth::Basic(format!(
+                "Basic {}",
+                base64::engine::general_purpose::STANDARD.encode(format!("{u}:{p}"))
+            ));
         }
         Auth::None
     }
@@ -195,11 +200,7 @@ impl Client {
                 Outcome::Retry(why) => {
                     last = why;
                     if attempt < ATTEMPTS {
-                        self.say(&format!(
-                            "{}: {last}; retrying ({} of {ATTEMPTS})",
-                            redact(url),
-                            attempt + 1
-                        ));
+                        self.say(&format!("{}: {last}; retrying ({} of {ATTEMPTS})", redact(url), attempt + 1));
                         std::thread::sleep(self.retry_pause * attempt);
                     }
                 }
@@ -336,10 +337,9 @@ impl Client {
                 Err(PartError::Read(e)) => {
                     Ok(Outcome::Retry(format!("the transfer broke off after {n} instance(s) ({e})")))
                 }
-                Err(PartError::Format(m)) => Err(DicomWebError::Incomplete {
-                    url: redact(&url),
-                    message: format!("after {n} instance(s): {m}"),
-                }),
+                Err(PartError::Format(m)) => {
+                    Err(DicomWebError::Incomplete { url: redact(&url), message: format!("after {n} instance(s): {m}") })
+                }
             }
         })
     }
@@ -357,11 +357,10 @@ impl Client {
             write!(body, "\r\n--{boundary}--\r\n").expect("in memory");
             drop(data);
             let answer = self.with_retries(&url, || {
-                let mut req = self
-                    .agent
-                    .post(&url)
-                    .header("Accept", "application/dicom+json")
-                    .header("Content-Type", format!("multipart/related; type=\"application/dicom\"; boundary={boundary}"));
+                let mut req = self.agent.post(&url).header("Accept", "application/dicom+json").header(
+                    "Content-Type",
+                    format!("multipart/related; type=\"application/dicom\"; boundary={boundary}"),
+                );
                 if let Some(h) = self.auth.header() {
                     req = req.header("Authorization", h);
                 }
@@ -619,10 +618,8 @@ fn trim_crlf(l: &[u8]) -> &[u8] {
 
 /// The SOPInstanceUID of a Part-10 file, if it reads as one.
 fn sop_instance_uid(path: &Path) -> Option<String> {
-    let obj = dicom_object::OpenFileOptions::new()
-        .read_until(dicom_dictionary_std::tags::PIXEL_DATA)
-        .open_file(path)
-        .ok()?;
+    let obj =
+        dicom_object::OpenFileOptions::new().read_until(dicom_dictionary_std::tags::PIXEL_DATA).open_file(path).ok()?;
     let uid = obj.meta().media_storage_sop_instance_uid().trim_end_matches(['\0', ' ']).to_string();
     (!uid.is_empty() && uid.chars().all(|c| c.is_ascii_digit() || c == '.')).then_some(uid)
 }

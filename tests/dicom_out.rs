@@ -17,7 +17,12 @@ use dicom_dictionary_std::tags;
 use dicom_object::open_file;
 
 fn missing(tool: &str, what: &str) -> bool {
-    if Command::new("sh").arg("-c").arg(format!("command -v {tool}")).output().map(|o| o.status.success()).unwrap_or(false)
+    if Command::new("sh")
+        .arg("-c")
+        .arg(format!("command -v {tool}"))
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false)
     {
         return false;
     }
@@ -52,7 +57,11 @@ fn validate(files: &[PathBuf]) {
         let text = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
         let errors: Vec<&str> = text.lines().filter(|l| l.starts_with("Error")).collect();
         assert!(errors.is_empty(), "dciodvfy {}: {} error(s):\n{text}", f.display(), errors.len());
-        eprintln!("dciodvfy {}: no errors ({} warning(s))", f.display(), text.lines().filter(|l| l.starts_with("Warning")).count());
+        eprintln!(
+            "dciodvfy {}: no errors ({} warning(s))",
+            f.display(),
+            text.lines().filter(|l| l.starts_with("Warning")).count()
+        );
     }
 }
 
@@ -79,9 +88,7 @@ fn check_structure(src: &Path, out: &Path, files: &[PathBuf]) {
     let ct_sops: std::collections::BTreeSet<String> = std::fs::read_dir(src)
         .unwrap()
         .flatten()
-        .filter_map(|e| {
-            dicom_object::OpenFileOptions::new().read_until(tags::PIXEL_DATA).open_file(e.path()).ok()
-        })
+        .filter_map(|e| dicom_object::OpenFileOptions::new().read_until(tags::PIXEL_DATA).open_file(e.path()).ok())
         .map(|o| s(&o, tags::SOP_INSTANCE_UID))
         .collect();
     let mut series = std::collections::BTreeSet::new();
@@ -172,11 +179,7 @@ fn dicom_outputs_of_the_phantom_validate_are_deterministic_and_anonymise() {
     for f in &files {
         let bytes = std::fs::read(f).unwrap();
         for id in &ids {
-            assert!(
-                !bytes.windows(id.len()).any(|w| w == id.as_bytes()),
-                "{} still holds {id:?}",
-                f.display()
-            );
+            assert!(!bytes.windows(id.len()).any(|w| w == id.as_bytes()), "{} still holds {id:?}", f.display());
         }
         assert_eq!(s(&open_file(f).unwrap(), tags::PATIENT_IDENTITY_REMOVED), "YES");
         assert_eq!(s(&open_file(f).unwrap(), tags::STUDY_INSTANCE_UID), s(&ct, tags::STUDY_INSTANCE_UID));
@@ -197,7 +200,7 @@ fn highdicom_python() -> Option<PathBuf> {
         return Some(py);
     }
     let made = Command::new("python3").args(["-m", "venv"]).arg(&venv).output().map(|o| o.status.success());
-    if made != Ok(true) {
+    if !matches!(made, Ok(true)) {
         eprintln!("SKIPPED: python3 -m venv failed: the highdicom read-back is not run");
         return None;
     }

@@ -27,7 +27,9 @@ fn orthanc_binary() -> Option<(PathBuf, PathBuf)> {
         (Some(b), Some(p)) => Some((b, p)),
         _ => {
             if std::env::var_os("CI").is_some() {
-                panic!("Orthanc and its DICOMweb plugin are needed under CI (apt-get install orthanc orthanc-dicomweb)");
+                panic!(
+                    "Orthanc and its DICOMweb plugin are needed under CI (apt-get install orthanc orthanc-dicomweb)"
+                );
             }
             eprintln!("SKIPPED: Orthanc or its DICOMweb plugin not found (apt-get install orthanc orthanc-dicomweb)");
             None
@@ -211,7 +213,11 @@ fn round_trip_through_orthanc_and_failures_leave_nothing_half_written() {
 
     // Unknown study.
     let unknown = tmp.path().join("unknown");
-    let o = portplan_env(&["pull", &web, "--study", "1.2.3.4.5.6.7.8.9", "--out", unknown.to_str().unwrap()], USER, PASSWORD);
+    let o = portplan_env(
+        &["pull", &web, "--study", "1.2.3.4.5.6.7.8.9", "--out", unknown.to_str().unwrap()],
+        USER,
+        PASSWORD,
+    );
     assert!(!o.status.success());
     assert!(text(&o).contains("not found on the server"), "{}", text(&o));
     nothing_written(&unknown);

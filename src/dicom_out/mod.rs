@@ -186,10 +186,8 @@ pub fn read_source(dir: &Path, config: &IngestConfig, geometry: &Geometry) -> an
     if let Some(what) = missing {
         return Err(DicomOutError::NoUids { path: first.path.clone(), what: what.into() }.into());
     }
-    let identifiers: Vec<String> = [text(&obj, tags::PATIENT_NAME), text(&obj, tags::PATIENT_ID)]
-        .into_iter()
-        .filter(|s| s.len() >= 3)
-        .collect();
+    let identifiers: Vec<String> =
+        [text(&obj, tags::PATIENT_NAME), text(&obj, tags::PATIENT_ID)].into_iter().filter(|s| s.len() >= 3).collect();
     Ok(SourceCt {
         series_uid: group.uid.clone(),
         patient_study,
@@ -791,13 +789,20 @@ pub fn segmentation(
                     vec![code(&seg.category.0, &seg.category.1, &seg.category.2)],
                 ),
                 el_seq(tags::SEGMENTED_PROPERTY_TYPE_CODE_SEQUENCE, vec![kind]),
-                DataElement::new(tags::RECOMMENDED_DISPLAY_CIE_LAB_VALUE, VR::US, PrimitiveValue::U16(C::from_vec(lab.to_vec()))),
+                DataElement::new(
+                    tags::RECOMMENDED_DISPLAY_CIE_LAB_VALUE,
+                    VR::US,
+                    PrimitiveValue::U16(C::from_vec(lab.to_vec())),
+                ),
             ])
         })
         .collect();
     obj.put(el_seq(tags::SEGMENT_SEQUENCE, seg_items));
     // Multi-frame Dimension module: segment, then position.
-    obj.put(el_seq(tags::DIMENSION_ORGANIZATION_SEQUENCE, vec![item(vec![el_str(tags::DIMENSION_ORGANIZATION_UID, VR::UI, &dim_org)])]));
+    obj.put(el_seq(
+        tags::DIMENSION_ORGANIZATION_SEQUENCE,
+        vec![item(vec![el_str(tags::DIMENSION_ORGANIZATION_UID, VR::UI, &dim_org)])],
+    ));
     let tag_value = |t: Tag| PrimitiveValue::Tags(C::from_vec(vec![t]));
     obj.put(el_seq(
         tags::DIMENSION_INDEX_SEQUENCE,
@@ -805,7 +810,11 @@ pub fn segmentation(
             item(vec![
                 el_str(tags::DIMENSION_ORGANIZATION_UID, VR::UI, &dim_org),
                 DataElement::new(tags::DIMENSION_INDEX_POINTER, VR::AT, tag_value(tags::REFERENCED_SEGMENT_NUMBER)),
-                DataElement::new(tags::FUNCTIONAL_GROUP_POINTER, VR::AT, tag_value(tags::SEGMENT_IDENTIFICATION_SEQUENCE)),
+                DataElement::new(
+                    tags::FUNCTIONAL_GROUP_POINTER,
+                    VR::AT,
+                    tag_value(tags::SEGMENT_IDENTIFICATION_SEQUENCE),
+                ),
                 el_str(tags::DIMENSION_DESCRIPTION_LABEL, VR::LO, "Segment Number"),
             ]),
             item(vec![
@@ -825,7 +834,10 @@ pub fn segmentation(
         tags::SHARED_FUNCTIONAL_GROUPS_SEQUENCE,
         vec![item(vec![
             el_seq(tags::PIXEL_MEASURES_SEQUENCE, vec![item(measures)]),
-            el_seq(tags::PLANE_ORIENTATION_SEQUENCE, vec![item(vec![el_ds(tags::IMAGE_ORIENTATION_PATIENT, &src.orientation)])]),
+            el_seq(
+                tags::PLANE_ORIENTATION_SEQUENCE,
+                vec![item(vec![el_ds(tags::IMAGE_ORIENTATION_PATIENT, &src.orientation)])],
+            ),
         ])],
     ));
     // Per-frame functional groups.
@@ -861,8 +873,14 @@ pub fn segmentation(
                         PrimitiveValue::U32(C::from_vec(vec![*s as u32, *k as u32 + 1])),
                     )])],
                 ),
-                el_seq(tags::PLANE_POSITION_SEQUENCE, vec![item(vec![el_ds(tags::IMAGE_POSITION_PATIENT, &sl.position)])]),
-                el_seq(tags::SEGMENT_IDENTIFICATION_SEQUENCE, vec![item(vec![el_us(tags::REFERENCED_SEGMENT_NUMBER, *s)])]),
+                el_seq(
+                    tags::PLANE_POSITION_SEQUENCE,
+                    vec![item(vec![el_ds(tags::IMAGE_POSITION_PATIENT, &sl.position)])],
+                ),
+                el_seq(
+                    tags::SEGMENT_IDENTIFICATION_SEQUENCE,
+                    vec![item(vec![el_us(tags::REFERENCED_SEGMENT_NUMBER, *s)])],
+                ),
             ])
         })
         .collect();

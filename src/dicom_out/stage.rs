@@ -77,7 +77,9 @@ impl Runner {
                 });
             }
             Err(e) => {
-                return Err(e.context(format!("{}: reading the source CT's headers for the DICOM outputs", dir.display())))
+                return Err(
+                    e.context(format!("{}: reading the source CT's headers for the DICOM outputs", dir.display()))
+                )
             }
         };
         let (plan_status, _) = self.plan_for_report(dir, ingest_cfg, procedure, fit_options);
@@ -121,19 +123,27 @@ impl Runner {
         // The overlays, in the report's order.
         let names: Vec<String> = rep.value.summary["figures"]
             .as_array()
-            .map(|a| a.iter().filter_map(|f| f["name"].as_str().map(|s| s.trim_end_matches(".png").to_string())).collect())
+            .map(|a| {
+                a.iter().filter_map(|f| f["name"].as_str().map(|s| s.trim_end_matches(".png").to_string())).collect()
+            })
             .unwrap_or_default();
         let overlays: Vec<(String, image::RgbImage)> = names
             .iter()
             .filter(|n| is_overlay_figure(n))
             .map(|n| {
                 let p = rep.value.dir.join(format!("{n}.png"));
-                let img = image::open(&p).with_context(|| format!("{}: cannot read the figure", p.display()))?.to_rgb8();
+                let img =
+                    image::open(&p).with_context(|| format!("{}: cannot read the figure", p.display()))?.to_rgb8();
                 Ok((n.clone(), img))
             })
             .collect::<Result<_>>()?;
         let series_digest = super::digest(
-            overlays.iter().map(|(n, i)| format!("{n}:{}", super::digest(i.as_raw()))).collect::<Vec<_>>().join(",").as_bytes(),
+            overlays
+                .iter()
+                .map(|(n, i)| format!("{n}:{}", super::digest(i.as_raw())))
+                .collect::<Vec<_>>()
+                .join(",")
+                .as_bytes(),
         );
         for (i, (name, img)) in overlays.iter().enumerate() {
             let obj = super::secondary_capture(&src, name, i as u32 + 1, img, &series_digest, &opts)?;
@@ -148,15 +158,13 @@ impl Runner {
             Manifest::new("dicom", DICOM_FORMAT_VERSION, key, upstream, cfg)
                 .with_timings(timings)
                 .with_warnings(warnings.clone())
-                .with_metadata(
-                serde_json::json!({
+                .with_metadata(serde_json::json!({
                     "study_uid": src.study_uid,
                     "source_series_uid": src.series_uid,
                     "segments": segments,
                     "seg_frames": n_frames,
                     "secondary_captures": overlays.len(),
-                }),
-            ),
+                })),
         )?;
         for w in &warnings {
             self.say(&format!("warning: {w}"));

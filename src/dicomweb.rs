@@ -644,7 +644,7 @@ pub struct PullRecord {
     pub series: Vec<(String, String, usize)>,
 }
 
-/// Pull the CT series of `study` from `base` into `out` (one sub-folder per series), atomically: into
+/// Pull the CT series of `study` from `base` into `out` (`<SOPInstanceUID>.dcm`, all series in one folder), atomically: into
 /// `.<name>.pull-tmp-<pid>` beside `out`, renamed into place when complete. An `out` that holds a previous complete
 /// pull (its marker) is replaced; any other existing, non-empty `out` is refused.
 pub fn pull(client: &Client, study: &str, out: &Path) -> Result<PullRecord, DicomWebError> {
@@ -692,6 +692,17 @@ pub fn pull(client: &Client, study: &str, out: &Path) -> Result<PullRecord, Dico
         }
         client.say(&format!("pull: series {uid} ({modality}): {n} instance(s)"));
         record.series.push((uid.clone(), modality.clone(), n));
+    }
+    // Flatten: every instance directly in the folder (one study, whatever its series), so that `run` takes it as
+    // one study rather than a batch of series.
+    for (uid, _, _) in &record.series {
+        let dir = tmp.join(uid);
+        for e in fs::read_dir(&dir).map_err(|e| local(&dir, e))? {
+            let p = e.map_err(|e| local(&dir, e))?.path();
+            let dest = tmp.join(p.file_name().expect("a file"));
+            fs::rename(&p, &dest).map_err(|e| local(&dest, e))?;
+        }
+        fs::remove_dir(&dir).map_err(|e| local(&dir, e))?;
     }
     let marker = tmp.join(PULL_MARKER);
     fs::write(&marker, serde_json::to_vec_pretty(&record).expect("serialisable")).map_err(|e| local(&marker, e))?;

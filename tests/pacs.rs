@@ -45,7 +45,6 @@ fn free_port() -> u16 {
 struct Orthanc {
     child: Option<Child>,
     port: u16,
-    dir: PathBuf,
 }
 
 impl Orthanc {
@@ -77,7 +76,7 @@ impl Orthanc {
             .stderr(Stdio::from(log))
             .spawn()
             .expect("start Orthanc");
-        let o = Orthanc { child: Some(child), port, dir: dir.to_path_buf() };
+        let o = Orthanc { child: Some(child), port };
         let t = Instant::now();
         while t.elapsed() < Duration::from_secs(30) {
             if o.rest_get("/system").is_ok() {
@@ -134,7 +133,6 @@ impl Orthanc {
 impl Drop for Orthanc {
     fn drop(&mut self) {
         self.stop();
-        let _ = &self.dir;
     }
 }
 
@@ -193,12 +191,11 @@ fn round_trip_through_orthanc_and_failures_leave_nothing_half_written() {
     let pulled = tmp.path().join("pulled");
     let o = portplan_env(&["pull", &web, "--study", &study, "--out", pulled.to_str().unwrap()], USER, PASSWORD);
     assert!(o.status.success(), "{}", text(&o));
-    let n: usize = std::fs::read_dir(&pulled)
+    let n = std::fs::read_dir(&pulled)
         .unwrap()
         .flatten()
-        .filter(|e| e.path().is_dir())
-        .map(|e| std::fs::read_dir(e.path()).unwrap().count())
-        .sum();
+        .filter(|e| e.path().extension().is_some_and(|x| x == "dcm"))
+        .count();
     assert_eq!(n, files.len(), "{}", text(&o));
     assert!(pulled.join("portplan-pull.json").exists());
     assert!(!text(&o).contains(PASSWORD));
@@ -248,7 +245,7 @@ fn round_trip_through_orthanc_and_failures_leave_nothing_half_written() {
 
     // The server stopped in the middle of a transfer: an error naming the break, no folder.
     let cut = tmp.path().join("cut");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_portplan"))
+    let child = Command::new(env!("CARGO_BIN_EXE_portplan"))
         .args(["pull", &web, "--study", &study, "--out", cut.to_str().unwrap()])
         .env_remove("CI")
         .env("PORTPLAN_DICOMWEB_USER", USER)

@@ -322,7 +322,7 @@ fn common(
         obj.put(el_str(
             tags::DEIDENTIFICATION_METHOD,
             VR::LO,
-            "portplan --anonymise: name, ID, birth date, age, sex, accession, study ID, referrer removed; UIDs kept",
+            "portplan --anonymise: patient identifiers removed, UIDs kept",
         ));
     }
     obj.put(el_str(tags::STUDY_INSTANCE_UID, VR::UI, &src.study_uid));

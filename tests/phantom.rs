@@ -570,7 +570,14 @@ fn phantom_invariants_hold_for_other_seeds() {
 /// Other grids (coarser pixels, thicker slices, a smaller matrix) generate without trouble.
 #[test]
 fn phantom_other_grids() {
-    let p = generate(&PhantomSpec { seed: 9, table: true, pixel_mm: 2.5, slice_mm: 5.0, matrix: 160 });
+    let p = generate(&PhantomSpec {
+        seed: 9,
+        table: true,
+        pixel_mm: 2.5,
+        slice_mm: 5.0,
+        matrix: 160,
+        ..PhantomSpec::default()
+    });
     assert_eq!(p.volume.geometry.dims, [160, 160, 80]);
     for side in Side::BOTH {
         for n in 1..=12 {
@@ -584,7 +591,14 @@ fn phantom_other_grids() {
 fn phantom_rewrite_replaces_the_series() {
     let dir = tempfile::tempdir().unwrap();
     write_series(default_phantom(), dir.path()).unwrap();
-    let small = generate(&PhantomSpec { seed: 3, table: false, pixel_mm: 3.0, slice_mm: 8.0, matrix: 128 });
+    let small = generate(&PhantomSpec {
+        seed: 3,
+        table: false,
+        pixel_mm: 3.0,
+        slice_mm: 8.0,
+        matrix: 128,
+        ..PhantomSpec::default()
+    });
     let w = write_series(&small, dir.path()).unwrap();
     let n = std::fs::read_dir(&w.dicom_dir).unwrap().count();
     assert_eq!(n, small.volume.geometry.dims[2]);
@@ -599,7 +613,14 @@ fn phantom_ribs_touch_only_their_own_vertebra() {
 /// Nonsense grid values are clamped rather than exhausting memory or panicking.
 #[test]
 fn phantom_degenerate_spec_is_clamped() {
-    let p = generate(&PhantomSpec { seed: 1, table: false, pixel_mm: f64::NAN, slice_mm: 1e6, matrix: 0 });
+    let p = generate(&PhantomSpec {
+        seed: 1,
+        table: false,
+        pixel_mm: f64::NAN,
+        slice_mm: 1e6,
+        matrix: 0,
+        ..PhantomSpec::default()
+    });
     assert_eq!(p.volume.geometry.dims[0], 16);
     assert_eq!(p.truth.spec.slice_mm, 20.0);
     assert_eq!(p.truth.spec.pixel_mm, PhantomSpec::default().pixel_mm);

@@ -860,9 +860,7 @@ mod tests {
     fn one_piece_between_two_levels_makes_no_level() {
         let mut p = both(&(0..12).map(|k| 24.0 * k as f64).collect::<Vec<_>>());
         // Right ribs 4 and 5 fused into one piece whose head sits half-way between their levels.
-        p.retain(|q| {
-            !(q.side == Side::Right && (q.s - 98.0).abs() < 1.0 || q.side == Side::Right && (q.s - 122.0).abs() < 1.0)
-        });
+        p.retain(|q| q.side != Side::Right || ((q.s - 98.0).abs() >= 1.0 && (q.s - 122.0).abs() >= 1.0));
         p.push(Piece { voxels: 9000, ..piece(Side::Right, 110.0) });
         let lad = ladder(&p);
         assert_eq!(lad.levels.len(), 12, "{:?}", lad.levels);

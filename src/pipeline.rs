@@ -236,6 +236,9 @@ impl StageWriter {
         f: impl FnOnce(&mut HashingWriter<BufWriter<fs::File>>) -> std::io::Result<()>,
     ) -> Result<()> {
         let path = self.tmp.join(name);
+        if let Some(parent) = path.parent() {
+            fs::create_dir_all(parent).with_context(|| format!("{}: cannot create", parent.display()))?;
+        }
         let file = fs::File::create(&path).with_context(|| format!("{}: cannot create", path.display()))?;
         let mut w =
             HashingWriter { inner: BufWriter::with_capacity(1 << 20, file), hasher: xxhash_rust::xxh3::Xxh3::new() };
@@ -636,7 +639,7 @@ impl Runner {
         }
     }
 
-    fn say(&self, msg: &str) {
+    pub(crate) fn say(&self, msg: &str) {
         if self.verbosity == Verbosity::Normal {
             eprintln!("{msg}");
         }
@@ -1362,7 +1365,7 @@ impl Runner {
     /// The plan as the report sees it: present (with its key and warnings) or absent with the reason in words, and
     /// the failure (its error chain and exit code) when the plan stage failed. A failed plan stage is not an error
     /// here: the report says why there is no plan, and [`Runner::report`] fails the run after writing it.
-    fn plan_for_report(
+    pub(crate) fn plan_for_report(
         &self,
         dir: &Path,
         ingest_cfg: &IngestConfig,

@@ -505,3 +505,30 @@ fn procedure_is_required_and_every_option_has_help() {
         }
     }
 }
+
+/// The 5 mm chest's ribs are numbered right, but the vertebral cross-check (discs: no foramen pattern stands out at
+/// 5 mm) disagrees at ribs 1-2, which lowers the left ribs' confidence below 0.7: the plan and page 1 say to count the
+/// ribs on the CT before marking the ports.
+#[test]
+fn ports_on_unsure_rib_numbers_are_flagged_in_plan_json_and_on_page_1() {
+    let Some(dir) = common::shared_ct("chest-lungdx-a0001") else { return };
+    let out = tempfile::tempdir().unwrap();
+    let o = common::portplan(&[
+        "run",
+        dir.to_str().unwrap(),
+        "--out",
+        out.path().to_str().unwrap(),
+        "--procedure",
+        concat!(env!("CARGO_MANIFEST_DIR"), "/pipelines/cabg.toml"),
+    ]);
+    let text = common::text(&o);
+    let plan: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.path().join("plan/plan.json")).expect(&text)).unwrap();
+    let flag = &plan["rib_numbering"];
+    assert_eq!(flag["sure"], false, "{flag}");
+    assert!(flag["confidence"].as_f64().unwrap() < 0.7, "{flag}");
+    assert!(flag["message"].as_str().unwrap().contains("count the ribs on the CT"), "{flag}");
+    if let Some(p1) = poppler("pdftotext", &["-layout", "-f", "1", "-l", "1"], &out.path().join("report/report.pdf")) {
+        assert!(p1.contains("RIB NUMBERING NOT SURE"), "page 1: {p1}");
+    }
+}

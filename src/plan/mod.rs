@@ -472,3 +472,22 @@ fn default_skin_grid_mm() -> f64 {
 fn default_polish_iterations() -> usize {
     100
 }
+
+#[cfg(test)]
+mod numbering_flag_tests {
+    use super::*;
+
+    #[test]
+    fn ports_on_unsure_rib_numbers_are_flagged_with_what_to_do() {
+        let sure = RibNumberingFlag::of(&[("right port".into(), 0.9, ""), ("left port".into(), 0.8, "")]);
+        assert!(sure.sure && sure.message.is_empty() && sure.confidence == 0.8);
+        let why = "left rib 5 has confidence 0.45: CONFLICT: rib 12 at the lowest rib level would make level 11 rib 12";
+        let f = RibNumberingFlag::of(&[("right port".into(), 0.9, ""), ("left port".into(), 0.45, why)]);
+        assert!(!f.sure && f.confidence == 0.45);
+        assert!(f.message.contains("count the ribs on the CT before marking the ports"), "{}", f.message);
+        assert!(f.message.contains("left port") && f.message.contains(why), "{}", f.message);
+        // The threshold is the segment stage's, and a clean count from rib 1 (0.8-0.9) passes it.
+        assert_eq!(f.threshold, crate::segment::NUMBERING_SURE_CONFIDENCE);
+        assert!(!RibNumberingFlag::of(&[]).sure);
+    }
+}

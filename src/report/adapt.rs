@@ -205,6 +205,7 @@ pub fn from_cabg(plan: &Plan, key: &str, robot: Option<&RobotModel>) -> PlanView
         posed_at,
         verification,
         abdominal: None,
+        numbering_alert: plan.rib_numbering.as_ref().filter(|f| !f.sure).map(|f| f.message.clone()),
         warnings: plan.warnings.clone(),
     }
 }
@@ -366,6 +367,7 @@ pub fn from_abdominal(p: &AbdominalPlan, key: &str) -> PlanView {
             chosen: p.front.get(p.chosen_index).map(|m| m.objectives),
             schemes,
         }),
+        numbering_alert: None,
         warnings: p.warnings.clone(),
     }
 }

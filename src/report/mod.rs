@@ -251,12 +251,15 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
     rows.push(vec!["Report date".into(), o.date.iso_day()]);
     l.table(&["", ""], &rows, &[1.0, 3.6], 8.5);
 
-    // Page-1 warning boxes go here, right under the study table, above the ports: the plan's "not recommended"
-    // below, and any other finding a surgeon must see before the ports (e.g. a rib-numbering confidence flag).
+    // Page-1 warning boxes, right under the study table, above the ports: the rib-numbering flag (the ports' rib
+    // numbers are not sure: count the ribs on the CT first) and the plan's "not recommended" below.
     let landmarks = landmarks::find(input.labels, &input.volume.geometry, &input.anatomy.body);
     let port_marks: Vec<Option<landmarks::PortMarks>> = plan
         .map(|p| p.ports.iter().map(|q| q.skin.map(|s| landmarks::marks(&input.anatomy.body, &landmarks, s))).collect())
         .unwrap_or_default();
+    if let Some(alert) = plan.and_then(|p| p.numbering_alert.as_ref()) {
+        l.warning_box("RIB NUMBERING NOT SURE", std::slice::from_ref(alert));
+    }
     match (plan, input.plan) {
         (Some(p), _) if !p.ports.is_empty() => {
             let recommended = p.recommended();

@@ -126,6 +126,9 @@ pub struct PlanView {
     pub posed_at: String,
     pub verification: Option<VerificationView>,
     pub abdominal: Option<AbdominalView>,
+    /// The plan's rib-numbering flag when the ports' rib numbers are not sure (plan.json `rib_numbering`): what to
+    /// do and why, for a box on page 1.
+    pub numbering_alert: Option<String>,
     pub warnings: Vec<String>,
 }
 
@@ -244,6 +247,7 @@ impl PlanView {
                 advice: vec![],
             }),
             abdominal: None,
+            numbering_alert: None,
             warnings: vec![],
         }
     }

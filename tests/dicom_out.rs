@@ -4,7 +4,7 @@
 //! - dcmtk's `dcm2pdf` (Debian `dcmtk`) gives back report.pdf byte for byte;
 //! - highdicom (PyPI, in a venv the test makes under target/) reads seg.dcm back equal to labels.nii.gz voxel for
 //!   voxel, segment by segment, with the rib numbers in the segment labels;
-//! - `--anonymise` leaves neither the patient's name nor ID in any byte of any output.
+//! - `--anonymise` leaves neither the patient's name nor ID nor the CT's UIDs in any byte of any output.
 //!
 //! Each tool missing outside CI makes its check say SKIPPED; under CI (which installs them) a missing tool fails.
 
@@ -15,6 +15,9 @@ use std::process::Command;
 
 use dicom_dictionary_std::tags;
 use dicom_object::open_file;
+
+/// The CABG procedure file (`run` needs one).
+const CABG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/pipelines/cabg.toml");
 
 fn missing(tool: &str, what: &str) -> bool {
     if Command::new("sh")
@@ -146,7 +149,7 @@ fn dicom_outputs_of_the_phantom_validate_are_deterministic_and_anonymise() {
     let tmp = tempfile::tempdir().unwrap();
     let src = phantom(tmp.path());
     let out = tmp.path().join("out");
-    let o = common::portplan(&["run", src.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let o = common::portplan(&["run", src.to_str().unwrap(), "--out", out.to_str().unwrap(), "--procedure", CABG]);
     assert!(o.status.success(), "{}", common::text(&o));
     assert!(common::text(&o).contains("dicom: computed"), "{}", common::text(&o));
     let files = outputs(&out);
@@ -159,10 +162,10 @@ fn dicom_outputs_of_the_phantom_validate_are_deterministic_and_anonymise() {
         outputs(out).iter().map(|f| s(&open_file(f).unwrap(), tags::SOP_INSTANCE_UID)).collect()
     };
     let first = uids(&out);
-    let o = common::portplan(&["run", src.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let o = common::portplan(&["run", src.to_str().unwrap(), "--out", out.to_str().unwrap(), "--procedure", CABG]);
     assert!(o.status.success() && common::text(&o).contains("dicom: up to date"), "{}", common::text(&o));
     std::fs::remove_dir_all(out.join("dicom")).unwrap();
-    let o = common::portplan(&["run", src.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let o = common::portplan(&["run", src.to_str().unwrap(), "--out", out.to_str().unwrap(), "--procedure", CABG]);
     assert!(o.status.success() && common::text(&o).contains("dicom: computed"), "{}", common::text(&o));
     assert_eq!(uids(&out), first, "the same inputs must give the same UIDs");
 
@@ -173,7 +176,15 @@ fn dicom_outputs_of_the_phantom_validate_are_deterministic_and_anonymise() {
         [s(&ct, tags::PATIENT_NAME), s(&ct, tags::PATIENT_ID)].into_iter().filter(|x| x.len() >= 3).collect();
     assert!(!ids.is_empty());
     let anon = tmp.path().join("anon");
-    let o = common::portplan(&["run", src.to_str().unwrap(), "--out", anon.to_str().unwrap(), "--anonymise"]);
+    let o = common::portplan(&[
+        "run",
+        src.to_str().unwrap(),
+        "--out",
+        anon.to_str().unwrap(),
+        "--anonymise",
+        "--procedure",
+        CABG,
+    ]);
     assert!(o.status.success(), "{}", common::text(&o));
     let files = outputs(&anon);
     for f in &files {
@@ -182,7 +193,14 @@ fn dicom_outputs_of_the_phantom_validate_are_deterministic_and_anonymise() {
             assert!(!bytes.windows(id.len()).any(|w| w == id.as_bytes()), "{} still holds {id:?}", f.display());
         }
         assert_eq!(s(&open_file(f).unwrap(), tags::PATIENT_IDENTITY_REMOVED), "YES");
-        assert_eq!(s(&open_file(f).unwrap(), tags::STUDY_INSTANCE_UID), s(&ct, tags::STUDY_INSTANCE_UID));
+        // The CT's UIDs are replaced (one replacement everywhere: the outputs stay one study of their own).
+        assert_ne!(s(&open_file(f).unwrap(), tags::STUDY_INSTANCE_UID), s(&ct, tags::STUDY_INSTANCE_UID));
+        let ct_uid = s(&ct, tags::STUDY_INSTANCE_UID);
+        assert!(
+            !bytes.windows(ct_uid.len()).any(|w| w == ct_uid.as_bytes()),
+            "{} holds the CT's study UID",
+            f.display()
+        );
     }
     let anon_uids = uids(&anon);
     assert!(anon_uids.iter().all(|u| !first.contains(u)));

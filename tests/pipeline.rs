@@ -320,7 +320,15 @@ fn anonymise_leaves_no_identifier_in_any_output_manifests_included() {
     assert!(needles.iter().any(|n| n.contains("PHANTOM^SEED5")), "{needles:?}");
     needles.push("SEED5 PHANTOM".into()); // the name as the report would print it
     let out = tmp.path().join("out");
-    let o = portplan(&["run", dicom.to_str().unwrap(), "--out", out.to_str().unwrap(), "--anonymise"]);
+    let o = portplan(&[
+        "run",
+        dicom.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--anonymise",
+        "--procedure",
+        concat!(env!("CARGO_MANIFEST_DIR"), "/pipelines/cabg.toml"),
+    ]);
     assert!(o.status.success(), "{}", text(&o));
     let files = files_under(&out);
     assert!(

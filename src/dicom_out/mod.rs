@@ -206,6 +206,27 @@ pub fn read_source(dir: &Path, config: &IngestConfig, geometry: &Geometry) -> an
     })
 }
 
+/// De-identification of the source's UIDs (PS3.15's basic profile, without its Retain UIDs option): the study,
+/// series, frame of reference and every slice's SOP instance UID are replaced by [`uid`] of the original, the same
+/// replacement everywhere, so that the outputs still form one study and reference their (equally replaced) CT
+/// slices while no original UID appears in any output. An anonymised result therefore lands in a study of its own
+/// on a PACS, not in the patient's; a run without `--anonymise` keeps the CT's UIDs.
+pub fn replace_uids(src: &mut SourceCt) {
+    let m = |u: &str| if u.is_empty() { String::new() } else { uid(&["portplan-anonymised", u]) };
+    src.study_uid = m(&src.study_uid);
+    src.series_uid = m(&src.series_uid);
+    src.frame_of_reference_uid = m(&src.frame_of_reference_uid);
+    for sl in src.slices.iter_mut() {
+        sl.sop_instance_uid = m(&sl.sop_instance_uid);
+    }
+    let study = src.study_uid.clone();
+    for e in src.patient_study.iter_mut() {
+        if e.tag() == tags::STUDY_INSTANCE_UID {
+            *e = el_str(tags::STUDY_INSTANCE_UID, VR::UI, &study);
+        }
+    }
+}
+
 /// A UID under the 2.25 root (PS3.5 B.2): the decimal of 128 bits of SHA-256 over `parts`.
 pub fn uid(parts: &[&str]) -> String {
     let mut h = Sha256::new();
@@ -322,7 +343,7 @@ fn common(
         obj.put(el_str(
             tags::DEIDENTIFICATION_METHOD,
             VR::LO,
-            "portplan --anonymise: patient identifiers removed, UIDs kept",
+            "portplan --anonymise: patient identifiers removed, UIDs replaced",
         ));
     }
     obj.put(el_str(tags::STUDY_INSTANCE_UID, VR::UI, &src.study_uid));

@@ -65,7 +65,12 @@ impl Runner {
         let t0 = Instant::now();
         let geometry = &ing.value.volume.geometry;
         let src = match super::read_source(dir, ingest_cfg, geometry) {
-            Ok(s) => s,
+            Ok(mut s) => {
+                if config.anonymise {
+                    super::replace_uids(&mut s);
+                }
+                s
+            }
             // A source stripped of its UIDs (some public examples are) cannot be referenced: no DICOM outputs, a
             // warning, and the run goes on.
             Err(e) if matches!(e.downcast_ref::<super::DicomOutError>(), Some(super::DicomOutError::NoUids { .. })) => {

@@ -221,7 +221,7 @@ pub fn replace_uids(src: &mut SourceCt) {
     }
     let study = src.study_uid.clone();
     for e in src.patient_study.iter_mut() {
-        if e.tag() == tags::STUDY_INSTANCE_UID {
+        if dicom_core::header::Header::tag(e) == tags::STUDY_INSTANCE_UID {
             *e = el_str(tags::STUDY_INSTANCE_UID, VR::UI, &study);
         }
     }

@@ -848,11 +848,22 @@ mod tests {
     #[test]
     fn two_pieces_of_one_rib_at_one_level_are_one_level() {
         let mut p = both(&(0..10).map(|k| 24.0 * k as f64).collect::<Vec<_>>());
-        // Left rib at level 4 in two large pieces 4 mm apart in level.
-        p.push(Piece { voxels: 2500, ..piece(Side::Left, 100.0) });
+        // Left rib at level 4 in two pieces 4 mm apart in level, the second with 0.3 of the first's voxels.
+        p.push(Piece { voxels: 1500, ..piece(Side::Left, 100.0) });
         let lad = ladder(&p);
         assert_eq!(lad.levels.len(), 10);
         assert!(matches!(lad.roles[p.len() - 1], Role::Extra(4)), "{:?}", lad.roles[p.len() - 1]);
+        // Two long ribs of like size stay two ribs however near their heads were measured (a head drawn up by an
+        // osteophyte): the alignment with the other side places them.
+        let mut p = both(&(0..10).map(|k| 24.0 * k as f64).collect::<Vec<_>>());
+        // Right rib 5's head drawn up to 10.5 mm below right rib 4's (within the same-level tolerance, 10.8 mm), and
+        // 11.5 mm from left rib 5's (within the pairing tolerance, 12 mm).
+        for q in p.iter_mut().filter(|q| q.side == Side::Right && (q.s - 122.0).abs() < 1.0) {
+            q.s = 108.5;
+        }
+        let lad = ladder(&p);
+        assert_eq!(lad.levels.len(), 10, "{:?}", lad.levels);
+        assert!(lad.levels.iter().all(|l| l.left.is_some() && l.right.is_some()), "{:?}", lad.levels);
     }
 
     #[test]

@@ -883,8 +883,10 @@ pub fn check_series(scan: &Scan, choice: &Choice, config: &IngestConfig) -> Resu
         if uid.len() < 8 || scan.damaged.iter().any(|(d, _)| d == p) {
             continue;
         }
+        // A text file that names the series (a pull record, a list of UIDs) is no slice: DICOM's binary tags and
+        // lengths always hold NUL bytes, text never does.
         let holds_uid = std::fs::metadata(p).is_ok_and(|m| m.len() <= 1 << 26)
-            && std::fs::read(p).is_ok_and(|b| b.windows(uid.len()).any(|w| w == uid));
+            && std::fs::read(p).is_ok_and(|b| b.contains(&0) && b.windows(uid.len()).any(|w| w == uid));
         if holds_uid {
             let reason = format!("{why}, yet it holds series {}'s SeriesInstanceUID: a damaged slice", group.uid);
             if !config.skip_damaged {

@@ -293,7 +293,9 @@ fn a_source_without_uids_gets_a_warning_and_no_dicom_outputs() {
     let out = tmp.path().join("out");
     let procedure = concat!(env!("CARGO_MANIFEST_DIR"), "/pipelines/cholecystectomy-appendectomy.toml");
     let o = common::portplan(&["run", src.to_str().unwrap(), "--out", out.to_str().unwrap(), "--procedure", procedure]);
-    assert!(o.status.success(), "{}", common::text(&o));
+    // This slab's abdominal set-up fails its verification (the placeholder joint limits): every file is written, the
+    // DICOM stage included, and the run exits 5 (ports not recommended).
+    assert_eq!(o.status.code(), Some(5), "{}", common::text(&o));
     assert!(common::text(&o).contains("has no StudyInstanceUID"), "{}", common::text(&o));
     assert!(out.join("dicom/manifest.json").exists() && !out.join("dicom/seg.dcm").exists());
     let o = common::portplan(&["push", "http://127.0.0.1:9/dicom-web", out.to_str().unwrap()]);

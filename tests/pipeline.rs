@@ -160,7 +160,7 @@ fn a_second_run_on_a_locked_out_fails_at_once_naming_the_holder() {
     let t0 = std::time::Instant::now();
     let o = portplan(&["ingest", dir.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     let t = text(&o);
-    assert_eq!(o.status.code(), Some(5), "{t}");
+    assert_eq!(o.status.code(), Some(6), "{t}");
     assert!(t.contains("in use by another portplan run") && t.contains(&std::process::id().to_string()), "{t}");
     assert!(t0.elapsed().as_secs_f64() < 10.0, "it must not wait");
     assert!(!out.join("ingest").exists());

@@ -1115,7 +1115,7 @@ pub fn plan(model: &AbdomenModel, robot: &RobotModel, cfg: &AbdominalConfig) -> 
         let reach = if a.arm == "left" { &chosen.evaluation.reach_left } else { &chosen.evaluation.reach_right };
         if reach.gamma_max > geo.theta6_max {
             warnings.push(format!(
-                "{} arm: the shaft turns up to {:.1} deg from the joint-5 axis, beyond the robot file's theta6 limit                  {:.1} deg (a placeholder; not a constraint)",
+                "{} arm: the shaft turns up to {:.1} deg from the joint-5 axis, beyond the robot file's theta6 limit {:.1} deg (a placeholder; not a constraint)",
                 a.arm,
                 reach.gamma_max.to_degrees(),
                 geo.theta6_max.to_degrees()

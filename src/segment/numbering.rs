@@ -24,6 +24,8 @@ use crate::labels::Side;
 
 /// Two heads on opposite sides closer than this many rib spacings along the spine are a pair (one level).
 pub const PAIR_TOLERANCE: f64 = 0.5;
+/// ... and, where a side's levels are extrapolated (fewer than three pieces reach the spine), within this many.
+pub const THIN_PAIR_TOLERANCE: f64 = 0.75;
 /// Two pieces on one side closer than this many spacings cannot both be ribs: the weaker is a piece of the other.
 pub const SAME_LEVEL_TOLERANCE: f64 = 0.45;
 /// Two pieces on one side nearer than [`SAME_LEVEL_TOLERANCE`] are still two ribs when both span this angle (deg)
@@ -68,6 +70,9 @@ pub const WEIGHT_TOP_ONE_SIDE: f64 = 0.85;
 pub const WEIGHT_MANUBRIUM: f64 = 0.8;
 pub const WEIGHT_BELOW_CERVICAL: f64 = 0.55;
 pub const WEIGHT_BOTTOM: f64 = 0.6;
+
+/// A head further than this (mm, in the sagittal plane) from the spine's curve is not projected onto it.
+pub const HEAD_OFF_CURVE_MM: f64 = 40.0;
 
 /// The spine's curve in the sagittal plane, top to bottom, with its arc length.
 #[derive(Debug, Clone)]
@@ -157,6 +162,11 @@ impl SpineCurve {
                 best = d;
                 at = self.s[k - 1] + t * (self.s[k] - self.s[k - 1]);
             }
+        }
+        // A head lies within a few centimetres of the canal's front edge; a point far from the curve (a head measured
+        // off the spine, a short curve in a thin slab) takes the level of its height instead.
+        if best > HEAD_OFF_CURVE_MM * HEAD_OFF_CURVE_MM {
+            return self.s_at_z(z);
         }
         // Beyond the ends: continue vertically.
         if z > self.z[0] {
@@ -305,7 +315,8 @@ pub fn ladder(pieces: &[Piece]) -> Ladder {
     }
     // Align the two sides (Needleman-Wunsch: a pair scores by how close its heads are, a one-sided level scores 0).
     let (l, r) = (&strong[0], &strong[1]);
-    let tol = PAIR_TOLERANCE * sp0;
+    // Extrapolated levels (a thin slab) are rougher than heads at the spine: they pair within THIN_PAIR_TOLERANCE.
+    let tol = if thin[0] || thin[1] { THIN_PAIR_TOLERANCE } else { PAIR_TOLERANCE } * sp0;
     let score = |a: usize, b: usize| {
         let d = (pieces[a].s - pieces[b].s).abs();
         if d < tol {

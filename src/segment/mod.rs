@@ -527,18 +527,7 @@ pub fn run(
     #[allow(clippy::type_complexity)]
     let mut side_levels: Vec<(Side, Vec<(u8, f64)>, f64)> =
         Side::BOTH.iter().map(|&s| (s, Vec::new(), lad.spacing)).collect();
-    let cand_ends = |c: &ribs::Cand| -> Vec<Vec3> {
-        c.members
-            .iter()
-            .flat_map(|&i| [info[i].centreline.first(), info[i].centreline.last()])
-            .flatten()
-            .map(|p| p.1)
-            .collect()
-    };
-    let continues = |a: &ribs::Cand, b: &ribs::Cand| {
-        let (ea, eb) = (cand_ends(a), cand_ends(b));
-        ea.iter().any(|x| eb.iter().any(|y| crate::volume::norm(ribs::sub(*x, *y)) < ribs::FRAGMENT_GAP_MM))
-    };
+    let continues = |a: &ribs::Cand, b: &ribs::Cand| ribs::continues(&info, &a.members, &b.members);
     for (n, role) in lad.roles.iter().enumerate() {
         let (si, ci) = piece_cand[n];
         let side = Side::BOTH[si];

@@ -1231,6 +1231,21 @@ pub fn level_of(o: &ObjInfo, slope: f64, reaches_spine: bool) -> f64 {
     v.iter().sum::<f64>() / v.len().max(1) as f64
 }
 
+/// Whether two rib pieces (object indices into `objs`) continue each other: an end of one's centreline lies within
+/// [`FRAGMENT_GAP_MM`] of an end of the other's (a piece of the neighbouring rib's anterior end can sit at a rib's
+/// level key, but 25-50 mm above its anterior end).
+pub fn continues(objs: &[ObjInfo], a: &[usize], b: &[usize]) -> bool {
+    let ends = |mm: &[usize]| -> Vec<Vec3> {
+        mm.iter()
+            .flat_map(|&i| [objs[i].centreline.first(), objs[i].centreline.last()])
+            .flatten()
+            .map(|p| p.1)
+            .collect()
+    };
+    let (ea, eb) = (ends(a), ends(b));
+    ea.iter().any(|x| eb.iter().any(|y| crate::volume::norm(sub(*x, *y)) < FRAGMENT_GAP_MM))
+}
+
 /// Group the rib objects of one side into candidates (fragments at the same level with disjoint angle ranges are
 /// one rib) and sort them cranial to caudal.
 pub fn candidates(objs: &[ObjInfo], side: Side, slope: f64, fov_dx_spine: f64, nk: usize) -> Vec<Cand> {
@@ -1268,17 +1283,7 @@ pub fn candidates(objs: &[ObjInfo], side: Side, slope: f64, fov_dx_spine: f64, n
         let tol = if backbone { 11.0 } else { 7.0 };
         // A fragment continues its rib: one of its ends lies near one of the rib's (a piece of the neighbouring rib's
         // anterior end can sit at this rib's level key, but 25-50 mm above its anterior end).
-        let ends = |mm: &[usize]| -> Vec<Vec3> {
-            mm.iter()
-                .flat_map(|&i| [objs[i].centreline.first(), objs[i].centreline.last()])
-                .flatten()
-                .map(|p| p.1)
-                .collect()
-        };
-        let xe = ends(&x.members);
-        let near = |m: &Cand| {
-            ends(&m.members).iter().any(|a| xe.iter().any(|b| crate::volume::norm(sub(*a, *b)) < FRAGMENT_GAP_MM))
-        };
+        let near = |m: &Cand| continues(objs, &m.members, &x.members);
         let best = merged
             .iter_mut()
             .filter(|m| (m.theta_max.min(x.theta_max) - m.theta_min.max(x.theta_min)) < 8.0)

@@ -49,14 +49,13 @@
 //! shared chest series infeasible for a reason that is not the patient's.)
 
 use std::cell::RefCell;
-use std::f64::consts::PI;
+use std::f64::consts::{PI, TAU};
 
 use nalgebra::{Point3, Quaternion, Unit, UnitQuaternion, Vector3};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use super::*;
+use super::search;
 use crate::fit::{Anatomy, BodySurface, IcsCurve};
 use crate::labels::Side;
 use crate::optim::sqp::{self, Nlp, NlpDims, SqpOptions};
@@ -435,6 +434,225 @@ impl<'a> Problem<'a> {
         };
         (d + tissue).normalize()
     }
+
+    /// The port at parameter `u` (clamped to [0, 1]) of `curve`, with base quaternion `q` (used normalised).
+    pub fn port(&self, curve: &IcsCurve, u: f64, q: &[f64]) -> PortPose {
+        let u = u.clamp(0.0, 1.0);
+        PortPose { position_mm: Point3::from(v3(curve.point(u))), orientation: quat(q), inward_normal: -v3(curve.normal(u)) }
+    }
+
+    /// Everything one arm contributes at its port, target by target: inverse kinematics, indices, its posed geometry,
+    /// its skin and table margins, and its own constraint families. An arm's values do not depend on the other arm
+    /// (its approach is from its own port), so a pair's evaluation is two passes and a [`Self::combine`] that adds
+    /// what couples them (inter-arm distance, manipulation angle); the search and the finite differences reuse a pass.
+    pub fn arm_pass(&self, curve: &IcsCurve, u: f64, q: &[f64]) -> ArmPass {
+        let cfg = &self.cfg;
+        let port = self.port(curve, u, q);
+        let pose = port.pose();
+        let mut pass = ArmPass {
+            port,
+            targets: Vec::with_capacity(self.targets.len()),
+            lim: SmoothMax::new(cfg.smooth_margin),
+            defl: SmoothMax::new(cfg.smooth_angle_rad),
+            body: SmoothMax::new(cfg.smooth_mm),
+            table: SmoothMax::new(cfg.smooth_mm),
+            fp: 0.0,
+            fo: 0.0,
+            elev_sq: 0.0,
+        };
+        let mut geometry = PosedGeometry::default();
+        for (pos, kind) in &self.targets {
+            let approach = self.approach(pos, *kind, &port.position_mm);
+            let target = Target { position_mm: *pos, approach, kind: *kind };
+            let e = PairEvaluator::evaluate_arm(&self.model, &port, &pose, &target, &self.settings, &mut geometry);
+            let mut at = ArmAtTarget { eval: e, approach, geometry, body: (f64::NAN, 0), table: f64::NAN };
+            if e.solved {
+                // Every joint's margin enters the smooth maximum (not only the worst one per target, whose
+                // switching from joint to joint would kink the constraint).
+                for (j, joint) in self.model.joints.iter().enumerate() {
+                    pass.lim.push(-joint.margin_normalised(e.q[j]));
+                }
+                pass.defl.push(e.deflection_rad - self.omega);
+                pass.fp += e.kfp.min(KAPPA_CAP);
+                pass.fo += e.kfo.min(KAPPA_CAP);
+                pass.elev_sq += (e.elevation_rad - self.beta0(*kind)).powi(2);
+                let (bc, tm) = self.body_arm(&geometry, &mut pass.body, &mut pass.table);
+                at.body = bc;
+                at.table = tm;
+            } else {
+                let dist = (pos - port.position_mm).norm();
+                let over = match e.error {
+                    Some(IkError::Unreachable { .. }) => (dist - self.reach_mm) / self.insertion_range_mm,
+                    _ => 0.0,
+                };
+                pass.lim.push(over.max(0.0) + 1e-3);
+                pass.defl.push(PI - self.omega);
+                pass.fp += KAPPA_CAP;
+                pass.fo += KAPPA_CAP;
+                pass.elev_sq += PI * PI;
+            }
+            pass.targets.push(at);
+        }
+        pass
+    }
+
+    /// Body and table margins of one posed arm: (smallest skin clearance, samples outside the scan, table margin).
+    fn body_arm(&self, g: &PosedGeometry, body: &mut SmoothMax, table: &mut SmoothMax) -> ((f64, usize), f64) {
+        let need = self.cfg.body_margin_mm + self.cfg.body_buffer_mm;
+        let n = self.cfg.body_samples_per_capsule;
+        let mut min_clear = f64::INFINITY;
+        let mut unchecked = 0;
+        let mut table_min = f64::INFINITY;
+        let mut check = |pt: &Point3<f64>, r: f64, min_clear: &mut f64, unchecked: &mut usize| {
+            match self.skin_distance(pt) {
+                Some(rc) => {
+                    let m = rc - r;
+                    *min_clear = min_clear.min(m);
+                    body.push(need - m);
+                }
+                None => *unchecked += 1,
+            }
+        };
+        let mut tab = |d: f64, table_min: &mut f64| {
+            *table_min = table_min.min(d);
+            table.push(self.cfg.table_margin_mm - d);
+        };
+        for c in g.capsules() {
+            for s in 0..n {
+                let t = s as f64 / (n - 1) as f64;
+                let pt = c.a + (c.b - c.a) * t;
+                check(&pt, c.radius, &mut min_clear, &mut unchecked);
+            }
+            tab(self.segment_table_distance(&c.a, &c.b) - c.radius, &mut table_min);
+        }
+        for s in g.spheres() {
+            check(&s.center, s.radius, &mut min_clear, &mut unchecked);
+            tab(self.table_distance(&s.center) - s.radius, &mut table_min);
+        }
+        ((min_clear, unchecked), table_min)
+    }
+
+    /// A pair's values from its two arms' passes: the inter-arm distance (smooth over the primitive pairs, at most
+    /// the hard minimum, so conservative for the constraint) and the manipulation angle at every target, the
+    /// objective, and the constraint families. Fills `work` (one entry per target).
+    pub fn combine(&self, r: &ArmPass, l: &ArmPass, x: &[f64], work: &mut Vec<TargetWork>) -> Values {
+        let cfg = &self.cfg;
+        let mut clear = SmoothMax::new(cfg.smooth_mm);
+        let mut soft_c = SmoothMax::new(cfg.smooth_mm);
+        let mut manip_sq = 0.0;
+        work.clear();
+        let nt = self.targets.len() as f64;
+        for (a, b) in r.targets.iter().zip(&l.targets) {
+            let mut tw = TargetWork {
+                right: a.eval,
+                left: b.eval,
+                approach_right: a.approach,
+                approach_left: b.approach,
+                distance_mm: f64::NAN,
+                manipulation_rad: f64::NAN,
+                body_right: a.body,
+                body_left: b.body,
+                table_right: a.table,
+                table_left: b.table,
+            };
+            if a.eval.solved && b.eval.solved {
+                let (d, _) = collision::soft_min_distance(&a.geometry, &b.geometry, cfg.smooth_mm);
+                let m = manipulation_angle(&a.eval.shaft, &b.eval.shaft);
+                tw.distance_mm = d;
+                tw.manipulation_rad = m;
+                clear.push(cfg.min_clearance_mm - d);
+                soft_c.push(-d);
+                manip_sq += (m - self.alpha0).powi(2);
+            } else {
+                clear.push(cfg.min_clearance_mm + 100.0);
+                soft_c.push(100.0);
+                manip_sq += PI * PI;
+            }
+            work.push(tw);
+        }
+        let mut v = Values { fp: [r.fp / nt, l.fp / nt], fo: [r.fo / nt, l.fo / nt], ..Values::default() };
+        v.cgci_right = cgci(v.fp[0], v.fo[0], cfg.gamma_fp, cfg.gamma_fo);
+        v.cgci_left = cgci(v.fp[1], v.fo[1], cfg.gamma_fp, cfg.gamma_fo);
+        v.cgci = 0.5 * (v.cgci_right + v.cgci_left);
+        v.clearance_mm = -soft_c.hard();
+        v.clearance_smooth_mm = -soft_c.value();
+        v.manip_sq = manip_sq / nt;
+        v.elev_sq = (r.elev_sq + l.elev_sq) / (2.0 * nt);
+        v.f = cfg.w_cgci * v.cgci / self.cgci_iso
+            - cfg.w_clearance * v.clearance_smooth_mm / cfg.clearance_reference_mm
+            + cfg.w_manipulation * v.manip_sq
+            + cfg.w_elevation * v.elev_sq;
+        let qn = |s: &[f64]| s.iter().map(|c| c * c).sum::<f64>() - 1.0;
+        v.eq = [qn(&x[2..6]), qn(&x[6..10])];
+        let aggs = [&r.lim, &l.lim, &r.defl, &l.defl, &clear, &r.body, &l.body, &r.table, &l.table];
+        for (i, a) in aggs.iter().enumerate() {
+            // An empty family (e.g. every body sample outside the scan) constrains nothing.
+            let (s, h) = if a.sum == 0.0 { (-1.0, -1.0) } else { (a.value(), a.hard()) };
+            v.ineq[i] = s;
+            v.hard[i] = h;
+        }
+        v
+    }
+}
+
+/// Which arm of a pair.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Arm {
+    /// The robot's right instrument (the upper ICS, `x[0]`, `x[2..6]`).
+    Right,
+    /// The robot's left instrument (the lower ICS, `x[1]`, `x[6..10]`).
+    Left,
+}
+
+impl Arm {
+    /// The indices of this arm's variables in `x`.
+    pub fn variables(self) -> [usize; 5] {
+        match self {
+            Arm::Right => [0, 2, 3, 4, 5],
+            Arm::Left => [1, 6, 7, 8, 9],
+        }
+    }
+}
+
+/// One arm at one target, as [`Problem::arm_pass`] leaves it.
+#[derive(Debug, Clone, Copy)]
+pub struct ArmAtTarget {
+    pub eval: ArmTargetEval,
+    pub approach: Vector3<f64>,
+    pub geometry: PosedGeometry,
+    /// (smallest skin clearance of the arm's primitives, samples outside the scanned range); NaN when unsolved.
+    pub body: (f64, usize),
+    /// Smallest distance of the arm's primitives to the table slab, mm; NaN when unsolved.
+    pub table: f64,
+}
+
+/// One arm's contribution to a pair's evaluation (see [`Problem::arm_pass`]).
+#[derive(Debug, Clone)]
+pub struct ArmPass {
+    pub port: PortPose,
+    pub targets: Vec<ArmAtTarget>,
+    lim: SmoothMax,
+    defl: SmoothMax,
+    body: SmoothMax,
+    table: SmoothMax,
+    fp: f64,
+    fo: f64,
+    elev_sq: f64,
+}
+
+impl ArmPass {
+    /// The largest hard violation of this arm's own constraints, each in units of its tolerance scale
+    /// (joint margins as fractions of the range, deflection in rad, skin and table in cm).
+    pub fn violation(&self) -> f64 {
+        let fam = |m: &SmoothMax, scale: f64| if m.sum == 0.0 { 0.0 } else { m.hard().max(0.0) / scale };
+        fam(&self.lim, 1.0) + fam(&self.defl, 1.0) + fam(&self.body, 10.0) + fam(&self.table, 10.0)
+    }
+
+    /// This arm's CGCI (eq. 7) over the targets.
+    pub fn cgci(&self, cfg: &PlanConfig) -> f64 {
+        let n = self.targets.len().max(1) as f64;
+        cgci(self.fp / n, self.fo / n, cfg.gamma_fp, cfg.gamma_fo)
+    }
 }
 
 fn validate(cfg: &PlanConfig) -> Result<(), PlanError> {
@@ -473,6 +691,15 @@ fn validate(cfg: &PlanConfig) -> Result<(), PlanError> {
     if cfg.restarts == 0 {
         return bad("restarts", 0.0, "at least one start per pair");
     }
+    if cfg.search_u_samples < 2 || cfg.search_u_samples > 64 {
+        return bad("search_u_samples", cfg.search_u_samples as f64, "2 to 64 positions per ICS curve");
+    }
+    if cfg.search_roll_samples < 4 || cfg.search_roll_samples > 360 {
+        return bad("search_roll_samples", cfg.search_roll_samples as f64, "4 to 360 rolls per position");
+    }
+    if cfg.search_orientations == 0 || cfg.search_orientations > cfg.search_roll_samples {
+        return bad("search_orientations", cfg.search_orientations as f64, "1 to search_roll_samples rolls per arm");
+    }
     if cfg.body_samples_per_capsule < 2 {
         return bad("body_samples_per_capsule", cfg.body_samples_per_capsule as f64, "at least the two ends");
     }
@@ -496,198 +723,36 @@ pub fn quat(x: &[f64]) -> UnitQuaternion<f64> {
 impl<'a> PairScene<'a> {
     /// The two ports for `x` (right, left).
     pub fn ports(&self, x: &[f64]) -> (PortPose, PortPose) {
-        let mk = |c: &IcsCurve, u: f64, q: &[f64]| {
-            let u = u.clamp(0.0, 1.0);
-            PortPose {
-                position_mm: Point3::from(v3(c.point(u))),
-                orientation: quat(q),
-                inward_normal: -v3(c.normal(u)),
-            }
-        };
-        (mk(self.right, x[0], &x[2..6]), mk(self.left, x[1], &x[6..10]))
-    }
-
-    /// Body and table margins of one posed arm: (smallest skin clearance, samples outside the scan, table margin).
-    fn body_arm(&self, g: &PosedGeometry, body: &mut SmoothMax, table: &mut SmoothMax) -> ((f64, usize), f64) {
-        let p = self.problem;
-        let need = p.cfg.body_margin_mm + p.cfg.body_buffer_mm;
-        let n = p.cfg.body_samples_per_capsule;
-        let mut min_clear = f64::INFINITY;
-        let mut unchecked = 0;
-        let mut table_min = f64::INFINITY;
-        let mut check = |pt: &Point3<f64>, r: f64, min_clear: &mut f64, unchecked: &mut usize| match p.skin_distance(pt)
-        {
-            Some(rc) => {
-                let m = rc - r;
-                *min_clear = min_clear.min(m);
-                body.push(need - m);
-            }
-            None => *unchecked += 1,
-        };
-        let mut tab = |d: f64, table_min: &mut f64| {
-            *table_min = table_min.min(d);
-            table.push(p.cfg.table_margin_mm - d);
-        };
-        for c in g.capsules() {
-            for s in 0..n {
-                let t = s as f64 / (n - 1) as f64;
-                let pt = c.a + (c.b - c.a) * t;
-                check(&pt, c.radius, &mut min_clear, &mut unchecked);
-            }
-            tab(p.segment_table_distance(&c.a, &c.b) - c.radius, &mut table_min);
-        }
-        for s in g.spheres() {
-            check(&s.center, s.radius, &mut min_clear, &mut unchecked);
-            tab(p.table_distance(&s.center) - s.radius, &mut table_min);
-        }
-        ((min_clear, unchecked), table_min)
+        (self.problem.port(self.right, x[0], &x[2..6]), self.problem.port(self.left, x[1], &x[6..10]))
     }
 
     /// Evaluates everything at `x`, filling `work` (one entry per target).
     pub fn evaluate(&self, x: &[f64], work: &mut Vec<TargetWork>) -> Values {
-        let p = self.problem;
-        let cfg = &p.cfg;
-        let (pr, pl) = self.ports(x);
-        let (rpose, lpose) = (pr.pose(), pl.pose());
-        let mut lim = [SmoothMax::new(cfg.smooth_margin), SmoothMax::new(cfg.smooth_margin)];
-        let mut defl = [SmoothMax::new(cfg.smooth_angle_rad), SmoothMax::new(cfg.smooth_angle_rad)];
-        let mut clear = SmoothMax::new(cfg.smooth_mm);
-        let mut soft_c = SmoothMax::new(cfg.smooth_mm);
-        let mut body = [SmoothMax::new(cfg.smooth_mm), SmoothMax::new(cfg.smooth_mm)];
-        let mut table = [SmoothMax::new(cfg.smooth_mm), SmoothMax::new(cfg.smooth_mm)];
-        let mut gr = PosedGeometry::default();
-        let mut gl = PosedGeometry::default();
-        let (mut fp, mut fo) = ([0.0; 2], [0.0; 2]);
-        let (mut manip_sq, mut elev_sq) = (0.0, 0.0);
-        work.clear();
-        let nt = p.targets.len() as f64;
-        for (pos, kind) in &p.targets {
-            let approach_right = p.approach(pos, *kind, &pr.position_mm);
-            let approach_left = p.approach(pos, *kind, &pl.position_mm);
-            let tr = Target { position_mm: *pos, approach: approach_right, kind: *kind };
-            let tl = Target { position_mm: *pos, approach: approach_left, kind: *kind };
-            let er = PairEvaluator::evaluate_arm(&p.model, &pr, &rpose, &tr, &p.settings, &mut gr);
-            let el = PairEvaluator::evaluate_arm(&p.model, &pl, &lpose, &tl, &p.settings, &mut gl);
-            let beta0 = p.beta0(*kind);
-            let mut tw = TargetWork {
-                right: er,
-                left: el,
-                approach_right,
-                approach_left,
-                distance_mm: f64::NAN,
-                manipulation_rad: f64::NAN,
-                body_right: (f64::NAN, 0),
-                body_left: (f64::NAN, 0),
-                table_right: f64::NAN,
-                table_left: f64::NAN,
-            };
-            for (a, e) in [(0usize, &er), (1usize, &el)] {
-                if e.solved {
-                    // Every joint's margin enters the smooth maximum (not only the worst one per target, whose
-                    // switching from joint to joint would kink the constraint).
-                    for (j, joint) in p.model.joints.iter().enumerate() {
-                        lim[a].push(-joint.margin_normalised(e.q[j]));
-                    }
-                    defl[a].push(e.deflection_rad - p.omega);
-                    fp[a] += e.kfp.min(KAPPA_CAP);
-                    fo[a] += e.kfo.min(KAPPA_CAP);
-                    elev_sq += (e.elevation_rad - beta0).powi(2);
-                } else {
-                    let port = if a == 0 { &pr } else { &pl };
-                    let dist = (pos - port.position_mm).norm();
-                    let over = match e.error {
-                        Some(IkError::Unreachable { .. }) => (dist - p.reach_mm) / p.insertion_range_mm,
-                        _ => 0.0,
-                    };
-                    lim[a].push(over.max(0.0) + 1e-3);
-                    defl[a].push(PI - p.omega);
-                    fp[a] += KAPPA_CAP;
-                    fo[a] += KAPPA_CAP;
-                    elev_sq += PI * PI;
-                }
-            }
-            if er.solved && el.solved {
-                // Smooth over the primitive pairs (at most the hard minimum: conservative for the constraint).
-                let (d, _) = collision::soft_min_distance(&gr, &gl, cfg.smooth_mm);
-                let m = manipulation_angle(&er.shaft, &el.shaft);
-                tw.distance_mm = d;
-                tw.manipulation_rad = m;
-                clear.push(cfg.min_clearance_mm - d);
-                soft_c.push(-d);
-                manip_sq += (m - p.alpha0).powi(2);
-            } else {
-                clear.push(cfg.min_clearance_mm + 100.0);
-                soft_c.push(100.0);
-                manip_sq += PI * PI;
-            }
-            if er.solved {
-                let (bc, tm) = self.body_arm(&gr, &mut body[0], &mut table[0]);
-                tw.body_right = bc;
-                tw.table_right = tm;
-            }
-            if el.solved {
-                let (bc, tm) = self.body_arm(&gl, &mut body[1], &mut table[1]);
-                tw.body_left = bc;
-                tw.table_left = tm;
-            }
-            work.push(tw);
-        }
-        let mut v = Values::default();
-        for a in 0..2 {
-            fp[a] /= nt;
-            fo[a] /= nt;
-        }
-        v.fp = fp;
-        v.fo = fo;
-        v.cgci_right = cgci(fp[0], fo[0], cfg.gamma_fp, cfg.gamma_fo);
-        v.cgci_left = cgci(fp[1], fo[1], cfg.gamma_fp, cfg.gamma_fo);
-        v.cgci = 0.5 * (v.cgci_right + v.cgci_left);
-        v.clearance_mm = -soft_c.hard();
-        v.clearance_smooth_mm = -soft_c.value();
-        v.manip_sq = manip_sq / nt;
-        v.elev_sq = elev_sq / (2.0 * nt);
-        v.f = cfg.w_cgci * v.cgci / p.cgci_iso - cfg.w_clearance * v.clearance_smooth_mm / cfg.clearance_reference_mm
-            + cfg.w_manipulation * v.manip_sq
-            + cfg.w_elevation * v.elev_sq;
-        let qn = |s: &[f64]| s.iter().map(|c| c * c).sum::<f64>() - 1.0;
-        v.eq = [qn(&x[2..6]), qn(&x[6..10])];
-        let aggs = [&lim[0], &lim[1], &defl[0], &defl[1], &clear, &body[0], &body[1], &table[0], &table[1]];
-        for (i, a) in aggs.iter().enumerate() {
-            // An empty family (e.g. every body sample outside the scan) constrains nothing.
-            let (s, h) = if a.sum == 0.0 { (-1.0, -1.0) } else { (a.value(), a.hard()) };
-            v.ineq[i] = s;
-            v.hard[i] = h;
-        }
-        v
+        let r = self.arm_pass(Arm::Right, x);
+        let l = self.arm_pass(Arm::Left, x);
+        self.problem.combine(&r, &l, x, work)
     }
 
-    /// Seeded start `index` of this pair: u uniform in [0, 1]; each base orientation aims the home shaft at the
-    /// targets' centroid, turned by a uniform roll about it and tilted by up to `start_tilt_deg` about a random axis.
-    pub fn start(&self, seed: u64, stream: u64) -> Vec<f64> {
-        let p = self.problem;
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        rng.set_stream(stream);
-        let mut x = vec![0.0; N_VAR];
-        x[0] = rng.random_range(0.0..1.0);
-        x[1] = rng.random_range(0.0..1.0);
-        for (a, c) in [(0usize, self.right), (1usize, self.left)] {
-            let u = x[a];
-            let pos = Point3::from(v3(c.point(u)));
-            let roll = rng.random_range(-PI..PI);
-            let aim = PortPose::aimed_at(&p.model, pos, p.centroid, -v3(c.normal(u)), roll);
-            let axis =
-                Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0f64));
-            let ang = rng.random_range(0.0..1.0) * p.cfg.start_tilt_deg.to_radians();
-            let tilt = match Unit::try_new(axis, 1e-9) {
-                Some(ax) => UnitQuaternion::from_axis_angle(&ax, ang),
-                None => UnitQuaternion::identity(),
-            };
-            let q = tilt * aim.orientation;
-            let qc = q.quaternion();
-            let o = 2 + 4 * a;
-            x[o..o + 4].copy_from_slice(&[qc.w, qc.i, qc.j, qc.k]);
+    /// `x` with `arm`'s base orientation turned by `angle` about the line from its port to the targets' centroid
+    /// (the search's roll).
+    pub fn turned(&self, x: &[f64], arm: Arm, angle: f64) -> Vec<f64> {
+        let (pr, pl) = self.ports(x);
+        let port = if arm == Arm::Right { pr } else { pl };
+        let mut y = x.to_vec();
+        let Some(axis) = Unit::try_new(self.problem.centroid - port.position_mm, 1e-9) else { return y };
+        let q = UnitQuaternion::from_axis_angle(&axis, angle) * port.orientation;
+        let o = if arm == Arm::Right { 2 } else { 6 };
+        let qc = q.quaternion();
+        y[o..o + 4].copy_from_slice(&[qc.w, qc.i, qc.j, qc.k]);
+        y
+    }
+
+    /// One arm's pass at `x` (its port on its own ICS curve, its own quaternion).
+    pub fn arm_pass(&self, arm: Arm, x: &[f64]) -> ArmPass {
+        match arm {
+            Arm::Right => self.problem.arm_pass(self.right, x[0], &x[2..6]),
+            Arm::Left => self.problem.arm_pass(self.left, x[1], &x[6..10]),
         }
-        x
     }
 }
 
@@ -705,14 +770,14 @@ struct Cache {
 }
 
 /// The NLP of one pair for [`sqp::solve`]: objective and constraints come from one evaluation (cached by `x`), and
-/// the gradient and Jacobians from one finite-difference sweep (central, second-order one-sided at the bounds of u).
+/// the gradient and Jacobians from one forward-difference sweep (backward at the upper bound of u), one arm pass per column.
 #[derive(Debug)]
 pub struct PairNlp<'a> {
     pub scene: PairScene<'a>,
     cache: RefCell<Cache>,
 }
 
-const FD_STEP: f64 = 6.0554544523933395e-6; // cbrt(eps)
+const FD_STEP: f64 = 1.4901161193847656e-8; // sqrt(eps)
 
 impl<'a> PairNlp<'a> {
     pub fn new(scene: PairScene<'a>) -> Self {
@@ -759,33 +824,33 @@ impl<'a> PairNlp<'a> {
         let mut jin = [0.0; N_IN * N_VAR];
         let mut xs = [0.0; N_VAR];
         xs.copy_from_slice(x);
-        let (lo, hi) = bounds();
+        let (_, hi) = bounds();
+        // A variable moves one arm only: its column re-evaluates that arm and combines it with the other's pass at x.
+        let scene = &self.scene;
+        let base = [scene.arm_pass(Arm::Right, x), scene.arm_pass(Arm::Left, x)];
+        let mut work = Vec::with_capacity(scene.problem.targets.len());
+        let mut at = |xs: &[f64], arm: Arm| {
+            let moved = scene.arm_pass(arm, xs);
+            match arm {
+                Arm::Right => scene.problem.combine(&moved, &base[1], xs, &mut work),
+                Arm::Left => scene.problem.combine(&base[0], &moved, xs, &mut work),
+            }
+        };
         for k in 0..N_VAR {
+            let arm = if Arm::Right.variables().contains(&k) { Arm::Right } else { Arm::Left };
+            // Forward differences (backward at the upper bound of u): one arm pass per column. Their O(h) error,
+            // about 1e-8 relative at the sqrt(eps) step, is far below the SQP's stationarity tolerance (1e-4).
             let h = FD_STEP * x[k].abs().max(1.0);
-            // (offset 1, offset 2, combine) for central / forward / backward stencils.
-            let (s1, s2, kind) = if x[k] - h < lo[k] {
-                (h, 2.0 * h, 1)
-            } else if x[k] + h > hi[k] {
-                (-h, -2.0 * h, 2)
-            } else {
-                (h, -h, 0)
-            };
-            xs[k] = x[k] + s1;
-            let v1 = self.values(&xs);
-            xs[k] = x[k] + s2;
-            let v2 = self.values(&xs);
+            let h = if x[k] + h > hi[k] { -h } else { h };
+            xs[k] = x[k] + h;
+            let v1 = at(&xs, arm);
             xs[k] = x[k];
-            let d = |a0: f64, a1: f64, a2: f64| match kind {
-                0 => (a1 - a2) / (2.0 * h),
-                1 => (-3.0 * a0 + 4.0 * a1 - a2) / (2.0 * h),
-                _ => (3.0 * a0 - 4.0 * a1 + a2) / (2.0 * h),
-            };
-            grad[k] = d(f0.f, v1.f, v2.f);
+            grad[k] = (v1.f - f0.f) / h;
             for i in 0..N_EQ {
-                jeq[i * N_VAR + k] = d(f0.eq[i], v1.eq[i], v2.eq[i]);
+                jeq[i * N_VAR + k] = (v1.eq[i] - f0.eq[i]) / h;
             }
             for i in 0..N_IN {
-                jin[i * N_VAR + k] = d(f0.ineq[i], v1.ineq[i], v2.ineq[i]);
+                jin[i * N_VAR + k] = (v1.ineq[i] - f0.ineq[i]) / h;
             }
         }
         let mut c = self.cache.borrow_mut();
@@ -903,6 +968,43 @@ struct RunOut {
     evals: (usize, usize),
 }
 
+/// An exchange round that lowers no pair's best objective by more than this ends the exchange.
+pub const EXCHANGE_GAIN: f64 = 1e-3;
+
+/// One SQP run of `scene` from `x0`, its result normalised and checked against the hard constraints.
+fn run_start(scene: &PairScene, stream: u64, index: usize, x0: Vec<f64>, opts: &SqpOptions, cfg: &PlanConfig) -> RunOut {
+    let nlp = PairNlp::new(*scene);
+    let res = sqp::solve(&nlp, &x0, opts);
+    let (x, status, iterations, evals) = match &res {
+        Ok(r) => {
+            (r.x.clone(), format!("{:?}", r.status), r.iterations, (r.evaluations.objective, r.evaluations.constraints))
+        }
+        Err(e) => (x0.clone(), format!("error: {e}"), 0, (0, 0)),
+    };
+    // The quaternions are used normalised everywhere, so projecting them onto |Q| = 1 changes no other value and
+    // satisfies eq. 19 exactly (the SQP stops within its tolerance of it).
+    let mut x = x;
+    normalise_quaternions(&mut x);
+    let v = scene.evaluate(&x, &mut Vec::with_capacity(scene.problem.targets.len()));
+    let (feasible, max_violation, _) = hard_feasibility(&v, &x, cfg.tol_feasibility);
+    RunOut {
+        restart: Restart {
+            index,
+            seed: cfg.seed,
+            stream,
+            x0,
+            x,
+            status,
+            iterations,
+            objective: v.f,
+            max_violation,
+            feasible,
+            polish_iterations: 0,
+        },
+        evals,
+    }
+}
+
 /// Plans a CABG procedure on `anatomy`: every candidate pair, ranked, the winner verified.
 pub fn plan(anatomy: &Anatomy, robot: &RobotInput, cfg: &PlanConfig, procedure: &str) -> Result<Plan, PlanError> {
     plan_with_progress(anatomy, robot, cfg, procedure, &indicatif::ProgressBar::hidden())
@@ -945,55 +1047,133 @@ pub fn plan_with_progress(
     let scenes: Vec<PairScene> =
         pairs_ics.iter().map(|&(_, _, r, l)| PairScene { problem: &problem, right: r, left: l }).collect();
     let opts = sqp_options(cfg);
-    let jobs: Vec<(usize, usize)> = (0..scenes.len()).flat_map(|p| (0..cfg.restarts).map(move |s| (p, s))).collect();
-    progress.set_length(jobs.len() as u64);
-    progress.set_message(format!("SQP starts ({} pairs x {})", scenes.len(), cfg.restarts));
-    let runs: Vec<RunOut> = jobs
-        .par_iter()
-        .map(|&(p, s)| {
-            let _tick = Tick(progress);
-            let scene = scenes[p];
-            let stream = stream_of(p, s);
-            let x0 = scene.start(cfg.seed, stream);
-            let nlp = PairNlp::new(scene);
-            let res = sqp::solve(&nlp, &x0, &opts);
-            let (x, status, iterations, evals) = match &res {
-                Ok(r) => (
-                    r.x.clone(),
-                    format!("{:?}", r.status),
-                    r.iterations,
-                    (r.evaluations.objective, r.evaluations.constraints),
-                ),
-                Err(e) => (x0.clone(), format!("error: {e}"), 0, (0, 0)),
-            };
-            // The quaternions are used normalised everywhere, so projecting them onto |Q| = 1 changes no other
-            // value and satisfies eq. 19 exactly (the SQP stops within its tolerance of it).
-            let mut x = x;
-            normalise_quaternions(&mut x);
-            let v = scene.evaluate(&x, &mut Vec::with_capacity(problem.targets.len()));
-            let (feasible, max_violation, _) = hard_feasibility(&v, &x, cfg.tol_feasibility);
-            RunOut {
-                restart: Restart {
-                    index: s,
-                    seed: cfg.seed,
-                    stream,
-                    x0,
-                    x,
-                    status,
-                    iterations,
-                    objective: v.f,
-                    max_violation,
-                    feasible,
-                    polish_iterations: 0,
-                },
-                evals,
+    // The global phase (see `search`): a table per ICS in use, then each pair's distinct best combinations.
+    let grid = search::SearchGrid {
+        u_samples: cfg.search_u_samples,
+        roll_samples: cfg.search_roll_samples,
+        orientations: cfg.search_orientations,
+    };
+    progress.set_message(format!("searching {} ICS x {} positions x {} rolls", {
+        let mut k: Vec<u8> = pairs_ics.iter().flat_map(|p| [p.0, p.1]).collect();
+        k.sort_unstable();
+        k.dedup();
+        k.len()
+    }, grid.u_samples, grid.roll_samples));
+    let mut tables: Vec<search::PortTable> = Vec::new();
+    for &(i, j, r, l) in &pairs_ics {
+        for (k, c) in [(i, r), (j, l)] {
+            if !tables.iter().any(|t| t.ics == k) {
+                tables.push(search::port_table(&problem, k, c, &grid, cfg.seed));
             }
-        })
+        }
+    }
+    let table = |k: u8| tables.iter().find(|t| t.ics == k).expect("a table per ICS in use");
+    let starts: Vec<Vec<search::Start>> = pairs_ics
+        .iter()
+        .map(|&(i, j, _, _)| search::pair_starts(&problem, table(i), table(j), &grid, cfg.restarts))
         .collect();
+    let mut jobs: Vec<(usize, usize)> =
+        starts.iter().enumerate().flat_map(|(p, st)| (0..st.len()).map(move |s| (p, s))).collect();
+    progress.set_length(jobs.len() as u64);
+    progress.set_message(format!("SQP from the search's starts ({} pairs x {})", scenes.len(), cfg.restarts));
+    let run = |p: usize, s: usize, x0: Vec<f64>, opts: &SqpOptions| {
+        let _tick = Tick(progress);
+        run_start(&scenes[p], stream_of(p, s), s, x0, opts, cfg)
+    };
+    let mut runs: Vec<RunOut> = jobs.par_iter().map(|&(p, s)| run(p, s, starts[p][s].x.to_vec(), &opts)).collect();
+    // Exchange: the optima of pairs that share an ICS, and the pair's own optimum with one arm turned a search step
+    // about its port, start further SQP runs (a basin one pair found is tried by its neighbours), until a round
+    // improves no pair by more than EXCHANGE_GAIN or `exchange_rounds` have run.
+    let roll_step = TAU / cfg.search_roll_samples.max(1) as f64;
+    let xopts = SqpOptions { max_iterations: cfg.exchange_iterations, ..opts.clone() };
+    // Only what changed is passed on: in round 0 every pair's optimum is new; later, those that improved.
+    let mut changed = vec![true; scenes.len()];
+    for round in 0..cfg.exchange_rounds {
+        let best: Vec<Option<(f64, Vec<f64>)>> = (0..scenes.len())
+            .map(|p| {
+                runs.iter()
+                    .zip(&jobs)
+                    .filter(|(r, j)| j.0 == p && r.restart.feasible)
+                    .min_by(|a, b| a.0.restart.objective.total_cmp(&b.0.restart.objective).then(a.1.cmp(b.1)))
+                    .map(|(r, _)| (r.restart.objective, r.restart.x.clone()))
+            })
+            .collect();
+        let mut extra: Vec<(usize, Vec<f64>)> = Vec::new();
+        for (p, &(i, j, _, _)) in pairs_ics.iter().enumerate() {
+            let Some((_, xp)) = &best[p] else { continue };
+            let mut cands: Vec<Vec<f64>> = Vec::new();
+            for (q, &(i2, j2, _, _)) in pairs_ics.iter().enumerate() {
+                let Some((_, xq)) = &best[q] else { continue };
+                if q == p || !changed[q] {
+                    continue;
+                }
+                // An arm already in the other pair's basin (same port, orientation within about a degree) is not
+                // tried again.
+                let same = |u: usize, o: usize| {
+                    (xp[u] - xq[u]).abs() < 1e-3 && xp[o..o + 4].iter().zip(&xq[o..o + 4]).map(|(a, b)| a * b).sum::<f64>().abs() > 0.9999
+                };
+                if i2 == i && !same(0, 2) {
+                    let mut x = xp.clone();
+                    x[0] = xq[0];
+                    x[2..6].copy_from_slice(&xq[2..6]);
+                    cands.push(x);
+                }
+                if j2 == j && !same(1, 6) {
+                    let mut x = xp.clone();
+                    x[1] = xq[1];
+                    x[6..10].copy_from_slice(&xq[6..10]);
+                    cands.push(x);
+                }
+            }
+            for arm in [Arm::Right, Arm::Left] {
+                if !changed[p] {
+                    continue;
+                }
+                for dir in [-1.0, 1.0] {
+                    cands.push(scenes[p].turned(xp, arm, dir * roll_step));
+                }
+            }
+            for x in cands {
+                let tried = |y: &[f64]| y.iter().zip(&x).all(|(a, b)| (a - b).abs() < 1e-9);
+                if runs.iter().zip(&jobs).any(|(r, jb)| jb.0 == p && (tried(&r.restart.x0) || tried(&r.restart.x)))
+                    || extra.iter().any(|(q, y)| *q == p && tried(y))
+                {
+                    continue;
+                }
+                extra.push((p, x));
+            }
+        }
+        if extra.is_empty() {
+            break;
+        }
+        progress.inc_length(extra.len() as u64);
+        progress.set_message(format!("exchange round {}: {} SQP runs", round + 1, extra.len()));
+        let new_jobs: Vec<(usize, usize)> = extra
+            .iter()
+            .enumerate()
+            .map(|(k, (p, _))| (*p, jobs.iter().filter(|j| j.0 == *p).count() + extra[..k].iter().filter(|e| e.0 == *p).count()))
+            .collect();
+        let new_runs: Vec<RunOut> =
+            new_jobs.par_iter().zip(extra.par_iter()).map(|(&(p, s), (_, x0))| run(p, s, x0.clone(), &xopts)).collect();
+        changed = (0..scenes.len())
+            .map(|p| {
+                new_runs.iter().zip(&new_jobs).any(|(r, &(q, _))| {
+                    q == p
+                        && r.restart.feasible
+                        && best[p].as_ref().is_none_or(|(f, _)| r.restart.objective < f - EXCHANGE_GAIN)
+                })
+            })
+            .collect();
+        let improved = changed.iter().any(|c| *c);
+        jobs.extend(new_jobs);
+        runs.extend(new_runs);
+        if !improved {
+            break;
+        }
+    }
     // Polish: the best feasible start of each pair continues from where it stopped, with a fresh BFGS matrix
     // (starts that ran out of iterations are often still creeping along an active constraint). The polished point
     // replaces the start's only if it is feasible and no worse.
-    let mut runs = runs;
     let best_of: Vec<Option<usize>> = (0..scenes.len())
         .map(|p| {
             (0..runs.len())

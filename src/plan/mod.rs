@@ -17,6 +17,7 @@
 
 pub mod abdominal;
 pub mod cabg;
+pub mod search;
 pub mod skin;
 
 use serde::{Deserialize, Serialize};
@@ -31,9 +32,9 @@ pub const PLAN_FORMAT_VERSION: u32 = 3;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PlanConfig {
-    /// Seed of the random starts (ChaCha8, one stream per pair and start).
+    /// Seed of the search grid's shift (see [`search`]): the plan is reproducible, and must not depend on it.
     pub seed: u64,
-    /// Random starts per candidate pair.
+    /// SQP starts per candidate pair: the search's best distinct combinations.
     pub restarts: usize,
     /// Candidate ICS of the robot's right instrument (upper spaces), left hemithorax.
     pub right_ics: Vec<u8>,
@@ -89,8 +90,17 @@ pub struct PlanConfig {
     pub smooth_margin: f64,
     pub smooth_angle_rad: f64,
     pub smooth_mm: f64,
-    /// Largest random tilt of a start orientation away from aiming at the targets' centroid, deg.
-    pub start_tilt_deg: f64,
+    /// The search grid (see [`search`]): positions per ICS curve, base rolls per position, and the best rolls per
+    /// arm and position that are combined into pairs.
+    pub search_u_samples: usize,
+    pub search_roll_samples: usize,
+    pub search_orientations: usize,
+    /// Rounds of exchange between pairs that share an ICS (and of turning each arm a search step), 0 = none.
+    pub exchange_rounds: usize,
+    /// SQP iterations of an exchange run (it starts near an optimum).
+    pub exchange_iterations: usize,
+    /// Pairs whose best objectives differ by at most this are tied: both are named as recommended.
+    pub tie_tolerance: f64,
     /// SQP iterations per start.
     pub max_iterations: usize,
     /// Further SQP iterations for the best feasible start of each pair (its quasi-Newton matrix reset), 0 = none.
@@ -134,7 +144,12 @@ impl Default for PlanConfig {
             smooth_margin: 0.002,
             smooth_angle_rad: 0.005,
             smooth_mm: 0.5,
-            start_tilt_deg: 20.0,
+            search_u_samples: 8,
+            search_roll_samples: 24,
+            search_orientations: 6,
+            exchange_rounds: 3,
+            exchange_iterations: 30,
+            tie_tolerance: 0.01,
             max_iterations: 60,
             polish_iterations: default_polish_iterations(),
             tol_feasibility: 1e-6,

@@ -1,0 +1,191 @@
+//! The CABG planner's global phase: structured starts for the SQP of every candidate pair.
+//!
+//! Each pair's problem has many local optima. They are set mostly by the arms' *roll* about the line from the port
+//! to the targets (which way the arm's links leave the port: towards the head, the feet, the axilla or the midline)
+//! and by where on its ICS each port sits; the SQP from one start stays in that start's basin. Random starts (12
+//! per pair) found a pair's best basin in one start of twelve or none, so the ranking changed with the seed.
+//!
+//! The search here covers those choices systematically instead:
+//! 1. **Per port, a table.** For every ICS a candidate pair uses, `u_samples` positions along the curve crossed with
+//!    `roll_samples` rolls of a base orientation aimed at the targets' centroid. Each entry is one arm's full pass
+//!    ([`Problem::arm_pass`]: inverse kinematics at every target, indices, its skin and table margins). An arm's pass
+//!    does not depend on the other arm, so a table serves every pair its ICS is in.
+//! 2. **Per pair, every combination worth trying.** At each pair of positions, the `orientations` best rolls of each
+//!    arm (by that arm's own constraint violation and dexterity) are combined, and the pair's objective and
+//!    inter-arm distance evaluated ([`Problem::combine`]).
+//! 3. **Distinct starts.** Combinations are ranked by the objective plus a penalty on the violated constraints, and
+//!    the best `starts` are kept whose ports are not both within a grid step of a kept start's, with at most a
+//!    third of them at any one port position. The SQP runs from those.
+//!
+//! The planner ([`super::cabg::plan`]) then runs exchange rounds: pairs that share an ICS try each other's optimum
+//! for that arm, and each pair tries its optimum with either arm turned one roll step, until nothing improves.
+//!
+//! The seed shifts the whole grid (positions by a fraction of a step, rolls by a fraction of a step), one shift per
+//! ICS: it exists so that tests can show the optimum does not hinge on where the grid happens to fall. It does not
+//! pick starts at random.
+//!
+//! What this deliberately does not do: it does not tilt the start orientations off the aim line (the SQP does), and
+//! it does not prune pairs against each other (every pair gets the same number of starts, so their optima are
+//! comparable).
+
+use std::f64::consts::TAU;
+
+use nalgebra::{Point3, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use super::cabg::{ArmPass, Problem, N_IN, N_VAR};
+use crate::fit::IcsCurve;
+use crate::robot::PortPose;
+
+/// Penalty on the violated constraints in a combination's merit, per unit of violation (joint margins as fractions of
+/// the range, deflection in rad, skin, table and inter-arm distance in cm). The starts aim the arm at the targets'
+/// centroid and most violate something that the SQP then repairs by tilting the arm, so the violation at the start
+/// is a weak guide: with 1, a start that violates the table by 1 cm ranks with one whose objective is 1 worse (10
+/// drew the starts to the few positions where the aimed arm happens to fit, and missed better basins on the shared
+/// chest series).
+pub const MERIT_PENALTY: f64 = 1.0;
+
+/// The grid of the search.
+#[derive(Debug, Clone, Copy)]
+pub struct SearchGrid {
+    /// Positions per ICS curve, evenly spaced over u in [0, 1).
+    pub u_samples: usize,
+    /// Base rolls per position, evenly spaced over a turn.
+    pub roll_samples: usize,
+    /// Best rolls per arm kept at each position for combining.
+    pub orientations: usize,
+}
+
+/// One entry of a port's table.
+#[derive(Debug, Clone)]
+pub struct Entry {
+    pub iu: usize,
+    pub ir: usize,
+    pub u: f64,
+    pub q: [f64; 4],
+    pub pass: ArmPass,
+    /// This arm's own merit: half its CGCI normalised (its share of the objective's first term) plus the penalty.
+    pub merit: f64,
+}
+
+/// The table of one ICS curve: `u_samples x roll_samples` entries, row-major by position.
+#[derive(Debug, Clone)]
+pub struct PortTable {
+    pub ics: u8,
+    pub entries: Vec<Entry>,
+    /// For each position, the indices of its `orientations` best entries.
+    pub best: Vec<Vec<usize>>,
+}
+
+/// A start for the SQP.
+#[derive(Debug, Clone)]
+pub struct Start {
+    pub x: [f64; N_VAR],
+    /// Objective plus penalty at the start.
+    pub merit: f64,
+    /// Grid cell (u index right, u index left, roll index right, roll index left).
+    pub cell: [usize; 4],
+}
+
+/// The shift of the grid of `ics` for `seed`: (position, roll), each a fraction of a step in [0, 1).
+pub fn grid_shift(seed: u64, ics: u8) -> (f64, f64) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(0x5EA4_C400_0000_0000 | ics as u64);
+    (rng.random_range(0.0..1.0), rng.random_range(0.0..1.0))
+}
+
+/// Builds the table of one ICS curve (entries evaluated in parallel; the result does not depend on the threads).
+pub fn port_table(problem: &Problem, ics: u8, curve: &IcsCurve, grid: &SearchGrid, seed: u64) -> PortTable {
+    let (su, sr) = grid_shift(seed, ics);
+    let nu = grid.u_samples.max(1);
+    let nr = grid.roll_samples.max(1);
+    let iso = 3.0 * (problem.cfg.gamma_fp + problem.cfg.gamma_fo);
+    let entries: Vec<Entry> = (0..nu * nr)
+        .into_par_iter()
+        .map(|k| {
+            let (iu, ir) = (k / nr, k % nr);
+            let u = (iu as f64 + su) / nu as f64;
+            let roll = TAU * (ir as f64 + sr) / nr as f64;
+            let pos = Point3::from(Vector3::from(curve.point(u)));
+            let normal = -Vector3::from(curve.normal(u));
+            let aim = PortPose::aimed_at(&problem.model, pos, problem.centroid, normal, roll);
+            let qc = aim.orientation.quaternion();
+            let q = [qc.w, qc.i, qc.j, qc.k];
+            let pass = problem.arm_pass(curve, u, &q);
+            let merit = 0.5 * problem.cfg.w_cgci * pass.cgci(&problem.cfg) / iso + MERIT_PENALTY * pass.violation();
+            Entry { iu, ir, u, q, pass, merit }
+        })
+        .collect();
+    let best = (0..nu)
+        .map(|iu| {
+            let mut idx: Vec<usize> = (iu * nr..(iu + 1) * nr).collect();
+            idx.sort_by(|&a, &b| entries[a].merit.total_cmp(&entries[b].merit).then(a.cmp(&b)));
+            idx.truncate(grid.orientations.max(1));
+            idx
+        })
+        .collect();
+    PortTable { ics, entries, best }
+}
+
+/// The violation part of a combination's merit (see [`MERIT_PENALTY`]) from the pair's hard constraint values.
+fn pair_violation(hard: &[f64; N_IN]) -> f64 {
+    // Order of `cabg::CONSTRAINT_NAMES`: joint limits (2), deflection (2), clearance, body (2), table (2).
+    let scale = [1.0, 1.0, 1.0, 1.0, 10.0, 10.0, 10.0, 10.0, 10.0];
+    hard.iter().zip(scale).map(|(h, s)| h.max(0.0) / s).sum()
+}
+
+/// The `starts` best distinct combinations of two port tables (right instrument's, left's), best first. Ties are
+/// broken by grid cell, so the order does not depend on the threads.
+pub fn pair_starts(problem: &Problem, right: &PortTable, left: &PortTable, grid: &SearchGrid, starts: usize) -> Vec<Start> {
+    let nu = grid.u_samples.max(1);
+    let mut combos: Vec<Start> = (0..nu * nu)
+        .into_par_iter()
+        .flat_map_iter(|k| {
+            let (a, b) = (k / nu, k % nu);
+            let mut work = Vec::with_capacity(problem.targets.len());
+            let mut out = Vec::new();
+            for &i in &right.best[a] {
+                for &j in &left.best[b] {
+                    let (er, el) = (&right.entries[i], &left.entries[j]);
+                    let mut x = [0.0; N_VAR];
+                    x[0] = er.u;
+                    x[1] = el.u;
+                    x[2..6].copy_from_slice(&er.q);
+                    x[6..10].copy_from_slice(&el.q);
+                    let v = problem.combine(&er.pass, &el.pass, &x, &mut work);
+                    let f = if v.f.is_finite() { v.f } else { 1e6 };
+                    out.push(Start { x, merit: f + MERIT_PENALTY * pair_violation(&v.hard), cell: [a, b, er.ir, el.ir] });
+                }
+            }
+            out
+        })
+        .collect();
+    combos.sort_by(|p, q| p.merit.total_cmp(&q.merit).then(p.cell.cmp(&q.cell)));
+    // Two starts whose ports are both within one grid step of each other's are one start: the SQP moves the ports
+    // that far, and the orientation is what the exchange rounds of the planner explore around the optima.
+    let near = |p: &[usize; 4], q: &[usize; 4]| {
+        let du = |i: usize| (p[i] as i64 - q[i] as i64).abs() <= 1;
+        du(0) && du(1)
+    };
+    // No more than a third of the starts (rounded up) at one arm's position or its neighbours: a position where a
+    // constraint cannot be met (a joint limit at the sternal end of a short space) can otherwise draw every start
+    // on the strength of its small violation there.
+    let quota = starts.div_ceil(3).max(1);
+    let mut chosen: Vec<Start> = Vec::with_capacity(starts);
+    for c in combos {
+        if chosen.len() >= starts {
+            break;
+        }
+        if chosen.iter().any(|s| near(&s.cell, &c.cell)) {
+            continue;
+        }
+        let crowd = |i: usize| chosen.iter().filter(|s| (s.cell[i] as i64 - c.cell[i] as i64).abs() <= 1).count();
+        if crowd(0) >= quota || crowd(1) >= quota {
+            continue;
+        }
+        chosen.push(c);
+    }
+    chosen
+}

@@ -28,8 +28,12 @@ fn bench(c: &mut Criterion) {
     }
     for (name, dir) in sets {
         let out = tempfile::tempdir().unwrap();
-        let runner = Runner { out: out.path().to_path_buf(), force: true, verbosity: Verbosity::Quiet };
-        group.bench_function(&name, |b| b.iter(|| runner.ingest(&dir, &IngestConfig::default()).unwrap()));
+        // A new run per iteration: within one run the stage is computed once and then remembered.
+        group.bench_function(&name, |b| {
+            b.iter(|| {
+                Runner::new(out.path(), true, Verbosity::Quiet).ingest(&dir, &IngestConfig::default()).unwrap();
+            })
+        });
     }
     group.finish();
 }

@@ -183,11 +183,7 @@ fn procedure(path: &Option<PathBuf>) -> Result<Procedure> {
 }
 
 fn runner(args: &StageArgs, quiet: bool) -> Runner {
-    Runner {
-        out: args.out.clone(),
-        force: args.force,
-        verbosity: if quiet { Verbosity::Quiet } else { Verbosity::Normal },
-    }
+    Runner::new(args.out.clone(), args.force, if quiet { Verbosity::Quiet } else { Verbosity::Normal })
 }
 
 fn ingest_config(args: &StageArgs) -> IngestConfig {

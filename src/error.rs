@@ -5,7 +5,8 @@
 //!
 //! Codes: 0 success, 2 bad command line (clap), [`EXIT_INPUT`] 3, [`EXIT_OUTPUT`] 4, [`EXIT_NOT_RECOMMENDED`] 5, [`EXIT_BUSY`] 6,
 //! [`EXIT_INTERNAL`] 1. A stage that failed while the run carried on to write the report
-//! ([`crate::pipeline::StageFailed`]) exits with its own failure's code.
+//! ([`crate::pipeline::StageFailed`]) exits with its own failure's code. With `cli.rs` and `main.rs` it is the top
+//! of the crate: it knows every module's errors, and no module but the runner's callers imports it.
 
 /// Exit code: bad input (unreadable or inconsistent DICOM, bad procedure file, missing path).
 pub const EXIT_INPUT: i32 = 3;
@@ -23,7 +24,7 @@ pub const EXIT_BUSY: i32 = 6;
 pub fn exit_code(err: &anyhow::Error) -> i32 {
     for cause in err.chain() {
         if let Some(f) = cause.downcast_ref::<crate::pipeline::StageFailed>() {
-            return f.exit_code;
+            return exit_code(&f.cause);
         }
         if cause.downcast_ref::<crate::report::NotRecommended>().is_some() {
             return EXIT_NOT_RECOMMENDED;
@@ -66,7 +67,7 @@ mod tests {
             stage: "plan".into(),
             reason: "x: cannot read".into(),
             report: "o/report".into(),
-            exit_code: EXIT_INPUT,
+            cause: anyhow::Error::new(crate::ingest::IngestError::EmptyFolder("x".into())),
         };
         assert_eq!(exit_code(&anyhow::Error::new(failed)), EXIT_INPUT);
     }

@@ -313,7 +313,13 @@ fn decodable(uid: &str) -> Result<(), String> {
     }
 }
 
-/// True when the file starts like DICOM Part 10 ("DICM" after a 128-byte preamble).
+/// True when `path` is a DICOM Part-10 file ("DICM" after the 128-byte preamble): the one sniff, for the scan
+/// here and for batch discovery.
+pub fn is_dicom_file(path: &Path) -> bool {
+    matches!(looks_like_dicom(path), Ok(None))
+}
+
+/// None when the file starts like DICOM Part 10 ("DICM" after a 128-byte preamble), else why it does not.
 fn looks_like_dicom(path: &Path) -> std::io::Result<Option<String>> {
     let mut f = std::fs::File::open(path)?;
     let mut buf = [0u8; 132];

@@ -18,6 +18,7 @@ pub mod phantom;
 pub mod pipeline;
 pub mod plan;
 pub mod procedure;
+pub mod provenance;
 pub mod render;
 pub mod report;
 pub mod robot;

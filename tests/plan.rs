@@ -225,11 +225,11 @@ fn verification_catches_injected_violations() {
 #[test]
 fn abdominal_procedures_are_not_planned_here() {
     let p = Procedure::parse("x", portplan::procedure::DEFAULT_ABDOMINAL).unwrap();
-    let runner = portplan::pipeline::Runner {
-        out: std::env::temp_dir().join("portplan-plan-abd"),
-        force: false,
-        verbosity: portplan::pipeline::Verbosity::Quiet,
-    };
+    let runner = portplan::pipeline::Runner::new(
+        std::env::temp_dir().join("portplan-plan-abd"),
+        false,
+        portplan::pipeline::Verbosity::Quiet,
+    );
     let e =
         runner.plan(Path::new("/nonexistent"), &Default::default(), &p, &Default::default()).unwrap_err().to_string();
     assert!(e.contains("plan::abdominal"), "{e}");

@@ -1,6 +1,6 @@
 //! DICOM outputs: the results as objects a PACS stores in the source CT's study.
 //!
-//! Pure functions from typed inputs to DICOM objects (the pipeline stage in [`stage`] does the file I/O):
+//! Pure functions from typed inputs to DICOM objects (the runner's `dicom` stage does the file I/O):
 //! - [`encapsulated_pdf`]: Encapsulated PDF Storage holding `report.pdf` byte for byte;
 //! - [`segmentation`]: Segmentation Storage, BINARY, one segment per numbered rib (SNOMED CT codes, laterality as a
 //!   modifier), the sternum, the costal cartilage and one segment per ICS port locus; every frame references the CT
@@ -13,8 +13,6 @@
 //! ones. With `anonymise` the patient's name, ID, birth date, age and sex, the accession number, the study ID and the
 //! referring physician are emptied (PS3.15 basic profile for those attributes, with the Retain UIDs option, so
 //! that the objects still belong to the CT's study).
-
-pub mod stage;
 
 use std::path::{Path, PathBuf};
 

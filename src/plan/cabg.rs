@@ -1282,7 +1282,7 @@ fn robot_record(p: &Problem, r: &RobotInput) -> RobotRecord {
         description: m.description.clone(),
         source: m.source.clone(),
         origin: r.origin.clone(),
-        toml_sha256: crate::pipeline::hash_parts(&[r.toml.as_bytes()]),
+        toml_sha256: crate::provenance::hash_parts(&[r.toml.as_bytes()]),
         toml: r.toml.clone(),
         joints: m
             .joints

@@ -565,7 +565,7 @@ impl Layout {
         doc.set_metadata(
             Metadata::new()
                 .title(title.to_string())
-                .creator(format!("portplan {}", crate::pipeline::TOOL_VERSION))
+                .creator(format!("portplan {}", crate::provenance::TOOL_VERSION))
                 .producer("portplan (krilla)".to_string())
                 .creation_date(dt)
                 .document_id(id_seed.to_string()),

@@ -89,6 +89,47 @@ fn run_ok(args: &[&str]) -> String {
     text(&o)
 }
 
+/// How many lines of `text` start with `<stage>: <what>`.
+fn count(text: &str, stage: &str, what: &str) -> usize {
+    text.lines().filter(|l| l.starts_with(&format!("{stage}: {what}"))).count()
+}
+
+#[test]
+fn run_force_computes_each_stage_once_and_a_cached_run_loads_each_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dicom = phantom_dicom(tmp.path(), 4);
+    let out = tmp.path().join("out");
+    let args = |force: bool| {
+        let mut a = vec![
+            "run".to_string(),
+            dicom.display().to_string(),
+            "--out".into(),
+            out.display().to_string(),
+            "--procedure".into(),
+            concat!(env!("CARGO_MANIFEST_DIR"), "/pipelines/cabg.toml").into(),
+        ];
+        if force {
+            a.push("--force".into());
+        }
+        a
+    };
+    let run = |force: bool| {
+        let a = args(force);
+        run_ok(&a.iter().map(String::as_str).collect::<Vec<_>>())
+    };
+    let stages = ["ingest", "segment", "fit", "plan", "report", "dicom"];
+    let forced = run(true);
+    for s in stages {
+        assert_eq!(count(&forced, s, "computed"), 1, "{s} in run --force:\n{forced}");
+        assert_eq!(count(&forced, s, "up to date"), 0, "{s} in run --force:\n{forced}");
+    }
+    let cached = run(false);
+    for s in stages {
+        assert_eq!(count(&cached, s, "up to date"), 1, "{s} in a cached run:\n{cached}");
+        assert_eq!(count(&cached, s, "computed"), 0, "{s} in a cached run:\n{cached}");
+    }
+}
+
 #[test]
 fn an_edit_that_keeps_the_size_is_noticed_and_the_stage_recomputed() {
     let tmp = tempfile::tempdir().unwrap();

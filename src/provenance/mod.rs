@@ -4,7 +4,7 @@
 //!
 //! It imports no other module of the crate, so that any module (a planner recording its robot's hash, the PDF
 //! recording the tool version) can use it without importing the runner. It does no I/O; building keys, writing
-//! manifests and checking them is [`crate::pipeline`]'s job. Which source files each stage's code hash covers is
+//! manifests and checking them is the runner's job. Which source files each stage's code hash covers is
 //! [`code_sets`], shared with `build.rs`, which computes the hashes.
 
 pub mod code_sets;

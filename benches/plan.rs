@@ -1,5 +1,5 @@
-//! Plan-stage benchmarks: one pair evaluation (15 targets, both arms, all constraints) and one pair's 8-start
-//! SQP multistart, on a synthetic cylinder-body anatomy (the same as tests/plan.rs).
+//! Plan-stage benchmarks: one pair evaluation (15 targets, both arms, all constraints) and one pair's search, SQP
+//! starts and exchange rounds, on a synthetic cylinder-body anatomy (the same as tests/plan.rs).
 
 use std::path::Path;
 
@@ -19,7 +19,15 @@ fn bench(c: &mut Criterion) {
     let robot = portplan::pipeline::plan_robot(&p, &cfg).unwrap();
     let pr = Problem::new(&a, robot.model.clone(), &cfg).unwrap();
     let scene = PairScene { problem: &pr, right: a.ics(Side::Left, 3).unwrap(), left: a.ics(Side::Left, 6).unwrap() };
-    let x = scene.start(cfg.seed, 0);
+    let grid = portplan::plan::search::SearchGrid {
+        u_samples: cfg.search_u_samples,
+        roll_samples: cfg.search_roll_samples,
+        orientations: cfg.search_orientations,
+    };
+    let (r, l) = (scene.right, scene.left);
+    let rt = portplan::plan::search::port_table(&pr, 3, r, &grid, cfg.seed);
+    let lt = portplan::plan::search::port_table(&pr, 6, l, &grid, cfg.seed);
+    let x = portplan::plan::search::pair_starts(&pr, &rt, &lt, &grid, 1)[0].x.to_vec();
     let mut work = Vec::with_capacity(16);
     c.bench_function("plan/evaluate_pair_15_targets", |b| {
         b.iter(|| scene.evaluate(std::hint::black_box(&x), &mut work).f)
@@ -28,7 +36,7 @@ fn bench(c: &mut Criterion) {
     cfg.left_ics = vec![6];
     let mut g = c.benchmark_group("plan");
     g.sample_size(10);
-    g.bench_function("one_pair_8_starts", |b| {
+    g.bench_function("one_pair_search_and_exchange", |b| {
         b.iter(|| cabg::plan(&a, &robot, &cfg, "bench").unwrap().solver.n_feasible_starts)
     });
     g.finish();

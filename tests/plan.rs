@@ -239,7 +239,7 @@ fn abdominal_procedures_are_not_planned_here() {
 fn built_in_plan_section_has_the_documented_values() {
     let cfg = procedure().plan.unwrap();
     assert_eq!((cfg.right_ics.clone(), cfg.left_ics.clone()), (vec![2, 3, 4], vec![5, 6, 7]));
-    assert!(cfg.restarts >= 8);
+    assert!(cfg.restarts >= 6 && cfg.exchange_rounds >= 1);
     assert_eq!((cfg.manipulation_angle_deg, cfg.elevation_lad_deg, cfg.elevation_lima_deg), (60.0, 45.0, -20.0));
     assert_eq!(cfg.min_clearance_mm, 20.0);
     assert_eq!(Procedure::default_cabg().plan.unwrap(), cfg);
@@ -269,7 +269,7 @@ fn chest_series_plan_through_the_binary() {
     assert!(out.path().join("plan/ports.mrk.json").exists());
     for (k, p) in plan.pairs.iter().enumerate() {
         let not_fitted = p.violated.as_ref().is_some_and(|v| v.contains("not fitted"));
-        assert!(p.restarts.len() >= 8 || (not_fitted && !p.feasible), "{p:?}");
+        assert!(p.restarts.len() >= 6 || (not_fitted && !p.feasible), "{p:?}");
         if not_fitted {
             continue;
         }
@@ -438,4 +438,169 @@ fn skin_distance_is_three_dimensional_and_the_field_matches_it() {
     assert!(checked > 500 && lower_than_plane > 50, "{checked} points, {lower_than_plane} below the in-plane distance");
     assert!(median < 1.0, "median |field - exact| = {median:.2} mm");
     eprintln!("{checked} points: median |field - exact| {median:.2} mm, worst {:.2} mm", diffs[diffs.len() - 1]);
+}
+
+/// Ten seeds (each shifts the search grid) on the synthetic scene: the same recommendation, and the top three pairs'
+/// best objectives agree within the tie tolerance. (Every pair's spread is printed; on this scene the pair 4/5 has two
+/// basins 0.023 apart that the search does not always tell apart, so "every pair" is not asserted: see the README.)
+#[test]
+fn ten_seeds_give_the_same_recommendation_and_top_optima() {
+    let base = procedure().plan.unwrap();
+    let mut runs = Vec::new();
+    for seed in 0..10u64 {
+        let mut cfg = base.clone();
+        cfg.seed = 1000 + seed;
+        let (_, _, plan) = phantom_plan(&cfg);
+        assert_eq!(plan.seed, cfg.seed, "the seed is recorded");
+        runs.push(plan);
+    }
+    let objective = |p: &Plan, r: u8, l: u8| {
+        p.pairs
+            .iter()
+            .find(|q| q.right_ics == r && q.left_ics == l)
+            .and_then(|q| q.solution.as_ref().filter(|_| q.feasible))
+            .map(|s| s.objective)
+    };
+    let first = &runs[0];
+    assert!(first.best.is_some(), "the scene has a feasible plan");
+    let mut spans = Vec::new();
+    for q in &first.pairs {
+        let objs: Vec<Option<f64>> = runs.iter().map(|p| objective(p, q.right_ics, q.left_ics)).collect();
+        assert!(
+            objs.iter().all(|o| o.is_some() == objs[0].is_some()),
+            "pair {}/{} feasible for some seeds only: {objs:?}",
+            q.right_ics,
+            q.left_ics
+        );
+        let v: Vec<f64> = objs.into_iter().flatten().collect();
+        if let (Some(lo), Some(hi)) = (v.iter().copied().reduce(f64::min), v.iter().copied().reduce(f64::max)) {
+            println!("pair {}/{}: {v:.4?}", q.right_ics, q.left_ics);
+            if q.rank.is_some_and(|r| r <= 3) {
+                assert!(
+                    hi - lo <= base.tie_tolerance,
+                    "pair {}/{}: best objective over 10 seeds spans {lo:.4}..{hi:.4}",
+                    q.right_ics,
+                    q.left_ics
+                );
+            }
+            spans.push((q.right_ics, q.left_ics, hi - lo));
+        }
+    }
+    println!("spans {spans:?}");
+    let rec = |p: &Plan| {
+        let mut v: Vec<(u8, u8)> = p.recommended.iter().map(|&k| (p.pairs[k].right_ics, p.pairs[k].left_ics)).collect();
+        v.sort_unstable();
+        v
+    };
+    let top: Vec<(u8, u8)> = runs.iter().map(|p| (p.pairs[0].right_ics, p.pairs[0].left_ics)).collect();
+    for p in &runs {
+        // The same top pair, or the seed's top pair tied with the first seed's (both recommended).
+        let t = (p.pairs[0].right_ics, p.pairs[0].left_ics);
+        assert!(
+            t == top[0] || (rec(p).contains(&top[0]) && rec(first).contains(&t)),
+            "top pairs over the seeds: {top:?}"
+        );
+    }
+}
+
+#[test]
+fn pairs_within_the_tie_tolerance_are_all_recommended_and_the_tie_is_said() {
+    let mut cfg = procedure().plan.unwrap();
+    cfg.right_ics = vec![3];
+    cfg.left_ics = vec![5, 6];
+    cfg.tie_tolerance = 0.0;
+    let (_, _, strict) = phantom_plan(&cfg);
+    assert_eq!(strict.recommended, vec![0], "no tie at tolerance 0");
+    assert!(strict.tie.is_none());
+    cfg.tie_tolerance = 1e6;
+    let (_, _, loose) = phantom_plan(&cfg);
+    let feasible: Vec<usize> = (0..loose.pairs.len()).filter(|&k| loose.pairs[k].feasible).collect();
+    assert!(feasible.len() >= 2, "both pairs are feasible on the scene");
+    assert_eq!(loose.recommended, feasible);
+    assert!(loose.pairs[1].tied_with_best && !loose.pairs[0].tied_with_best);
+    let tie = loose.tie.as_deref().unwrap();
+    assert!(tie.contains("tied") && tie.contains("left ICS 3 + 5") && tie.contains("left ICS 3 + 6"), "{tie}");
+}
+
+#[test]
+fn clearance_fields_hold_the_exact_distance_and_the_robot_hash_is_the_files_sha256() {
+    use portplan::robot::collision::{min_distance_parry, PosedGeometry};
+    let cfg = small_cfg();
+    let (a, robot, plan) = phantom_plan(&cfg);
+    let s = plan.pairs[0].solution.as_ref().unwrap();
+    let pr = Problem::new(&a, robot.model.clone(), &cfg).unwrap();
+    let scene = PairScene { problem: &pr, right: a.ics(Side::Left, 3).unwrap(), left: a.ics(Side::Left, 6).unwrap() };
+    let (portr, portl) = scene.ports(&s.x);
+    let mut exact_min = f64::INFINITY;
+    for t in &s.targets {
+        let jv = |q: &[f64]| {
+            let mut v = portplan::robot::dh::JointVector::zeros();
+            q.iter().enumerate().for_each(|(i, x)| v[i] = *x);
+            v
+        };
+        let gr = PosedGeometry::pose(&pr.model, &portr.pose(), &jv(&t.right.q));
+        let gl = PosedGeometry::pose(&pr.model, &portl.pose(), &jv(&t.left.q));
+        let d = min_distance_parry(&gr, &gl);
+        // parry3d is unsigned; the arms never touch in a feasible plan.
+        // Within parry3d's own tolerance (it iterates on capsule-capsule pairs to about 1e-6 mm).
+        assert!((t.inter_arm_distance_mm - d).abs() < 1e-4, "{} vs parry3d {d}", t.inter_arm_distance_mm);
+        assert!(t.inter_arm_distance_smooth_mm <= t.inter_arm_distance_mm + 1e-9);
+        exact_min = exact_min.min(d);
+    }
+    assert!((s.terms.clearance_mm - exact_min).abs() < 1e-4 && (s.indices.clearance_mm - exact_min).abs() < 1e-4);
+    assert!(s.terms.clearance_smooth_mm <= s.terms.clearance_mm + 1e-9);
+    // sha256sum of the robot file.
+    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/robots/azimian_davinci.toml");
+    let out = std::process::Command::new("sha256sum").arg(&file).output();
+    match out {
+        Ok(o) if o.status.success() => {
+            let want = String::from_utf8_lossy(&o.stdout).split_whitespace().next().unwrap().to_string();
+            assert_eq!(plan.robot.toml_sha256, want);
+        }
+        _ => println!("SKIPPED the sha256sum comparison: sha256sum not available"),
+    }
+    assert_eq!(plan.robot.toml.as_bytes(), std::fs::read(&file).unwrap().as_slice());
+}
+
+/// Ten seeds on the shared chest series (fit once through the binary, then the planner in-process): the same
+/// recommended pair every time. (Measured: pair 2/6 for seeds 1-10; the pairs' best objectives themselves agree
+/// within 0.001 for 6 of the 9 pairs, but 2/5, 2/6 and 2/7 have basins the search finds for some seeds only.)
+#[test]
+fn chest_series_ten_seeds_recommend_the_same_pair() {
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/ct/chest-midrc-419639-000082");
+    if !data.exists() {
+        println!("SKIPPED: ../shared/data/ct not found");
+        return;
+    }
+    let out = tempfile::tempdir().unwrap();
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_portplan"))
+        .arg("fit")
+        .arg(&data)
+        .arg("--out")
+        .arg(out.path())
+        .arg("--procedure")
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/cabg.toml"))
+        .arg("--quiet")
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let a: Anatomy = serde_json::from_slice(&std::fs::read(out.path().join("fit/anatomy.json")).unwrap()).unwrap();
+    let p = procedure();
+    let base = p.plan.clone().unwrap();
+    let robot = portplan::pipeline::plan_robot(&p, &base).unwrap();
+    let mut tops = Vec::new();
+    for seed in 1..=10u64 {
+        let cfg = PlanConfig { seed, ..base.clone() };
+        let plan = cabg::plan(&a, &robot, &cfg, "test").unwrap();
+        let b = plan.best.expect("a feasible plan");
+        assert!(plan.verification.as_ref().is_some_and(|v| v.passed));
+        let rec: Vec<(u8, u8)> =
+            plan.recommended.iter().map(|&k| (plan.pairs[k].right_ics, plan.pairs[k].left_ics)).collect();
+        tops.push(((plan.pairs[b].right_ics, plan.pairs[b].left_ics), rec));
+    }
+    println!("top pair and recommended pairs per seed: {tops:?}");
+    let first = tops[0].0;
+    for (t, rec) in &tops {
+        assert!(*t == first || rec.contains(&first), "the recommendation changes with the seed: {tops:?}");
+    }
 }

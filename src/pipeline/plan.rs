@@ -19,7 +19,6 @@ use crate::fit;
 use crate::ingest::IngestConfig;
 use crate::plan::{self, Plan, PlanError};
 use crate::procedure::{Procedure, ProcedureKind};
-use crate::provenance::hash_parts;
 
 /// Resolves the procedure's robot: the model and the TOML text it came from (hashed into the plan's cache key).
 pub fn plan_robot(procedure: &Procedure, cfg: &plan::PlanConfig) -> Result<plan::cabg::RobotInput> {
@@ -34,12 +33,9 @@ pub fn plan_robot(procedure: &Procedure, cfg: &plan::PlanConfig) -> Result<plan:
         (None, Some(inline)) => (origin, toml::to_string(inline)?),
         (None, None) => (origin, String::new()),
     };
-    // The collision override is part of the model too.
-    let toml = match &cfg.robot.collision {
-        Some(o) => format!("{toml}\n# override\n{}", serde_json::to_string(o)?),
-        None => toml,
-    };
-    Ok(plan::cabg::RobotInput { model, origin, toml })
+    // The collision override is part of the model too: recorded and keyed beside the file, not mixed into its text.
+    let collision_override = cfg.robot.collision.as_ref().map(serde_json::to_string).transpose()?;
+    Ok(plan::cabg::RobotInput { model, origin, toml, collision_override })
 }
 
 impl Runner {
@@ -64,7 +60,8 @@ impl Runner {
             config: serde_json::json!({
                 "plan": cfg,
                 "procedure": procedure.name,
-                "robot_sha256": hash_parts(&[robot.toml.as_bytes()]),
+                "robot_sha256": crate::provenance::sha256_hex(robot.toml.as_bytes()),
+                "robot_collision_override": robot.collision_override,
             }),
             upstream: vec![fit.manifest.key.clone()],
             deferred: &[],
@@ -104,6 +101,13 @@ impl Runner {
                     if result.verification.as_ref().is_some_and(|v| v.passed) { "passed" } else { "FAILED" }
                 ),
                 None => "no feasible pair".into(),
+            };
+            let best_words = match &result.tie {
+                Some(_) => format!(
+                    "{best_words}; tied with {} other pair(s), see plan.json `tie`",
+                    result.recommended.len() - 1
+                ),
+                None => best_words,
             };
             let summary = format!(
                 "{} pairs, {}/{} starts feasible; {best_words}",

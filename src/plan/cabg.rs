@@ -54,8 +54,8 @@ use std::f64::consts::{PI, TAU};
 use nalgebra::{Point3, Quaternion, Unit, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 
-use super::*;
 use super::search;
+use super::*;
 use crate::fit::{Anatomy, BodySurface, IcsCurve};
 use crate::labels::Side;
 use crate::optim::sqp::{self, Nlp, NlpDims, SqpOptions};
@@ -186,7 +186,10 @@ pub struct TargetWork {
     pub left: ArmTargetEval,
     pub approach_right: Vector3<f64>,
     pub approach_left: Vector3<f64>,
+    /// Inter-arm distance at this target: smooth over the primitive pairs (the optimiser's, at most the exact one)
+    /// and exact (the minimum over the primitive pairs).
     pub distance_mm: f64,
+    pub distance_exact_mm: f64,
     pub manipulation_rad: f64,
     pub body_right: (f64, usize),
     pub body_left: (f64, usize),
@@ -438,7 +441,11 @@ impl<'a> Problem<'a> {
     /// The port at parameter `u` (clamped to [0, 1]) of `curve`, with base quaternion `q` (used normalised).
     pub fn port(&self, curve: &IcsCurve, u: f64, q: &[f64]) -> PortPose {
         let u = u.clamp(0.0, 1.0);
-        PortPose { position_mm: Point3::from(v3(curve.point(u))), orientation: quat(q), inward_normal: -v3(curve.normal(u)) }
+        PortPose {
+            position_mm: Point3::from(v3(curve.point(u))),
+            orientation: quat(q),
+            inward_normal: -v3(curve.normal(u)),
+        }
     }
 
     /// Everything one arm contributes at its port, target by target: inverse kinematics, indices, its posed geometry,
@@ -503,16 +510,15 @@ impl<'a> Problem<'a> {
         let mut min_clear = f64::INFINITY;
         let mut unchecked = 0;
         let mut table_min = f64::INFINITY;
-        let mut check = |pt: &Point3<f64>, r: f64, min_clear: &mut f64, unchecked: &mut usize| {
-            match self.skin_distance(pt) {
+        let mut check =
+            |pt: &Point3<f64>, r: f64, min_clear: &mut f64, unchecked: &mut usize| match self.skin_distance(pt) {
                 Some(rc) => {
                     let m = rc - r;
                     *min_clear = min_clear.min(m);
                     body.push(need - m);
                 }
                 None => *unchecked += 1,
-            }
-        };
+            };
         let mut tab = |d: f64, table_min: &mut f64| {
             *table_min = table_min.min(d);
             table.push(self.cfg.table_margin_mm - d);
@@ -540,6 +546,7 @@ impl<'a> Problem<'a> {
         let mut clear = SmoothMax::new(cfg.smooth_mm);
         let mut soft_c = SmoothMax::new(cfg.smooth_mm);
         let mut manip_sq = 0.0;
+        let mut exact_min = f64::INFINITY;
         work.clear();
         let nt = self.targets.len() as f64;
         for (a, b) in r.targets.iter().zip(&l.targets) {
@@ -549,6 +556,7 @@ impl<'a> Problem<'a> {
                 approach_right: a.approach,
                 approach_left: b.approach,
                 distance_mm: f64::NAN,
+                distance_exact_mm: f64::NAN,
                 manipulation_rad: f64::NAN,
                 body_right: a.body,
                 body_left: b.body,
@@ -556,16 +564,21 @@ impl<'a> Problem<'a> {
                 table_left: b.table,
             };
             if a.eval.solved && b.eval.solved {
-                let (d, _) = collision::soft_min_distance(&a.geometry, &b.geometry, cfg.smooth_mm);
+                let (d, exact) = collision::soft_min_distance(&a.geometry, &b.geometry, cfg.smooth_mm);
                 let m = manipulation_angle(&a.eval.shaft, &b.eval.shaft);
                 tw.distance_mm = d;
+                tw.distance_exact_mm = exact;
+                exact_min = exact_min.min(exact);
                 tw.manipulation_rad = m;
                 clear.push(cfg.min_clearance_mm - d);
                 soft_c.push(-d);
                 manip_sq += (m - self.alpha0).powi(2);
             } else {
+                // An arm without joint values at a target: counted as 100 mm of overlap (as in the objective), so
+                // the clearance can never look good there.
                 clear.push(cfg.min_clearance_mm + 100.0);
                 soft_c.push(100.0);
+                exact_min = exact_min.min(-100.0);
                 manip_sq += PI * PI;
             }
             work.push(tw);
@@ -574,7 +587,7 @@ impl<'a> Problem<'a> {
         v.cgci_right = cgci(v.fp[0], v.fo[0], cfg.gamma_fp, cfg.gamma_fo);
         v.cgci_left = cgci(v.fp[1], v.fo[1], cfg.gamma_fp, cfg.gamma_fo);
         v.cgci = 0.5 * (v.cgci_right + v.cgci_left);
-        v.clearance_mm = -soft_c.hard();
+        v.clearance_mm = exact_min;
         v.clearance_smooth_mm = -soft_c.value();
         v.manip_sq = manip_sq / nt;
         v.elev_sq = (r.elev_sq + l.elev_sq) / (2.0 * nt);
@@ -696,6 +709,12 @@ fn validate(cfg: &PlanConfig) -> Result<(), PlanError> {
     }
     if cfg.search_roll_samples < 4 || cfg.search_roll_samples > 360 {
         return bad("search_roll_samples", cfg.search_roll_samples as f64, "4 to 360 rolls per position");
+    }
+    if cfg.exchange_iterations == 0 && cfg.exchange_rounds > 0 {
+        return bad("exchange_iterations", 0.0, "at least one SQP iteration per exchange run");
+    }
+    if !(cfg.tie_tolerance >= 0.0 && cfg.tie_tolerance.is_finite()) {
+        return bad("tie_tolerance", cfg.tie_tolerance, "must be a non-negative objective difference");
     }
     if cfg.search_orientations == 0 || cfg.search_orientations > cfg.search_roll_samples {
         return bad("search_orientations", cfg.search_orientations as f64, "1 to search_roll_samples rolls per arm");
@@ -958,7 +977,10 @@ pub fn stream_of(pair: usize, start: usize) -> u64 {
 pub struct RobotInput {
     pub model: RobotModel,
     pub origin: String,
+    /// The robot file's text exactly as read (empty for an inline robot without a file).
     pub toml: String,
+    /// The procedure's collision override as JSON, if any.
+    pub collision_override: Option<String>,
 }
 
 /// One start's raw result.
@@ -972,7 +994,14 @@ struct RunOut {
 pub const EXCHANGE_GAIN: f64 = 1e-3;
 
 /// One SQP run of `scene` from `x0`, its result normalised and checked against the hard constraints.
-fn run_start(scene: &PairScene, stream: u64, index: usize, x0: Vec<f64>, opts: &SqpOptions, cfg: &PlanConfig) -> RunOut {
+fn run_start(
+    scene: &PairScene,
+    stream: u64,
+    index: usize,
+    x0: Vec<f64>,
+    opts: &SqpOptions,
+    cfg: &PlanConfig,
+) -> RunOut {
     let nlp = PairNlp::new(*scene);
     let res = sqp::solve(&nlp, &x0, opts);
     let (x, status, iterations, evals) = match &res {
@@ -1053,12 +1082,17 @@ pub fn plan_with_progress(
         roll_samples: cfg.search_roll_samples,
         orientations: cfg.search_orientations,
     };
-    progress.set_message(format!("searching {} ICS x {} positions x {} rolls", {
-        let mut k: Vec<u8> = pairs_ics.iter().flat_map(|p| [p.0, p.1]).collect();
-        k.sort_unstable();
-        k.dedup();
-        k.len()
-    }, grid.u_samples, grid.roll_samples));
+    progress.set_message(format!(
+        "searching {} ICS x {} positions x {} rolls",
+        {
+            let mut k: Vec<u8> = pairs_ics.iter().flat_map(|p| [p.0, p.1]).collect();
+            k.sort_unstable();
+            k.dedup();
+            k.len()
+        },
+        grid.u_samples,
+        grid.roll_samples
+    ));
     let mut tables: Vec<search::PortTable> = Vec::new();
     for &(i, j, r, l) in &pairs_ics {
         for (k, c) in [(i, r), (j, l)] {
@@ -1081,8 +1115,8 @@ pub fn plan_with_progress(
         run_start(&scenes[p], stream_of(p, s), s, x0, opts, cfg)
     };
     let mut runs: Vec<RunOut> = jobs.par_iter().map(|&(p, s)| run(p, s, starts[p][s].x.to_vec(), &opts)).collect();
-    // Exchange: the optima of pairs that share an ICS, and the pair's own optimum with one arm turned a search step
-    // about its port, start further SQP runs (a basin one pair found is tried by its neighbours), until a round
+    // Exchange: the optima of pairs that share an ICS, and the pair's own optimum with one arm turned one or two
+    // search steps about its port, start further SQP runs (a basin one pair found is tried by its neighbours), until a round
     // improves no pair by more than EXCHANGE_GAIN or `exchange_rounds` have run.
     let roll_step = TAU / cfg.search_roll_samples.max(1) as f64;
     let xopts = SqpOptions { max_iterations: cfg.exchange_iterations, ..opts.clone() };
@@ -1110,7 +1144,8 @@ pub fn plan_with_progress(
                 // An arm already in the other pair's basin (same port, orientation within about a degree) is not
                 // tried again.
                 let same = |u: usize, o: usize| {
-                    (xp[u] - xq[u]).abs() < 1e-3 && xp[o..o + 4].iter().zip(&xq[o..o + 4]).map(|(a, b)| a * b).sum::<f64>().abs() > 0.9999
+                    (xp[u] - xq[u]).abs() < 1e-3
+                        && xp[o..o + 4].iter().zip(&xq[o..o + 4]).map(|(a, b)| a * b).sum::<f64>().abs() > 0.9999
                 };
                 if i2 == i && !same(0, 2) {
                     let mut x = xp.clone();
@@ -1129,7 +1164,7 @@ pub fn plan_with_progress(
                 if !changed[p] {
                     continue;
                 }
-                for dir in [-1.0, 1.0] {
+                for dir in [-2.0, -1.0, 1.0, 2.0] {
                     cands.push(scenes[p].turned(xp, arm, dir * roll_step));
                 }
             }
@@ -1151,7 +1186,9 @@ pub fn plan_with_progress(
         let new_jobs: Vec<(usize, usize)> = extra
             .iter()
             .enumerate()
-            .map(|(k, (p, _))| (*p, jobs.iter().filter(|j| j.0 == *p).count() + extra[..k].iter().filter(|e| e.0 == *p).count()))
+            .map(|(k, (p, _))| {
+                (*p, jobs.iter().filter(|j| j.0 == *p).count() + extra[..k].iter().filter(|e| e.0 == *p).count())
+            })
             .collect();
         let new_runs: Vec<RunOut> =
             new_jobs.par_iter().zip(extra.par_iter()).map(|(&(p, s), (_, x0))| run(p, s, x0.clone(), &xopts)).collect();
@@ -1277,6 +1314,7 @@ pub fn plan_with_progress(
             violated,
             solution,
             n_feasible_starts: feas.len(),
+            tied_with_best: false,
             restarts,
             spread,
         });
@@ -1377,6 +1415,7 @@ pub fn plan_with_progress(
                 )),
                 solution: None,
                 n_feasible_starts: 0,
+                tied_with_best: false,
                 restarts: vec![],
                 spread: None,
             });
@@ -1390,6 +1429,39 @@ pub fn plan_with_progress(
     if best.is_none() {
         warnings.push("no candidate pair has a feasible solution".into());
     }
+    // Ties: a pair whose objective is within `tie_tolerance` of the best is as good by this plan's measure (the
+    // search reproduces a pair's objective to about 0.001), so it is recommended too and the tie said in words.
+    let recommended: Vec<usize> = match best {
+        Some(b) => {
+            let u0 = objective_of(&pairs[b]);
+            (0..pairs.len())
+                .filter(|&k| pairs[k].feasible && objective_of(&pairs[k]) - u0 <= cfg.tie_tolerance)
+                .collect()
+        }
+        None => Vec::new(),
+    };
+    for &k in recommended.iter().skip(1) {
+        pairs[k].tied_with_best = true;
+    }
+    let tie = (recommended.len() > 1).then(|| {
+        let u0 = objective_of(&pairs[recommended[0]]);
+        let names: Vec<String> = recommended
+            .iter()
+            .map(|&k| {
+                let p = &pairs[k];
+                format!("left ICS {} + {} (U = {:.4})", p.right_ics, p.left_ics, objective_of(p))
+            })
+            .collect();
+        format!(
+            "{} pairs are tied within {} of the best objective ({:.4}): {}. Each is verified and recommended; the \
+             difference is below what the optimisation resolves, so choose between them on the CT (the ports' \
+             positions and the spaces' width), not by the rank.",
+            recommended.len(),
+            cfg.tie_tolerance,
+            u0,
+            names.join(", ")
+        )
+    });
     if let Some(s) = best.and_then(|b| pairs[b].solution.as_ref()) {
         let unchecked: usize = s.targets.iter().map(|t| t.right.unchecked_samples + t.left.unchecked_samples).sum();
         if unchecked > 0 {
@@ -1435,6 +1507,8 @@ pub fn plan_with_progress(
             .collect(),
         pairs,
         best,
+        recommended,
+        tie,
         verification,
         solver,
         objective_definition: OBJECTIVE_DEFINITION.into(),
@@ -1462,8 +1536,9 @@ fn robot_record(p: &Problem, r: &RobotInput) -> RobotRecord {
         description: m.description.clone(),
         source: m.source.clone(),
         origin: r.origin.clone(),
-        toml_sha256: crate::provenance::hash_parts(&[r.toml.as_bytes()]),
+        toml_sha256: crate::provenance::sha256_hex(r.toml.as_bytes()),
         toml: r.toml.clone(),
+        collision_override: r.collision_override.clone(),
         joints: m
             .joints
             .iter()
@@ -1623,7 +1698,8 @@ pub fn solution(scene: &PairScene, x: &[f64], tol: f64) -> Solution {
             left: arm_result(&p.model, &w.left, &w.approach_left, w.body_left, w.table_left),
             manipulation_angle_rad: w.manipulation_rad,
             manipulation_angle_deg: w.manipulation_rad.to_degrees(),
-            inter_arm_distance_mm: w.distance_mm,
+            inter_arm_distance_mm: w.distance_exact_mm,
+            inter_arm_distance_smooth_mm: w.distance_mm,
         })
         .collect();
     let m_norm = v.cgci / p.cgci_iso;

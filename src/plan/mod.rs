@@ -26,7 +26,7 @@ use crate::robot::model::{CollisionSpec, RobotRef};
 use crate::robot::TargetKind;
 
 /// Format version of `plan.json`; bump when the schema changes.
-pub const PLAN_FORMAT_VERSION: u32 = 3;
+pub const PLAN_FORMAT_VERSION: u32 = 4;
 
 /// The `[plan]` section of a CABG procedure file. Every field is documented in `pipelines/cabg.toml`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -192,6 +192,13 @@ pub struct Plan {
     pub pairs: Vec<PairResult>,
     /// Index into `pairs` of the chosen pair (always 0 when present), `None` when no pair is feasible.
     pub best: Option<usize>,
+    /// Indices into `pairs` of every recommended pair: the best and those tied with it (objective within
+    /// `tie_tolerance`), best first. Empty when no pair is feasible.
+    #[serde(default)]
+    pub recommended: Vec<usize>,
+    /// The tie in words, when more than one pair is recommended.
+    #[serde(default)]
+    pub tie: Option<String>,
     /// The independent re-check of the chosen plan.
     pub verification: Option<Verification>,
     pub solver: SolverRecord,
@@ -242,10 +249,14 @@ pub struct RobotRecord {
     pub source: String,
     /// Where it was loaded from.
     pub origin: String,
-    /// SHA-256 of the robot TOML text (also in the cache key).
+    /// SHA-256 of the robot TOML file's bytes (what `sha256sum` prints for the file; also in the cache key).
     pub toml_sha256: String,
     /// The robot TOML as read.
     pub toml: String,
+    /// The procedure's `[plan.robot.collision]` override as JSON, applied on top of the file (`collision` below is
+    /// the result).
+    #[serde(default)]
+    pub collision_override: Option<String>,
     pub joints: Vec<JointRecord>,
     /// Collision geometry after the procedure's overrides.
     pub collision: CollisionSpec,
@@ -301,6 +312,9 @@ pub struct PairResult {
     pub solution: Option<Solution>,
     pub restarts: Vec<Restart>,
     pub n_feasible_starts: usize,
+    /// Whether this pair's best objective is within `tie_tolerance` of the best pair's (then it is recommended too).
+    #[serde(default)]
+    pub tied_with_best: bool,
     /// Over the feasible starts: objective min/max/std and the range of u_r, u_l (how repeatable the optimum is).
     pub spread: Option<Spread>,
 }
@@ -361,7 +375,8 @@ pub struct ObjectiveTerms {
     /// CGCI (mean of both arms, eq. 7) and M' = CGCI / its isotropic value 3 (gamma_fp + gamma_fo).
     pub cgci: f64,
     pub m_normalised: f64,
-    /// C (eq. 9, hard minimum), its smooth minimum used in the objective, and C' = smooth C / reference.
+    /// C (eq. 9): the exact minimum over the targets of the exact inter-arm distances; its smooth minimum (over the
+    /// targets, of the smoothed distances) used in the objective; and C' = smooth C / reference.
     pub clearance_mm: f64,
     pub clearance_smooth_mm: f64,
     pub c_normalised: f64,
@@ -406,8 +421,12 @@ pub struct TargetResult {
     pub left: ArmResult,
     pub manipulation_angle_rad: f64,
     pub manipulation_angle_deg: f64,
-    /// Eq. 8, mm (signed).
+    /// Eq. 8, mm (signed): the exact minimum distance between the two arms' primitives.
     pub inter_arm_distance_mm: f64,
+    /// The same, smoothed over the primitive pairs as the optimiser uses it (at most the exact value; up to
+    /// `smooth_mm` ln(number of pairs) below it).
+    #[serde(default)]
+    pub inter_arm_distance_smooth_mm: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -445,6 +464,7 @@ pub struct Indices {
     pub cgci_right: f64,
     pub cgci_left: f64,
     pub cgci: f64,
+    /// C (eq. 9), exact: the smallest inter-arm distance over the targets, mm.
     pub clearance_mm: f64,
 }
 

@@ -138,7 +138,13 @@ fn pair_violation(hard: &[f64; N_IN]) -> f64 {
 
 /// The `starts` best distinct combinations of two port tables (right instrument's, left's), best first. Ties are
 /// broken by grid cell, so the order does not depend on the threads.
-pub fn pair_starts(problem: &Problem, right: &PortTable, left: &PortTable, grid: &SearchGrid, starts: usize) -> Vec<Start> {
+pub fn pair_starts(
+    problem: &Problem,
+    right: &PortTable,
+    left: &PortTable,
+    grid: &SearchGrid,
+    starts: usize,
+) -> Vec<Start> {
     let nu = grid.u_samples.max(1);
     let mut combos: Vec<Start> = (0..nu * nu)
         .into_par_iter()
@@ -156,7 +162,11 @@ pub fn pair_starts(problem: &Problem, right: &PortTable, left: &PortTable, grid:
                     x[6..10].copy_from_slice(&el.q);
                     let v = problem.combine(&er.pass, &el.pass, &x, &mut work);
                     let f = if v.f.is_finite() { v.f } else { 1e6 };
-                    out.push(Start { x, merit: f + MERIT_PENALTY * pair_violation(&v.hard), cell: [a, b, er.ir, el.ir] });
+                    out.push(Start {
+                        x,
+                        merit: f + MERIT_PENALTY * pair_violation(&v.hard),
+                        cell: [a, b, er.ir, el.ir],
+                    });
                 }
             }
             out

@@ -28,6 +28,12 @@ pub fn code_hash(stage: &str) -> &'static str {
 }
 
 /// SHA-256 of the concatenated parts (each prefixed by its length), as hex.
+/// SHA-256 of `bytes`, as lowercase hex (what `sha256sum` prints for a file of these bytes).
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::{Digest, Sha256};
+    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+}
+
 pub fn hash_parts(parts: &[&[u8]]) -> String {
     use sha2::{Digest, Sha256};
     let mut h = Sha256::new();

@@ -122,14 +122,25 @@ pub fn from_cabg(plan: &Plan, key: &str, robot: Option<&RobotModel>) -> PlanView
                     if sel.is_empty() {
                         continue;
                     }
-                    let m = sel.iter().map(|(t, _)| 0.5 * (t.right.elevation_rad + t.left.elevation_rad)).sum::<f64>()
-                        / sel.len() as f64;
+                    // Per arm, not the mean of both: the two ports sit at different depths, so one instrument
+                    // often points down to a target while the other points up, and their mean reads near 0 for
+                    // every pair although neither arm is level.
                     let pref = sel[0].1;
-                    let name = match kind {
-                        TargetKind::Lad => "elevation at the LAD (mean)",
-                        TargetKind::Lima => "elevation at the LIMA (mean)",
+                    let target = match kind {
+                        TargetKind::Lad => "LAD",
+                        TargetKind::Lima => "LIMA",
                     };
-                    angles.push(AngleView { name: name.into(), value_rad: m, preferred_rad: [pref, pref] });
+                    for (arm, pick) in [
+                        ("right", (|t: &crate::plan::TargetResult| t.right.elevation_rad) as fn(&_) -> f64),
+                        ("left", |t: &crate::plan::TargetResult| t.left.elevation_rad),
+                    ] {
+                        let m = sel.iter().map(|(t, _)| pick(t)).sum::<f64>() / sel.len() as f64;
+                        angles.push(AngleView {
+                            name: format!("elevation at the {target}, robot's {arm} instrument (mean)"),
+                            value_rad: m,
+                            preferred_rad: [pref, pref],
+                        });
+                    }
                 }
                 let defl =
                     s.targets.iter().flat_map(|t| [t.right.deflection_rad, t.left.deflection_rad]).fold(0.0, f64::max);
@@ -206,6 +217,7 @@ pub fn from_cabg(plan: &Plan, key: &str, robot: Option<&RobotModel>) -> PlanView
         verification,
         abdominal: None,
         numbering_alert: plan.rib_numbering.as_ref().filter(|f| !f.sure).map(|f| f.message.clone()),
+        tie: plan.tie.clone(),
         warnings: plan.warnings.clone(),
     }
 }
@@ -368,6 +380,7 @@ pub fn from_abdominal(p: &AbdominalPlan, key: &str) -> PlanView {
             schemes,
         }),
         numbering_alert: None,
+        tie: None,
         warnings: p.warnings.clone(),
     }
 }

@@ -272,6 +272,9 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
                 l.heading("Set-up found (NOT recommended; shown for review only)", 60.0);
             } else {
                 l.heading("Recommended ports", 60.0);
+                if let Some(tie) = &p.tie {
+                    l.paragraph_styled(&format!("Tie. {tie}"), 9.5, true, BLACK, 0.0);
+                }
             }
             if p.pairs.is_empty() {
                 l.paragraph("Sides: \"robot's left/right\" names the robot's instrument arm; \"patient's left/right\" and \"to the patient's left\" are the patient's sides.");
@@ -530,7 +533,8 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
         let img = figures::axial(input.volume, input.labels, anatomy, plan, z, &title, focus);
         let targets =
             if targets_words.is_empty() { String::new() } else { format!(";{}", targets_words.trim_end_matches('.')) };
-        l.figure(&img, 330.0, &format!("{title}. Ribs tinted by number; dots: ICS curve samples within 2.5 mm of the slice{targets}; instrument paths projected onto the slice."));
+        // 300 pt: the two port slices share a page (at 330 the second did not fit, leaving half a page blank).
+        l.figure(&img, 300.0, &format!("{title}. Ribs tinted by number; dots: ICS curve samples within 2.5 mm of the slice{targets}; instrument paths projected onto the slice."));
         figures.push((name, img));
     }
 

@@ -129,6 +129,8 @@ pub struct PlanView {
     /// The plan's rib-numbering flag when the ports' rib numbers are not sure (plan.json `rib_numbering`): what to
     /// do and why, for a box on page 1.
     pub numbering_alert: Option<String>,
+    /// The plan's tie in words (plan.json `tie`): pairs as good as the chosen one, also recommended.
+    pub tie: Option<String>,
     pub warnings: Vec<String>,
 }
 
@@ -248,6 +250,7 @@ impl PlanView {
             }),
             abdominal: None,
             numbering_alert: None,
+            tie: None,
             warnings: vec![],
         }
     }

@@ -3,9 +3,10 @@
 //! For CABG ([`cabg`], after Azimian et al., ICRA 2010, Sections V-VI): every candidate pair of left intercostal
 //! spaces (the robot's right instrument in an upper space, its left instrument in a lower one) is optimised over
 //! the two curve parameters and the two base quaternions (10 variables) with the crate's SQP
-//! ([`crate::optim::sqp`], damped BFGS, clarabel QP subproblems, the paper's method) from seeded random starts;
-//! pairs are ranked by a normalised overall index and the winner is re-checked by code that does not use the
-//! optimiser's functions ([`cabg::verify`]). The abdominal planner (Song et al. 2020, NSGA-II over the six passive
+//! ([`crate::optim::sqp`], damped BFGS, clarabel QP subproblems, the paper's method) from the starts of a
+//! structured search ([`search`]) and exchange rounds between pairs that share a space; pairs are ranked by a
+//! normalised overall index, pairs within `tie_tolerance` of the best are tied and all recommended, and every
+//! feasible pair is re-checked by code that does not use the optimiser's functions ([`cabg::verify`]). The abdominal planner (Song et al. 2020, NSGA-II over the six passive
 //! joint angles, GDI and CI, Pareto front, Schemes I-III) is [`abdominal`].
 //!
 //! What it does not do: choose the endoscope port, plan the set-up (passive) joints, model the arms' motion between
@@ -334,7 +335,8 @@ pub struct Spread {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Restart {
     pub index: usize,
-    /// ChaCha8 seed and stream that drew `x0`.
+    /// The plan's seed (it shifts the search grid that `x0` comes from) and the run's stream, `pair << 32 | index`
+    /// (the index counts the search's starts, then the exchange runs).
     pub seed: u64,
     pub stream: u64,
     pub x0: Vec<f64>,

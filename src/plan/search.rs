@@ -2,8 +2,8 @@
 //!
 //! Each pair's problem has many local optima. They are set mostly by the arms' *roll* about the line from the port
 //! to the targets (which way the arm's links leave the port: towards the head, the feet, the axilla or the midline)
-//! and by where on its ICS each port sits; the SQP from one start stays in that start's basin. Random starts (12
-//! per pair) found a pair's best basin in one start of twelve or none, so the ranking changed with the seed.
+//! and by where on its ICS each port sits; the SQP from one start stays in that start's basin. From random starts a
+//! pair's best basin is reached by one start in twelve or by none, and the ranking would change with the seed.
 //!
 //! The search here covers those choices systematically instead:
 //! 1. **Per port, a table.** For every ICS a candidate pair uses, `u_samples` positions along the curve crossed with

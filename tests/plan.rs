@@ -26,6 +26,21 @@ fn phantom_plan(cfg: &PlanConfig) -> (Anatomy, cabg::RobotInput, Plan) {
     (a, robot, plan)
 }
 
+/// Runs `portplan <command> DIR --out OUT --procedure pipelines/cabg.toml --quiet` and asserts it succeeds.
+fn cabg_stage(command: &str, dir: &Path, out: &Path) {
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_portplan"))
+        .arg(command)
+        .arg(dir)
+        .arg("--out")
+        .arg(out)
+        .arg("--procedure")
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/cabg.toml"))
+        .arg("--quiet")
+        .status()
+        .unwrap();
+    assert!(status.success(), "portplan {command} {} failed", dir.display());
+}
+
 fn small_cfg() -> PlanConfig {
     let mut cfg = procedure().plan.unwrap();
     cfg.right_ics = vec![3];
@@ -253,17 +268,7 @@ fn chest_series_plan_through_the_binary() {
         return;
     }
     let out = tempfile::tempdir().unwrap();
-    let status = std::process::Command::new(env!("CARGO_BIN_EXE_portplan"))
-        .arg("run")
-        .arg(data.join("chest-midrc-419639-000082"))
-        .arg("--out")
-        .arg(out.path())
-        .arg("--procedure")
-        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/cabg.toml"))
-        .arg("--quiet")
-        .status()
-        .unwrap();
-    assert!(status.success());
+    cabg_stage("run", &data.join("chest-midrc-419639-000082"), out.path());
     let plan: Plan = serde_json::from_slice(&std::fs::read(out.path().join("plan/plan.json")).unwrap()).unwrap();
     assert_eq!(plan.pairs.len(), 9, "every listed pair is in the ranked list");
     assert!(out.path().join("plan/ports.mrk.json").exists());
@@ -573,17 +578,7 @@ fn chest_series_ten_seeds_recommend_the_same_pair() {
         return;
     }
     let out = tempfile::tempdir().unwrap();
-    let status = std::process::Command::new(env!("CARGO_BIN_EXE_portplan"))
-        .arg("fit")
-        .arg(&data)
-        .arg("--out")
-        .arg(out.path())
-        .arg("--procedure")
-        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/cabg.toml"))
-        .arg("--quiet")
-        .status()
-        .unwrap();
-    assert!(status.success());
+    cabg_stage("fit", &data, out.path());
     let a: Anatomy = serde_json::from_slice(&std::fs::read(out.path().join("fit/anatomy.json")).unwrap()).unwrap();
     let p = procedure();
     let base = p.plan.clone().unwrap();

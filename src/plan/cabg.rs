@@ -96,6 +96,10 @@ const CONSTRAINT_UNITS: [&str; N_IN] = [
     "table margin - distance to the table slab, mm",
 ];
 
+/// The unit in which each constraint's violation is summed where violations are compared across families (the
+/// search's merit): joint margins as fractions of the range and deflection in rad as they are, distances in cm.
+pub const VIOLATION_SCALE: [f64; N_IN] = [1.0, 1.0, 1.0, 1.0, 10.0, 10.0, 10.0, 10.0, 10.0];
+
 /// Half-width, in rays, of the window of skin-polygon edges [`Problem::skin_distance`] searches (8 rays = 40 deg).
 pub const SKIN_WINDOW: usize = 8;
 
@@ -654,11 +658,12 @@ pub struct ArmPass {
 }
 
 impl ArmPass {
-    /// The largest hard violation of this arm's own constraints, each in units of its tolerance scale
-    /// (joint margins as fractions of the range, deflection in rad, skin and table in cm).
+    /// The sum of the hard violations of this arm's own constraint families, each divided by its
+    /// [`VIOLATION_SCALE`].
     pub fn violation(&self) -> f64 {
-        let fam = |m: &SmoothMax, scale: f64| if m.sum == 0.0 { 0.0 } else { m.hard().max(0.0) / scale };
-        fam(&self.lim, 1.0) + fam(&self.defl, 1.0) + fam(&self.body, 10.0) + fam(&self.table, 10.0)
+        let fam = |m: &SmoothMax, i: usize| if m.sum == 0.0 { 0.0 } else { m.hard().max(0.0) / VIOLATION_SCALE[i] };
+        // The right arm's indices; the left arm's families have the same units.
+        fam(&self.lim, 0) + fam(&self.defl, 2) + fam(&self.body, 5) + fam(&self.table, 7)
     }
 
     /// This arm's CGCI (eq. 7) over the targets.
@@ -781,6 +786,8 @@ struct Cache {
     work: Vec<TargetWork>,
     x: [f64; N_VAR],
     vals: Option<Values>,
+    /// The two arms' passes at `x` (the derivative sweep combines each moved arm with the other's).
+    passes: Option<[ArmPass; 2]>,
     jx: [f64; N_VAR],
     jvalid: bool,
     grad: [f64; N_VAR],
@@ -807,6 +814,7 @@ impl<'a> PairNlp<'a> {
                 work: Vec::with_capacity(cap),
                 x: [f64::NAN; N_VAR],
                 vals: None,
+                passes: None,
                 jx: [f64::NAN; N_VAR],
                 jvalid: false,
                 grad: [0.0; N_VAR],
@@ -824,9 +832,11 @@ impl<'a> PairNlp<'a> {
                 return v;
             }
         }
-        let v = self.scene.evaluate(x, &mut c.work);
+        let passes = [self.scene.arm_pass(Arm::Right, x), self.scene.arm_pass(Arm::Left, x)];
+        let v = self.scene.problem.combine(&passes[0], &passes[1], x, &mut c.work);
         c.x.copy_from_slice(x);
         c.vals = Some(v);
+        c.passes = Some(passes);
         v
     }
 
@@ -844,9 +854,11 @@ impl<'a> PairNlp<'a> {
         let mut xs = [0.0; N_VAR];
         xs.copy_from_slice(x);
         let (_, hi) = bounds();
-        // A variable moves one arm only: its column re-evaluates that arm and combines it with the other's pass at x.
+        // A variable moves one arm only: its column re-evaluates that arm and combines it with the other's pass at x
+        // (kept by `values`; the sweep does not touch the cache until it is done).
         let scene = &self.scene;
-        let base = [scene.arm_pass(Arm::Right, x), scene.arm_pass(Arm::Left, x)];
+        let cache = self.cache.borrow();
+        let base = cache.passes.as_ref().expect("values(x) keeps the passes at x");
         let mut work = Vec::with_capacity(scene.problem.targets.len());
         let mut at = |xs: &[f64], arm: Arm| {
             let moved = scene.arm_pass(arm, xs);
@@ -872,6 +884,7 @@ impl<'a> PairNlp<'a> {
                 jin[i * N_VAR + k] = (v1.ineq[i] - f0.ineq[i]) / h;
             }
         }
+        drop(cache);
         let mut c = self.cache.borrow_mut();
         c.jx.copy_from_slice(x);
         c.jvalid = true;
@@ -992,6 +1005,13 @@ struct RunOut {
 
 /// An exchange round that lowers no pair's best objective by more than this ends the exchange.
 pub const EXCHANGE_GAIN: f64 = 1e-3;
+
+/// Index into `runs` of pair `p`'s best feasible run (`jobs[i].0` is run i's pair; the first of equals), if any.
+fn best_run(runs: &[RunOut], jobs: &[(usize, usize)], p: usize) -> Option<usize> {
+    (0..runs.len())
+        .filter(|&i| jobs[i].0 == p && runs[i].restart.feasible)
+        .min_by(|&a, &b| runs[a].restart.objective.total_cmp(&runs[b].restart.objective))
+}
 
 /// One SQP run of `scene` from `x0`, its result normalised and checked against the hard constraints.
 fn run_start(
@@ -1124,13 +1144,7 @@ pub fn plan_with_progress(
     let mut changed = vec![true; scenes.len()];
     for round in 0..cfg.exchange_rounds {
         let best: Vec<Option<(f64, Vec<f64>)>> = (0..scenes.len())
-            .map(|p| {
-                runs.iter()
-                    .zip(&jobs)
-                    .filter(|(r, j)| j.0 == p && r.restart.feasible)
-                    .min_by(|a, b| a.0.restart.objective.total_cmp(&b.0.restart.objective).then(a.1.cmp(b.1)))
-                    .map(|(r, _)| (r.restart.objective, r.restart.x.clone()))
-            })
+            .map(|p| best_run(&runs, &jobs, p).map(|i| (runs[i].restart.objective, runs[i].restart.x.clone())))
             .collect();
         let mut extra: Vec<(usize, Vec<f64>)> = Vec::new();
         for (p, &(i, j, _, _)) in pairs_ics.iter().enumerate() {
@@ -1183,11 +1197,13 @@ pub fn plan_with_progress(
         }
         progress.inc_length(extra.len() as u64);
         progress.set_message(format!("exchange round {}: {} SQP runs", round + 1, extra.len()));
+        // Each pair's runs are numbered on from its last.
+        let mut count: Vec<usize> = (0..scenes.len()).map(|p| jobs.iter().filter(|j| j.0 == p).count()).collect();
         let new_jobs: Vec<(usize, usize)> = extra
             .iter()
-            .enumerate()
-            .map(|(k, (p, _))| {
-                (*p, jobs.iter().filter(|j| j.0 == *p).count() + extra[..k].iter().filter(|e| e.0 == *p).count())
+            .map(|&(p, _)| {
+                count[p] += 1;
+                (p, count[p] - 1)
             })
             .collect();
         let new_runs: Vec<RunOut> =
@@ -1211,13 +1227,7 @@ pub fn plan_with_progress(
     // Polish: the best feasible start of each pair continues from where it stopped, with a fresh BFGS matrix
     // (starts that ran out of iterations are often still creeping along an active constraint). The polished point
     // replaces the start's only if it is feasible and no worse.
-    let best_of: Vec<Option<usize>> = (0..scenes.len())
-        .map(|p| {
-            (0..runs.len())
-                .filter(|&i| jobs[i].0 == p && runs[i].restart.feasible)
-                .min_by(|&a, &b| runs[a].restart.objective.total_cmp(&runs[b].restart.objective))
-        })
-        .collect();
+    let best_of: Vec<Option<usize>> = (0..scenes.len()).map(|p| best_run(&runs, &jobs, p)).collect();
     progress.set_message("polishing the best start of each pair");
     if cfg.polish_iterations > 0 {
         let popts = SqpOptions { max_iterations: cfg.polish_iterations, ..opts.clone() };

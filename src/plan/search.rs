@@ -35,7 +35,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use super::cabg::{ArmPass, Problem, N_IN, N_VAR};
+use super::cabg::{ArmPass, Problem, N_IN, N_VAR, VIOLATION_SCALE};
 use crate::fit::IcsCurve;
 use crate::robot::PortPose;
 
@@ -131,9 +131,7 @@ pub fn port_table(problem: &Problem, ics: u8, curve: &IcsCurve, grid: &SearchGri
 
 /// The violation part of a combination's merit (see [`MERIT_PENALTY`]) from the pair's hard constraint values.
 fn pair_violation(hard: &[f64; N_IN]) -> f64 {
-    // Order of `cabg::CONSTRAINT_NAMES`: joint limits (2), deflection (2), clearance, body (2), table (2).
-    let scale = [1.0, 1.0, 1.0, 1.0, 10.0, 10.0, 10.0, 10.0, 10.0];
-    hard.iter().zip(scale).map(|(h, s)| h.max(0.0) / s).sum()
+    hard.iter().zip(VIOLATION_SCALE).map(|(h, s)| h.max(0.0) / s).sum()
 }
 
 /// The `starts` best distinct combinations of two port tables (right instrument's, left's), best first. Ties are

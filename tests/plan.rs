@@ -273,7 +273,7 @@ fn chest_series_plan_through_the_binary() {
     assert_eq!(plan.pairs.len(), 9, "every listed pair is in the ranked list");
     assert!(out.path().join("plan/ports.mrk.json").exists());
     for (k, p) in plan.pairs.iter().enumerate() {
-        let not_fitted = p.violated.as_ref().is_some_and(|v| v.contains("not fitted"));
+        let not_fitted = p.violated.as_ref().is_some_and(|v| v.contains("not fitted") || v.contains("no stretch"));
         assert!(p.restarts.len() >= 6 || (not_fitted && !p.feasible), "{p:?}");
         if not_fitted {
             continue;
@@ -283,7 +283,15 @@ fn chest_series_plan_through_the_binary() {
         } else {
             // Either the optimiser found no feasible start (the constraint is named), or its solution failed the
             // independent verification (the failed check is named).
-            let checks = ["ik_within_limits", "fk_reaches", "joint_values", "deflection", "parry3d", "brute_force"];
+            let checks = [
+                "ik_within_limits",
+                "fk_reaches",
+                "joint_values",
+                "deflection",
+                "parry3d",
+                "brute_force",
+                "port_sites",
+            ];
             let named = |v: &String| {
                 v.contains("violated")
                     || (v.contains("independent verification") && checks.iter().any(|c| v.contains(c)))
@@ -305,6 +313,107 @@ fn chest_series_plan_through_the_binary() {
     for port in &s.ports {
         // Left hemithorax: x > the sternum's x; u within [0, 1] runs from the sternal border to the MAL.
         assert!(port.position_mm[0] > 0.0 && (0.0..=1.0).contains(&port.u));
+    }
+    check_port_sites("chest-midrc", out.path(), &plan);
+}
+
+/// Bone or cartilage of any kind, by label value (ribs 92-115, sternum, costal cartilage, vertebrae, other bone,
+/// scapulae, clavicles): written out here rather than taken from the library, as the independent check.
+fn hard(l: u8) -> bool {
+    (92..=117).contains(&l) || (26..=50).contains(&l) || matches!(l, 203 | 204 | 71..=74)
+}
+
+/// Checks every port of every feasible pair against the label map by brute force, independently of
+/// `fit::site`: no bone or cartilage voxel within `port_bone_clearance_mm` of the remote centre (distance to the
+/// voxel's box), the segment stage's ICS regions (`ics_labels.nii.gz`, built from the rib pairs, not from the fitted
+/// curve) within 3 mm of the remote centre that of its own space and no other, the sternum at least
+/// `port_sternal_margin_mm` away, and the skin entry on imaged skin (inside the image by 5 mm, background just beyond
+/// it). Returns the number of ports checked.
+fn check_port_sites(name: &str, out: &Path, plan: &Plan) -> usize {
+    let (g, lab) = portplan::nifti::read_labels(&out.join("segment/labels.nii.gz")).unwrap();
+    let (_, ics) = portplan::nifti::read_labels(&out.join("segment/ics_labels.nii.gz")).unwrap();
+    let cfg = &plan.config;
+    let (nk, nj, ni) = lab.dim();
+    let mut checked = 0;
+    for p in plan.pairs.iter().filter(|p| p.feasible) {
+        for port in &p.solution.as_ref().unwrap().ports {
+            let at = format!(
+                "{name}: pair {}/{} {} port, ICS {} u = {:.3}",
+                p.right_ics, p.left_ics, port.arm, port.ics, port.u
+            );
+            let f = g.lps_to_index(port.position_mm);
+            let r = |a: usize| (45.0 / g.spacing[a]).ceil() as i64;
+            let (mut bone, mut sternum) = (f64::INFINITY, f64::INFINITY);
+            let mut spaces: Vec<u8> = Vec::new();
+            let c = [f[0].round() as i64, f[1].round() as i64, f[2].round() as i64];
+            for k in (c[2] - r(2)).max(0)..=(c[2] + r(2)).min(nk as i64 - 1) {
+                for j in (c[1] - r(1)).max(0)..=(c[1] + r(1)).min(nj as i64 - 1) {
+                    for i in (c[0] - r(0)).max(0)..=(c[0] + r(0)).min(ni as i64 - 1) {
+                        let l = lab[[k as usize, j as usize, i as usize]];
+                        let idx = [i as f64, j as f64, k as f64];
+                        let d = (0..3)
+                            .map(|a| (((f[a] - idx[a]).abs() - 0.5).max(0.0) * g.spacing[a]).powi(2))
+                            .sum::<f64>()
+                            .sqrt();
+                        let space = ics[[k as usize, j as usize, i as usize]];
+                        if space != 0 && d <= 3.0 && !spaces.contains(&space) {
+                            spaces.push(space);
+                        }
+                        if !hard(l) {
+                            continue;
+                        }
+                        bone = bone.min(d);
+                        if l == 116 {
+                            sternum = sternum.min(d);
+                        }
+                    }
+                }
+            }
+            assert!(
+                bone >= cfg.port_bone_clearance_mm - 1e-9,
+                "{at}: bone or cartilage {bone:.2} mm from the remote centre"
+            );
+            // The site probe measures to the sternum's voxel centres, this to their boxes: half a diagonal apart.
+            let half_diagonal = 0.5 * g.spacing.iter().map(|s| s * s).sum::<f64>().sqrt();
+            assert!(sternum >= cfg.port_sternal_margin_mm - half_diagonal, "{at}: the sternum {sternum:.1} mm away");
+            // Left ICS k is k in the region map (the CABG ports are all on the left).
+            assert_eq!(spaces, vec![port.ics], "{at}: ICS regions within 3 mm of the remote centre");
+            let site = port.site.as_ref().expect("the plan probes its ports on the label map");
+            let e = site.skin_entry.expect("a skin entry");
+            let fe = g.lps_to_index(e);
+            for a in 0..2 {
+                assert!(
+                    fe[a].min(g.dims[a] as f64 - 1.0 - fe[a]) * g.spacing[a] >= 5.0,
+                    "{at}: skin entry {e:?} at the image's edge"
+                );
+            }
+            let n = port.inward_normal;
+            let beyond = g.lps_to_index([e[0] - 2.0 * n[0], e[1] - 2.0 * n[1], e[2] - 2.0 * n[2]]);
+            let bl = lab[[beyond[2].round() as usize, beyond[1].round() as usize, beyond[0].round() as usize]];
+            assert_eq!(bl, 0, "{at}: 2 mm beyond the skin entry the label is {bl}, not background");
+            checked += 1;
+        }
+    }
+    checked
+}
+
+#[test]
+fn every_feasible_port_on_the_shared_chests_lies_between_its_named_ribs_clear_of_bone_with_imaged_skin() {
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/ct");
+    if !data.exists() {
+        println!("SKIPPED: ../shared/data/ct not found");
+        return;
+    }
+    for name in ["chest-lungdx-a0001", "chest-rtplan-itkelastix", "wholebody-tcga-de-a4ma"] {
+        let out = tempfile::tempdir().unwrap();
+        cabg_stage("plan", &data.join(name), out.path());
+        let plan: Plan = serde_json::from_slice(&std::fs::read(out.path().join("plan/plan.json")).unwrap()).unwrap();
+        assert!(plan.best.is_some(), "{name}: no feasible pair");
+        let v = plan.verification.as_ref().unwrap();
+        assert!(v.checks.iter().any(|c| c.name == "port_sites" && c.passed), "{name}: {v:?}");
+        let n = check_port_sites(name, out.path(), &plan);
+        println!("{name}: {n} ports of feasible pairs checked against the label map");
+        assert!(n >= 6, "{name}: only {n} ports checked");
     }
 }
 
@@ -598,4 +707,36 @@ fn chest_series_ten_seeds_recommend_the_same_pair() {
     for (t, rec) in &tops {
         assert!(*t == first || rec.contains(&first), "the recommendation changes with the seed: {tops:?}");
     }
+}
+
+#[test]
+fn ports_stay_on_the_stretch_of_their_space_where_a_port_may_be_cut() {
+    // In the synthetic scene the sternal end of every space (u below about 0.05) is nearer the sternum than the
+    // 25 mm margin: the locus starts at the first sample beyond it, and the plan's ports stay on it.
+    let a = phantom_anatomy();
+    let p = procedure();
+    let cfg = small_cfg();
+    let robot = portplan::pipeline::plan_robot(&p, &cfg).unwrap();
+    let problem = Problem::new(&a, robot.model.clone(), &cfg).unwrap();
+    let curve = a.ics(Side::Left, 3).unwrap();
+    let locus = problem.locus(curve).unwrap();
+    let first_ok = curve.samples.iter().find(|s| s.site.sternum_distance_mm.unwrap() >= 25.0).unwrap().u;
+    assert_eq!(locus.range, Some((first_ok, 1.0)), "{locus:?}");
+    assert!(first_ok > 0.0 && first_ok < 0.1);
+    assert!(locus.excluded.iter().any(|e| e.contains("from the sternum")), "{locus:?}");
+    let plan = cabg::plan(&a, &robot, &cfg, "test").unwrap();
+    for pair in plan.pairs.iter().filter(|p| p.feasible) {
+        for port in &pair.solution.as_ref().unwrap().ports {
+            assert!(port.u >= first_ok - 1e-12, "port at u = {} before the locus starts at {first_ok}", port.u);
+        }
+    }
+    // A space no sample of which passes is not planned, and says why.
+    let mut b = phantom_anatomy();
+    for s in &mut b.ics.iter_mut().find(|c| c.number == 6).unwrap().samples {
+        s.site.rib_below = Some(9);
+        s.site.below = "rib 9 at 7.0 mm".into();
+    }
+    let plan = cabg::plan(&b, &robot, &cfg, "test").unwrap();
+    let pair = &plan.pairs[0];
+    assert!(!pair.feasible && pair.violated.as_ref().unwrap().contains("no stretch of left ICS 6"), "{pair:?}");
 }

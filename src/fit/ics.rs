@@ -18,6 +18,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::site::SiteGrid;
 use super::surface::BodySurface;
 use super::v::*;
 use super::{FitConfig, Grid, Spline};
@@ -33,6 +34,8 @@ pub struct IcsSample {
     pub tangent: Vec3,
     /// Outward unit normal of the chest wall.
     pub normal: Vec3,
+    /// Unit direction along the chest wall towards rib k (perpendicular to the tangent).
+    pub up: Vec3,
     /// Rib edge to rib edge, mm (None when a rib edge was not found within 40 mm).
     pub width_mm: Option<f64>,
     /// Distance from the curve to rib k above and rib k+1 below, mm.
@@ -41,6 +44,9 @@ pub struct IcsSample {
     /// Where the line through the point along the normal leaves the skin.
     pub skin_point: Option<Vec3>,
     pub depth_mm: Option<f64>,
+    /// What surrounds the point in the label map ([`super::site::probe`]): the planner keeps its ports where this
+    /// passes its rules.
+    pub site: super::site::PortSite,
 }
 
 /// Where an ICS curve crosses a reference line.
@@ -124,6 +130,14 @@ impl IcsCurve {
         let f = u.clamp(0.0, 1.0) * (n - 1) as f64;
         let i = (f.floor() as usize).min(n - 2);
         unit(lerp(self.samples[i].normal, self.samples[i + 1].normal, f - i as f64))
+    }
+
+    /// Direction towards rib k at `u` (interpolated between samples and renormalised).
+    pub fn up(&self, u: f64) -> Vec3 {
+        let n = self.samples.len();
+        let f = u.clamp(0.0, 1.0) * (n - 1) as f64;
+        let i = (f.floor() as usize).min(n - 2);
+        unit(lerp(self.samples[i].up, self.samples[i + 1].up, f - i as f64))
     }
 
     /// "2.0 cm medial to the AAL"-style description of the point at `u`, relative to the nearest crossing.
@@ -401,6 +415,7 @@ fn centre_in_space(grid: &Grid, p: Vec3, s_dir: Vec3, upper: u8, lower: u8) -> V
 /// Fit every ICS the segmentation provides.
 pub fn fit_all(
     grid: &Grid,
+    sites: &SiteGrid,
     ribs: &RibsReport,
     lines: &[ReferenceLine],
     body: &BodySurface,
@@ -417,7 +432,7 @@ pub fn fit_all(
             warnings.push(format!("{} ICS {k}: rib {k} or {} missing", side.name(), k + 1));
             continue;
         };
-        match fit_one(grid, &sternum, ics, &upper.centreline, &lower.centreline, lines, body, config) {
+        match fit_one(grid, sites, &sternum, ics, &upper.centreline, &lower.centreline, lines, body, config) {
             Ok(c) => out.push(c),
             Err(why) => warnings.push(format!("{} ICS {k}: {why}", side.name())),
         }
@@ -427,6 +442,7 @@ pub fn fit_all(
 
 fn fit_one(
     grid: &Grid,
+    sites: &SiteGrid,
     sternum: &[Option<(f64, f64)>],
     ics: &crate::segment::IcsInfo,
     upper: &[Vec3],
@@ -590,12 +606,19 @@ fn fit_one(
             point: p,
             tangent: t,
             normal: nrm,
+            up: s_dir,
+            site: Default::default(),
             width_mm,
             clearance_upper_mm: up,
             clearance_lower_mm: down,
             skin_point,
             depth_mm,
         });
+    }
+    // Each sample's site in the label map (probed in parallel; the result does not depend on the threads).
+    {
+        use rayon::prelude::*;
+        samples.par_iter_mut().for_each(|s| s.site = super::site::probe(sites, side, s.point, s.up, s.normal));
     }
     let mut crossings = Vec::new();
     for l in lines.iter().filter(|l| l.side == side) {

@@ -1,11 +1,13 @@
-//! fit: parametric curves and models from the segmentation, in LPS mm. The plan stage only sees what this stage
-//! writes (curves, surfaces, ellipsoids), never voxels.
+//! fit: parametric curves and models from the segmentation, in LPS mm. The planner's optimisation only sees what
+//! this stage writes (curves, surfaces, ellipsoids, and each ICS sample's port site, [`site`]); only its final
+//! verification probes the label map again, at the ports it chose.
 //!
 //! What it fits:
 //! - the port loci (Azimian Section V): for each side and ICS k, a cubic B-spline `c_k(u)`, `u in [0, 1]` by
 //!   normalised arc length, from the sternal border (u = 0) to the mid-axillary line (u = 1), along the middle of the
 //!   space at the depth of the rib centrelines; with the outward chest-wall normal, the width of the space (rib
-//!   edge to rib edge) and the skin entry point with the soft-tissue depth;
+//!   edge to rib edge), the skin entry point with the soft-tissue depth, and what surrounds each sample (bone
+//!   clearance, the ribs above and below, the sternum, whether the skin entry is imaged; [`site`]);
 //! - the reference lines a surgeon names ports by (midclavicular, anterior and mid-axillary lines);
 //! - the CABG targets: the LIMA harvest path and the LAD, either estimated from the CT or taken from a 3D Slicer
 //!   markups file the surgeon corrected (`--targets`);
@@ -22,6 +24,7 @@ pub mod heart;
 pub mod ics;
 pub mod markups;
 pub mod qc;
+pub mod site;
 pub mod spline;
 pub mod surface;
 pub mod targets;
@@ -38,9 +41,9 @@ pub use spline::Spline;
 pub use surface::BodySurface;
 pub use targets::{HeartModel, TargetCurve};
 
-/// Format version of `anatomy.json`; bump when the schema changes, or what the stage computes (cache keys do not hash
-/// the code).
-pub const ANATOMY_FORMAT_VERSION: u32 = 3;
+/// Format version of `anatomy.json`; bump when the schema changes, so that a cache written before is rebuilt, not
+/// misread (the stage's code is hashed into its key as well, [`crate::provenance`]).
+pub const ANATOMY_FORMAT_VERSION: u32 = 4;
 
 /// Settings of the fit stage (hashed into the cache key; the procedure file may override them).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -241,7 +244,8 @@ pub fn run(input: &FitInput, config: &FitConfig, progress: &indicatif::ProgressB
     let reference_lines = ics::reference_lines(&grid, input.ribs, &body, &mut warnings);
     progress.inc(1);
     progress.set_message("intercostal spaces");
-    let ics = ics::fit_all(&grid, input.ribs, &reference_lines, &body, config, &mut warnings);
+    let sites = site::SiteGrid::new(grid.g, grid.labels, grid.hu);
+    let ics = ics::fit_all(&grid, &sites, input.ribs, &reference_lines, &body, config, &mut warnings);
     if ics.is_empty() && input.abdomen.is_none() {
         return Err(FitError::NoIcs(format!(
             "{} ICS mid-curve(s) from segment, none usable ({})",

@@ -68,9 +68,14 @@ impl Runner {
         };
         let load = |d: &Path, _: &_| Ok(serde_json::from_slice::<Plan>(&fs::read(d.join("plan.json"))?)?);
         self.step(spec, load, |w| {
+            // The verification probes the final ports on the label map (in a `run`, the memo's; alone, read back).
+            let ing = self.ingest(dir, ingest_cfg)?;
+            let seg = self.segment(dir, ingest_cfg, procedure)?;
             let t0 = Instant::now();
             let pb = progress_bar(self.verbosity, "plan");
-            let result = plan::cabg::plan_with_progress(&fit.value, &robot, &cfg, &procedure.name, &pb)?;
+            let v = &ing.value.volume;
+            let sites = crate::fit::site::SiteGrid::new(&v.geometry, &seg.value.labels, &v.hu);
+            let result = plan::cabg::plan_with_progress(&fit.value, Some(&sites), &robot, &cfg, &procedure.name, &pb)?;
             pb.finish_and_clear();
             let t_run = t0.elapsed().as_secs_f64();
             w.write("plan.json", &serde_json::to_vec_pretty(&result)?)?;

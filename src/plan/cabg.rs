@@ -39,6 +39,12 @@
 //!    table is the slab `|x - x_mid| <= table_half_width_mm`, `y >= posterior_y_mm` (an arm may pass below the
 //!    table top beyond the table's edge).
 //!
+//! Where a port may be cut ([`super::locus`]): each u is bounded to the stretch of its ICS whose fitted site
+//! samples pass the `[plan]` rules (the remote centre at least `port_bone_clearance_mm` from bone and cartilage and
+//! `port_sternal_margin_mm` from the sternum, between the two ribs the space is named for, the skin entry on imaged
+//! skin); a space with no such stretch is not planned, and the pairs using it are listed infeasible with the reason.
+//! The verification ([`verify_pair`]) probes each final remote centre on the label map again.
+//!
 //! The instrument's requested approach (jaw direction) at a target is, per arm, the direction from that arm's own
 //! port to the target tilted towards the tissue (`-y`, the anterior chest wall, for the LIMA; `+y`, the heart, for
 //! the LAD) by `approach_tilt_*`. The paper gives targets as points only; a jaw direction is needed for the 6-DoF
@@ -56,6 +62,7 @@ use rayon::prelude::*;
 
 use super::search;
 use super::*;
+use crate::fit::site::SiteGrid;
 use crate::fit::{Anatomy, BodySurface, IcsCurve};
 use crate::labels::Side;
 use crate::optim::sqp::{self, Nlp, NlpDims, SqpOptions};
@@ -173,6 +180,11 @@ pub struct Problem<'a> {
     pub skin: Option<super::skin::SkinField>,
     reach_mm: f64,
     insertion_range_mm: f64,
+    /// Where on each fitted ICS a port may be cut ([`super::locus`]); empty for a problem built from parts (no
+    /// fitted sites: every u is allowed).
+    pub loci: Vec<super::locus::PortLocus>,
+    /// The label map the verification probes the final ports on; `None` without it (then not checked).
+    pub sites: Option<&'a SiteGrid<'a>>,
 }
 
 /// One candidate pair.
@@ -231,7 +243,30 @@ impl<'a> Problem<'a> {
         let mut targets = Vec::new();
         targets.extend(lima.targets.iter().map(|p| (Point3::from(v3(*p)), TargetKind::Lima)));
         targets.extend(lad.targets.iter().map(|p| (Point3::from(v3(*p)), TargetKind::Lad)));
-        Self::from_parts(targets, &anatomy.body, model, cfg)
+        let mut problem = Self::from_parts(targets, &anatomy.body, model, cfg)?;
+        let rules = super::locus::rules(cfg);
+        problem.loci = anatomy.ics.iter().map(|c| super::locus::locus(c, &rules)).collect();
+        Ok(problem)
+    }
+
+    /// The same problem with the label map its verification probes the final ports on.
+    pub fn with_sites(mut self, sites: &'a SiteGrid<'a>) -> Self {
+        self.sites = Some(sites);
+        self
+    }
+
+    /// The locus of `curve`'s ICS, when the problem has fitted sites.
+    pub fn locus(&self, curve: &IcsCurve) -> Option<&super::locus::PortLocus> {
+        self.loci.iter().find(|l| l.side == curve.side && l.number == curve.number)
+    }
+
+    /// The u interval a port of `curve` may take: its locus's range, all of [0, 1] without fitted sites, `None`
+    /// when no stretch of the curve passes.
+    pub fn u_range(&self, curve: &IcsCurve) -> Option<(f64, f64)> {
+        match self.locus(curve) {
+            Some(l) => l.range,
+            None => Some((0.0, 1.0)),
+        }
     }
 
     /// Builds the problem from explicit targets (tests, benchmarks).
@@ -287,6 +322,8 @@ impl<'a> Problem<'a> {
             skin: super::skin::SkinField::new(body, cfg.body_extend_mm, cfg.skin_grid_mm, SKIN_FIELD_MARGIN_MM),
             model,
             cfg: cfg.clone(),
+            loci: Vec::new(),
+            sites: None,
         })
     }
 
@@ -853,7 +890,7 @@ impl<'a> PairNlp<'a> {
         let mut jin = [0.0; N_IN * N_VAR];
         let mut xs = [0.0; N_VAR];
         xs.copy_from_slice(x);
-        let (_, hi) = bounds();
+        let (_, hi) = self.scene.bounds();
         // A variable moves one arm only: its column re-evaluates that arm and combines it with the other's pass at x
         // (kept by `values`; the sweep does not touch the cache until it is done).
         let scene = &self.scene;
@@ -894,7 +931,21 @@ impl<'a> PairNlp<'a> {
     }
 }
 
-/// Variable bounds: u in [0, 1], quaternion components in [-2, 2].
+impl PairScene<'_> {
+    /// This pair's variable bounds: each u within its ICS's port locus ([`Problem::u_range`]), quaternion
+    /// components in [-2, 2].
+    pub fn bounds(&self) -> ([f64; N_VAR], [f64; N_VAR]) {
+        let (mut lo, mut hi) = bounds();
+        for (k, c) in [self.right, self.left].into_iter().enumerate() {
+            let (a, b) = self.problem.u_range(c).unwrap_or((0.0, 1.0));
+            lo[k] = a;
+            hi[k] = b;
+        }
+        (lo, hi)
+    }
+}
+
+/// Variable bounds without port loci: u in [0, 1], quaternion components in [-2, 2].
 pub fn bounds() -> ([f64; N_VAR], [f64; N_VAR]) {
     let mut lo = [-2.0; N_VAR];
     let mut hi = [2.0; N_VAR];
@@ -910,7 +961,7 @@ impl Nlp for PairNlp<'_> {
         NlpDims { n: N_VAR, n_eq: N_EQ, n_in: N_IN }
     }
     fn bounds(&self, lo: &mut [f64], hi: &mut [f64]) {
-        let (l, h) = bounds();
+        let (l, h) = self.scene.bounds();
         lo.copy_from_slice(&l);
         hi.copy_from_slice(&h);
     }
@@ -1055,28 +1106,43 @@ fn run_start(
 }
 
 /// Plans a CABG procedure on `anatomy`: every candidate pair, ranked, the winner verified.
+/// Without a label map the final ports' sites are not probed again (the fitted loci still bound them).
 pub fn plan(anatomy: &Anatomy, robot: &RobotInput, cfg: &PlanConfig, procedure: &str) -> Result<Plan, PlanError> {
-    plan_with_progress(anatomy, robot, cfg, procedure, &indicatif::ProgressBar::hidden())
+    plan_with_progress(anatomy, None, robot, cfg, procedure, &indicatif::ProgressBar::hidden())
 }
 
 /// [`plan`], counting the SQP starts on `progress` (its length is set to the number of starts; the result does
 /// not depend on it).
 pub fn plan_with_progress(
     anatomy: &Anatomy,
+    sites: Option<&SiteGrid>,
     robot: &RobotInput,
     cfg: &PlanConfig,
     procedure: &str,
     progress: &indicatif::ProgressBar,
 ) -> Result<Plan, PlanError> {
-    let problem = Problem::new(anatomy, robot.model.clone(), cfg)?;
+    let mut problem = Problem::new(anatomy, robot.model.clone(), cfg)?;
+    problem.sites = sites;
     let mut warnings = Vec::new();
     let fitted: Vec<u8> = anatomy.ics.iter().filter(|c| c.side == Side::Left).map(|c| c.number).collect();
     let mut pairs_ics = Vec::new();
     let mut missing = Vec::new();
+    let mut unsited: Vec<(u8, u8, String)> = Vec::new();
     for &i in &cfg.right_ics {
         for &j in &cfg.left_ics {
             match (anatomy.ics(Side::Left, i), anatomy.ics(Side::Left, j)) {
-                (Some(r), Some(l)) if i < j => pairs_ics.push((i, j, r, l)),
+                (Some(r), Some(l)) if i < j => {
+                    // A pair with a space where no port may be cut is not planned: it is listed infeasible below.
+                    let empty: Vec<String> = [r, l]
+                        .iter()
+                        .filter_map(|c| problem.locus(c).filter(|k| k.range.is_none()).map(|k| k.describe_empty()))
+                        .collect();
+                    if empty.is_empty() {
+                        pairs_ics.push((i, j, r, l));
+                    } else {
+                        unsited.push((i, j, empty.join("; ")));
+                    }
+                }
                 (r, l) => {
                     for (k, c) in [(i, r.is_none()), (j, l.is_none())] {
                         if c && !missing.contains(&k) {
@@ -1090,8 +1156,20 @@ pub fn plan_with_progress(
     if !missing.is_empty() {
         warnings.push(format!("left ICS {missing:?} not fitted: pairs using them are not planned"));
     }
-    if pairs_ics.is_empty() {
+    if pairs_ics.is_empty() && unsited.is_empty() {
         return Err(PlanError::NoCandidates { missing, fitted });
+    }
+    for l in problem.loci.iter().filter(|l| l.side == Side::Left && l.passing < l.samples) {
+        match l.range {
+            Some((a, b)) => warnings.push(format!(
+                "left ICS {}: ports kept to u in [{a:.2}, {b:.2}], where a port may be cut ({} of {} samples pass; the others: {})",
+                l.number,
+                l.passing,
+                l.samples,
+                l.excluded.join("; ")
+            )),
+            None => warnings.push(l.describe_empty()),
+        }
     }
     let scenes: Vec<PairScene> =
         pairs_ics.iter().map(|&(_, _, r, l)| PairScene { problem: &problem, right: r, left: l }).collect();
@@ -1347,7 +1425,7 @@ pub fn plan_with_progress(
             let mut first_failure = None;
             for (k, r) in order.iter().enumerate() {
                 let sol = if k == 0 { p.solution.clone() } else { Some(solution(&scenes[pi], &r.x, tol)) };
-                let v = verify(&problem, sol.as_ref()?);
+                let v = verify_pair(&scenes[pi], sol.as_ref()?);
                 if v.passed {
                     return Some((if k == 0 { None } else { sol }, v));
                 }
@@ -1401,6 +1479,22 @@ pub fn plan_with_progress(
             let u = objective_of(p);
             p.overall_index = Some(if uworst > ubest { (uworst - u) / (uworst - ubest) } else { 1.0 });
         }
+    }
+    // Pairs with a space where no port may be cut are listed as infeasible, saying why.
+    for (i, j, why) in unsited {
+        pairs.push(PairResult {
+            right_ics: i,
+            left_ics: j,
+            rank: None,
+            feasible: false,
+            overall_index: None,
+            violated: Some(format!("not planned: {why}")),
+            solution: None,
+            n_feasible_starts: 0,
+            tied_with_best: false,
+            restarts: vec![],
+            spread: None,
+        });
     }
     // Pairs that could not be planned because a space was not fitted are listed too, as infeasible, saying why.
     for &i in &cfg.right_ics {
@@ -1692,6 +1786,7 @@ pub fn solution(scene: &PairScene, x: &[f64], tol: f64) -> Solution {
                 orientation_wxyz: [q.w, q.i, q.j, q.k],
                 inward_normal: [port.inward_normal.x, port.inward_normal.y, port.inward_normal.z],
                 skin_point_mm: c.sample_near(u).skin_point,
+                site: scene.problem.sites.map(|g| super::locus::probe_port(g, c, u, arr(&port.position_mm))),
                 description: c.describe(u),
                 from_aal_mm: aal,
                 from_mcl_mm: mcl,
@@ -1811,6 +1906,30 @@ pub fn table_distance_capsule(problem: &Problem, a: &Point3<f64>, b: &Point3<f64
         }
     }
     f(0.5 * (lo + hi)).min(f(0.0)).min(f(1.0))
+}
+
+/// [`verify`], and the ports' sites probed again on the label map when the problem has one ([`super::locus`]): the
+/// remote centres clear of bone and cartilage, between the two ribs their space is named for, away from the
+/// sternum, their skin entries on imaged skin.
+pub fn verify_pair(scene: &PairScene, s: &Solution) -> Verification {
+    let mut v = verify(scene.problem, s);
+    if let Some(sites) = scene.problem.sites {
+        let ports: Vec<(&IcsCurve, f64, [f64; 3])> = [(scene.right, 0), (scene.left, 1)]
+            .into_iter()
+            .filter_map(|(c, k)| s.ports.get(k).map(|p| (c, p.u, p.position_mm)))
+            .collect();
+        let rules = super::locus::rules(&scene.problem.cfg);
+        let (passed, worst, detail) = super::locus::verify_sites(sites, &ports, &rules);
+        v.checks.push(Check {
+            name: "port_sites".into(),
+            passed,
+            worst,
+            limit: rules.bone_clearance_mm,
+            detail: format!("smallest distance from a remote centre to bone or cartilage, mm; {detail}"),
+        });
+        v.passed &= passed;
+    }
+    v
 }
 
 /// Re-checks a solution without the optimiser's functions: IK within limits ([`ik::solve`], which enforces

@@ -18,6 +18,7 @@
 
 pub mod abdominal;
 pub mod cabg;
+pub mod locus;
 pub mod search;
 pub mod skin;
 
@@ -27,7 +28,7 @@ use crate::robot::model::{CollisionSpec, RobotRef};
 use crate::robot::TargetKind;
 
 /// Format version of `plan.json`; bump when the schema changes.
-pub const PLAN_FORMAT_VERSION: u32 = 4;
+pub const PLAN_FORMAT_VERSION: u32 = 5;
 
 /// The `[plan]` section of a CABG procedure file. Every field is documented in `pipelines/cabg.toml`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -71,6 +72,11 @@ pub struct PlanConfig {
     /// skin distance field it uses (see [`skin::SkinField`]; capsule axes sampled) and the brute-force distance the
     /// verification measures.
     pub body_buffer_mm: f64,
+    /// Least distance from a port's remote centre of motion to bone or cartilage of any kind, mm
+    /// ([`crate::fit::site`]).
+    pub port_bone_clearance_mm: f64,
+    /// Least distance from a port's remote centre of motion to the sternum, mm.
+    pub port_sternal_margin_mm: f64,
     /// Cell size of the skin distance field, mm.
     #[serde(default = "default_skin_grid_mm")]
     pub skin_grid_mm: f64,
@@ -135,6 +141,8 @@ impl Default for PlanConfig {
             min_clearance_mm: 20.0,
             body_margin_mm: 0.0,
             body_buffer_mm: 5.0,
+            port_bone_clearance_mm: 4.0,
+            port_sternal_margin_mm: 25.0,
             skin_grid_mm: default_skin_grid_mm(),
             body_extend_mm: 150.0,
             table_margin_mm: 0.0,
@@ -406,6 +414,10 @@ pub struct PortRecord {
     pub inward_normal: [f64; 3],
     /// Where the port's line leaves the skin, if known.
     pub skin_point_mm: Option<[f64; 3]>,
+    /// What surrounds the remote centre in the label map ([`crate::fit::site`]), probed at the final position; `None`
+    /// when the plan had no label map (a plan from a bare anatomy).
+    #[serde(default)]
+    pub site: Option<crate::fit::site::PortSite>,
     /// "left 3rd ICS, 1.5 cm medial to the anterior axillary line".
     pub description: String,
     /// Signed distance along the ICS from the guideline line (AAL), mm (+ = lateral); `None` when not crossed.

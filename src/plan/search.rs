@@ -6,7 +6,8 @@
 //! pair's best basin is reached by one start in twelve or by none, and the ranking would change with the seed.
 //!
 //! The search here covers those choices systematically instead:
-//! 1. **Per port, a table.** For every ICS a candidate pair uses, `u_samples` positions along the curve crossed with
+//! 1. **Per port, a table.** For every ICS a candidate pair uses, `u_samples` positions along the curve's port locus
+//!    ([`super::locus`], where a port may be cut) crossed with
 //!    `roll_samples` rolls of a base orientation aimed at the targets' centroid. Each entry is one arm's full pass
 //!    ([`Problem::arm_pass`]: inverse kinematics at every target, indices, its skin and table margins). An arm's pass
 //!    does not depend on the other arm, so a table serves every pair its ICS is in.
@@ -50,7 +51,7 @@ pub const MERIT_PENALTY: f64 = 1.0;
 /// The grid of the search.
 #[derive(Debug, Clone, Copy)]
 pub struct SearchGrid {
-    /// Positions per ICS curve, evenly spaced over u in [0, 1).
+    /// Positions per ICS curve, evenly spaced over its port locus (u in [u0, u1)).
     pub u_samples: usize,
     /// Base rolls per position, evenly spaced over a turn.
     pub roll_samples: usize,
@@ -99,6 +100,7 @@ pub fn grid_shift(seed: u64, ics: u8) -> (f64, f64) {
 /// Builds the table of one ICS curve (entries evaluated in parallel; the result does not depend on the threads).
 pub fn port_table(problem: &Problem, ics: u8, curve: &IcsCurve, grid: &SearchGrid, seed: u64) -> PortTable {
     let (su, sr) = grid_shift(seed, ics);
+    let (u0, u1) = problem.u_range(curve).unwrap_or((0.0, 1.0));
     let nu = grid.u_samples.max(1);
     let nr = grid.roll_samples.max(1);
     let iso = 3.0 * (problem.cfg.gamma_fp + problem.cfg.gamma_fo);
@@ -106,7 +108,7 @@ pub fn port_table(problem: &Problem, ics: u8, curve: &IcsCurve, grid: &SearchGri
         .into_par_iter()
         .map(|k| {
             let (iu, ir) = (k / nr, k % nr);
-            let u = (iu as f64 + su) / nu as f64;
+            let u = u0 + (u1 - u0) * (iu as f64 + su) / nu as f64;
             let roll = TAU * (ir as f64 + sr) / nr as f64;
             let pos = Point3::from(Vector3::from(curve.point(u)));
             let normal = -Vector3::from(curve.normal(u));

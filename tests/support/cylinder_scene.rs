@@ -2,12 +2,34 @@
 //! the LIMA and the LAD, so that the planner is exercised on exact, hand-checkable geometry.
 #![allow(dead_code)]
 
+use portplan::fit::site::PortSite;
 use portplan::fit::surface::{BodySurface, SkinRing};
 use portplan::fit::targets::TargetCurve;
 use portplan::fit::{Anatomy, IcsCurve, IcsSample, LineCrossing, Provenance, Spline};
 use portplan::labels::Side;
 
 pub const R_SKIN: f64 = 160.0;
+
+/// Half the sternum's width in the scene: a port's distance to the sternum is its arc length from the midline less
+/// this, so that the sternal end of every ICS (u below about 0.05) is closer to the sternum than the 25 mm margin.
+pub const STERNUM_HALF_WIDTH_MM: f64 = 30.0;
+
+/// The site of a port of ICS `k` at arc length `arc_mm` from the midline: between ribs k and k+1, 7 mm from each,
+/// skin imaged.
+pub fn site(k: u8, arc_mm: f64) -> PortSite {
+    PortSite {
+        bone_clearance_mm: 7.0,
+        nearest_bone: Some(format!("rib_left_{k}")),
+        rib_above: Some(k),
+        rib_below: Some(k + 1),
+        above: format!("rib {k} at 7.0 mm"),
+        below: format!("rib {} at 7.0 mm", k + 1),
+        sternum_distance_mm: Some(arc_mm - STERNUM_HALF_WIDTH_MM),
+        skin_entry: None,
+        skin_imaged: true,
+        skin_note: String::new(),
+    }
+}
 
 /// A cylinder body (radius 160 mm, axis z, table at y = 160), left ICS 2-7 as arcs 25 mm under the skin from
 /// 20 deg to 95 deg lateral of anterior, the LIMA and LAD inside.
@@ -41,6 +63,8 @@ pub fn phantom_anatomy() -> Anatomy {
                     clearance_lower_mm: Some(7.0),
                     skin_point: Some([R_SKIN * a.sin(), -R_SKIN * a.cos(), z]),
                     depth_mm: Some(25.0),
+                    up: [0.0, 0.0, 1.0],
+                    site: site(k, r * a),
                 }
             })
             .collect();

@@ -740,3 +740,39 @@ fn ports_stay_on_the_stretch_of_their_space_where_a_port_may_be_cut() {
     let pair = &plan.pairs[0];
     assert!(!pair.feasible && pair.violated.as_ref().unwrap().contains("no stretch of left ICS 6"), "{pair:?}");
 }
+
+#[test]
+fn robustness_of_the_best_pairs_is_recorded_and_fragile_means_a_5_mm_shift_fails() {
+    let cfg = procedure().plan.unwrap();
+    let (a, _, plan) = phantom_plan(&cfg);
+    let feasible: Vec<&portplan::plan::PairResult> = plan.pairs.iter().filter(|p| p.feasible).collect();
+    assert_eq!(plan.robustness.len(), feasible.len().min(3));
+    for (r, p) in plan.robustness.iter().zip(&feasible) {
+        assert_eq!((r.right_ics, r.left_ics), (p.right_ics, p.left_ics), "best pairs first");
+        // 2 ports x (4 shifts + 2 spaces) + 6 LAD shifts.
+        assert_eq!(r.outcomes.len(), 18);
+        let sol = p.solution.as_ref().unwrap();
+        for (arm, port) in sol.ports.iter().enumerate() {
+            let len = a.ics(Side::Left, port.ics).unwrap().length_mm;
+            // The scene's spaces are arcs of radius 135 mm over 75 degrees.
+            assert!((len - 135.0 * 75f64.to_radians()).abs() < 1.0, "{len}");
+            let letter = if arm == 0 { "R" } else { "L" };
+            for d in [-10.0, -5.0, 5.0, 10.0] {
+                let o = r.outcomes.iter().find(|o| o.short == format!("{letter} {d:+.0}")).unwrap();
+                let off_curve = !(0.0..=1.0).contains(&(port.u + d / len));
+                assert_eq!(o.min_clearance_mm.is_none(), off_curve, "{o:?} (port at u = {})", port.u);
+            }
+        }
+        for o in &r.outcomes {
+            if o.feasible {
+                assert!(o.min_clearance_mm.unwrap() >= cfg.min_clearance_mm - 1e-6, "{o:?}");
+                assert!(o.failed.is_empty(), "{o:?}");
+            } else {
+                assert!(!o.failed.is_empty(), "an infeasible outcome says why: {o:?}");
+            }
+        }
+        let fragile = r.outcomes.iter().any(|o| o.kind == "port_shift" && o.amount.abs() <= 5.0 && !o.feasible);
+        assert_eq!(r.fragile, fragile, "{r:?}");
+        assert_eq!(r.summary.contains("FRAGILE"), fragile, "{}", r.summary);
+    }
+}

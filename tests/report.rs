@@ -528,7 +528,15 @@ fn ports_on_unsure_rib_numbers_are_flagged_in_plan_json_and_on_page_1() {
     assert_eq!(flag["sure"], false, "{flag}");
     assert!(flag["confidence"].as_f64().unwrap() < 0.7, "{flag}");
     assert!(flag["message"].as_str().unwrap().contains("count the ribs on the CT"), "{flag}");
+    // The robustness of the best pairs (issue 17): in plan.json, on page 1, and as a section with its table.
+    let rob = plan["robustness"].as_array().unwrap();
+    assert!(!rob.is_empty() && rob.iter().all(|r| r["outcomes"].as_array().unwrap().len() == 18), "{rob:?}");
     if let Some(p1) = poppler("pdftotext", &["-layout", "-f", "1", "-l", "1"], &out.path().join("report/report.pdf")) {
         assert!(p1.contains("RIB NUMBERING NOT SURE"), "page 1: {p1}");
+        assert!(p1.contains("Robustness"), "page 1: {p1}");
+        assert_eq!(p1.contains("FRAGILE"), rob[0]["fragile"].as_bool().unwrap(), "page 1: {p1}");
+    }
+    if let Some(all) = pdf_text(&out.path().join("report/report.pdf")) {
+        assert!(all.contains("Robustness of the best pairs") && all.contains("LAD 10 mm anteriorly"), "{all}");
     }
 }

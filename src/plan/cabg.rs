@@ -159,7 +159,7 @@ impl SmoothMax {
 }
 
 /// What is fixed for the whole plan: robot, targets, body, settings.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct Problem<'a> {
     pub model: RobotModel,
     pub settings: EvalSettings,
@@ -177,7 +177,8 @@ pub struct Problem<'a> {
     /// (sin, cos) of the skin rings' ray angles.
     ray_dirs: Vec<(f64, f64)>,
     /// The skin as a signed distance field (the optimiser's body constraint); `None` without skin rings.
-    pub skin: Option<super::skin::SkinField>,
+    /// Shared, so that a perturbed copy of the problem ([`super::robustness`]) does not copy the field.
+    pub skin: Option<std::sync::Arc<super::skin::SkinField>>,
     reach_mm: f64,
     insertion_range_mm: f64,
     /// Where on each fitted ICS a port may be cut ([`super::locus`]); empty for a problem built from parts (no
@@ -185,6 +186,9 @@ pub struct Problem<'a> {
     pub loci: Vec<super::locus::PortLocus>,
     /// The label map the verification probes the final ports on; `None` without it (then not checked).
     pub sites: Option<&'a SiteGrid<'a>>,
+    /// Both ports held at these u (right, left) instead of their loci: the set-up re-posed at given ports
+    /// ([`super::robustness`]).
+    pub fixed_u: Option<[f64; 2]>,
 }
 
 /// One candidate pair.
@@ -319,11 +323,13 @@ impl<'a> Problem<'a> {
             },
             reach_mm,
             insertion_range_mm,
-            skin: super::skin::SkinField::new(body, cfg.body_extend_mm, cfg.skin_grid_mm, SKIN_FIELD_MARGIN_MM),
+            skin: super::skin::SkinField::new(body, cfg.body_extend_mm, cfg.skin_grid_mm, SKIN_FIELD_MARGIN_MM)
+                .map(std::sync::Arc::new),
             model,
             cfg: cfg.clone(),
             loci: Vec::new(),
             sites: None,
+            fixed_u: None,
         })
     }
 
@@ -937,7 +943,10 @@ impl PairScene<'_> {
     pub fn bounds(&self) -> ([f64; N_VAR], [f64; N_VAR]) {
         let (mut lo, mut hi) = bounds();
         for (k, c) in [self.right, self.left].into_iter().enumerate() {
-            let (a, b) = self.problem.u_range(c).unwrap_or((0.0, 1.0));
+            let (a, b) = match self.problem.fixed_u {
+                Some(u) => (u[k], u[k]),
+                None => self.problem.u_range(c).unwrap_or((0.0, 1.0)),
+            };
             lo[k] = a;
             hi[k] = b;
         }
@@ -1062,6 +1071,14 @@ fn best_run(runs: &[RunOut], jobs: &[(usize, usize)], p: usize) -> Option<usize>
     (0..runs.len())
         .filter(|&i| jobs[i].0 == p && runs[i].restart.feasible)
         .min_by(|&a, &b| runs[a].restart.objective.total_cmp(&runs[b].restart.objective))
+}
+
+/// The SQP of `scene` from `x0` for at most `iterations`, its result with unit quaternions: the set-up re-posed
+/// within the scene's bounds (the robustness check's, [`super::robustness`]).
+pub fn resolve_from(scene: &PairScene, x0: &[f64], iterations: usize) -> Vec<f64> {
+    let cfg = &scene.problem.cfg;
+    let opts = SqpOptions { max_iterations: iterations, ..sqp_options(cfg) };
+    run_start(scene, 0, 0, x0.to_vec(), &opts, cfg).restart.x
 }
 
 /// One SQP run of `scene` from `x0`, its result normalised and checked against the hard constraints.
@@ -1594,6 +1611,9 @@ pub fn plan_with_progress(
     if let Some(f) = rib_numbering.as_ref().filter(|f| !f.sure) {
         warnings.push(f.message.clone());
     }
+    // How the best pairs hold up when a port lands elsewhere or the LAD estimate is off.
+    progress.set_message("robustness of the best pairs");
+    let robustness = super::robustness::assess(&problem, anatomy, &pairs);
     Ok(Plan {
         format_version: PLAN_FORMAT_VERSION,
         procedure: procedure.to_string(),
@@ -1617,6 +1637,7 @@ pub fn plan_with_progress(
         solver,
         objective_definition: OBJECTIVE_DEFINITION.into(),
         rib_numbering,
+        robustness,
         warnings,
     })
 }

@@ -19,6 +19,7 @@
 pub mod abdominal;
 pub mod cabg;
 pub mod locus;
+pub mod robustness;
 pub mod search;
 pub mod skin;
 
@@ -217,6 +218,10 @@ pub struct Plan {
     /// the CT before marking the ports.
     #[serde(default)]
     pub rib_numbering: Option<RibNumberingFlag>,
+    /// The best pairs re-checked after the ports move along or across their spaces and the LAD moves
+    /// ([`robustness`]), best first.
+    #[serde(default)]
+    pub robustness: Vec<robustness::PairRobustness>,
     pub warnings: Vec<String>,
 }
 

@@ -218,6 +218,34 @@ pub fn from_cabg(plan: &Plan, key: &str, robot: Option<&RobotModel>) -> PlanView
         abdominal: None,
         numbering_alert: plan.rib_numbering.as_ref().filter(|f| !f.sure).map(|f| f.message.clone()),
         tie: plan.tie.clone(),
+        robustness: plan
+            .robustness
+            .iter()
+            .map(|r| RobustnessView {
+                label: format!("{} / {}", r.right_ics, r.left_ics),
+                summary: r.summary.clone(),
+                fragile: r.fragile,
+                rows: r
+                    .outcomes
+                    .iter()
+                    .map(|o| RobustRow {
+                        perturbation: o.perturbation.clone(),
+                        short: o.short.clone(),
+                        feasible: o.feasible,
+                        kept_setup_feasible: o.kept_setup_feasible,
+                        clearance_mm: o.min_clearance_mm,
+                        cgci_change: o.cgci_change,
+                        // The name of the first violated constraint or failed check ("table_right", "port_sites"),
+                        // or the sentence when it is not one.
+                        why: o
+                            .failed
+                            .first()
+                            .map(|f| f.split([' ', ':']).next().filter(|w| w.contains('_')).unwrap_or(f).to_string())
+                            .unwrap_or_default(),
+                    })
+                    .collect(),
+            })
+            .collect(),
         warnings: plan.warnings.clone(),
     }
 }
@@ -381,6 +409,7 @@ pub fn from_abdominal(p: &AbdominalPlan, key: &str) -> PlanView {
         }),
         numbering_alert: None,
         tie: None,
+        robustness: vec![],
         warnings: p.warnings.clone(),
     }
 }

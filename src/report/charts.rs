@@ -7,7 +7,7 @@ use plotters::coord::ranged1d::SegmentValue;
 use plotters::prelude::*;
 
 use super::figures::{self, Axis};
-use super::view::{AbdominalView, PairView, PlanView};
+use super::view::{AbdominalView, PairView, PlanView, RobustnessView};
 use crate::fit::Anatomy;
 use crate::render::{self, ViewKind};
 use crate::volume::Volume;
@@ -231,7 +231,7 @@ pub fn cgci(p: &PlanView) -> RgbImage {
         p,
         &Bars {
             title: "Combined global conditioning index per pair",
-            y_label: "CGCI (higher is more dexterous)",
+            y_label: "CGCI (lower is more dexterous)",
             value: &|q| q.cgci,
             spread: None,
             reference: None,
@@ -483,4 +483,75 @@ pub fn layout(v: &Volume, a: &Anatomy, p: &PlanView) -> RgbImage {
     };
     let ax_v = Axis { label: "z (mm, LPS): superior up".into(), offset: pr.max[2] / pr.px_mm, scale: -1.0 / pr.px_mm };
     figures::frame(&img, "Port layout on the body (coronal MIP)", Some((&ax_h, &ax_v)), None, 50.0, &legend)
+}
+
+/// The robustness chart of one pair: the minimum inter-arm clearance after each perturbation (the arms re-posed at
+/// the moved ports), against the acceptable minimum; perturbations after which the set-up is not feasible are red,
+/// those that could not be checked (off the fitted curve, a space not fitted) are marked.
+pub fn robustness(r: &RobustnessView, min_clearance_mm: f64) -> RgbImage {
+    let n = r.rows.len().max(1) as i32;
+    let ymax = r.rows.iter().filter_map(|o| o.clearance_mm).fold(min_clearance_mm, f64::max).max(1.0) * 1.15;
+    let ymin = r.rows.iter().filter_map(|o| o.clearance_mm).fold(0.0f64, f64::min) * 1.15;
+    let labels: Vec<String> = r.rows.iter().map(|o| o.short.clone()).collect();
+    let mut img = canvas();
+    render::draw(&mut img, |area| {
+        let _ = area.fill(&WHITE);
+        let title = format!("Robustness of pair {}: clearance after each perturbation (arms re-posed)", r.label);
+        let Ok(mut chart) = ChartBuilder::on(area)
+            .caption(title, ("sans-serif", 26).into_font().style(FontStyle::Bold))
+            .margin(16)
+            .x_label_area_size(90)
+            .y_label_area_size(90)
+            .build_cartesian_2d((0..(n - 1).max(1)).into_segmented(), ymin..ymax)
+        else {
+            return;
+        };
+        let _ = chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_labels(n as usize)
+            .x_label_formatter(&|v| label_of(&labels, v))
+            .x_label_style(("sans-serif", 15))
+            .y_label_style(("sans-serif", 18))
+            .y_desc("minimum inter-arm distance over the targets (mm)")
+            .x_desc("R / L: the robot's right / left instrument's port moved -mm medially or +mm laterally along its ICS, or to ICS k; LAD moved 10 mm")
+            .axis_desc_style(("sans-serif", 20))
+            .draw();
+        let mut legend = [false; 3];
+        for (i, o) in r.rows.iter().enumerate() {
+            let i = i as i32;
+            let (v, col, which, name) = match o.clearance_mm {
+                Some(v) if o.feasible => (v, FEASIBLE, 0, "feasible"),
+                Some(v) => (v, RGBColor(200, 50, 50), 1, "not feasible"),
+                None => (ymax * 0.04, INFEASIBLE, 2, "not checked (off the fitted curve or space)"),
+            };
+            let mut rect =
+                Rectangle::new([(SegmentValue::Exact(i), 0.0), (SegmentValue::Exact(i + 1), v)], col.filled());
+            rect.set_margin(0, 0, 4, 4);
+            if let Ok(s) = chart.draw_series(std::iter::once(rect)) {
+                if !legend[which] {
+                    legend[which] = true;
+                    s.label(name).legend(move |(x, y)| Rectangle::new([(x, y - 8), (x + 20, y + 8)], col.filled()));
+                }
+            }
+        }
+        let c = RGBColor(200, 30, 30);
+        if let Ok(s) = chart.draw_series(DashedLineSeries::new(
+            vec![(SegmentValue::Exact(0), min_clearance_mm), (SegmentValue::Exact(n), min_clearance_mm)],
+            12,
+            8,
+            c.stroke_width(3),
+        )) {
+            s.label(format!("acceptable minimum {min_clearance_mm:.0} mm"))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3)));
+        }
+        let _ = chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.9))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 17))
+            .draw();
+    });
+    img
 }

@@ -45,7 +45,7 @@ use crate::procedure::ProcedureKind;
 use crate::segment::RibsReport;
 use crate::volume::{Vec3, Volume};
 use pdf::{Layout, PdfDate, BLACK, GREEN, RED};
-pub use view::{PlanStatus, PlanView};
+pub use view::{PlanStatus, PlanView, RobustnessView};
 
 /// Format version of `OUT/report/` (the PDF's layout, figure names, `summary.json`); bump when any changes.
 pub const REPORT_FORMAT_VERSION: u32 = 2;
@@ -275,6 +275,16 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
                 if let Some(tie) = &p.tie {
                     l.paragraph_styled(&format!("Tie. {tie}"), 9.5, true, BLACK, 0.0);
                 }
+                if let Some(r) = p.robustness.first() {
+                    let (col, words) = if r.fragile { (RED, "Robustness: FRAGILE.") } else { (BLACK, "Robustness.") };
+                    l.paragraph_styled(
+                        &format!("{words} {} (the table \"Robustness of the best pairs\" below).", r.summary),
+                        9.0,
+                        r.fragile,
+                        col,
+                        0.0,
+                    );
+                }
             }
             if p.pairs.is_empty() {
                 l.paragraph("Sides: \"robot's left/right\" names the robot's instrument arm; \"patient's left/right\" and \"to the patient's left\" are the patient's sides.");
@@ -456,8 +466,11 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
             }
             if p.pairs.iter().any(|q| q.cgci.is_some()) {
                 let f = charts::cgci(p);
-                l.figure(&f, 300.0, "Combined global conditioning index (CGCI) per pair (higher is more dexterous).");
+                l.figure(&f, 300.0, "Combined global conditioning index (CGCI) per pair: the weighted mean of the arms' condition numbers, lower is more dexterous (its isotropic minimum is 3 (gamma_fp + gamma_fo)).");
                 figures.push(("pairs_cgci".into(), f));
+            }
+            if !p.robustness.is_empty() {
+                robustness_section(&mut l, p, &mut figures);
             }
         }
         if let Some(ab) = &p.abdominal {
@@ -595,6 +608,50 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
 }
 
 /// Where the targets came from, in words.
+/// The robustness table of the best pairs and the chart of the chosen one.
+fn robustness_section(l: &mut Layout, p: &PlanView, figures: &mut Vec<(String, image::RgbImage)>) {
+    l.heading("Robustness of the best pairs", 200.0);
+    l.paragraph(
+        "Each pair's plan re-checked after a port lands 5 or 10 mm medial or lateral along its space, one space up or \
+         down (a miscount), or the LAD lies 10 mm off its estimate. The arms are re-posed at the moved ports (the \
+         base orientations optimised again from the plan's); a cell gives feasible or not, the minimum inter-arm \
+         distance (mm) and the change of CGCI (+ = less dexterous); \"kept\" says whether the plan's own set-up, \
+         only the joints re-solved, still holds. A plan that fails after a 5 mm shift is fragile.",
+    );
+    for r in &p.robustness {
+        l.paragraph_styled(&r.summary, 8.5, r.fragile, if r.fragile { RED } else { BLACK }, 0.0);
+    }
+    let pairs: Vec<&RobustnessView> = p.robustness.iter().collect();
+    let mut header = vec!["perturbation".to_string()];
+    header.extend(pairs.iter().map(|r| format!("pair {}", r.label)));
+    let rows: Vec<Vec<String>> = (0..pairs[0].rows.len())
+        .map(|i| {
+            let mut row = vec![pairs[0].rows[i].perturbation.clone()];
+            for r in &pairs {
+                row.push(match r.rows.get(i) {
+                    None => String::new(),
+                    Some(o) => {
+                        let kept = if o.kept_setup_feasible { "kept" } else { "not kept" };
+                        match (o.feasible, o.clearance_mm, o.cgci_change) {
+                            (true, Some(c), Some(d)) => format!("yes, {c:.0} mm, {d:+.2}; {kept}"),
+                            (false, Some(c), _) => format!("NO ({}), {c:.0} mm", o.why),
+                            _ => format!("not checked: {}", o.why),
+                        }
+                    }
+                });
+            }
+            row
+        })
+        .collect();
+    let header: Vec<&str> = header.iter().map(String::as_str).collect();
+    let mut widths = vec![2.4f32];
+    widths.extend(std::iter::repeat_n(1.9f32, pairs.len()));
+    let f = charts::robustness(pairs[0], p.min_clearance_mm);
+    l.figure(&f, 215.0, &format!("Robustness of the recommended pair {}: the minimum inter-arm distance after each perturbation, the arms re-posed at the moved ports; red: not feasible (a constraint or check fails, e.g. the table or a port site), grey: not checked.", pairs[0].label));
+    l.table(&header, &rows, &widths, 6.5);
+    figures.push(("robustness".into(), f));
+}
+
 fn provenance(l: &mut Layout, a: &Anatomy) {
     l.heading("Targets", 30.0);
     let mut items = Vec::new();

@@ -108,6 +108,32 @@ pub struct AbdominalView {
     pub schemes: Vec<SchemeView>,
 }
 
+/// How one pair's plan holds up (plan.json `robustness`).
+#[derive(Debug, Clone, Serialize)]
+pub struct RobustnessView {
+    /// "2 / 5".
+    pub label: String,
+    pub summary: String,
+    pub fragile: bool,
+    pub rows: Vec<RobustRow>,
+}
+
+/// One perturbation of a pair's plan.
+#[derive(Debug, Clone, Serialize)]
+pub struct RobustRow {
+    pub perturbation: String,
+    /// Its axis label ("R -5", "L ICS 6", "LAD ant.").
+    pub short: String,
+    /// Feasible with the arms re-posed at the moved ports; and with the plan's set-up kept.
+    pub feasible: bool,
+    pub kept_setup_feasible: bool,
+    pub clearance_mm: Option<f64>,
+    /// CGCI after minus the plan's (+ = less dexterous).
+    pub cgci_change: Option<f64>,
+    /// The first reason it is not feasible (a constraint or check name), empty when feasible.
+    pub why: String,
+}
+
 /// Everything the report shows of a plan.
 #[derive(Debug, Clone, Serialize)]
 pub struct PlanView {
@@ -131,6 +157,8 @@ pub struct PlanView {
     pub numbering_alert: Option<String>,
     /// The plan's tie in words (plan.json `tie`): pairs as good as the chosen one, also recommended.
     pub tie: Option<String>,
+    /// The best pairs re-checked after the perturbations of plan.json `robustness`, best first.
+    pub robustness: Vec<RobustnessView>,
     pub warnings: Vec<String>,
 }
 
@@ -251,6 +279,7 @@ impl PlanView {
             abdominal: None,
             numbering_alert: None,
             tie: None,
+            robustness: vec![],
             warnings: vec![],
         }
     }

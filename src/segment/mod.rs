@@ -299,7 +299,7 @@ pub fn run(
     let mut objs = ribs::find_objects(&cls, hu, config.bone_weak_hu, &canal_front, &f, &sp, &rp);
     tick("ribs::find_objects");
     progress.inc(1);
-    let mut info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, rp.zone_half_width);
+    let mut info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, rp.zone_half_width, None);
     let vox = g.voxel_volume_mm3();
     classify(&mut info, &objs, vox);
     // Scapulae lie beside the upper ribs: nothing a hand's breadth below the lowest rib's top is a scapula (the iliac
@@ -313,7 +313,7 @@ pub fn run(
         }
     }
     // Scapula voxels a rib took beside its own path go back to the scapula (see
-    // [`ribs::return_scapula_beside_ribs`]); the objects are then described again, keeping their kinds.
+    // [`ribs::return_scapula_beside_ribs`]); the objects that changed are then described again, keeping their kinds.
     {
         let mut rib_ids = vec![false; objs.n + 1];
         let mut scapula_ids = vec![false; objs.n + 1];
@@ -324,8 +324,9 @@ pub fn run(
         // A piece of scapula the size of the rib's cross-section pulls the medians of its bins towards it, so that
         // part of it lies within the distance of the first path; with the piece given back, the next path is clean.
         let mut moved = 0;
+        let mut changed = vec![false; objs.n + 1];
         for _ in 0..3 {
-            let m = ribs::return_scapula_beside_ribs(&mut objs, &rib_ids, &scapula_ids, &f, &sp, &axis);
+            let m = ribs::return_scapula_beside_ribs(&mut objs, &rib_ids, &scapula_ids, &f, &sp, &axis, &mut changed);
             if dbg {
                 eprintln!("scapula voxels given back from the ribs: {m}");
             }
@@ -336,7 +337,20 @@ pub fn run(
         }
         if moved > 0 {
             let kinds: std::collections::BTreeMap<u16, Kind> = info.iter().map(|o| (o.id, o.kind)).collect();
-            info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, rp.zone_half_width);
+            let again =
+                ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, rp.zone_half_width, Some(&changed));
+            // The others are as they were: merge by id (an object left without voxels drops out, as a full
+            // description would leave it out).
+            let mut fresh = again.into_iter().peekable();
+            let mut merged = Vec::with_capacity(info.len());
+            for o in info.into_iter().filter(|o| !changed[o.id as usize]) {
+                while let Some(n) = fresh.next_if(|n| n.id < o.id) {
+                    merged.push(n);
+                }
+                merged.push(o);
+            }
+            merged.extend(fresh);
+            info = merged;
             for o in info.iter_mut() {
                 o.kind = kinds.get(&o.id).copied().unwrap_or(Kind::Other);
             }

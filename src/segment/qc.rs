@@ -64,44 +64,55 @@ pub fn render(vol: &Volume, lab: &Array3<u8>, rep: &RibsReport) -> image::RgbIma
     let (nk, nj, ni) = lab.dim();
     let hu = &vol.hu;
     let (sx, sy, sz) = (g.axes[0][0] >= 0.0, g.axes[1][1] >= 0.0, g.axes[2][2] >= 0.0);
-    // Projections in index space: coronal [k][i] over j, sagittal [k][j] over i.
-    let proj = |along_j: bool| -> (Vec<[u8; 3]>, usize) {
-        let w = if along_j { ni } else { nj };
-        let mut out = vec![[0u8; 3]; w * nk];
-        out.par_chunks_mut(w).enumerate().for_each(|(k, row)| {
-            for a in 0..w {
-                let (mut best, mut bl) = (i16::MIN, 0u8);
-                let n = if along_j { nj } else { ni };
-                for b in 0..n {
-                    let (i, j) = if along_j { (a, b) } else { (b, a) };
-                    let l = lab[[k, j, i]];
-                    if is_bone(l) {
-                        let h = hu[[k, j, i]];
-                        // Ribs win over other bone at equal depth so that they stay visible in front of the spine.
-                        let h2 = if labels::rib_of_label(l).is_some() { h.saturating_add(300) } else { h };
-                        if h2 > best {
-                            best = h2;
-                            bl = l;
+    // Projections in index space: coronal [k][i] over j, sagittal [k][j] over i, both from one pass over each slice
+    // (rows j in order, and i in order within a row: each projection meets its voxels in ascending order, so that the
+    // first of equally bright voxels wins in both).
+    let (lab_c, hu_c) = (lab.as_standard_layout(), hu.as_standard_layout());
+    let (ls, hs) = (lab_c.as_slice().unwrap_or(&[]), hu_c.as_slice().unwrap_or(&[]));
+    // Per label: bone at all, and rib (ribs win over other bone at equal depth so that they stay visible in front of
+    // the spine).
+    let kind: Vec<(bool, bool)> = (0..=255u8).map(|l| (is_bone(l), labels::rib_of_label(l).is_some())).collect();
+    let colour = |best: i16, bl: u8| {
+        let gray = if best == i16::MIN { 0.0 } else { ((best as f64 - 100.0) / 1200.0).clamp(0.15, 1.0) * 255.0 };
+        match colour_of(bl) {
+            Some(c) => [
+                (c[0] as f64 * 0.75 + gray * 0.25) as u8,
+                (c[1] as f64 * 0.75 + gray * 0.25) as u8,
+                (c[2] as f64 * 0.75 + gray * 0.25) as u8,
+            ],
+            None => [gray as u8; 3],
+        }
+    };
+    let n = ni * nj;
+    let rows: Vec<(Vec<[u8; 3]>, Vec<[u8; 3]>)> = (0..nk)
+        .into_par_iter()
+        .map(|k| {
+            let (mut cb, mut sb) = (vec![(i16::MIN, 0u8); ni], vec![(i16::MIN, 0u8); nj]);
+            if ls.len() == nk * n && hs.len() == nk * n {
+                for j in 0..nj {
+                    let (lr, hr) =
+                        (&ls[k * n + j * ni..k * n + (j + 1) * ni], &hs[k * n + j * ni..k * n + (j + 1) * ni]);
+                    for i in 0..ni {
+                        let l = lr[i];
+                        let (bone, rib) = kind[l as usize];
+                        if bone {
+                            let h = if rib { hr[i].saturating_add(300) } else { hr[i] };
+                            if h > cb[i].0 {
+                                cb[i] = (h, l);
+                            }
+                            if h > sb[j].0 {
+                                sb[j] = (h, l);
+                            }
                         }
                     }
                 }
-                let gray =
-                    if best == i16::MIN { 0.0 } else { ((best as f64 - 100.0) / 1200.0).clamp(0.15, 1.0) * 255.0 };
-                let c = match colour_of(bl) {
-                    Some(c) => [
-                        (c[0] as f64 * 0.75 + gray * 0.25) as u8,
-                        (c[1] as f64 * 0.75 + gray * 0.25) as u8,
-                        (c[2] as f64 * 0.75 + gray * 0.25) as u8,
-                    ],
-                    None => [gray as u8; 3],
-                };
-                row[a] = c;
             }
-        });
-        (out, w)
-    };
-    let (cor, wc) = proj(true);
-    let (sag, ws) = proj(false);
+            (cb.iter().map(|b| colour(b.0, b.1)).collect(), sb.iter().map(|b| colour(b.0, b.1)).collect())
+        })
+        .collect();
+    let (wc, ws) = (ni, nj);
+    let cor: Vec<[u8; 3]> = rows.iter().flat_map(|r| r.0.iter().copied()).collect();
+    let sag: Vec<[u8; 3]> = rows.iter().flat_map(|r| r.1.iter().copied()).collect();
     let wmm_c = ni as f64 * g.spacing[0];
     let wmm_s = nj as f64 * g.spacing[1];
     let hmm = nk as f64 * g.spacing[2];

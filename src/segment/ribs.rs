@@ -595,7 +595,8 @@ pub fn theta(f: &Frame, sp: &SpineTrace, ax: &Axis, i: usize, j: usize, k: usize
     dx.atan2(dy).to_degrees()
 }
 
-/// Collect the voxels of each object (bone only) and describe them.
+/// Collect the voxels of each object (bone only) and describe them; with `only`, just the objects it flags (ids, `objs.n
+/// + 1` entries: after [`return_scapula_beside_ribs`], the others are as they were).
 /// The centreline uses only the voxels at or above `trim_hu` (those that keep a rib label): faint cartilage at the
 /// anterior end is part of the object but not of the rib. `neck_dx` is the spine zone's half width, which sizes the
 /// bins of distance from the midline that the reported centreline uses inside the zone.
@@ -609,14 +610,10 @@ pub fn describe(
     sp: &SpineTrace,
     ax: &Axis,
     neck_dx: f64,
+    only: Option<&[bool]>,
 ) -> Vec<ObjInfo> {
     let d = f.d;
-    let mut lists: Vec<Vec<u32>> = vec![Vec::new(); objs.n + 1];
-    for (q, &o) in objs.obj.iter().enumerate() {
-        if o != 0 && o != SPINE_ID && cls[q] & BONE != 0 {
-            lists[o as usize].push(q as u32);
-        }
-    }
+    let lists = object_lists(&objs.obj, objs.n, |q, o| cls[q] & BONE != 0 && only.is_none_or(|w| w[o as usize]));
     let vox = f.di * f.dj * f.dk;
     lists
         .par_iter()
@@ -778,6 +775,32 @@ pub fn describe(
         .collect()
 }
 
+/// The voxels of each object id (0 and the spine left out) where `keep(index, id)`, in index order: `n + 1` lists.
+/// Slabs of slices are scanned in parallel and their lists appended in slice order, so that each list is in the
+/// order a single scan finds it.
+pub fn object_lists(obj: &[u16], n: usize, keep: impl Fn(usize, u16) -> bool + Sync) -> Vec<Vec<u32>> {
+    const SLAB: usize = 1 << 20;
+    let parts: Vec<Vec<(u16, u32)>> = obj
+        .par_chunks(SLAB)
+        .enumerate()
+        .map(|(c, ch)| {
+            let base = c * SLAB;
+            ch.iter()
+                .enumerate()
+                .filter(|&(p, &o)| o != 0 && o != SPINE_ID && keep(base + p, o))
+                .map(|(p, &o)| (o, (base + p) as u32))
+                .collect()
+        })
+        .collect();
+    let mut lists: Vec<Vec<u32>> = vec![Vec::new(); n + 1];
+    for part in parts {
+        for (o, q) in part {
+            lists[o as usize].push(q);
+        }
+    }
+    lists
+}
+
 /// Distance (mm) from `p` to the polyline `l`, and whether the nearest point lies beyond one of its two ends.
 pub fn polyline_distance(p: Vec3, l: &[Vec3]) -> (f64, bool) {
     let (mut best, mut beyond) = (f64::INFINITY, false);
@@ -799,6 +822,78 @@ pub fn polyline_distance(p: Vec3, l: &[Vec3]) -> (f64, bool) {
     (best, beyond)
 }
 
+/// A polyline's segments, prepared for [`PathSegments::far_beside`]: each segment's start, direction and squared
+/// length (computed as [`polyline_distance`] computes them, so that the distances agree to the last bit), and the
+/// centre and radius of the ball holding it, to skip segments that cannot be nearest.
+#[derive(Debug, Clone)]
+pub struct PathSegments {
+    /// (a, b - a, |b - a|^2, centre, radius).
+    segs: Vec<(Vec3, Vec3, f64, Vec3, f64)>,
+}
+
+impl PathSegments {
+    pub fn new(l: &[Vec3]) -> PathSegments {
+        let segs = l
+            .windows(2)
+            .map(|w| {
+                let (a, b) = (w[0], w[1]);
+                let ab = sub(b, a);
+                let l2 = ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2];
+                let c = [0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]), 0.5 * (a[2] + b[2])];
+                (a, ab, l2, c, 0.5 * l2.sqrt())
+            })
+            .collect();
+        PathSegments { segs }
+    }
+
+    /// Distance from `p` to segment `s` and the segment parameter before clamping, as in [`polyline_distance`].
+    #[inline]
+    fn seg_distance(&self, p: Vec3, s: usize) -> (f64, f64) {
+        let (a, ab, l2, _, _) = self.segs[s];
+        let ap = sub(p, a);
+        let t_raw = if l2 > 0.0 { (ap[0] * ab[0] + ap[1] * ab[1] + ap[2] * ab[2]) / l2 } else { 0.0 };
+        let t = t_raw.clamp(0.0, 1.0);
+        let q = [a[0] + t * ab[0] - p[0], a[1] + t * ab[1] - p[1], a[2] + t * ab[2] - p[2]];
+        ((q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt(), t_raw)
+    }
+
+    /// Whether [`polyline_distance`] of `p` would say `dist > limit && !beyond`, with the same result, evaluating
+    /// few segments: `hint` (the segment nearest to the previous point asked, updated here) gives an upper bound on
+    /// the distance first; a bound at or below `limit` answers at once (the nearest distance is no larger), and
+    /// otherwise only segments whose ball comes within the bound are measured, in order, so that the nearest one
+    /// (the first of equals) is the one `polyline_distance` finds.
+    pub fn far_beside(&self, p: Vec3, limit: f64, hint: &mut usize) -> bool {
+        let n = self.segs.len();
+        if n == 0 {
+            return false;
+        }
+        let h = (*hint).min(n - 1);
+        let (bound, _) = self.seg_distance(p, h);
+        if bound <= limit {
+            return false;
+        }
+        // A segment whose ball lies further than the bound (with a margin far above rounding) is not the nearest.
+        let (mut best, mut beyond, mut at) = (f64::INFINITY, false, h);
+        let last = n - 1;
+        for s in 0..n {
+            let (_, _, _, c, r) = self.segs[s];
+            let reach = bound + r + 1e-6;
+            let dc = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
+            if dc[0] * dc[0] + dc[1] * dc[1] + dc[2] * dc[2] > reach * reach {
+                continue;
+            }
+            let (d, t_raw) = self.seg_distance(p, s);
+            if d < best {
+                best = d;
+                beyond = (s == 0 && t_raw <= 0.0) || (s == last && t_raw >= 1.0);
+                at = s;
+            }
+        }
+        *hint = at;
+        best > limit && !beyond
+    }
+}
+
 /// Rib voxels farther than this (mm) from the rib's own path may go back to a scapula they touch: a rib is at most
 /// about 15 mm across, so its own voxels lie within 8-10 mm of a centreline through it.
 pub const BESIDE_PATH_MM: f64 = 12.0;
@@ -810,7 +905,8 @@ pub const BESIDE_PATH_MM: f64 = 12.0;
 /// cannot pull); rib voxels more than [`BESIDE_PATH_MM`] from that path (and not beyond its ends: the head, the
 /// sternal end) form connected pieces, and a piece that touches a scapula object becomes part of it. Pieces beside
 /// the path that touch no scapula stay with the rib. `rib_ids` and `scapula_ids` flag object ids (`objs.n + 1`
-/// entries). Returns the number of voxels moved.
+/// entries); `changed` gets the ids of the ribs that gave voxels and the scapulae that took them. Returns the number
+/// of voxels moved.
 pub fn return_scapula_beside_ribs(
     objs: &mut Objects,
     rib_ids: &[bool],
@@ -818,21 +914,18 @@ pub fn return_scapula_beside_ribs(
     f: &Frame,
     sp: &SpineTrace,
     ax: &Axis,
+    changed: &mut [bool],
 ) -> usize {
     let d = f.d;
-    let mut lists: Vec<Vec<u32>> = vec![Vec::new(); objs.n + 1];
-    for (q, &o) in objs.obj.iter().enumerate() {
-        if o != 0 && o != SPINE_ID && rib_ids[o as usize] {
-            lists[o as usize].push(q as u32);
-        }
-    }
+    let lists = object_lists(&objs.obj, objs.n, |_, o| rib_ids[o as usize]);
     let vox = f.di * f.dj * f.dk;
     let obj = &objs.obj;
     let offs = morph::neighbour_offsets(true);
-    let moves: Vec<(Vec<u32>, u16)> = lists
+    let moves: Vec<(Vec<u32>, u16, u16)> = lists
         .par_iter()
-        .filter(|l| !l.is_empty())
-        .flat_map_iter(|l| {
+        .enumerate()
+        .filter(|(_, l)| !l.is_empty())
+        .flat_map_iter(|(from, l)| {
             let nb = 60;
             let mut bins: Vec<Vec<Vec3>> = vec![Vec::new(); nb + 1];
             let pts: Vec<Vec3> = l
@@ -862,13 +955,12 @@ pub fn return_scapula_beside_ribs(
             if path.len() < 2 {
                 return Vec::new();
             }
+            let segs = PathSegments::new(&path);
+            let mut hint = 0;
             let mut far: Vec<u32> = l
                 .iter()
                 .zip(&pts)
-                .filter(|(_, p)| {
-                    let (dist, beyond) = polyline_distance(**p, &path);
-                    dist > BESIDE_PATH_MM && !beyond
-                })
+                .filter(|(_, p)| segs.far_beside(**p, BESIDE_PATH_MM, &mut hint))
                 .map(|(&q, _)| q)
                 .collect();
             far.sort_unstable();
@@ -904,15 +996,17 @@ pub fn return_scapula_beside_ribs(
                     }
                 }
                 if let Some((&to, _)) = touch.iter().max_by_key(|(id, c)| (**c, std::cmp::Reverse(**id))) {
-                    out.push((piece, to));
+                    out.push((piece, from as u16, to));
                 }
             }
             out
         })
         .collect();
     let mut moved = 0;
-    for (piece, to) in moves {
+    for (piece, from, to) in moves {
         moved += piece.len();
+        changed[from as usize] = true;
+        changed[to as usize] = true;
         for q in piece {
             objs.obj[q as usize] = to;
         }
@@ -1373,6 +1467,39 @@ pub fn costochondral_junction(cl: &[(f64, Vec3, [f64; 3])]) -> Option<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn far_beside_agrees_with_polyline_distance_everywhere() {
+        // A rib-like arc (with a repeated vertex, a zero-length segment) and points on a grid round it, in an order
+        // that jumps about, so that the hint is often wrong.
+        let mut path: Vec<Vec3> = (0..40)
+            .map(|s| {
+                let a = s as f64 * 0.08;
+                [120.0 * a.cos(), 90.0 * a.sin(), -0.6 * s as f64]
+            })
+            .collect();
+        path.insert(10, path[10]);
+        let segs = PathSegments::new(&path);
+        let mut hint = 0;
+        let mut x: u64 = 0x9e3779b97f4a7c15;
+        let (mut far, mut near) = (0, 0);
+        for _ in 0..20000 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            let r = |k: u32| ((x >> k) & 0xffff) as f64 / 65535.0;
+            let p = [-160.0 + 320.0 * r(0), -40.0 + 180.0 * r(16), -40.0 + 30.0 * r(32)];
+            let (dist, beyond) = polyline_distance(p, &path);
+            let want = dist > BESIDE_PATH_MM && !beyond;
+            assert_eq!(segs.far_beside(p, BESIDE_PATH_MM, &mut hint), want, "{p:?}: {dist} {beyond}");
+            if want {
+                far += 1;
+            } else {
+                near += 1;
+            }
+        }
+        assert!(far > 1000 && near > 1000, "{far} {near}");
+    }
 
     /// Widest-path bottleneck (the brightest path's darkest voxel) from `seed` to every voxel, by Bellman-Ford
     /// relaxation over the 26-neighbourhood: independent of the flood's bucket queue.

@@ -1050,13 +1050,32 @@ fn segment_phantom_rib_in_two_pieces_keeps_the_numbers_below_it() {
 }
 
 #[test]
-fn segment_phantom_two_fused_ribs_are_never_numbered_wrong() {
-    let (sc, _) = variant_run(
+fn segment_phantom_two_fused_ribs_are_split_and_numbered_right() {
+    // Right ribs 4 and 5 joined by a bar of bone 50 mm from the midline: one piece with two heads, split at the bar.
+    let (sc, seg) = variant_run(
         variant(portplan::phantom::Variant { fused_ribs: Some((Side::Right, 4)), ..Default::default() }),
         None,
     );
-    assert!(sc.wrong_sure.is_empty(), "{sc:?}");
-    assert!(sc.right >= 22, "{sc:?}");
+    assert!(sc.wrong_sure.is_empty() && sc.wrong_flagged.is_empty(), "{sc:?}");
+    assert_eq!(sc.right, 24, "{sc:?}");
+    let nr = seg.report.numbering.as_ref().unwrap();
+    let split: Vec<&String> = nr.repairs.iter().filter(|r| r.contains("split into them")).collect();
+    assert_eq!(split.len(), 1, "{:?}", nr.repairs);
+    assert!(split[0].starts_with("a right rib piece with two heads"), "{}", split[0]);
+    // Each half is a rib of its own, with its own head.
+    for n in [4, 5] {
+        let r = seg.report.ribs.iter().find(|r| r.side == Side::Right && r.number == Some(n)).unwrap();
+        assert!(r.head_z.is_some() && r.confidence >= 0.5, "right rib {n}: {r:?}");
+    }
+}
+
+#[test]
+fn segment_phantom_ribs_without_a_bridge_are_not_split() {
+    // No piece stands for two ribs on the plain phantom: nothing is split.
+    let (sc, seg) = variant_run(variant(Default::default()), None);
+    assert_eq!(sc.right, 24, "{sc:?}");
+    let nr = seg.report.numbering.as_ref().unwrap();
+    assert!(nr.repairs.iter().all(|r| !r.contains("two heads") && !r.contains("two ribs")), "{:?}", nr.repairs);
 }
 
 #[test]

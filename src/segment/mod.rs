@@ -181,6 +181,7 @@ pub struct Segmentation {
 }
 
 pub mod cartilage;
+pub mod fused;
 pub mod ics;
 pub mod levels;
 pub mod morph;
@@ -445,10 +446,10 @@ pub fn run(
             out
         })
         .collect();
+    let sternum_top = objs.sternum_top;
     let piece_of = |c: &ribs::Cand, side: Side| {
-        let at_manubrium = objs
-            .sternum_top
-            .is_some_and(|st| fov_top - st >= 8.0 && c.z_anterior >= st - 25.0 && c.z_anterior <= st + 15.0);
+        let at_manubrium =
+            sternum_top.is_some_and(|st| fov_top - st >= 8.0 && c.z_anterior >= st - 25.0 && c.z_anterior <= st + 15.0);
         let head_z = if c.head_z.is_finite() { c.head_z } else { c.level };
         // Two spacings of a typical upper thoracic spine (22 mm) above the head, from half a spacing up.
         let bone_above_ml: f64 = (0..nk)
@@ -473,19 +474,37 @@ pub fn run(
             bone_above_ml,
         }
     };
-    // Pieces of both sides, with (side index, candidate index).
-    let mut pieces: Vec<numbering::Piece> = Vec::new();
-    let mut piece_cand: Vec<(usize, usize)> = Vec::new();
+    // The rib pieces of both sides (with their side and candidate index) and the ladder they make.
+    let number = |info: &[ribs::ObjInfo]| {
+        let all_cands: Vec<Vec<ribs::Cand>> =
+            Side::BOTH.iter().map(|&s| ribs::candidates(info, s, slope, rp.zone_half_width + 12.0, nk)).collect();
+        let mut pieces: Vec<numbering::Piece> = Vec::new();
+        let mut piece_cand: Vec<(usize, usize)> = Vec::new();
+        for (si, side) in Side::BOTH.into_iter().enumerate() {
+            for (ci, c) in all_cands[si].iter().enumerate() {
+                pieces.push(piece_of(c, side));
+                piece_cand.push((si, ci));
+            }
+        }
+        let lad = numbering::ladder(&pieces);
+        fused::Numbered { all_cands, pieces, piece_cand, lad }
+    };
+    let mut numbered_pieces = number(&info);
+    // A piece standing for two ribs is split into them where it cleanly can be (see [`fused`]).
+    if !numbered_pieces.lad.two_ribs.is_empty() {
+        let describe_some = |objs: &ribs::Objects, only: &[bool]| {
+            ribs::describe(objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, rp.zone_half_width, Some(only))
+        };
+        let notes =
+            fused::repair(&mut objs, &mut info, &mut numbered_pieces, &f, &sp, &curve, vox, describe_some, number);
+        numbered_pieces.lad.notes.extend(notes);
+    }
+    let fused::Numbered { all_cands, pieces, piece_cand, lad } = numbered_pieces;
     for (si, side) in Side::BOTH.into_iter().enumerate() {
         if all_cands[si].is_empty() {
             warnings.push(format!("no {} ribs found", side.name()));
         }
-        for (ci, c) in all_cands[si].iter().enumerate() {
-            pieces.push(piece_of(c, side));
-            piece_cand.push((si, ci));
-        }
     }
-    let lad = numbering::ladder(&pieces);
     let search = numbering::anchors(&pieces, &lad, &numbering::Field { z_top: fov_top, z_bottom: fov_bottom });
     let choice = numbering::choose(search.cues.clone());
     if dbg {

@@ -14,8 +14,13 @@
 //! and caps the confidence below 0.5, the level at which the planner tells the surgeon to count the ribs on the CT
 //! before marking the ports. Without any anchor the ribs stay unnumbered.
 //!
+//! A piece that stands for two ribs (its head between two levels its side lacks, or far more voxels than its side's
+//! ribs nearby beside such a level) makes no level and is listed in [`Ladder::two_ribs`]: `segment::run` tries to
+//! split it into its two ribs ([`super::fused`]) and builds the ladder again; where the split is not clean, it stays
+//! unnumbered.
+//!
 //! Deliberately not done here: naming vertebrae (the cervical transverse foramina are not looked for), the sternal
-//! angle as an anchor for rib 2, and splitting one piece that spans two levels (it takes the level of its head).
+//! angle as an anchor for rib 2, and cutting voxels (the split is [`super::fused`]'s).
 //! The object search and the shape tests are in [`super::ribs`]; the vertebral cross-check in [`super::levels`].
 
 use serde::{Deserialize, Serialize};
@@ -238,6 +243,9 @@ pub struct Ladder {
     pub spacing: f64,
     /// What was repaired, in words.
     pub notes: Vec<String>,
+    /// Pieces that stand for two ribs (fused, or merged by thick slices), left out of the levels: candidates for
+    /// [`super::fused::split_two_heads`].
+    pub two_ribs: Vec<usize>,
 }
 
 fn median(v: &[f64]) -> Option<f64> {
@@ -379,6 +387,7 @@ pub fn ladder(pieces: &[Piece]) -> Ladder {
     // makes no level, and its piece stays unnumbered, so that the numbers below it stay right.
     let mut between: Vec<usize> = Vec::new();
     let mut excluded = vec![false; pieces.len()];
+    let mut fused: Vec<usize> = Vec::new();
     for k in 1..levels.len().saturating_sub(1) {
         let (a, m, b) = (&levels[k - 1], &levels[k], &levels[k + 1]);
         let side_of = |l: &Level| (l.left.is_some(), l.right.is_some());
@@ -397,6 +406,7 @@ pub fn ladder(pieces: &[Piece]) -> Ladder {
             ));
             between.push(k);
             excluded[n] = true;
+            fused.push(n);
         }
     }
     for &k in between.iter().rev() {
@@ -510,6 +520,7 @@ pub fn ladder(pieces: &[Piece]) -> Ladder {
                         pieces[n].voxels as f64 / m
                     ));
                     excluded[n] = true;
+                    fused.push(n);
                 }
             }
         }
@@ -563,7 +574,9 @@ pub fn ladder(pieces: &[Piece]) -> Ladder {
             }
         }
     }
-    Ladder { levels, roles, spacing, notes }
+    fused.sort_unstable();
+    fused.dedup();
+    Ladder { levels, roles, spacing, notes, two_ribs: fused }
 }
 
 /// What the field and the anatomy around the ladder show, for [`anchors`].
@@ -886,6 +899,7 @@ mod tests {
         let lad = ladder(&p);
         assert_eq!(lad.levels.len(), 12, "{:?}", lad.levels);
         assert_eq!(lad.roles[p.len() - 1], Role::Stray);
+        assert_eq!(lad.two_ribs, vec![p.len() - 1]);
         assert!(lad.levels[4].right.is_none() && lad.levels[5].right.is_none() && lad.levels[6].right.is_some());
     }
 

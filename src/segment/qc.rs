@@ -84,7 +84,9 @@ pub fn render(vol: &Volume, lab: &Array3<u8>, rep: &RibsReport) -> image::RgbIma
         }
     };
     let n = ni * nj;
-    let rows: Vec<(Vec<[u8; 3]>, Vec<[u8; 3]>)> = (0..nk)
+    // Per slice: the coronal row (one pixel per column i) and the sagittal row (one per row j).
+    type Rows = (Vec<[u8; 3]>, Vec<[u8; 3]>);
+    let rows: Vec<Rows> = (0..nk)
         .into_par_iter()
         .map(|k| {
             let (mut cb, mut sb) = (vec![(i16::MIN, 0u8); ni], vec![(i16::MIN, 0u8); nj]);

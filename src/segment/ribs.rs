@@ -595,8 +595,8 @@ pub fn theta(f: &Frame, sp: &SpineTrace, ax: &Axis, i: usize, j: usize, k: usize
     dx.atan2(dy).to_degrees()
 }
 
-/// Collect the voxels of each object (bone only) and describe them; with `only`, just the objects it flags (ids, `objs.n
-/// + 1` entries: after [`return_scapula_beside_ribs`], the others are as they were).
+/// Collect the voxels of each object (bone only) and describe them; with `only`, just the objects it flags (by id,
+/// `objs.n` + 1 entries: after [`return_scapula_beside_ribs`], the others are as they were).
 /// The centreline uses only the voxels at or above `trim_hu` (those that keep a rib label): faint cartilage at the
 /// anterior end is part of the object but not of the rib. `neck_dx` is the spine zone's half width, which sizes the
 /// bins of distance from the midline that the reported centreline uses inside the zone.

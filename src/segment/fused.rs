@@ -175,30 +175,43 @@ pub fn split_two_heads(
             apart / spacing
         ));
     }
-    // Geodesic territories: both heads grow at once through the piece, the upper head's front first in each step.
+    // Geodesic territories: the distance through the piece from each head (Dijkstra over the 26-neighbourhood with
+    // each step's length in mm, so that a voxel far out along both ribs goes to the head it is nearer to, not to
+    // whichever front a chessboard count reaches first); at equal distances the upper head's.
     const UPPER: u8 = 4;
     const LOWER: u8 = 8;
-    let mut front: Vec<usize> = Vec::new();
+    let steps: Vec<(isize, f64)> = super::morph::neighbour_offsets(true)
+        .iter()
+        .map(|&(a, b, c)| {
+            let len = ((a as f64 * f.di).powi(2) + (b as f64 * f.dj).powi(2) + (c as f64 * f.dk).powi(2)).sqrt();
+            ((c * bj as isize + b) * bi as isize + a, len)
+        })
+        .collect();
+    let mut dist = vec![f64::INFINITY; grid.len()];
+    let mut heap = std::collections::BinaryHeap::new();
     for (c, t) in [(ca, UPPER), (cb, LOWER)] {
         for &p in c {
-            grid[p] |= t;
-            front.push(p);
-        }
-    }
-    let mut next = Vec::new();
-    while !front.is_empty() {
-        next.clear();
-        for &x in &front {
-            let t = grid[x] & (UPPER | LOWER);
-            for &o in &offs {
-                let y = (x as isize + o) as usize;
-                if grid[y] & IN != 0 && grid[y] & (UPPER | LOWER) == 0 {
-                    grid[y] |= t;
-                    next.push(y);
-                }
+            if dist[p] > 0.0 {
+                dist[p] = 0.0;
+                heap.push(std::cmp::Reverse((0u64, t, p)));
             }
         }
-        std::mem::swap(&mut front, &mut next);
+    }
+    while let Some(std::cmp::Reverse((bits, t, x))) = heap.pop() {
+        if grid[x] & (UPPER | LOWER) != 0 {
+            continue;
+        }
+        grid[x] |= t;
+        let dx = f64::from_bits(bits);
+        for &(o, len) in &steps {
+            let y = (x as isize + o) as usize;
+            let dn = dx + len;
+            if grid[y] & IN != 0 && grid[y] & (UPPER | LOWER) == 0 && dn <= dist[y] {
+                dist[y] = dn;
+                // Non-negative distances order as their bits do.
+                heap.push(std::cmp::Reverse((dn.to_bits(), t, y)));
+            }
+        }
     }
     let (mut nu, mut nl, mut unreached, mut interface) = (0usize, 0usize, 0usize, 0usize);
     let mut lower = Vec::new();

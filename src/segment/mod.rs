@@ -899,10 +899,10 @@ pub fn run(
     };
     let mut lab = vec![0u8; d.len()];
     lab.par_chunks_mut(n).enumerate().for_each(|(k, lrow)| {
-        for p in 0..n {
+        for (j, i) in (0..nj).flat_map(|j| (0..ni).map(move |i| (j, i))) {
+            let p = j * ni + i;
             let q = k * n + p;
             let c = cls[q];
-            let (i, j) = (p % ni, p / ni);
             let v = if c & BONE != 0 {
                 let o = objs.obj[q];
                 if o == SPINE_ID {

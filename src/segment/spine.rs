@@ -27,26 +27,30 @@ pub fn trace(cls: &[u8], d: Dims, di: f64, dj: f64, dk: f64, sy: f64) -> Option<
         .par_chunks(n)
         .map(|c| {
             // Body centroid.
+            // Row by row (no division per voxel), in index order.
             let (mut sx, mut syy, mut cnt) = (0.0, 0.0, 0usize);
-            for (p, &v) in c.iter().enumerate() {
-                if v & BODY != 0 {
-                    sx += (p % d.ni) as f64;
-                    syy += (p / d.ni) as f64;
-                    cnt += 1;
+            for (j, row) in c.chunks_exact(d.ni).enumerate() {
+                for (i, &v) in row.iter().enumerate() {
+                    if v & BODY != 0 {
+                        sx += i as f64;
+                        syy += j as f64;
+                        cnt += 1;
+                    }
                 }
             }
             if cnt < 100 {
                 return None;
             }
             let (xc, yc) = (sx / cnt as f64, syy / cnt as f64);
-            let band: Vec<bool> = c
-                .iter()
-                .enumerate()
-                .map(|(p, &v)| {
-                    let (i, j) = ((p % d.ni) as f64, (p / d.ni) as f64);
-                    v & BONE != 0 && ((i - xc) * di).abs() < 30.0 && (j - yc) * dj * sy > -30.0
-                })
-                .collect();
+            let mut band = vec![false; n];
+            for (j, row) in c.chunks_exact(d.ni).enumerate() {
+                if (j as f64 - yc) * dj * sy <= -30.0 {
+                    continue;
+                }
+                for (i, &v) in row.iter().enumerate() {
+                    band[j * d.ni + i] = v & BONE != 0 && ((i as f64 - xc) * di).abs() < 30.0;
+                }
+            }
             let (lab, sizes) = morph::label_2d(&band, d.ni, d.nj, true);
             let (best, &bs) = sizes.iter().enumerate().skip(1).max_by_key(|(_, &s)| s)?;
             if (bs as f64) * di * dj < 60.0 {

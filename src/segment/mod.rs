@@ -181,6 +181,7 @@ pub struct Segmentation {
 }
 
 pub mod cartilage;
+pub mod fused;
 pub mod ics;
 pub mod levels;
 pub mod morph;
@@ -299,7 +300,7 @@ pub fn run(
     let mut objs = ribs::find_objects(&cls, hu, config.bone_weak_hu, &canal_front, &f, &sp, &rp);
     tick("ribs::find_objects");
     progress.inc(1);
-    let mut info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, rp.zone_half_width);
+    let mut info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, rp.zone_half_width, None);
     let vox = g.voxel_volume_mm3();
     classify(&mut info, &objs, vox);
     // Scapulae lie beside the upper ribs: nothing a hand's breadth below the lowest rib's top is a scapula (the iliac
@@ -313,7 +314,7 @@ pub fn run(
         }
     }
     // Scapula voxels a rib took beside its own path go back to the scapula (see
-    // [`ribs::return_scapula_beside_ribs`]); the objects are then described again, keeping their kinds.
+    // [`ribs::return_scapula_beside_ribs`]); the objects that changed are then described again, keeping their kinds.
     {
         let mut rib_ids = vec![false; objs.n + 1];
         let mut scapula_ids = vec![false; objs.n + 1];
@@ -324,8 +325,9 @@ pub fn run(
         // A piece of scapula the size of the rib's cross-section pulls the medians of its bins towards it, so that
         // part of it lies within the distance of the first path; with the piece given back, the next path is clean.
         let mut moved = 0;
+        let mut changed = vec![false; objs.n + 1];
         for _ in 0..3 {
-            let m = ribs::return_scapula_beside_ribs(&mut objs, &rib_ids, &scapula_ids, &f, &sp, &axis);
+            let m = ribs::return_scapula_beside_ribs(&mut objs, &rib_ids, &scapula_ids, &f, &sp, &axis, &mut changed);
             if dbg {
                 eprintln!("scapula voxels given back from the ribs: {m}");
             }
@@ -336,7 +338,20 @@ pub fn run(
         }
         if moved > 0 {
             let kinds: std::collections::BTreeMap<u16, Kind> = info.iter().map(|o| (o.id, o.kind)).collect();
-            info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, rp.zone_half_width);
+            let again =
+                ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, rp.zone_half_width, Some(&changed));
+            // The others are as they were: merge by id (an object left without voxels drops out, as a full
+            // description would leave it out).
+            let mut fresh = again.into_iter().peekable();
+            let mut merged = Vec::with_capacity(info.len());
+            for o in info.into_iter().filter(|o| !changed[o.id as usize]) {
+                while let Some(n) = fresh.next_if(|n| n.id < o.id) {
+                    merged.push(n);
+                }
+                merged.push(o);
+            }
+            merged.extend(fresh);
+            info = merged;
             for o in info.iter_mut() {
                 o.kind = kinds.get(&o.id).copied().unwrap_or(Kind::Other);
             }
@@ -431,10 +446,10 @@ pub fn run(
             out
         })
         .collect();
+    let sternum_top = objs.sternum_top;
     let piece_of = |c: &ribs::Cand, side: Side| {
-        let at_manubrium = objs
-            .sternum_top
-            .is_some_and(|st| fov_top - st >= 8.0 && c.z_anterior >= st - 25.0 && c.z_anterior <= st + 15.0);
+        let at_manubrium =
+            sternum_top.is_some_and(|st| fov_top - st >= 8.0 && c.z_anterior >= st - 25.0 && c.z_anterior <= st + 15.0);
         let head_z = if c.head_z.is_finite() { c.head_z } else { c.level };
         // Two spacings of a typical upper thoracic spine (22 mm) above the head, from half a spacing up.
         let bone_above_ml: f64 = (0..nk)
@@ -459,19 +474,37 @@ pub fn run(
             bone_above_ml,
         }
     };
-    // Pieces of both sides, with (side index, candidate index).
-    let mut pieces: Vec<numbering::Piece> = Vec::new();
-    let mut piece_cand: Vec<(usize, usize)> = Vec::new();
+    // The rib pieces of both sides (with their side and candidate index) and the ladder they make.
+    let number = |info: &[ribs::ObjInfo]| {
+        let all_cands: Vec<Vec<ribs::Cand>> =
+            Side::BOTH.iter().map(|&s| ribs::candidates(info, s, slope, rp.zone_half_width + 12.0, nk)).collect();
+        let mut pieces: Vec<numbering::Piece> = Vec::new();
+        let mut piece_cand: Vec<(usize, usize)> = Vec::new();
+        for (si, side) in Side::BOTH.into_iter().enumerate() {
+            for (ci, c) in all_cands[si].iter().enumerate() {
+                pieces.push(piece_of(c, side));
+                piece_cand.push((si, ci));
+            }
+        }
+        let lad = numbering::ladder(&pieces);
+        fused::Numbered { all_cands, pieces, piece_cand, lad }
+    };
+    let mut numbered_pieces = number(&info);
+    // A piece standing for two ribs is split into them where it cleanly can be (see [`fused`]).
+    if !numbered_pieces.lad.two_ribs.is_empty() {
+        let describe_some = |objs: &ribs::Objects, only: &[bool]| {
+            ribs::describe(objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, rp.zone_half_width, Some(only))
+        };
+        let notes =
+            fused::repair(&mut objs, &mut info, &mut numbered_pieces, &f, &sp, &curve, vox, describe_some, number);
+        numbered_pieces.lad.notes.extend(notes);
+    }
+    let fused::Numbered { all_cands, pieces, piece_cand, lad } = numbered_pieces;
     for (si, side) in Side::BOTH.into_iter().enumerate() {
         if all_cands[si].is_empty() {
             warnings.push(format!("no {} ribs found", side.name()));
         }
-        for (ci, c) in all_cands[si].iter().enumerate() {
-            pieces.push(piece_of(c, side));
-            piece_cand.push((si, ci));
-        }
     }
-    let lad = numbering::ladder(&pieces);
     let search = numbering::anchors(&pieces, &lad, &numbering::Field { z_top: fov_top, z_bottom: fov_bottom });
     let choice = numbering::choose(search.cues.clone());
     if dbg {
@@ -866,10 +899,10 @@ pub fn run(
     };
     let mut lab = vec![0u8; d.len()];
     lab.par_chunks_mut(n).enumerate().for_each(|(k, lrow)| {
-        for p in 0..n {
+        for (j, i) in (0..nj).flat_map(|j| (0..ni).map(move |i| (j, i))) {
+            let p = j * ni + i;
             let q = k * n + p;
             let c = cls[q];
-            let (i, j) = (p % ni, p / ni);
             let v = if c & BONE != 0 {
                 let o = objs.obj[q];
                 if o == SPINE_ID {

@@ -253,12 +253,6 @@ impl<'a> Problem<'a> {
         Ok(problem)
     }
 
-    /// The same problem with the label map its verification probes the final ports on.
-    pub fn with_sites(mut self, sites: &'a SiteGrid<'a>) -> Self {
-        self.sites = Some(sites);
-        self
-    }
-
     /// The locus of `curve`'s ICS, when the problem has fitted sites.
     pub fn locus(&self, curve: &IcsCurve) -> Option<&super::locus::PortLocus> {
         self.loci.iter().find(|l| l.side == curve.side && l.number == curve.number)

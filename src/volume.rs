@@ -58,6 +58,20 @@ impl Geometry {
         p
     }
 
+    /// The `[i, j, k]` of the voxel nearest `p`, `None` outside the grid.
+    pub fn nearest_index(&self, p: Vec3) -> Option<[usize; 3]> {
+        let f = self.lps_to_index(p);
+        let mut idx = [0usize; 3];
+        for a in 0..3 {
+            let r = f[a].round();
+            if r < 0.0 || r >= self.dims[a] as f64 {
+                return None;
+            }
+            idx[a] = r as usize;
+        }
+        Some(idx)
+    }
+
     /// Continuous voxel index of an LPS position (the inverse of [`Geometry::index_to_lps`]; the axes are
     /// orthonormal, so the inverse is a transpose).
     pub fn lps_to_index(&self, p: Vec3) -> Vec3 {

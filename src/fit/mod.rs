@@ -196,16 +196,7 @@ pub fn filled_body(labels: &Array3<u8>) -> Array3<u8> {
 
 impl Grid<'_> {
     fn index(&self, p: Vec3) -> Option<[usize; 3]> {
-        let f = self.g.lps_to_index(p);
-        let mut idx = [0usize; 3];
-        for a in 0..3 {
-            let r = f[a].round();
-            if r < 0.0 || r >= self.g.dims[a] as f64 {
-                return None;
-            }
-            idx[a] = r as usize;
-        }
-        Some(idx)
+        self.g.nearest_index(p)
     }
 
     /// Label at the voxel nearest `p` (0 outside the grid).

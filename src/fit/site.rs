@@ -27,6 +27,7 @@ use std::collections::{HashMap, VecDeque};
 use ndarray::Array3;
 use serde::{Deserialize, Serialize};
 
+use super::v::{add, dist, scale, sub, unit};
 use crate::labels::{self, Side};
 use crate::volume::{cross, dot, Geometry, Vec3};
 
@@ -119,16 +120,7 @@ impl<'a> SiteGrid<'a> {
     }
 
     fn index(&self, p: Vec3) -> Option<[usize; 3]> {
-        let f = self.g.lps_to_index(p);
-        let mut idx = [0usize; 3];
-        for a in 0..3 {
-            let r = f[a].round();
-            if r < 0.0 || r >= self.g.dims[a] as f64 {
-                return None;
-            }
-            idx[a] = r as usize;
-        }
-        Some(idx)
+        self.g.nearest_index(p)
     }
 
     fn label_at(&self, [i, j, k]: [usize; 3]) -> u8 {
@@ -343,27 +335,6 @@ fn skin_entry(grid: &SiteGrid, p: Vec3, n: Vec3) -> (Option<Vec3>, bool, String)
         r += step;
     }
     (None, false, format!("the body does not end within {SKIN_SEARCH_MM:.0} mm along the normal"))
-}
-
-fn sub(a: Vec3, b: Vec3) -> Vec3 {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-fn add(a: Vec3, b: Vec3) -> Vec3 {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-}
-fn scale(a: Vec3, s: f64) -> Vec3 {
-    [a[0] * s, a[1] * s, a[2] * s]
-}
-fn dist(a: Vec3, b: Vec3) -> f64 {
-    dot(sub(a, b), sub(a, b)).sqrt()
-}
-fn unit(a: Vec3) -> Vec3 {
-    let l = dot(a, a).sqrt();
-    if l > 0.0 {
-        scale(a, 1.0 / l)
-    } else {
-        a
-    }
 }
 
 #[cfg(test)]

@@ -1493,19 +1493,7 @@ pub fn plan_with_progress(
     }
     // Pairs with a space where no port may be cut are listed as infeasible, saying why.
     for (i, j, why) in unsited {
-        pairs.push(PairResult {
-            right_ics: i,
-            left_ics: j,
-            rank: None,
-            feasible: false,
-            overall_index: None,
-            violated: Some(format!("not planned: {why}")),
-            solution: None,
-            n_feasible_starts: 0,
-            tied_with_best: false,
-            restarts: vec![],
-            spread: None,
-        });
+        pairs.push(not_planned(i, j, format!("not planned: {why}")));
     }
     // Pairs that could not be planned because a space was not fitted are listed too, as infeasible, saying why.
     for &i in &cfg.right_ics {
@@ -1518,22 +1506,11 @@ pub fn plan_with_progress(
                 .filter(|k| anatomy.ics(Side::Left, **k).is_none())
                 .map(|k| format!("left ICS {k}"))
                 .collect();
-            pairs.push(PairResult {
-                right_ics: i,
-                left_ics: j,
-                rank: None,
-                feasible: false,
-                overall_index: None,
-                violated: Some(format!(
-                    "{} not fitted (see the fit stage's warnings): not planned",
-                    absent.join(" and ")
-                )),
-                solution: None,
-                n_feasible_starts: 0,
-                tied_with_best: false,
-                restarts: vec![],
-                spread: None,
-            });
+            pairs.push(not_planned(
+                i,
+                j,
+                format!("{} not fitted (see the fit stage's warnings): not planned", absent.join(" and ")),
+            ));
         }
     }
     let best = pairs.first().filter(|p| p.feasible).map(|_| 0);
@@ -1634,6 +1611,23 @@ pub fn plan_with_progress(
         robustness,
         warnings,
     })
+}
+
+/// A candidate pair that was not planned, with why.
+fn not_planned(right_ics: u8, left_ics: u8, why: String) -> PairResult {
+    PairResult {
+        right_ics,
+        left_ics,
+        rank: None,
+        feasible: false,
+        overall_index: None,
+        violated: Some(why),
+        solution: None,
+        n_feasible_starts: 0,
+        tied_with_best: false,
+        restarts: vec![],
+        spread: None,
+    }
 }
 
 /// The objective's definition as recorded in plan.json.

@@ -95,14 +95,27 @@ enum Change {
     Lad(Vector3<f64>, (&'static str, &'static str)),
 }
 
-/// Assesses the best [`ROBUST_PAIRS`] feasible pairs of `pairs` (ranked, best first).
+/// Assesses the best [`ROBUST_PAIRS`] feasible pairs of `pairs` (ranked, best first). The pairs' perturbations
+/// are re-posed together in one parallel pass (each is independent), then summarised pair by pair.
 pub fn assess(problem: &Problem, anatomy: &Anatomy, pairs: &[PairResult]) -> Vec<PairRobustness> {
-    pairs
+    let chosen: Vec<(&PairResult, [&IcsCurve; 2])> = pairs
         .iter()
         .filter(|p| p.feasible && p.solution.is_some())
         .take(ROBUST_PAIRS)
-        .filter_map(|p| assess_pair(problem, anatomy, p))
-        .collect()
+        .filter_map(|p| Some((p, [anatomy.ics(Side::Left, p.right_ics)?, anatomy.ics(Side::Left, p.left_ics)?])))
+        .collect();
+    let changes = changes();
+    let jobs: Vec<(usize, usize)> = (0..chosen.len()).flat_map(|i| (0..changes.len()).map(move |c| (i, c))).collect();
+    let outcomes: Vec<Outcome> = jobs
+        .par_iter()
+        .map(|&(i, c)| {
+            let (pair, curves) = &chosen[i];
+            let sol = pair.solution.as_ref().expect("chosen pairs have a solution");
+            outcome(problem, anatomy, *curves, &sol.x, &changes[c], sol.indices.cgci)
+        })
+        .collect();
+    let mut outcomes = outcomes.into_iter();
+    chosen.iter().map(|(pair, _)| summarise(pair, outcomes.by_ref().take(changes.len()).collect())).collect()
 }
 
 fn arm_letter(a: usize) -> &'static str {
@@ -121,10 +134,8 @@ fn arm_name(a: usize) -> &'static str {
     }
 }
 
-fn assess_pair(problem: &Problem, anatomy: &Anatomy, pair: &PairResult) -> Option<PairRobustness> {
-    let sol = pair.solution.as_ref()?;
-    let right = anatomy.ics(Side::Left, pair.right_ics)?;
-    let left = anatomy.ics(Side::Left, pair.left_ics)?;
+/// The perturbations every assessed pair is re-checked under, in the table's order.
+fn changes() -> Vec<Change> {
     let mut changes = Vec::new();
     for a in 0..2 {
         for d in PORT_SHIFTS_MM {
@@ -144,9 +155,13 @@ fn assess_pair(problem: &Problem, anatomy: &Anatomy, pair: &PairResult) -> Optio
     ] {
         changes.push(Change::Lad(v, words));
     }
+    changes
+}
+
+/// One pair's robustness from its outcomes (in [`changes`]' order).
+fn summarise(pair: &PairResult, outcomes: Vec<Outcome>) -> PairRobustness {
+    let sol = pair.solution.as_ref().expect("assessed pairs have a solution");
     let cgci0 = sol.indices.cgci;
-    let outcomes: Vec<Outcome> =
-        changes.par_iter().map(|c| outcome(problem, anatomy, [right, left], &sol.x, c, cgci0)).collect();
     let fragile = outcomes.iter().any(|o| o.kind == "port_shift" && o.amount.abs() <= FRAGILE_SHIFT_MM && !o.feasible);
     let n_ok = outcomes.iter().filter(|o| o.feasible).count();
     let failing: Vec<&str> = outcomes.iter().filter(|o| !o.feasible).map(|o| o.short.as_str()).collect();
@@ -166,7 +181,7 @@ fn assess_pair(problem: &Problem, anatomy: &Anatomy, pair: &PairResult) -> Optio
             String::new()
         }
     );
-    Some(PairRobustness {
+    PairRobustness {
         right_ics: pair.right_ics,
         left_ics: pair.left_ics,
         clearance_mm: sol.indices.clearance_mm,
@@ -174,7 +189,7 @@ fn assess_pair(problem: &Problem, anatomy: &Anatomy, pair: &PairResult) -> Optio
         outcomes,
         fragile,
         summary,
-    })
+    }
 }
 
 fn not_checked(kind: &str, (perturbation, short): (String, String), amount: f64, why: String) -> Outcome {

@@ -26,7 +26,10 @@ use crate::fit::BodySurface;
 /// Signed distance to the skin on a regular grid (> 0 outside), mm.
 #[derive(Debug, Clone)]
 pub struct SkinField {
+    /// The full-margin lattice's first cell centre.
     origin: [f64; 3],
+    /// Slabs of that lattice left out below the grid (none above the checked range are needed either).
+    k0: usize,
     h: f64,
     n: [usize; 3],
     /// Signed distance at the cell centres, x fastest.
@@ -39,6 +42,11 @@ impl SkinField {
     /// Voxelises `body` with cells of `spacing_mm`, `margin_mm` around its bounding box, the end rings continued
     /// `extend_mm` beyond the scan. `None` without rings.
     pub fn new(body: &BodySurface, extend_mm: f64, spacing_mm: f64, margin_mm: f64) -> Option<SkinField> {
+        Self::build(body, extend_mm, spacing_mm, margin_mm, true)
+    }
+
+    /// [`Self::new`]; `crop_z` false keeps the full margin along z too (the tests compare the two).
+    fn build(body: &BodySurface, extend_mm: f64, spacing_mm: f64, margin_mm: f64, crop_z: bool) -> Option<SkinField> {
         let (z0, z1) = body.z_range()?;
         let n_rays = body.rings.first()?.radius_mm.len();
         if n_rays < 3 || body.rings.iter().any(|r| r.radius_mm.len() != n_rays) {
@@ -60,13 +68,19 @@ impl SkinField {
         }
         let bbox = ([lo[0], lo[1], z0 - extend_mm], [hi[0], hi[1], z1 + extend_mm]);
         let h = spacing_mm;
-        let origin = [bbox.0[0] - margin_mm, bbox.0[1] - margin_mm, bbox.0[2] - margin_mm];
-        let n = [0, 1, 2].map(|a| (((bbox.1[a] - bbox.0[a]) + 2.0 * margin_mm) / h).ceil() as usize + 1);
+        // Along z the grid needs only the checked range (queries beyond it return `None`) and one cell of air
+        // beyond each end, so that the distance inside near an end sees the end's cap. The grid is the full-margin
+        // lattice without its first `k0` slabs (and as many at the top): every value in the checked range is as it
+        // would be with the full margin, from a fraction of the cells (whole-body series: 18 % fewer; a chest: 40 %).
+        let origin = [0, 1, 2].map(|a| bbox.0[a] - margin_mm);
+        let n_full = [0, 1, 2].map(|a| (((bbox.1[a] - bbox.0[a]) + 2.0 * margin_mm) / h).ceil() as usize + 1);
+        let k0 = if crop_z { ((margin_mm - h) / h).floor().max(0.0) as usize } else { 0 };
+        let n = [n_full[0], n_full[1], n_full[2].saturating_sub(2 * k0).max(2)];
         let plane = n[0] * n[1];
         // Inside mask, slice by slice (scanline fill of the interpolated polygon).
         let mut inside = vec![false; plane * n[2]];
         inside.par_chunks_mut(plane).enumerate().for_each(|(k, sl)| {
-            let z = origin[2] + k as f64 * h;
+            let z = origin[2] + (k0 + k) as f64 * h;
             if z < bbox.0[2] || z > bbox.1[2] {
                 return;
             }
@@ -112,7 +126,7 @@ impl SkinField {
             .zip(&inside)
             .map(|((&a, &b), &ins)| if ins { -((b.sqrt() - 0.5) * h as f32) } else { (a.sqrt() - 0.5) * h as f32 })
             .collect();
-        Some(SkinField { origin, h, n, data, bbox })
+        Some(SkinField { origin, k0, h, n, data, bbox })
     }
 
     /// Worst-case difference between [`Self::distance`] and the distance to the skin polygons, mm: half a cell
@@ -132,7 +146,12 @@ impl SkinField {
         if p.z < lo[2] || p.z > hi[2] {
             return None;
         }
-        let g = [(p.x - self.origin[0]) / self.h, (p.y - self.origin[1]) / self.h, (p.z - self.origin[2]) / self.h];
+        // Exact: `k0` is an integer no larger than the z cell coordinate, so the subtraction rounds nothing.
+        let g = [
+            (p.x - self.origin[0]) / self.h,
+            (p.y - self.origin[1]) / self.h,
+            (p.z - self.origin[2]) / self.h - self.k0 as f64,
+        ];
         if (0..3).any(|a| g[a] < 0.0 || g[a] > (self.n[a] - 1) as f64) {
             // Beyond the grid: the distance to the body's bounding box, a lower bound.
             let d: f64 = (0..2).map(|a| (lo[a] - [p.x, p.y][a]).max([p.x, p.y][a] - hi[a]).max(0.0).powi(2)).sum();
@@ -149,5 +168,55 @@ impl SkinField {
         let c01 = lerp(at(0, 0, 1), at(1, 0, 1), f[0]);
         let c11 = lerp(at(0, 1, 1), at(1, 1, 1), f[0]);
         Some(lerp(lerp(c00, c10, f[1]), lerp(c01, c11, f[1]), f[2]))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fit::surface::SkinRing;
+
+    /// An elliptical body whose section changes with z, so that caps and neighbouring levels matter.
+    fn body() -> BodySurface {
+        let n = 72;
+        let rings = (0..=12)
+            .map(|k| {
+                let z = -100.0 + 10.0 * k as f64;
+                let radius_mm = (0..n)
+                    .map(|i| {
+                        let a = std::f64::consts::TAU * i as f64 / n as f64;
+                        let (ax, ay) = (140.0 + 2.0 * k as f64, 100.0 - 1.5 * k as f64);
+                        1.0 / ((a.cos() / ax).powi(2) + (a.sin() / ay).powi(2)).sqrt()
+                    })
+                    .collect();
+                SkinRing { z, centre: [5.0, -3.0], radius_mm }
+            })
+            .collect();
+        BodySurface { rings, posterior_y_mm: 100.0, anterior_y_mm: -100.0 }
+    }
+
+    #[test]
+    fn cropping_the_grid_along_z_changes_no_distance_in_the_checked_range() {
+        let b = body();
+        let full = SkinField::build(&b, 20.0, 3.0, 40.0, false).unwrap();
+        let cropped = SkinField::build(&b, 20.0, 3.0, 40.0, true).unwrap();
+        assert!(cropped.n[2] < full.n[2], "{:?} vs {:?}", cropped.n, full.n);
+        assert_eq!(cropped.bbox, full.bbox);
+        let mut checked = 0;
+        for i in 0..=40 {
+            for j in 0..=30 {
+                for k in 0..=50 {
+                    // Inside, near the caps, and out to beyond the grid in x and y.
+                    let p = Point3::new(-260.0 + 13.0 * i as f64, -190.0 + 12.7 * j as f64, -121.0 + 3.3 * k as f64);
+                    let (a, c) = (full.distance(&p), cropped.distance(&p));
+                    assert_eq!(a, c, "{p:?}");
+                    checked += a.is_some() as usize;
+                }
+            }
+        }
+        assert!(checked > 40_000, "{checked} points in the checked range");
+        // Inside near the upper cap (z1 + extend = 40 mm) the cap is the nearest skin.
+        let d = cropped.distance(&Point3::new(5.0, -3.0, 38.0)).unwrap();
+        assert!((d + 2.0).abs() <= cropped.error_bound_mm(), "{d}");
     }
 }

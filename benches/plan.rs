@@ -1,5 +1,8 @@
 //! Plan-stage benchmarks: one pair evaluation (15 targets, both arms, all constraints) and one pair's search, SQP
-//! starts and exchange rounds, on a synthetic cylinder-body anatomy (the same as tests/plan.rs).
+//! starts and exchange rounds, on a synthetic cylinder-body anatomy (the same as tests/plan.rs); and the whole CABG
+//! plan stage (port sites from the label map, 9 pairs, verification, robustness) on the phantom and on each shared
+//! chest series, beside the same series' ingest as a reference measured in the same run: the plan's time as a ratio
+//! to it says what the plan costs on another machine. `cargo bench --bench plan -- cabg` for those alone.
 
 use std::path::Path;
 
@@ -40,6 +43,67 @@ fn bench(c: &mut Criterion) {
         b.iter(|| cabg::plan(&a, &robot, &cfg, "bench").unwrap().solver.n_feasible_starts)
     });
     g.finish();
+    whole_plans(c);
+}
+
+/// The series the whole-plan benchmark runs on: the phantom always, the shared chests when `../shared` is there.
+fn series() -> Vec<(String, Option<std::path::PathBuf>)> {
+    let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/ct");
+    let mut v = vec![("phantom".to_string(), None)];
+    for name in ["chest-midrc-419639-000082", "wholebody-tcga-de-a4ma", "chest-lungdx-a0001", "chest-rtplan-itkelastix"]
+    {
+        if shared.join(name).is_dir() {
+            v.push((name.to_string(), Some(shared.join(name))));
+        } else {
+            eprintln!("SKIPPED {name}: ../shared/data/ct/{name} not found");
+        }
+    }
+    v
+}
+
+fn whole_plans(c: &mut Criterion) {
+    use portplan::fit::{self, site::SiteGrid, FitInput};
+    use portplan::segment;
+    let p = Procedure::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/cabg.toml")).unwrap();
+    let cfg = p.plan.clone().unwrap();
+    let robot = portplan::pipeline::plan_robot(&p, &cfg).unwrap();
+    let pb = indicatif::ProgressBar::hidden();
+    let mut g = c.benchmark_group("cabg");
+    g.sample_size(10);
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let mut ratios = Vec::new();
+    for (name, dir) in series() {
+        let load = || match &dir {
+            Some(d) => portplan::ingest::load_dir(d).unwrap(),
+            None => portplan::phantom::generate(&Default::default()).volume,
+        };
+        let volume = load();
+        let seg = segment::run(&volume, &p.segment, &pb).unwrap();
+        let input = FitInput { volume: &volume, labels: &seg.labels, ribs: &seg.report, targets: None, abdomen: None };
+        let anatomy = fit::run(&input, &p.fit, &pb).unwrap();
+        let plan = || {
+            let sites = SiteGrid::new(&volume.geometry, &seg.labels, &volume.hu);
+            cabg::plan_with_progress(&anatomy, Some(&sites), &robot, &cfg, "bench", &pb).unwrap()
+        };
+        // The reference: this series' ingest (reading and decoding the DICOM files), timed beside the plan.
+        let time = |f: &dyn Fn()| {
+            let t0 = std::time::Instant::now();
+            f();
+            t0.elapsed().as_secs_f64()
+        };
+        let t_ingest = median((0..3).map(|_| time(&|| drop(std::hint::black_box(load())))).collect());
+        let t_plan = median((0..3).map(|_| time(&|| drop(std::hint::black_box(plan())))).collect());
+        eprintln!("cabg/{name}: plan {t_plan:.2} s, ingest {t_ingest:.2} s: plan / ingest = {:.2}", t_plan / t_ingest);
+        ratios.push((name.clone(), t_plan, t_ingest));
+        g.bench_function(format!("plan/{name}"), |b| b.iter(|| plan().pairs.len()));
+    }
+    g.finish();
+    for (name, t_plan, t_ingest) in ratios {
+        eprintln!("{name}: plan {t_plan:.2} s = {:.2} x its ingest ({t_ingest:.2} s), medians of 3", t_plan / t_ingest);
+    }
 }
 
 criterion_group!(benches, bench);

@@ -676,14 +676,13 @@ fn clearance_fields_hold_the_exact_distance_and_the_robot_hash_is_the_files_sha2
     assert_eq!(plan.robot.toml.as_bytes(), std::fs::read(&file).unwrap().as_slice());
 }
 
-/// Ten seeds on the shared chest series (fit once through the binary, then the planner in-process): the same
-/// recommended pair every time. (Measured: pair 2/6 for seeds 1-10; the pairs' best objectives themselves agree
-/// within 0.001 for 6 of the 9 pairs, but 2/5, 2/6 and 2/7 have basins the search finds for some seeds only.)
-#[test]
-fn chest_series_ten_seeds_recommend_the_same_pair() {
-    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/ct/chest-midrc-419639-000082");
+/// Ten seeds on a shared series (fit once through the binary, then the planner in-process): the same recommended
+/// pair every time, or the first seed's pair tied with it (both recommended). Prints each pair's best objective over
+/// the seeds: the stricter criterion (every pair within 0.01) is measured there, not asserted (README).
+fn ten_seeds_recommend_the_same_pair(series: &str) {
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/ct").join(series);
     if !data.exists() {
-        println!("SKIPPED: ../shared/data/ct not found");
+        println!("SKIPPED: ../shared/data/ct/{series} not found");
         return;
     }
     let out = tempfile::tempdir().unwrap();
@@ -693,20 +692,46 @@ fn chest_series_ten_seeds_recommend_the_same_pair() {
     let base = p.plan.clone().unwrap();
     let robot = portplan::pipeline::plan_robot(&p, &base).unwrap();
     let mut tops = Vec::new();
+    let mut objectives: std::collections::BTreeMap<(u8, u8), Vec<Option<f64>>> = Default::default();
     for seed in 1..=10u64 {
         let cfg = PlanConfig { seed, ..base.clone() };
         let plan = cabg::plan(&a, &robot, &cfg, "test").unwrap();
+        assert_eq!(plan.seed, seed, "the seed is recorded");
         let b = plan.best.expect("a feasible plan");
         assert!(plan.verification.as_ref().is_some_and(|v| v.passed));
         let rec: Vec<(u8, u8)> =
             plan.recommended.iter().map(|&k| (plan.pairs[k].right_ics, plan.pairs[k].left_ics)).collect();
         tops.push(((plan.pairs[b].right_ics, plan.pairs[b].left_ics), rec));
+        for q in &plan.pairs {
+            let o = if q.feasible { q.solution.as_ref().map(|s| s.objective) } else { None };
+            objectives.entry((q.right_ics, q.left_ics)).or_default().push(o);
+        }
     }
-    println!("top pair and recommended pairs per seed: {tops:?}");
+    println!("{series}: top pair and recommended pairs per seed: {tops:?}");
+    for (k, v) in &objectives {
+        let f: Vec<f64> = v.iter().flatten().copied().collect();
+        let (lo, hi) = f.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &o| (a.min(o), b.max(o)));
+        println!(
+            "{series}: pair {}/{} feasible for {} of 10 seeds, best objective {lo:.4}..{hi:.4}",
+            k.0,
+            k.1,
+            f.len()
+        );
+    }
     let first = tops[0].0;
     for (t, rec) in &tops {
         assert!(*t == first || rec.contains(&first), "the recommendation changes with the seed: {tops:?}");
     }
+}
+
+#[test]
+fn chest_series_ten_seeds_recommend_the_same_pair() {
+    ten_seeds_recommend_the_same_pair("chest-midrc-419639-000082");
+}
+
+#[test]
+fn wholebody_series_ten_seeds_recommend_the_same_pair() {
+    ten_seeds_recommend_the_same_pair("wholebody-tcga-de-a4ma");
 }
 
 #[test]

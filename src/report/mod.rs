@@ -23,6 +23,12 @@
 //!    LAD, ports and the arms' capsules; an axial slice through each port (or through representative spaces).
 //! 5. **Anatomy tables**: ribs found (volumes in ml) and how each was numbered; the ICS curves with their width and depth.
 //!
+//! Pages: the sections flow on without forced page breaks; figures are packed onto pages by the rule of
+//! [`pdf::Layout::figure`] (two figures share a page at a common scale down to [`pdf::MIN_FIGURE_SCALE`], a figure
+//! alone on its page takes the column width, headings stay with their figure, what follows a figure flows under
+//! it), so that no page holds a single figure above a blank half page. `summary.json` records how each page is
+//! used (`layout`: its blocks and the fraction of its height, [`pdf::PageUse`]).
+//!
 //! Determinism: the same inputs give the same bytes. The only date in the file is [`ReportOptions::date`] (the
 //! caller pins it: by default the scan date), and the PDF's document ID is derived from the configuration hash.
 //! Plans are drawn through [`view::PlanView`], so the drawing code does not depend on the plan stages' schemas.
@@ -48,7 +54,7 @@ use pdf::{Layout, PdfDate, BLACK, GREEN, RED};
 pub use view::{PlanStatus, PlanView, RobustnessView};
 
 /// Format version of `OUT/report/` (the PDF's layout, figure names, `summary.json`); bump when any changes.
-pub const REPORT_FORMAT_VERSION: u32 = 2;
+pub const REPORT_FORMAT_VERSION: u32 = 3;
 
 /// Errors of the report stage.
 #[derive(Debug, thiserror::Error)]
@@ -130,6 +136,8 @@ pub struct Report {
     pub summary: serde_json::Value,
     /// The PDF's text by page (what the layout drew), for the summary and tests.
     pub text: Vec<Vec<String>>,
+    /// How each page is used (its blocks and the fraction of its height), also in `summary.json` as `layout`.
+    pub layout: Vec<pdf::PageUse>,
     /// Wall-clock seconds per part.
     pub timings_s: std::collections::BTreeMap<String, f64>,
 }
@@ -452,21 +460,20 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
                 &[1.6, 0.8, 0.7, 1.0, 0.7, 3.7],
                 7.5,
             );
-            l.ensure(300.0);
             let f = charts::ranked_pairs(p);
-            l.figure(&f, 300.0, "Ranked ICS pairs (Azimian Fig. 4): normalised overall index, higher is better; error bars span the restarts; infeasible pairs are grey, hatched and marked.");
+            l.figure("pairs_index", &f, 300.0, "Ranked ICS pairs (Azimian Fig. 4): normalised overall index, higher is better; error bars span the restarts; infeasible pairs are grey, hatched and marked.");
             figures.push(("pairs_index".into(), f));
             let f = charts::clearance(p);
-            l.figure(&f, 300.0, &format!("Clearance per pair (Azimian Fig. 5): minimum distance between the arms (and to the body) over the targets, against the acceptable minimum of {:.0} mm.", p.min_clearance_mm));
+            l.figure("pairs_clearance", &f, 300.0, &format!("Clearance per pair (Azimian Fig. 5): minimum distance between the arms (and to the body) over the targets, against the acceptable minimum of {:.0} mm.", p.min_clearance_mm));
             figures.push(("pairs_clearance".into(), f));
             if p.pairs.iter().any(|q| !q.angles.is_empty()) {
                 let f = charts::angles(p);
-                l.figure(&f, 300.0, "Angles per pair against their preferred ranges (shaded).");
+                l.figure("pairs_angles", &f, 300.0, "Angles per pair against their preferred ranges (shaded).");
                 figures.push(("pairs_angles".into(), f));
             }
             if p.pairs.iter().any(|q| q.cgci.is_some()) {
                 let f = charts::cgci(p);
-                l.figure(&f, 300.0, "Combined global conditioning index (CGCI) per pair: the weighted mean of the arms' condition numbers, lower is more dexterous (its isotropic minimum is 3 (gamma_fp + gamma_fo)).");
+                l.figure("pairs_cgci", &f, 300.0, "Combined global conditioning index (CGCI) per pair: the weighted mean of the arms' condition numbers, lower is more dexterous (its isotropic minimum is 3 (gamma_fp + gamma_fo)).");
                 figures.push(("pairs_cgci".into(), f));
             }
             if !p.robustness.is_empty() {
@@ -477,7 +484,7 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
             l.heading("Abdominal plan", 300.0);
             if !ab.front.is_empty() {
                 let f = charts::pareto(ab);
-                l.figure(&f, 330.0, "Pareto front of the final population (Song Fig. 7); the chosen set-up and the comparison schemes are marked.");
+                l.figure("pareto", &f, 330.0, "Pareto front of the final population (Song Fig. 7); the chosen set-up and the comparison schemes are marked.");
                 figures.push(("pareto".into(), f));
             }
             if !ab.schemes.is_empty() {
@@ -507,7 +514,7 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
                 }
             }
             let f = charts::layout(input.volume, anatomy, p);
-            l.figure(&f, 330.0, "Port layout (Song Fig. 9) on a coronal view of the body: the chosen scheme's ports, and schemes I and II for comparison.");
+            l.figure("port_layout", &f, 330.0, "Port layout (Song Fig. 9) on a coronal view of the body: the chosen scheme's ports, and schemes I and II for comparison.");
             figures.push(("port_layout".into(), f));
         }
     }
@@ -522,43 +529,41 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
         (None, None) => "",
     };
     if let Some(p) = plan.filter(|p| p.ports.iter().any(|q| q.skin.is_some()) && cabg) {
-        l.page_break();
         l.heading("Incision sites on the chest surface", 330.0);
         let img = figures::skin_surface(input.volume, input.labels, input.ribs, anatomy, p, &landmarks);
-        l.figure(&img, 600.0, "The body surface seen from the front and the patient's left (30\u{b0}), with the ribs shown through the skin (numbered, patient's side) and the skin incisions P1.. (see page 1); the anterior midline and the sternal notch are marked where the CT shows them. The scale bar holds at the depth of the incisions.");
+        l.figure("incisions_on_skin", &img, 600.0, "The body surface seen from the front and the patient's left (30\u{b0}), with the ribs shown through the skin (numbered, patient's side) and the skin incisions P1.. (see page 1); the anterior midline and the sternal notch are marked where the CT shows them. The scale bar holds at the depth of the incisions.");
         figures.push(("incisions_on_skin".into(), img));
         lap("skin_surface");
     }
-    l.page_break();
     l.heading(
         if cabg { "The rib cage, targets and ports on the CT" } else { "The bony thorax and the ports on the CT" },
         330.0,
     );
     let cor = figures::coronal(input.volume, input.labels, input.ribs, anatomy, plan);
-    l.figure(&cor, 560.0, &format!("Coronal maximum-intensity projection of the bone, ribs coloured by number (L = patient left, R = patient right, at each rib's lateral end), the fitted ICS curves from the sternal border to the mid-axillary line and the reference lines.{targets_words} With a plan: ports P1.. (see page 1; for the CABG the deep points in the intercostal spaces), instrument paths and the arms' capsules."));
+    l.figure("coronal", &cor, 560.0, &format!("Coronal maximum-intensity projection of the bone, ribs coloured by number (L = patient left, R = patient right, at each rib's lateral end), the fitted ICS curves from the sternal border to the mid-axillary line and the reference lines.{targets_words} With a plan: ports P1.. (see page 1; for the CABG the deep points in the intercostal spaces), instrument paths and the arms' capsules."));
     figures.push(("coronal".into(), cor));
     lap("coronal");
     let obl = figures::oblique(input.volume, input.labels, input.ribs, anatomy, plan);
-    l.figure(&obl, 560.0, "Shaded 3D rendering of the bony thorax from the front and the patient's left (35\u{b0} oblique, 15\u{b0} from above) with the same overlays; the scale bar holds at the depth of the rib cage's centre.");
+    l.figure("rib_cage_3d", &obl, 560.0, "Shaded 3D rendering of the bony thorax from the front and the patient's left (35\u{b0} oblique, 15\u{b0} from above) with the same overlays; the scale bar holds at the depth of the rib cage's centre.");
     figures.push(("rib_cage_3d".into(), obl));
     lap("oblique");
     for (name, z, title, focus) in axial_levels(anatomy, plan) {
         let img = figures::axial(input.volume, input.labels, anatomy, plan, z, &title, focus);
         let targets =
             if targets_words.is_empty() { String::new() } else { format!(";{}", targets_words.trim_end_matches('.')) };
-        // 300 pt: the two port slices share a page (at 330 the second did not fit, leaving half a page blank).
-        l.figure(&img, 300.0, &format!("{title}. Ribs tinted by number; dots: ICS curve samples within 2.5 mm of the slice{targets}; instrument paths projected onto the slice."));
+        // The page packing (pdf::Layout::figure) puts the two port slices on one page, shrunk as they need.
+        l.figure(&name, &img, 560.0, &format!("{title}. Ribs tinted by number; dots: ICS curve samples within 2.5 mm of the slice{targets}; instrument paths projected onto the slice."));
         figures.push((name, img));
     }
 
     lap("axial");
-    // ---- Anatomy tables.
-    l.page_break();
+    // ---- Anatomy tables: they flow on under the last CT figure (no forced page break, see pdf::Layout::figure).
     let g = &input.volume.geometry;
     anatomy_tables(&mut l, input.ribs, anatomy, g.spacing[0] * g.spacing[1] * g.spacing[2] * 1e-3);
 
     let text = l.text();
     let pages = l.page_count();
+    let layout = l.pages_used();
     let title = if o.anonymise {
         format!("portplan {} report (anonymised)", o.procedure_name)
     } else {
@@ -603,11 +608,11 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
         },
         "warnings": input.warnings,
         "figures": figures.iter().map(|(n, i)| serde_json::json!({"name": format!("{n}.png"), "width": i.width(), "height": i.height()})).collect::<Vec<_>>(),
+        "layout": layout,
     });
-    Ok(Report { pdf, figures, summary, text, timings_s: timings })
+    Ok(Report { pdf, figures, summary, text, layout, timings_s: timings })
 }
 
-/// Where the targets came from, in words.
 /// The robustness table of the best pairs and the chart of the chosen one.
 fn robustness_section(l: &mut Layout, p: &PlanView, figures: &mut Vec<(String, image::RgbImage)>) {
     l.heading("Robustness of the best pairs", 200.0);
@@ -647,7 +652,7 @@ fn robustness_section(l: &mut Layout, p: &PlanView, figures: &mut Vec<(String, i
     let mut widths = vec![2.4f32];
     widths.extend(std::iter::repeat_n(1.9f32, pairs.len()));
     let f = charts::robustness(pairs[0], p.min_clearance_mm);
-    l.figure(&f, 215.0, &format!("Robustness of the recommended pair {}: the minimum inter-arm distance after each perturbation, the arms re-posed at the moved ports; red: not feasible (a constraint or check fails, e.g. the table or a port site), grey: not checked.", pairs[0].label));
+    l.figure("robustness", &f, 215.0, &format!("Robustness of the recommended pair {}: the minimum inter-arm distance after each perturbation, the arms re-posed at the moved ports; red: not feasible (a constraint or check fails, e.g. the table or a port site), grey: not checked.", pairs[0].label));
     l.table(&header, &rows, &widths, 6.5);
     figures.push(("robustness".into(), f));
 }

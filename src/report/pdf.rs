@@ -195,10 +195,73 @@ impl Measure {
     }
 }
 
+/// What kind of block an item on a page is (see [`Layout::pages_used`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ItemKind {
+    /// A section heading or sub-heading.
+    Heading,
+    /// Paragraphs and bullet lists.
+    Text,
+    Table,
+    /// A red warning box.
+    Warning,
+    /// An image with its caption.
+    Figure,
+}
+
+/// One block's part on one page: its kind, a label (a figure's name, a heading's text, else empty) and its
+/// vertical extent (points from the top of the page, measured from what was drawn).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct PageItem {
+    pub kind: ItemKind,
+    pub label: String,
+    pub top_pt: f32,
+    pub height_pt: f32,
+}
+
+/// How one page is used: its items in order, and the fraction of the printable height (from the top margin to
+/// the footer) down to the lowest thing drawn.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct PageUse {
+    pub used: f32,
+    pub items: Vec<PageItem>,
+}
+
+impl PageUse {
+    /// The names of the figures on the page.
+    pub fn figures(&self) -> Vec<&str> {
+        self.items.iter().filter(|i| i.kind == ItemKind::Figure).map(|i| i.label.as_str()).collect()
+    }
+}
+
+/// The pages (1-based) that hold a figure above a blank half page: every page but the last that holds a figure and
+/// is used to less than half its printable height. The page packing of [`Layout::figure`] leaves none.
+pub fn figure_over_blank_half(pages: &[PageUse]) -> Vec<usize> {
+    let last = pages.len().saturating_sub(1);
+    (0..last).filter(|&i| !pages[i].figures().is_empty() && pages[i].used < 0.5).map(|i| i + 1).collect()
+}
+
+/// The smallest scale a figure is drawn at to share a page (see [`Layout::figure`]).
+pub const MIN_FIGURE_SCALE: f32 = 0.7;
+
+/// A heading or figure waiting to be packed (see [`Layout::figure`]).
+#[derive(Debug)]
+enum Pending {
+    Heading { text: String, keep: f32 },
+    Figure { name: String, img: RgbImage, max_h: f32, caption: String },
+}
+
 /// A flowing layout over A4 pages.
 #[derive(Debug)]
 pub struct Layout {
     pages: Vec<Vec<Op>>,
+    /// For each op of each page, the block (index into `blocks`) it belongs to.
+    tags: Vec<Vec<usize>>,
+    /// Every block begun so far: its kind and label.
+    blocks: Vec<(ItemKind, String)>,
+    /// Headings and figures not yet placed: packed together when anything else comes (see [`Layout::figure`]).
+    pending: Vec<Pending>,
     /// Cursor: distance from the top of the current page, points.
     y: f32,
     measure: Measure,
@@ -208,43 +271,124 @@ pub struct Layout {
 /// Width of the text column.
 pub const COLUMN_W: f32 = PAGE_W - 2.0 * MARGIN;
 
+/// Printable height of a page: from the top margin to the footer.
+pub const PRINTABLE_H: f32 = PAGE_H - 2.0 * MARGIN - FOOTER_H;
+
+/// Height of a caption: 3 pt above, its lines at 8.5 pt, 4 pt below (as [`Layout::figure`] draws it).
+const CAPTION_SIZE: f32 = 8.5;
+
+/// A page that a run of figures leaves with less than this fraction of its printable height used counts as half
+/// blank (a little above one half, so that what is drawn, a few points less than what is reserved, is above it).
+const HALF_BLANK: f32 = 0.55;
+
+/// The cost of one way to pack a run of figures, compared lexicographically: fewer pages left half blank, then
+/// fewer page breaks, then fewer headings below the top of a page, then the largest smallest scale.
+#[derive(Debug, Clone, Copy)]
+struct PackCost {
+    half_blank: usize,
+    breaks: usize,
+    mid_headings: usize,
+    min_scale: f32,
+}
+
+impl PackCost {
+    const NONE: PackCost = PackCost { half_blank: 0, breaks: 0, mid_headings: 0, min_scale: 1.0 };
+
+    fn better_than(&self, o: &PackCost) -> bool {
+        let (a, b) = ((self.half_blank, self.breaks, self.mid_headings), (o.half_blank, o.breaks, o.mid_headings));
+        a < b || (a == b && self.min_scale > o.min_scale + 1e-4)
+    }
+    fn after_break(self) -> PackCost {
+        PackCost { breaks: self.breaks + 1, ..self }
+    }
+    fn then(self, o: PackCost) -> PackCost {
+        PackCost {
+            half_blank: self.half_blank + o.half_blank,
+            breaks: self.breaks + o.breaks,
+            mid_headings: self.mid_headings + o.mid_headings,
+            min_scale: self.min_scale.min(o.min_scale),
+        }
+    }
+}
+
+/// A figure with the headings that lead into it, measured for packing.
+#[derive(Debug)]
+struct Unit {
+    headings: Vec<String>,
+    /// Height of the headings and the caption (they do not scale).
+    fixed: f32,
+    /// Drawn size at scale 1: the column width, or less when `max_h` caps the height.
+    natural: (f32, f32),
+    /// Height at the full column width.
+    full_h: f32,
+}
+
 impl Layout {
     /// An empty document with one page; `footer_left` is printed at the foot of every page.
     pub fn new(footer_left: &str) -> Layout {
-        Layout { pages: vec![Vec::new()], y: MARGIN, measure: Measure::new(), footer_left: footer_left.to_string() }
+        Layout {
+            pages: vec![Vec::new()],
+            tags: vec![Vec::new()],
+            blocks: Vec::new(),
+            pending: Vec::new(),
+            y: MARGIN,
+            measure: Measure::new(),
+            footer_left: footer_left.to_string(),
+        }
     }
 
-    fn ops(&mut self) -> &mut Vec<Op> {
-        self.pages.last_mut().expect("there is always a page")
+    fn push(&mut self, op: Op) {
+        let tag = self.blocks.len().saturating_sub(1);
+        self.pages.last_mut().expect("there is always a page").push(op);
+        self.tags.last_mut().expect("there is always a page").push(tag);
+    }
+
+    fn page_is_empty(&self) -> bool {
+        self.pages.last().is_none_or(|p| p.is_empty())
     }
 
     fn bottom() -> f32 {
         PAGE_H - MARGIN - FOOTER_H
     }
 
-    /// Start a new page.
-    pub fn page_break(&mut self) {
-        if self.ops().is_empty() {
+    /// Start a block of `kind`: what was pending is placed first.
+    fn begin(&mut self, kind: ItemKind, label: &str) {
+        self.flush();
+        self.blocks.push((kind, label.to_string()));
+    }
+
+    fn new_page(&mut self) {
+        if self.page_is_empty() {
             return;
         }
         self.pages.push(Vec::new());
+        self.tags.push(Vec::new());
         self.y = MARGIN;
+    }
+
+    /// Start a new page.
+    pub fn page_break(&mut self) {
+        self.flush();
+        self.new_page();
     }
 
     /// Break the page unless `h` points fit below the cursor.
     pub fn ensure(&mut self, h: f32) {
+        self.flush();
         if self.y + h > Self::bottom() {
-            self.page_break();
+            self.new_page();
         }
     }
 
     /// Vertical space.
     pub fn space(&mut self, h: f32) {
+        self.flush();
         self.y += h;
     }
 
     /// Remaining height on the current page.
-    pub fn remaining(&self) -> f32 {
+    pub fn remaining(&mut self) -> f32 {
+        self.flush();
         Self::bottom() - self.y
     }
 
@@ -288,25 +432,33 @@ impl Layout {
     /// One line of text at an absolute position on the current page (y is the baseline).
     pub fn text_at(&mut self, x: f32, y: f32, size: f32, bold: bool, colour: Rgb8, text: &str) {
         if !text.is_empty() {
-            self.ops().push(Op::Text { x, y, size, bold, colour, text: text.to_string() });
+            self.push(Op::Text { x, y, size, bold, colour, text: text.to_string() });
         }
     }
 
     /// A filled rectangle at an absolute position.
     pub fn rect(&mut self, x: f32, y: f32, w: f32, h: f32, fill: Rgb8) {
-        self.ops().push(Op::Rect { x, y, w, h, fill });
+        self.push(Op::Rect { x, y, w, h, fill });
     }
 
     /// A line at an absolute position.
     pub fn line(&mut self, x1: f32, y1: f32, x2: f32, y2: f32, width: f32, colour: Rgb8) {
-        self.ops().push(Op::Line { x1, y1, x2, y2, width, colour });
+        self.push(Op::Line { x1, y1, x2, y2, width, colour });
     }
 
-    /// A wrapped paragraph in the column, indented by `indent`.
-    pub fn paragraph_styled(&mut self, text: &str, size: f32, bold: bool, colour: Rgb8, indent: f32) {
+    /// Height [`Layout::draw_paragraph`] takes for `lines` lines at `size`.
+    fn paragraph_height(lines: usize, size: f32) -> f32 {
+        lines as f32 * size * 1.3 + size * 0.35
+    }
+
+    /// Draw a wrapped paragraph at the cursor; with `may_break` a line that does not fit starts a new page.
+    #[allow(clippy::too_many_arguments)]
+    fn draw_paragraph(&mut self, text: &str, size: f32, bold: bool, colour: Rgb8, indent: f32, may_break: bool) {
         let lead = size * 1.3;
         for l in self.wrap(text, size, bold, COLUMN_W - indent) {
-            self.ensure(lead);
+            if may_break && self.y + lead > Self::bottom() {
+                self.new_page();
+            }
             self.y += lead;
             let y = self.y - size * 0.28;
             self.text_at(MARGIN + indent, y, size, bold, colour, &l);
@@ -314,38 +466,58 @@ impl Layout {
         self.y += size * 0.35;
     }
 
+    /// A wrapped paragraph in the column, indented by `indent`.
+    pub fn paragraph_styled(&mut self, text: &str, size: f32, bold: bool, colour: Rgb8, indent: f32) {
+        self.begin(ItemKind::Text, "");
+        self.draw_paragraph(text, size, bold, colour, indent, true);
+    }
+
     /// A plain paragraph.
     pub fn paragraph(&mut self, text: &str) {
         self.paragraph_styled(text, 9.5, false, BLACK, 0.0);
     }
 
-    /// A section heading with a rule under it (kept with at least `keep` points of what follows).
-    pub fn heading(&mut self, text: &str, keep: f32) {
-        self.ensure(30.0 + keep);
+    /// Height of a heading of `text` as [`Layout::draw_heading`] draws it.
+    fn heading_height(&self, text: &str) -> f32 {
+        8.0 + Self::paragraph_height(self.wrap(text, 13.0, true, COLUMN_W).len(), 13.0) + 4.0
+    }
+
+    fn draw_heading(&mut self, text: &str) {
+        self.blocks.push((ItemKind::Heading, text.to_string()));
         self.y += 8.0;
-        self.paragraph_styled(text, 13.0, true, ACCENT, 0.0);
+        self.draw_paragraph(text, 13.0, true, ACCENT, 0.0, false);
         let y = self.y - 2.0;
         self.line(MARGIN, y, PAGE_W - MARGIN, y, 0.6, ACCENT);
         self.y += 4.0;
     }
 
+    /// A section heading with a rule under it, kept with at least `keep` points of what follows; a heading
+    /// followed by a figure is kept with the figure (`keep` is then not used, see [`Layout::figure`]).
+    pub fn heading(&mut self, text: &str, keep: f32) {
+        self.pending.push(Pending::Heading { text: text.to_string(), keep });
+    }
+
     /// A sub-heading.
     pub fn subheading(&mut self, text: &str) {
         self.ensure(40.0);
+        self.begin(ItemKind::Heading, text);
         self.y += 3.0;
-        self.paragraph_styled(text, 10.5, true, BLACK, 0.0);
+        self.draw_paragraph(text, 10.5, true, BLACK, 0.0, true);
     }
 
     /// A boxed warning across the column (a red bar on the left, a pale red tint): a bold title, then each item
     /// as its own wrapped paragraph. Page 1 puts every finding that must be read before the ports in such boxes.
     pub fn warning_box(&mut self, title: &str, items: &[String]) {
+        self.begin(ItemKind::Warning, title);
         let (size, lead, pad) = (9.5f32, 9.5f32 * 1.3, 6.0f32);
         let w = COLUMN_W - 2.0 * pad - 6.0;
         let title_lines = self.wrap(title, 11.0, true, w);
         let item_lines: Vec<Vec<String>> = items.iter().map(|t| self.wrap(t, size, false, w)).collect();
         let n_item: usize = item_lines.iter().map(|v| v.len()).sum();
         let h = 2.0 * pad + title_lines.len() as f32 * 11.0 * 1.3 + n_item as f32 * lead + 2.0 * items.len() as f32;
-        self.ensure(h + 6.0);
+        if self.y + h + 6.0 > Self::bottom() {
+            self.new_page();
+        }
         let top = self.y + 3.0;
         self.rect(MARGIN, top, COLUMN_W, h, [252, 232, 232]);
         self.rect(MARGIN, top, 4.0, h, RED);
@@ -367,12 +539,15 @@ impl Layout {
 
     /// A bulleted list; each item wraps under its own indent.
     pub fn bullets(&mut self, items: &[String], colour: Rgb8) {
+        self.begin(ItemKind::Text, "");
         let size = 9.5;
         let lead = size * 1.3;
         for item in items {
             let lines = self.wrap(item, size, false, COLUMN_W - 14.0);
             for (n, l) in lines.iter().enumerate() {
-                self.ensure(lead);
+                if self.y + lead > Self::bottom() {
+                    self.new_page();
+                }
                 self.y += lead;
                 let y = self.y - size * 0.28;
                 if n == 0 {
@@ -387,6 +562,7 @@ impl Layout {
 
     /// A table: `widths` are fractions of the column; the header row is bold on a tint; cells wrap.
     pub fn table(&mut self, header: &[&str], rows: &[Vec<String>], widths: &[f32], size: f32) {
+        self.begin(ItemKind::Table, header.first().copied().unwrap_or(""));
         let lead = size * 1.25;
         let total: f32 = widths.iter().sum();
         let ws: Vec<f32> = widths.iter().map(|w| w / total * COLUMN_W).collect();
@@ -395,7 +571,9 @@ impl Layout {
                 cells.iter().zip(&ws).map(|(c, w)| this.wrap(c, size, bold, w - 6.0)).collect();
             let n = wrapped.iter().map(|w| w.len()).max().unwrap_or(1).max(1);
             let h = n as f32 * lead + 4.0;
-            this.ensure(h);
+            if this.y + h > Self::bottom() {
+                this.new_page();
+            }
             if let Some(t) = tint {
                 this.rect(MARGIN, this.y, COLUMN_W, h, t);
             }
@@ -413,7 +591,9 @@ impl Layout {
         };
         let hdr: Vec<String> = header.iter().map(|s| s.to_string()).collect();
         let has_header = hdr.iter().any(|h| !h.is_empty());
-        self.ensure(3.0 * lead + 8.0);
+        if self.y + 3.0 * lead + 8.0 > Self::bottom() {
+            self.new_page();
+        }
         if has_header {
             draw_row(self, &hdr, true, Some([225, 232, 242]));
         } else {
@@ -422,7 +602,7 @@ impl Layout {
         }
         for (i, r) in rows.iter().enumerate() {
             if self.y + lead + 4.0 > Self::bottom() {
-                self.page_break();
+                self.new_page();
                 if has_header {
                     draw_row(self, &hdr, true, Some([225, 232, 242]));
                 }
@@ -432,28 +612,191 @@ impl Layout {
         self.y += 6.0;
     }
 
-    /// An image scaled to the column width (or to `max_h` points tall), centred, with a wrapped caption under it.
-    pub fn figure(&mut self, img: &RgbImage, max_h: f32, caption: &str) {
-        let (w, h) = (img.width().max(1) as f32, img.height().max(1) as f32);
-        let mut dw = COLUMN_W;
-        let mut dh = dw * h / w;
-        if dh > max_h {
-            dh = max_h;
-            dw = dh * w / h;
+    /// A figure named `name` (an image with a wrapped caption under it), centred in the column.
+    ///
+    /// **Page packing.** Figures are not placed at once: a figure, with the headings just before it, waits until
+    /// something other than a figure or a heading comes (or the document ends); that run of figures is then packed
+    /// onto pages together, so that no page holds a single figure above a blank half page:
+    /// - a figure's size at scale 1 is the column width, its height capped at `max_h`;
+    /// - figures that share a page are drawn at one common scale, from 1 down to [`MIN_FIGURE_SCALE`], whatever
+    ///   fits (captions and headings keep their size); so two figures share a page, or a figure shrinks a little
+    ///   to stay under the text or table before it;
+    /// - a figure that stands alone on a page is scaled to the full column width (not capped by `max_h`), or to the
+    ///   page's height when that is less;
+    /// - a heading stays on the page of the figure after it;
+    /// - of the ways to cut the run into pages, the one chosen leaves the fewest pages less than 55% used (not
+    ///   counting the run's last page, which what follows fills), then has the fewest page breaks, then the fewest
+    ///   headings below the top of a page (a section starts a page when that costs no page), then the largest
+    ///   smallest scale.
+    ///
+    /// What follows a run flows on below its last figure, so a figure that ends up alone on its page shares it
+    /// with the text or table after it; the report therefore has no forced page breaks between sections.
+    pub fn figure(&mut self, name: &str, img: &RgbImage, max_h: f32, caption: &str) {
+        self.pending.push(Pending::Figure {
+            name: name.to_string(),
+            img: img.clone(),
+            max_h,
+            caption: caption.to_string(),
+        });
+    }
+
+    /// Place what is pending: the run of headings and figures, packed as [`Layout::figure`] describes; headings
+    /// after the run's last figure are drawn as ordinary headings.
+    fn flush(&mut self) {
+        if self.pending.is_empty() {
+            return;
         }
-        let cap_lines = self.wrap(caption, 8.5, false, COLUMN_W).len() as f32;
-        self.ensure(dh + cap_lines * 11.0 + 8.0);
-        let x = MARGIN + (COLUMN_W - dw) / 2.0;
-        let rgb = RawRgb { data: Arc::new(img.as_raw().clone()), width: img.width(), height: img.height() };
-        let y = self.y;
-        self.ops().push(Op::Image { x, y, w: dw, h: dh, rgb });
-        self.y += dh + 3.0;
-        self.paragraph_styled(caption, 8.5, false, GREY, 0.0);
-        self.y += 4.0;
+        let pending = std::mem::take(&mut self.pending);
+        let mut units: Vec<Unit> = Vec::new();
+        let mut figs: Vec<(String, RgbImage, String)> = Vec::new();
+        let mut headings: Vec<String> = Vec::new();
+        let mut trailing: Vec<(String, f32)> = Vec::new();
+        for p in pending {
+            match p {
+                Pending::Heading { text, keep } => {
+                    headings.push(text.clone());
+                    trailing.push((text, keep));
+                }
+                Pending::Figure { name, img, max_h, caption } => {
+                    let (w, h) = (img.width().max(1) as f32, img.height().max(1) as f32);
+                    let full_h = COLUMN_W * h / w;
+                    let natural = if full_h > max_h { (max_h * w / h, max_h) } else { (COLUMN_W, full_h) };
+                    let cap_lines = self.wrap(&caption, CAPTION_SIZE, false, COLUMN_W).len();
+                    let hs = std::mem::take(&mut headings);
+                    let fixed = hs.iter().map(|t| self.heading_height(t)).sum::<f32>()
+                        + 3.0
+                        + Self::paragraph_height(cap_lines, CAPTION_SIZE)
+                        + 4.0;
+                    units.push(Unit { headings: hs, fixed, natural, full_h });
+                    figs.push((name, img, caption));
+                    trailing.clear();
+                }
+            }
+        }
+        if !units.is_empty() {
+            let fresh = self.page_is_empty();
+            for (k, (group, scale, new_page)) in
+                self.pack(&units, Self::bottom() - self.y, fresh).into_iter().enumerate()
+            {
+                if new_page && !(k == 0 && fresh) {
+                    self.new_page();
+                }
+                let alone = group.len() == 1 && self.page_is_empty();
+                for i in group {
+                    for t in &units[i].headings {
+                        self.draw_heading(t);
+                    }
+                    let (name, img, caption) = &figs[i];
+                    let (dw, dh) = if alone {
+                        (COLUMN_W * scale, units[i].full_h * scale)
+                    } else {
+                        (units[i].natural.0 * scale, units[i].natural.1 * scale)
+                    };
+                    self.blocks.push((ItemKind::Figure, name.clone()));
+                    let rgb = RawRgb { data: Arc::new(img.as_raw().clone()), width: img.width(), height: img.height() };
+                    let (x, y) = (MARGIN + (COLUMN_W - dw) / 2.0, self.y);
+                    self.push(Op::Image { x, y, w: dw, h: dh, rgb });
+                    self.y += dh + 3.0;
+                    self.draw_paragraph(caption, CAPTION_SIZE, false, GREY, 0.0, false);
+                    self.y += 4.0;
+                }
+            }
+        }
+        for (text, keep) in trailing {
+            if self.y + 30.0 + keep > Self::bottom() {
+                self.new_page();
+            }
+            self.draw_heading(&text);
+        }
+    }
+
+    /// Cut `units` into pages (see [`Layout::figure`]): the groups in order, each with its scale and whether it
+    /// starts a new page. `first` is the height left on the current page, `fresh` whether nothing is on it yet.
+    fn pack(&self, units: &[Unit], first: f32, fresh: bool) -> Vec<(Vec<usize>, f32, bool)> {
+        let n = units.len();
+        // The scale at which units [i, j) fit into `avail`, `alone` on an otherwise empty page (None: not at or
+        // above MIN_FIGURE_SCALE; a unit alone on an empty page always fits, shrunk as far as the page needs).
+        let fit = |i: usize, j: usize, avail: f32, alone: bool| -> Option<f32> {
+            let fixed: f32 = units[i..j].iter().map(|u| u.fixed).sum();
+            if alone && j == i + 1 {
+                return Some(((avail - fixed) / units[i].full_h).clamp(0.05, 1.0));
+            }
+            let s = ((avail - fixed) / units[i..j].iter().map(|u| u.natural.1).sum::<f32>()).min(1.0);
+            (s >= MIN_FIGURE_SCALE).then_some(s)
+        };
+        // The scale a group shows its figures at, against their size at scale 1 (a unit alone grows past it).
+        let shown = |i: usize, j: usize, s: f32, alone: bool| -> f32 {
+            if alone && j == i + 1 {
+                (s * units[i].full_h / units[i].natural.1).min(1.0)
+            } else {
+                s
+            }
+        };
+        let mids = |i: usize, j: usize, at_top: bool| -> usize {
+            units[i..j].iter().skip(usize::from(at_top)).filter(|u| !u.headings.is_empty()).count()
+        };
+        // The cost of group [i, j) at scale s on a page with `above` points already used. Its page is half blank
+        // when the group leaves it so, unless the group ends the run: what follows the run flows on below it.
+        let cost = |i: usize, j: usize, s: f32, above: f32, alone: bool| -> PackCost {
+            let figures: f32 =
+                if alone && j == i + 1 { units[i].full_h } else { units[i..j].iter().map(|u| u.natural.1).sum() };
+            let used = above + units[i..j].iter().map(|u| u.fixed).sum::<f32>() + s * figures;
+            PackCost {
+                half_blank: usize::from(j < n && used < HALF_BLANK * PRINTABLE_H),
+                breaks: 0,
+                mid_headings: mids(i, j, above == 0.0),
+                min_scale: shown(i, j, s, alone),
+            }
+        };
+        // best[i]: the best packing of units i.. starting on an empty page, as (cost, end of its first group).
+        let mut best: Vec<Option<(PackCost, usize, f32)>> = vec![None; n + 1];
+        best[n] = Some((PackCost::NONE, n, 1.0));
+        for i in (0..n).rev() {
+            for j in i + 1..=n {
+                let Some(s) = fit(i, j, PRINTABLE_H, true) else { continue };
+                let here = cost(i, j, s, 0.0, true);
+                let rest =
+                    if j < n { best[j].expect("filled from the end").0.after_break() } else { best[n].expect("set").0 };
+                let total = here.then(rest);
+                if best[i].is_none_or(|(b, _, _)| total.better_than(&b)) {
+                    best[i] = Some((total, j, s));
+                }
+            }
+        }
+        // The first group: on the current page when it is empty (as any other page), else j0 units below what is
+        // there (j0 = 0: break first).
+        let mut first_group: Option<(PackCost, usize, f32)> = None;
+        if !fresh {
+            first_group = Some((best[0].expect("a unit alone always fits").0.after_break(), 0, 1.0));
+            for j in 1..=n {
+                let Some(s) = fit(0, j, first, false) else { continue };
+                let here = cost(0, j, s, PRINTABLE_H - first, false);
+                let rest = if j < n { best[j].expect("filled").0.after_break() } else { best[n].expect("set").0 };
+                let total = here.then(rest);
+                if first_group.is_none_or(|(b, _, _)| total.better_than(&b)) {
+                    first_group = Some((total, j, s));
+                }
+            }
+        }
+        let mut out = Vec::new();
+        let mut i = 0;
+        if let Some((_, j, s)) = first_group {
+            if j > 0 {
+                out.push(((0..j).collect(), s, false));
+            }
+            i = j;
+        }
+        while i < n {
+            let (_, j, s) = best[i].expect("filled");
+            out.push(((i..j).collect(), s, true));
+            i = j;
+        }
+        out
     }
 
     /// Every text string on every page, in order (for tests and the summary).
-    pub fn text(&self) -> Vec<Vec<String>> {
+    pub fn text(&mut self) -> Vec<Vec<String>> {
+        self.flush();
         self.pages
             .iter()
             .map(|p| {
@@ -467,13 +810,53 @@ impl Layout {
             .collect()
     }
 
-    /// Number of pages so far.
-    pub fn page_count(&self) -> usize {
-        self.pages.len()
+    /// How each page is used: its blocks with their kinds and extents, and the fraction of the printable height
+    /// down to the lowest thing drawn (text from its ascender to its descender, images and rules as drawn).
+    pub fn pages_used(&mut self) -> Vec<PageUse> {
+        self.flush();
+        self.pages
+            .iter()
+            .zip(&self.tags)
+            .map(|(ops, tags)| {
+                let mut items: Vec<(usize, f32, f32)> = Vec::new();
+                for (op, &tag) in ops.iter().zip(tags) {
+                    let (top, bot) = match op {
+                        Op::Text { y, size, .. } => (y - 0.93 * size, y + 0.24 * size),
+                        Op::Rect { y, h, .. } | Op::Image { y, h, .. } => (*y, y + h),
+                        Op::Line { y1, y2, .. } => (y1.min(*y2), y1.max(*y2)),
+                    };
+                    match items.last_mut() {
+                        Some(last) if last.0 == tag => {
+                            last.1 = last.1.min(top);
+                            last.2 = last.2.max(bot);
+                        }
+                        _ => items.push((tag, top, bot)),
+                    }
+                }
+                let lowest = items.iter().map(|it| it.2).fold(MARGIN, f32::max);
+                PageUse {
+                    used: ((lowest - MARGIN) / PRINTABLE_H).clamp(0.0, 1.0),
+                    items: items
+                        .into_iter()
+                        .map(|(tag, top, bot)| {
+                            let (kind, label) =
+                                self.blocks.get(tag).cloned().unwrap_or((ItemKind::Text, String::new()));
+                            PageItem { kind, label, top_pt: top, height_pt: bot - top }
+                        })
+                        .collect(),
+                }
+            })
+            .collect()
     }
 
+    /// Number of pages so far.
+    pub fn page_count(&mut self) -> usize {
+        self.flush();
+        self.pages.len()
+    }
     /// Serialise: footers ("page n of N"), metadata (title, creation date, a document ID from `id_seed`).
     pub fn finish(mut self, title: &str, date: PdfDate, id_seed: &str) -> Result<Vec<u8>, String> {
+        self.flush();
         let n = self.pages.len();
         // Shorten the left footer so that it never runs into the page number.
         let mut footer_left = self.footer_left.clone();
@@ -591,6 +974,83 @@ mod tests {
         assert_eq!((d.year, d.month, d.day, d.hour, d.minute, d.second), (2023, 11, 14, 22, 13, 20));
         assert_eq!(PdfDate::from_unix(0).iso_day(), "1970-01-01");
         assert_eq!(PdfDate::parse("2024-02-29").unwrap().iso_day(), "2024-02-29");
+    }
+
+    /// The images drawn on each page: (width, height) in points.
+    fn images(l: &mut Layout) -> Vec<Vec<(f32, f32)>> {
+        l.flush();
+        l.pages
+            .iter()
+            .map(|p| {
+                p.iter().filter_map(|o| if let Op::Image { w, h, .. } = o { Some((*w, *h)) } else { None }).collect()
+            })
+            .collect()
+    }
+
+    /// An image `h` px tall and 1400 px wide (at the column width: 511 pt by `h` x 0.365 pt).
+    fn img(h: u32) -> RgbImage {
+        RgbImage::from_pixel(1400, h, image::Rgb([200, 200, 200]))
+    }
+
+    #[test]
+    fn two_figures_too_tall_for_a_page_share_it_at_one_scale() {
+        let mut l = Layout::new("f");
+        l.heading("Section", 330.0);
+        l.figure("a", &img(1030), 560.0, "first");
+        l.figure("b", &img(1030), 560.0, "second");
+        l.paragraph("what follows");
+        let pages = l.pages_used();
+        assert_eq!(pages[0].figures(), ["a", "b"], "{pages:?}");
+        let im = images(&mut l);
+        let full = COLUMN_W * 1030.0 / 1400.0;
+        let (a, b) = (im[0][0], im[0][1]);
+        assert!((a.1 - b.1).abs() < 1e-3 && a.1 < full && a.1 >= MIN_FIGURE_SCALE * full - 1e-3, "{a:?} {b:?}");
+        assert!(pages[0].used > 0.97, "the page is filled: {}", pages[0].used);
+        assert_eq!(pages[0].items[0].kind, ItemKind::Heading);
+    }
+
+    #[test]
+    fn a_figure_alone_on_its_page_fills_the_column_width_and_text_flows_under_it() {
+        let mut l = Layout::new("f");
+        l.paragraph("text above");
+        l.space(500.0);
+        l.figure("a", &img(1030), 300.0, "capped at 300 pt where it shares a page");
+        l.paragraph("the next section's text");
+        let im = images(&mut l);
+        assert!(im[0].is_empty(), "no room on page 1 even at the smallest scale: {im:?}");
+        assert!((im[1][0].0 - COLUMN_W).abs() < 1e-3, "alone, it takes the column width: {:?}", im[1][0]);
+        let pages = l.pages_used();
+        assert_eq!(pages.len(), 2);
+        assert_eq!(pages[1].items.last().unwrap().kind, ItemKind::Text, "the text flows under it: {pages:?}");
+    }
+
+    #[test]
+    fn a_figure_shrinks_to_stay_under_the_text_before_it() {
+        let mut l = Layout::new("f");
+        l.paragraph("text above");
+        l.space(380.0);
+        l.figure("a", &img(1030), 560.0, "caption");
+        let im = images(&mut l);
+        assert_eq!(im[0].len(), 1, "on page 1, shrunk: {im:?}");
+        assert!(im[0][0].1 < COLUMN_W * 1030.0 / 1400.0 && im[0][0].1 > 0.0);
+    }
+
+    /// The check the report tests apply: the old layout (a figure, then a forced page break before the next
+    /// section) is flagged; the same content packed is not.
+    #[test]
+    fn a_figure_over_a_blank_half_page_is_flagged() {
+        let mut old = Layout::new("f");
+        old.figure("a", &img(800), 560.0, "a figure closing its section");
+        old.page_break();
+        old.heading("Next section", 60.0);
+        old.paragraph(&"text ".repeat(300));
+        let pages = old.pages_used();
+        assert_eq!(figure_over_blank_half(&pages), [1], "{pages:?}");
+        let mut new = Layout::new("f");
+        new.figure("a", &img(800), 560.0, "a figure closing its section");
+        new.heading("Next section", 60.0);
+        new.paragraph(&"text ".repeat(300));
+        assert!(figure_over_blank_half(&new.pages_used()).is_empty());
     }
 
     #[test]

@@ -18,7 +18,8 @@
 //!    CGCI per pair (angles on an axis that holds the negative ones); for the abdominal procedure the Pareto front, the chosen scheme against schemes I and II, and
 //!    the port layout.
 //! 3. **Incision sites** (CABG with a plan): the chest surface from the front-left, ribs through the skin, the
-//!    incisions, the midline and the notch, a scale bar.
+//!    incisions, the midline and the notch, a scale bar; under it a table of the ports as labelled on it (where,
+//!    the distances along the skin from the midline and the notch, the depth of the deep point).
 //! 4. **CT figures**: the coronal bone MIP and a shaded 3D view of the rib cage with ribs numbered, ICS curves, LIMA,
 //!    LAD, ports and the arms' capsules; an axial slice through each port (or through representative spaces).
 //! 5. **Anatomy tables**: ribs found (volumes in ml) and how each was numbered; the ICS curves with their width and depth.
@@ -533,6 +534,7 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
         let img = figures::skin_surface(input.volume, input.labels, input.ribs, anatomy, p, &landmarks);
         l.figure("incisions_on_skin", &img, 600.0, "The body surface seen from the front and the patient's left (30\u{b0}), with the ribs shown through the skin (numbered, patient's side) and the skin incisions P1.. (see page 1); the anterior midline and the sternal notch are marked where the CT shows them. The scale bar holds at the depth of the incisions.");
         figures.push(("incisions_on_skin".into(), img));
+        incision_table(&mut l, p, &port_marks);
         lap("skin_surface");
     }
     l.heading(
@@ -611,6 +613,51 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
         "layout": layout,
     });
     Ok(Report { pdf, figures, summary, text, layout, timings_s: timings })
+}
+
+/// The table under the incision sites figure: each port's label on the figure with the numbers a surgeon marks it by
+/// (those of page 1), so that the figure and what it shows share a page.
+fn incision_table(l: &mut Layout, p: &PlanView, marks: &[Option<landmarks::PortMarks>]) {
+    let mm = |v: Option<f64>| v.map(|d| format!("{d:.0} mm")).unwrap_or_else(|| "\u{2014}".into());
+    let rows: Vec<Vec<String>> = p
+        .ports
+        .iter()
+        .enumerate()
+        .filter(|(_, q)| q.skin.is_some())
+        .map(|(n, q)| {
+            let m = marks.get(n).and_then(|m| m.as_ref());
+            let notch =
+                match (m.and_then(|m| m.from_sternal_notch_along_skin_mm), m.and_then(|m| m.below_sternal_notch_mm)) {
+                    (Some(d), Some(b)) => {
+                        format!("{d:.0} mm ({:.0} mm {} it)", b.abs(), if b >= 0.0 { "below" } else { "above" })
+                    }
+                    (d, _) => mm(d),
+                };
+            let depth = q.skin.map(|s| {
+                let d = q.position;
+                ((s[0] - d[0]).powi(2) + (s[1] - d[1]).powi(2) + (s[2] - d[2]).powi(2)).sqrt()
+            });
+            vec![
+                format!("P{} {}", n + 1, q.role),
+                q.description.split(" (").next().unwrap_or(&q.description).to_string(),
+                mm(m.and_then(|m| m.from_midline_along_skin_mm)),
+                notch,
+                mm(depth),
+            ]
+        })
+        .collect();
+    l.table(
+        &[
+            "port",
+            "where (patient's side)",
+            "from the anterior midline, along the skin",
+            "from the sternal notch, along the skin",
+            "deep point under the incision",
+        ],
+        &rows,
+        &[1.3, 2.2, 1.2, 1.3, 1.0],
+        7.5,
+    );
 }
 
 /// The robustness table of the best pairs and the chart of the chosen one.

@@ -16,7 +16,8 @@ use portplan::fit::{Anatomy, BodySurface};
 use portplan::ingest::StudyMeta;
 use portplan::labels::{self, Side};
 use portplan::procedure::ProcedureKind;
-use portplan::report::{self, pdf::PdfDate, PlanStatus, PlanView, ReportInput, ReportOptions, StageWarnings};
+use portplan::report::pdf::{figure_over_blank_half, PageUse, PdfDate};
+use portplan::report::{self, PlanStatus, PlanView, ReportInput, ReportOptions, StageWarnings};
 use portplan::segment::{RibInfo, RibsReport};
 use portplan::volume::{Geometry, Volume};
 
@@ -344,6 +345,7 @@ fn batch_run_on_the_shared_chest_series_carries_on_past_a_broken_study() {
         assert!(img.width() >= 1200, "{name}");
     }
     eprintln!("batch run (2 studies, every stage) took {secs:.1} s");
+    assert_no_figure_over_a_blank_half(&summary, "chest-midrc-419639-000082");
     let Some(text) = pdf_text(&rep.join("report.pdf")) else { return };
     assert!(text.contains("MIDRC-RICORD-1A-419639-000082"), "the patient is named");
     assert!(text.contains("2002-08-02"), "the scan date");
@@ -538,5 +540,75 @@ fn ports_on_unsure_rib_numbers_are_flagged_in_plan_json_and_on_page_1() {
     }
     if let Some(all) = pdf_text(&out.path().join("report/report.pdf")) {
         assert!(all.contains("Robustness of the best pairs") && all.contains("LAD 10 mm anteriorly"), "{all}");
+    }
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.path().join("report/summary.json")).unwrap()).unwrap();
+    assert_no_figure_over_a_blank_half(&summary, "chest-lungdx-a0001");
+}
+
+/// Issue 17: no page but the last holds a figure above a blank half page, by the layout that `summary.json`
+/// records (each page's blocks and the fraction of its printable height used, measured from what was drawn); every
+/// figure is on exactly one page, and the layout has the PDF's page count.
+fn assert_no_figure_over_a_blank_half(summary: &serde_json::Value, what: &str) {
+    let pages: Vec<PageUse> = serde_json::from_value(summary["layout"].clone()).expect("summary.json has the layout");
+    assert_eq!(pages.len() as u64, summary["pages"].as_u64().unwrap(), "{what}");
+    let table: Vec<String> = pages
+        .iter()
+        .enumerate()
+        .map(|(i, p)| format!("page {:2}: {:3.0}% used, figures {:?}", i + 1, 100.0 * p.used, p.figures()))
+        .collect();
+    let table = table.join("\n");
+    eprintln!("{what}:\n{table}");
+    let bad = figure_over_blank_half(&pages);
+    assert!(bad.is_empty(), "{what}: page(s) {bad:?} hold a figure above a blank half page:\n{table}");
+    let mut drawn: Vec<&str> = pages.iter().flat_map(|p| p.figures()).collect();
+    let mut listed: Vec<&str> = summary["figures"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["name"].as_str().unwrap().trim_end_matches(".png"))
+        .collect();
+    drawn.sort();
+    listed.sort();
+    assert_eq!(drawn, listed, "{what}: each figure on one page");
+}
+
+/// Issue 17, on the synthetic chest: a plan, a plan that failed its verification, no plan, and the abdominal plan.
+#[test]
+fn no_page_holds_a_figure_over_a_blank_half_in_any_variant() {
+    let mut failed = PlanView::example_cabg([0.0, -60.0, -20.0]);
+    failed.verification.as_mut().unwrap().passed = false;
+    failed.verification.as_mut().unwrap().failed = vec!["port_sites: 1.2 mm from rib_left_4 (at least 4.0 mm)".into()];
+    let mut none_feasible = PlanView::example_cabg([0.0, -60.0, -20.0]);
+    none_feasible.ports.clear();
+    none_feasible.chosen_pair = None;
+    for q in &mut none_feasible.pairs {
+        q.feasible = false;
+        q.reason = "clearance 12 mm below 20 mm".into();
+    }
+    let variants = [
+        ("plan", PlanStatus::Present(Box::new(PlanView::example_cabg([0.0, -60.0, -20.0])))),
+        ("failed verification", PlanStatus::Present(Box::new(failed))),
+        ("no feasible pair", PlanStatus::Present(Box::new(none_feasible))),
+        ("no plan", PlanStatus::Absent("the plan stage failed".into())),
+    ];
+    for (what, plan) in &variants {
+        let r = build(plan, false);
+        assert_eq!(serde_json::to_value(&r.layout).unwrap(), r.summary["layout"]);
+        assert_no_figure_over_a_blank_half(&r.summary, what);
+    }
+}
+
+/// Issue 17, on the phantom: `portplan demo` (every stage) writes a report with no figure above a blank half page.
+#[test]
+fn the_demo_report_has_no_figure_over_a_blank_half_page() {
+    let out = tempfile::tempdir().unwrap();
+    let o = common::portplan(&["demo", "--out", out.path().to_str().unwrap()]);
+    assert!(o.status.success(), "{}", common::text(&o));
+    let rep = out.path().join("report");
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(rep.join("summary.json")).unwrap()).unwrap();
+    assert_no_figure_over_a_blank_half(&summary, "demo (phantom)");
+    if let Some(pages) = pdf_pages(&rep.join("report.pdf")) {
+        assert_eq!(pages as u64, summary["pages"].as_u64().unwrap());
     }
 }

@@ -535,7 +535,11 @@ fn ports_on_unsure_rib_numbers_are_flagged_in_plan_json_and_on_page_1() {
     assert!(!rob.is_empty() && rob.iter().all(|r| r["outcomes"].as_array().unwrap().len() == 18), "{rob:?}");
     if let Some(p1) = poppler("pdftotext", &["-layout", "-f", "1", "-l", "1"], &out.path().join("report/report.pdf")) {
         assert!(p1.contains("RIB NUMBERING NOT SURE"), "page 1: {p1}");
+        // Said once, as the box's title, not again as the start of its text.
+        assert_eq!(p1.matches("RIB NUMBERING NOT SURE").count(), 1, "page 1: {p1}");
         assert!(p1.contains("Robustness"), "page 1: {p1}");
+        // Page 1 holds both ports in full, down to each one's deep point (the warning box notwithstanding).
+        assert_eq!(p1.matches("Deep point").count(), 2, "page 1: {p1}");
         assert_eq!(p1.contains("FRAGILE"), rob[0]["fragile"].as_bool().unwrap(), "page 1: {p1}");
     }
     if let Some(all) = pdf_text(&out.path().join("report/report.pdf")) {

@@ -216,19 +216,38 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
         l.paragraph_styled(&o.procedure_description, 9.0, false, pdf::GREY, 0.0);
     }
     l.space(4.0);
-    let mut rows: Vec<Vec<String>> = Vec::new();
+    // The study table: the short items two to a row, then the CT and the configuration hash on rows of their own
+    // (page 1 must hold the study, the warnings and both ports in full).
+    let mut short: Vec<[String; 2]> = Vec::new();
     if o.anonymise {
-        rows.push(vec!["Patient".into(), "anonymised (name, ID, age and sex left out)".into()]);
+        short.push(["Patient".into(), "anonymised (name, ID, age and sex left out)".into()]);
     } else {
-        rows.push(vec!["Patient".into(), person_name(&m.patient_name)]);
-        rows.push(vec!["Patient ID".into(), or_dash(&m.patient_id)]);
-        rows.push(vec!["Sex, age".into(), format!("{}, {}", or_dash(&m.patient_sex), or_dash(&m.patient_age))]);
+        short.push(["Patient".into(), person_name(&m.patient_name)]);
+        short.push(["Patient ID".into(), or_dash(&m.patient_id)]);
+        short.push(["Sex, age".into(), format!("{}, {}", or_dash(&m.patient_sex), or_dash(&m.patient_age))]);
     }
-    rows.push(vec!["Scan date".into(), dicom_date(&m.study_date)]);
-    rows.push(vec![
+    short.push(["Scan date".into(), dicom_date(&m.study_date)]);
+    short.push([
         "Study / series".into(),
         format!("{} / {}", or_dash(&m.study_description), or_dash(&m.series_description)),
     ]);
+    short.push(["Procedure".into(), format!("{} ({:?})", o.procedure_name, o.procedure_kind).to_lowercase()]);
+    short.push(["Tool version".into(), format!("portplan {}", o.tool_version)]);
+    short.push([
+        "Seed".into(),
+        plan.and_then(|p| p.seed).map(|s| s.to_string()).unwrap_or_else(|| "\u{2014} (no plan)".into()),
+    ]);
+    short.push(["Report date".into(), o.date.iso_day()]);
+    let paired: Vec<Vec<String>> = short
+        .chunks(2)
+        .map(|c| {
+            let mut row = c[0].to_vec();
+            row.extend(c.get(1).cloned().unwrap_or_default());
+            row
+        })
+        .collect();
+    l.table(&["", "", "", ""], &paired, &[1.0, 1.6, 1.0, 1.6], 8.5);
+    let mut rows: Vec<Vec<String>> = Vec::new();
     let g = &input.volume.geometry;
     rows.push(vec![
         "CT".into(),
@@ -250,15 +269,8 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
             or_dash(&m.patient_position)
         ),
     ]);
-    rows.push(vec!["Procedure".into(), format!("{} ({:?})", o.procedure_name, o.procedure_kind).to_lowercase()]);
-    rows.push(vec!["Tool version".into(), format!("portplan {}", o.tool_version)]);
-    rows.push(vec![
-        "Seed".into(),
-        plan.and_then(|p| p.seed).map(|s| s.to_string()).unwrap_or_else(|| "\u{2014} (no plan)".into()),
-    ]);
     rows.push(vec!["Configuration hash".into(), o.config_key.clone()]);
-    rows.push(vec!["Report date".into(), o.date.iso_day()]);
-    l.table(&["", ""], &rows, &[1.0, 3.6], 8.5);
+    l.table(&["", ""], &rows, &[1.0, 4.2], 8.5);
 
     // Page-1 warning boxes, right under the study table, above the ports: the rib-numbering flag (the ports' rib
     // numbers are not sure: count the ribs on the CT first) and the plan's "not recommended" below.
@@ -267,7 +279,11 @@ pub fn build(input: &ReportInput) -> Result<Report, ReportError> {
         .map(|p| p.ports.iter().map(|q| q.skin.map(|s| landmarks::marks(&input.anatomy.body, &landmarks, s))).collect())
         .unwrap_or_default();
     if let Some(alert) = plan.and_then(|p| p.numbering_alert.as_ref()) {
-        l.warning_box("RIB NUMBERING NOT SURE", std::slice::from_ref(alert));
+        // The box's title already says it; the flag's message (also a plan warning) starts with the same words.
+        let text = alert.strip_prefix("RIB NUMBERING NOT SURE:").map(str::trim_start).unwrap_or(alert);
+        let mut chars = text.chars();
+        let text: String = chars.next().map(|c| c.to_uppercase().chain(chars).collect()).unwrap_or_default();
+        l.warning_box("RIB NUMBERING NOT SURE", &[text]);
     }
     match (plan, input.plan) {
         (Some(p), _) if !p.ports.is_empty() => {

@@ -412,6 +412,16 @@ fn plan_on_the_ct_derived_model() {
     let mrk = std::fs::read_to_string(out.join("plan/ports.mrk.json")).unwrap();
     assert!(mrk.contains("left instrument port") && mrk.contains("endoscope port"), "{mrk}");
     let manifest = std::fs::read(out.join("plan/manifest.json")).unwrap();
+    // The stage is keyed by the robot file's content (issue 19): its SHA-256, as sha256sum computes it.
+    let m: serde_json::Value = serde_json::from_slice(&manifest).unwrap();
+    let robot_file = root().join("pipelines/robots/song_7dof.toml");
+    match std::process::Command::new("sha256sum").arg(&robot_file).output() {
+        Ok(o) if o.status.success() => {
+            let want = String::from_utf8_lossy(&o.stdout).split_whitespace().next().unwrap().to_string();
+            assert_eq!(m["config"]["robot_sha256"].as_str(), Some(want.as_str()), "{m}");
+        }
+        _ => println!("SKIPPED the sha256sum comparison: sha256sum not available"),
+    }
     assert!(plan_cmd().success());
     assert_eq!(std::fs::read(out.join("plan/plan.json")).unwrap(), written, "plan.json rewritten or changed");
     assert_eq!(std::fs::read(out.join("plan/manifest.json")).unwrap(), manifest, "the cached stage was recomputed");

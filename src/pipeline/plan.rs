@@ -142,11 +142,18 @@ impl Runner {
         let cfg = plan::abdominal::AbdominalConfig::from_procedure(procedure)?;
         let base = procedure.base_dir.clone().unwrap_or_else(|| PathBuf::from("."));
         let robot = cfg.load_robot(&base)?;
+        // Keyed by the robot file's content (as the CABG robot is), not by the parsed model's Debug text.
+        let robot_path = base.join(&cfg.robot);
+        let robot_bytes = fs::read(&robot_path).with_context(|| format!("reading {}", robot_path.display()))?;
         let spec = StageSpec {
             stage: "plan",
             label: "plan (abdominal)",
             format_version: plan::PLAN_FORMAT_VERSION,
-            config: serde_json::json!({ "config": cfg, "procedure": procedure.name, "robot": format!("{robot:?}") }),
+            config: serde_json::json!({
+                "config": cfg,
+                "procedure": procedure.name,
+                "robot_sha256": crate::provenance::sha256_hex(&robot_bytes),
+            }),
             upstream: vec![fit.manifest.key.clone()],
             deferred: &[],
         };

@@ -3,7 +3,7 @@
 //! The stage runs classical image processing only (see the submodules): [`tissue`] (body, lungs, bone masks),
 //! [`spine`] (the vertebral column traced per slice), [`ribs`] (rib objects split from the spine, sternum, scapulae
 //! and clavicles, and numbered by their level along the spine with explicit anchors; a 12th rib too short to look like
-//! a rib is taken only on the evidence of [`ribs::accept_rib12`]), [`levels`] (intervertebral foramina or discs
+//! a rib is taken only on the evidence of [`rib12::accept_rib12`]), [`levels`] (intervertebral foramina or discs
 //! along the spine, for an independent cross-check of the rib numbers that warns and lowers the confidence but never
 //! renumbers), [`ics`] (intercostal mid-curves, continued between the costal cartilages, and chest-wall regions) and [`qc`] (the quick-look picture). It does no file I/O: the pipeline runner writes
 //! `labels.nii.gz`, `ribs.json` and `qc.png` from the returned [`Segmentation`].
@@ -187,6 +187,7 @@ pub mod levels;
 pub mod morph;
 pub mod numbering;
 pub mod qc;
+pub mod rib12;
 pub mod ribs;
 pub mod spine;
 pub mod tissue;
@@ -638,35 +639,10 @@ pub fn run(
             numbered.push((m, side, nb, conf, reason.clone()));
         }
     }
-    // Short pieces that may be a side's lowest rib, cut from their neck and head at the spine zone's edge (see
-    // [`ribs::short_rib_shape`]), less than 100 mm below the side's lowest rib candidate: (object index, level).
-    let short_pieces: Vec<Vec<(usize, f64)>> = Side::BOTH
-        .iter()
-        .zip(&all_cands)
-        .map(|(&s, c)| {
-            let lowest = c.iter().map(|c| c.level).fold(f64::INFINITY, f64::min);
-            info.iter()
-                .enumerate()
-                .filter(|(_, o)| o.side == s && matches!(o.kind, Kind::Spine | Kind::Other))
-                .map(|(m, o)| (m, ribs::level_of(o, slope, false)))
-                .filter(|&(m, l)| {
-                    let o = &info[m];
-                    let near = l < lowest - 5.0 && l > lowest - 100.0;
-                    let shape =
-                        if near { ribs::short_rib_shape(o, rp.zone_half_width, vox) } else { Err(String::new()) };
-                    if dbg && near && o.count as f64 * vox >= 300.0 {
-                        eprintln!("short piece? obj {} {:?} level {l:.0}: {shape:?}", o.id, o.side);
-                    }
-                    shape.is_ok()
-                })
-                .collect()
-        })
-        .collect();
-    let mut rib12_pieces: Vec<usize> = Vec::new();
-    let from_rib1 = !unverified && choice.cues.iter().any(|c| c.agrees && c.number == 1);
-    for (si, side) in Side::BOTH.into_iter().enumerate() {
-        // The side's numbered main pieces, top to bottom: (number, level key z).
-        let mut mains: Vec<(u8, f64)> = lad
+    // Below rib 11 of a side counted from rib 1, a short piece may be rib 12 (see [`rib12`]).
+    let rib12_sides: [rib12::SideRibs; 2] = [0, 1].map(|si| rib12::SideRibs {
+        side: Side::BOTH[si],
+        mains: lad
             .roles
             .iter()
             .enumerate()
@@ -676,110 +652,39 @@ pub fn run(
                 let num = number_of(k)?;
                 (1..=12).contains(&num).then(|| (num as u8, all_cands[si][piece_cand[n].1].level))
             })
-            .collect();
-        mains.sort_by_key(|m| m.0);
-        // Below rib 11 of a side counted from rib 1: a short piece may be rib 12 (see [`ribs::accept_rib12`]).
-        let Some(&(last, rib11_level)) = mains.last() else { continue };
-        if !(from_rib1 && last == 11 && mains.len() >= 4) {
-            continue;
-        }
-        // The local spacing: the median of the last three gaps, each divided by the ribs it spans.
-        let mut gaps: Vec<f64> =
-            mains.windows(2).map(|w| (w[0].1 - w[1].1) / (w[1].0 - w[0].0).max(1) as f64).collect();
-        gaps.drain(..gaps.len().saturating_sub(3));
-        gaps.sort_by(|a, b| a.total_cmp(b));
-        let spacing = gaps[gaps.len() / 2];
-        let other12: Vec<f64> = lad
-            .roles
-            .iter()
-            .enumerate()
-            .filter(|(n, r)| {
-                piece_cand[*n].0 != si && matches!(r, numbering::Role::Main(k) if number_of(*k) == Some(12))
-            })
-            .map(|(n, _)| all_cands[piece_cand[n].0][piece_cand[n].1].level)
-            .collect();
-        let mut accepted: Vec<(usize, f64, String)> = Vec::new();
-        let mut rejected: Vec<(usize, String)> = Vec::new();
-        for &(m, level) in &short_pieces[si] {
-            let o = &info[m];
-            let partner_level = short_pieces[1 - si]
-                .iter()
-                .map(|p| p.1)
-                .chain(other12.iter().copied())
-                .min_by(|a, b| (a - level).abs().total_cmp(&(b - level).abs()));
-            let e = ribs::Rib12Evidence {
-                level,
-                rib11_level,
-                spacing,
-                partner_level,
-                joined: ribs::joined_to_vertebra_in_plane(&objs, o, &cls, &f, &sp, rp.zone_half_width),
-                above_fov_bottom: o.bbox_lps[0][2] - fov_bottom,
-            };
-            let r = ribs::accept_rib12(&e);
-            if dbg {
-                eprintln!("{} rib 12? obj {} {e:?}: {r:?}", side.name(), o.id);
-            }
-            match r {
-                Ok(why) => accepted.push((m, level, why)),
-                Err(why) => {
-                    let below = (rib11_level - level) / spacing;
-                    if (0.4..=2.0).contains(&below) {
-                        rejected.push((m, why));
-                    }
-                }
-            }
-        }
-        let name = |m: usize| {
-            let o = &info[m];
-            format!(
-                "{:.1} ml at z {:.0} to {:.0} mm",
-                o.count as f64 * vox / 1000.0,
-                o.bbox_lps[0][2],
-                o.bbox_lps[1][2]
-            )
-        };
-        if accepted.len() == 1 {
-            let (m, level, why) = accepted.pop().unwrap();
-            let o = &info[m];
-            // The head as for every rib (followed from the medial end into the spine label), when it was found
-            // there; `head_z` falls back to the medial end's height otherwise, which is not the head.
-            let followed = o.head_z.is_finite() && o.head_z != o.medial_z;
-            let reason = format!(
-                "level 12 counted down from rib 1 ({}): {why}{}",
-                choice.summary,
-                if followed {
-                    format!("; head followed from its medial end into the spine label, at z {:.0} mm", o.head_z)
-                } else {
-                    "; its head was not found in the spine label".to_string()
-                }
-            );
-            side_levels[si].1.push((12, curve.s_at_z(level)));
-            if followed {
-                heads.push((side, 12, o.head_z));
-                heads_s.push((side, 12, -curve.s_at_z(o.head_z)));
-            }
-            numbered.push((m, side, Some(12), ribs::RIB12_SHORT_CONFIDENCE.min(base_conf), reason));
-            rib12_pieces.push(m);
-        } else if accepted.len() > 1 {
-            warnings.push(format!(
-                "{} side: {} short pieces below rib 11 could each be rib 12 ({}): rib 12 left unnumbered",
-                side.name(),
-                accepted.len(),
-                accepted.iter().map(|a| name(a.0)).collect::<Vec<_>>().join("; ")
-            ));
-        } else {
-            for (m, why) in rejected {
-                warnings.push(format!(
-                    "{} side: a short rib-like piece below rib 11 ({}) was not taken as rib 12: {why}",
-                    side.name(),
-                    name(m)
-                ));
-            }
+            .collect(),
+        lowest_candidate_level: all_cands[si].iter().map(|c| c.level).fold(f64::INFINITY, f64::min),
+    });
+    let found12 = rib12::find(
+        &rib12::Input {
+            info: &info,
+            sides: &rib12_sides,
+            slope,
+            zone_half_width: rp.zone_half_width,
+            vox_mm3: vox,
+            fov_bottom,
+            from_rib1: !unverified && choice.cues.iter().any(|c| c.agrees && c.number == 1),
+            summary: &choice.summary,
+            base_confidence: base_conf,
+        },
+        |o| ribs::joined_to_vertebra_in_plane(&objs, o, &cls, &f, &sp, rp.zone_half_width),
+    );
+    if dbg {
+        for c in &found12.considered {
+            eprintln!("{} rib 12? obj {} {:?}: {:?}", c.side.name(), info[c.obj].id, c.evidence, c.verdict);
         }
     }
-    for &m in &rib12_pieces {
-        info[m].kind = Kind::Rib;
+    for r in found12.ribs {
+        let si = Side::BOTH.iter().position(|&s| s == r.side).expect("a side");
+        side_levels[si].1.push((12, curve.s_at_z(r.level)));
+        if let Some(hz) = r.head_z {
+            heads.push((r.side, 12, hz));
+            heads_s.push((r.side, 12, -curve.s_at_z(hz)));
+        }
+        info[r.obj].kind = Kind::Rib;
+        numbered.push((r.obj, r.side, Some(12), r.confidence, r.reason));
     }
+    warnings.extend(found12.warnings);
     // Left/right agreement: rib k on both sides at the same level.
     let mut lr_bad = false;
     if side_levels.len() == 2 {

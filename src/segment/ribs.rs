@@ -23,9 +23,10 @@
 //! would take in the lumbar transverse processes, so such a piece is rib 12 only by the evidence of
 //! [`short_rib_shape`] (thin, starting at the zone's edge behind the vertebral front, running laterally and downwards
 //! like the ribs above; a transverse process is horizontal), [`joined_to_vertebra_in_plane`] (its medial end is not
-//! one piece with the vertebra in the axial plane, as a transverse process is) and [`accept_rib12`] (0.6-1.5 rib
-//! spacings below rib 11 of a side counted from rib 1, with a partner on the other side within half a spacing). It
-//! gets the lower confidence [`RIB12_SHORT_CONFIDENCE`] and a reason saying whether the field truncates it or it ends
+//! one piece with the vertebra in the axial plane, as a transverse process is) and [`super::rib12::accept_rib12`]
+//! (0.6-1.5 rib spacings below rib 11 of a side counted from rib 1, with a partner on the other side within half a
+//! spacing), weighed by [`super::rib12::find`]. It gets the lower confidence
+//! [`super::rib12::RIB12_SHORT_CONFIDENCE`] and a reason saying whether the field truncates it or it ends
 //! inside the field; two such pieces on a side, or a piece at that level failing a test, leave rib 12 unnumbered
 //! with a warning naming the piece. Its head is followed into the spine label like every rib's ([`head_height`]),
 //! for the vertebral cross-check; the neck and head stay labelled spine. Such a stub bounds no intercostal space
@@ -1102,9 +1103,9 @@ pub fn rib_like(o: &ObjInfo, vox_mm3: f64) -> bool {
     o.arc_mm >= 30.0 && span >= 12.0 && area <= 320.0
 }
 
-/// Shape test for a short piece of a lowest rib (see [`accept_rib12`]): the lateral part of a rib whose neck and head
-/// lie in the spine zone, where they went to the spine. `Ok` when the piece is 0.3-8 ml of bone, has at least three
-/// centreline points, is thin (cross-section <= 320 mm^2, as [`rib_like`]), starts at the zone's edge
+/// Shape test for a short piece of a lowest rib (see [`super::rib12::accept_rib12`]): the lateral part of a rib whose
+/// neck and head lie in the spine zone, where they went to the spine. `Ok` when the piece is 0.3-8 ml of bone, has at
+/// least three centreline points, is thin (cross-section <= 320 mm^2, as [`rib_like`]), starts at the zone's edge
 /// (`min_abs_dx` within 3 mm of `zone_half_width`: it was cut there, so it goes on towards the vertebra), lies behind
 /// the chest axis (vertebral end at <= 40 deg, mean 20 mm or more behind the vertebral front), runs at least 8 mm
 /// laterally from its medial end and descends while doing so, by at least 4 mm and 0.3 mm per mm of lateral run (a
@@ -1199,64 +1200,6 @@ pub fn joined_to_vertebra_in_plane(
         joined += hit as usize;
     }
     (joined, slices)
-}
-
-/// What is known about a short piece below a side's rib 11 (see [`accept_rib12`]); levels are level keys, mm.
-#[derive(Debug, Clone)]
-pub struct Rib12Evidence {
-    /// The piece's level: its medial end brought to 20 deg along the rib slope ([`level_of`] without the head).
-    pub level: f64,
-    /// The level of rib 11 on the same side.
-    pub rib11_level: f64,
-    /// The side's local rib spacing (median of its last three gaps), mm.
-    pub spacing: f64,
-    /// The nearest level, on the other side, of a piece that passes [`short_rib_shape`] or of a rib candidate.
-    pub partner_level: Option<f64>,
-    /// (joined, slices) from [`joined_to_vertebra_in_plane`].
-    pub joined: (usize, usize),
-    /// Height of the piece's lowest voxel above the bottom of the field, mm.
-    pub above_fov_bottom: f64,
-}
-
-/// Confidence given to a rib 12 accepted by [`accept_rib12`] (a rib counted from rib 1 gets 0.8-0.9).
-pub const RIB12_SHORT_CONFIDENCE: f64 = 0.6;
-
-/// Whether a short piece that passed [`short_rib_shape`] below rib 11 (the side counted from rib 1) is rib 12: its
-/// level lies 0.6-1.5 local rib spacings below rib 11's, the other side has a partner within half a spacing of it,
-/// and its medial end is not one piece with the vertebra in the axial plane (joined in at most a third of its
-/// slices). Its shortness is explained either by the field (its lowest voxel within 5 mm of the bottom: truncated)
-/// or by the anatomy (a free end inside the field: a short floating rib). `Ok` holds the reason for the report,
-/// `Err` why it was not accepted.
-pub fn accept_rib12(e: &Rib12Evidence) -> Result<String, String> {
-    let below = (e.rib11_level - e.level) / e.spacing.max(1.0);
-    if !(0.6..=1.5).contains(&below) {
-        return Err(format!("{below:.2} rib spacings below rib 11 (0.6-1.5 wanted)"));
-    }
-    let partner = match e.partner_level {
-        Some(p) if (p - e.level).abs() <= 0.5 * e.spacing => p,
-        Some(p) => return Err(format!("no partner on the other side (nearest {:.0} mm away)", (p - e.level).abs())),
-        None => return Err("no partner on the other side".into()),
-    };
-    let (joined, slices) = e.joined;
-    if slices == 0 || 3 * joined > slices {
-        return Err(format!(
-            "its medial end is one piece with the vertebra in {joined} of {slices} slices (a transverse process?)"
-        ));
-    }
-    let end = if e.above_fov_bottom <= 5.0 {
-        format!("truncated by the bottom of the field ({:.0} mm above it)", e.above_fov_bottom)
-    } else {
-        format!("short, its free end inside the field ({:.0} mm above the bottom)", e.above_fov_bottom)
-    };
-    Ok(format!(
-        "the lowest rib is a short piece ({end}) whose neck and head lie in the \
-         spine zone, taken as rib 12 because it leaves the spine downwards and laterally like the ribs above, lies \
-         {below:.2} rib spacings ({:.0} mm) below rib 11, has a partner on the other side {:.0} mm from its level, \
-         and is separate from the vertebra in {} of {slices} slices of its medial end (not a transverse process)",
-        e.rib11_level - e.level,
-        (partner - e.level).abs(),
-        slices - joined
-    ))
 }
 
 /// A rib candidate on one side for numbering.
@@ -1765,36 +1708,6 @@ mod tests {
         let mut blob = rib12_piece();
         blob.arc_mm = 2.5;
         assert!(short_rib_shape(&blob, 38.0, 1.0).unwrap_err().contains("cross-section"));
-    }
-
-    #[test]
-    fn rib_12_needs_the_level_a_partner_and_a_medial_end_apart_from_the_vertebra() {
-        let good = Rib12Evidence {
-            level: -309.0,
-            rib11_level: -283.0,
-            spacing: 30.0,
-            partner_level: Some(-309.1),
-            joined: (0, 7),
-            above_fov_bottom: 16.0,
-        };
-        let why = accept_rib12(&good).expect("accepted");
-        assert!(why.contains("free end inside the field (16 mm above the bottom)"), "{why}");
-        assert!(why.contains("0.87 rib spacings (26 mm) below rib 11") && why.contains("7 of 7 slices"), "{why}");
-        let cut = Rib12Evidence { above_fov_bottom: 2.0, ..good.clone() };
-        assert!(accept_rib12(&cut).unwrap().contains("truncated by the bottom of the field"));
-        // One joined slice in seven is a neck touching its transverse process; three in seven is not a rib.
-        assert!(accept_rib12(&Rib12Evidence { joined: (1, 7), ..good.clone() }).is_ok());
-        let tp = accept_rib12(&Rib12Evidence { joined: (3, 7), ..good.clone() }).unwrap_err();
-        assert!(tp.contains("transverse process"), "{tp}");
-        assert!(accept_rib12(&Rib12Evidence { joined: (0, 0), ..good.clone() }).is_err());
-        // No partner, or one at another level.
-        assert!(accept_rib12(&Rib12Evidence { partner_level: None, ..good.clone() }).unwrap_err().contains("partner"));
-        let off = accept_rib12(&Rib12Evidence { partner_level: Some(-330.0), ..good.clone() }).unwrap_err();
-        assert!(off.contains("21 mm away"), "{off}");
-        // Too close under rib 11 (a piece of it), or two spacings down (rib 12 missed: an L1 transverse process).
-        assert!(accept_rib12(&Rib12Evidence { level: -292.0, partner_level: Some(-292.0), ..good.clone() }).is_err());
-        let low = accept_rib12(&Rib12Evidence { level: -343.0, partner_level: Some(-343.0), ..good.clone() });
-        assert!(low.unwrap_err().contains("2.00 rib spacings below rib 11"));
     }
 
     #[test]

@@ -69,6 +69,28 @@ fn lung_hulls(lab: &[u8], d: Dims) -> Vec<Vec<[f64; 2]>> {
     lab.par_chunks(n).map(|s| crate::hull::row_extent_hull(s, d.ni, labels::is_lung)).collect()
 }
 
+/// A cheap hash of voxel indices for the growth's sparse map (SipHash's resistance to chosen keys buys nothing here;
+/// the map's iteration order is never used: what it holds is sorted before use).
+#[derive(Debug, Default, Clone, Copy)]
+struct VoxelHasher(u64);
+
+impl std::hash::Hasher for VoxelHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.0 = (self.0.rotate_left(8) ^ b as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        }
+    }
+    fn write_u32(&mut self, x: u32) {
+        let h = (x as u64 ^ self.0).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        self.0 = h ^ (h >> 29);
+    }
+}
+
+type VoxelMap<V> = HashMap<u32, V, std::hash::BuildHasherDefault<VoxelHasher>>;
+
 /// Grow the uncalcified cartilage of every rib in `ends` and label it [`labels::COSTAL_CARTILAGE`] in `lab`.
 pub fn grow(hu: &[i16], lab: &mut [u8], f: &Frame, sp: &SpineTrace, axis: &Axis, ends: &[RibEnd]) -> Vec<Grown> {
     let d = f.d;
@@ -94,7 +116,7 @@ pub fn grow(hu: &[i16], lab: &mut [u8], f: &Frame, sp: &SpineTrace, axis: &Axis,
     let mut src: Vec<Src> = Vec::new();
     // Per reached voxel: (path length in mm, 1 + index into `ends`). Sparse: the growth reaches a few hundred
     // thousand voxels of a volume of tens of millions (dense arrays would add 5 bytes per voxel to the stage's peak).
-    let mut reached: HashMap<u32, (f32, u8)> = HashMap::new();
+    let mut reached: VoxelMap<(f32, u8)> = VoxelMap::default();
     let mut heap: BinaryHeap<(Reverse<u32>, u32)> = BinaryHeap::new();
     let step = [f.di, f.dj, f.dk.abs()];
     for (e_i, e) in ends.iter().enumerate() {

@@ -296,19 +296,38 @@ fn dt1d(f: &[f64], h: f64, out: &mut [f64], v: &mut Vec<usize>, z: &mut Vec<f64>
 /// `di` x `dj` mm. Pixels of an empty mask get `f32::INFINITY`.
 pub fn edt_2d(mask: &[bool], ni: usize, nj: usize, di: f32, dj: f32) -> Vec<f32> {
     const BIG: f64 = 1e12;
+    // Along the columns the input is 0 at the mask and BIG elsewhere, so the squared distance is that to the nearest
+    // mask pixel of the column, `((j - p) * dj)^2`, the value the 1D transform gives (BIG in a column without one):
+    // two scans over the rows (down, then up) find it with the rows contiguous in memory.
+    let h = dj as f64;
     let mut g = vec![BIG; ni * nj];
-    let (mut v, mut z) = (Vec::new(), Vec::new());
-    let mut col = vec![0f64; nj];
-    let mut colo = vec![0f64; nj];
-    for i in 0..ni {
-        for j in 0..nj {
-            col[j] = if mask[j * ni + i] { 0.0 } else { BIG };
-        }
-        dt1d(&col, dj as f64, &mut colo, &mut v, &mut z);
-        for j in 0..nj {
-            g[j * ni + i] = colo[j].min(BIG);
+    let mut last = vec![usize::MAX; ni];
+    for j in 0..nj {
+        let (mrow, grow) = (&mask[j * ni..(j + 1) * ni], &mut g[j * ni..(j + 1) * ni]);
+        for i in 0..ni {
+            if mrow[i] {
+                last[i] = j;
+            }
+            if last[i] != usize::MAX {
+                let d = (j as f64 - last[i] as f64) * h;
+                grow[i] = d * d;
+            }
         }
     }
+    last.fill(usize::MAX);
+    for j in (0..nj).rev() {
+        let (mrow, grow) = (&mask[j * ni..(j + 1) * ni], &mut g[j * ni..(j + 1) * ni]);
+        for i in 0..ni {
+            if mrow[i] {
+                last[i] = j;
+            }
+            if last[i] != usize::MAX {
+                let d = (j as f64 - last[i] as f64) * h;
+                grow[i] = grow[i].min(d * d);
+            }
+        }
+    }
+    let (mut v, mut z) = (Vec::new(), Vec::new());
     let mut out = vec![0f32; ni * nj];
     let mut rowo = vec![0f64; ni];
     for j in 0..nj {

@@ -214,6 +214,8 @@ fn flood_by_brightness(
     const NB: usize = 160;
     let level = |q: usize| (((hu[q] as i32 - LO) / STEP).clamp(0, NB as i32 - 2)) as usize;
     let offs = morph::neighbour_offsets(true);
+    // The same neighbours as flat-index steps, for voxels off the grid's faces (no bounds to check).
+    let steps: Vec<isize> = offs.iter().map(|&(a, b, c)| (c * d.nj as isize + b) * d.ni as isize + a).collect();
     let mut buckets: Vec<std::collections::VecDeque<u32>> = (0..NB).map(|_| Default::default()).collect();
     buckets[NB - 1] = seeds.into();
     let mut cur = NB - 1;
@@ -227,6 +229,16 @@ fn flood_by_brightness(
         };
         let id = obj[p as usize];
         let (i, j, k) = d.ijk(p as usize);
+        if i > 0 && j > 0 && k > 0 && i + 1 < d.ni && j + 1 < d.nj && k + 1 < d.nk {
+            for &s in &steps {
+                let q = (p as isize + s) as usize;
+                if obj[q] == 0 && hu[q] >= floor_hu && allowed(q, id) {
+                    obj[q] = id;
+                    buckets[level(q).min(cur)].push_back(q as u32);
+                }
+            }
+            continue;
+        }
         for &(a, b, c) in &offs {
             let (x, y, z) = (i as isize + a, j as isize + b, k as isize + c);
             if x < 0 || y < 0 || z < 0 || x >= d.ni as isize || y >= d.nj as isize || z >= d.nk as isize {
@@ -441,31 +453,60 @@ pub fn find_objects(
     // Released voxels with their owner: only the owner or the spine may take one back.
     let mut released: Vec<(u32, u16)> = Vec::new();
     let mut front: Vec<u32> = Vec::new();
-    for q in 0..obj.len() {
-        let c = cls[q];
-        if c & BONE == 0 {
-            continue;
-        }
-        let (i, j, k) = d.ijk(q);
-        let ax = f.dx(sp, i, k).abs();
-        let o = obj[q];
-        if o != 0 {
-            let dp = f.dp(sp, j, k);
-            if ax >= p.zone_half_width && ax < p.zone_half_width + 4.0 && dp >= p.zone_front && dp <= p.zone_back {
+    {
+        // Per slice (in parallel): the objects with an entry voxel there, the released voxels and the front, each in
+        // index order; joined in slice order they are what one scan in index order gives.
+        type SlicePass = (Vec<u16>, Vec<(u32, u16)>, Vec<u32>);
+        let per_slice: Vec<SlicePass> = obj
+            .par_chunks_mut(n)
+            .enumerate()
+            .map(|(k, os)| {
+                let (mut ent, mut rel, mut fr) = (Vec::new(), Vec::new(), Vec::new());
+                for j in 0..d.nj {
+                    let row = k * n + j * d.ni;
+                    let mut dp = None;
+                    for i in 0..d.ni {
+                        let q = row + i;
+                        let c = cls[q];
+                        if c & BONE == 0 {
+                            continue;
+                        }
+                        let ax = f.dx(sp, i, k).abs();
+                        let o = &mut os[j * d.ni + i];
+                        if *o != 0 {
+                            let dp = *dp.get_or_insert_with(|| f.dp(sp, j, k));
+                            if ax >= p.zone_half_width
+                                && ax < p.zone_half_width + 4.0
+                                && dp >= p.zone_front
+                                && dp <= p.zone_back
+                                && ent.last() != Some(&*o)
+                            {
+                                ent.push(*o);
+                            }
+                            if c & ZONE == 0 && ax < band && dp > canal_front[k] {
+                                rel.push((q as u32, *o));
+                                *o = 0;
+                            } else if ax < band + 2.0 {
+                                // Voxels further out reach the zone only through these.
+                                fr.push(q as u32);
+                            }
+                        } else if c & ZONE != 0 && ax < p.core_half_width {
+                            *o = SPINE_ID;
+                            fr.push(q as u32);
+                        }
+                    }
+                }
+                (ent, rel, fr)
+            })
+            .collect();
+        for (k, (ent, rel, fr)) in per_slice.into_iter().enumerate() {
+            for o in ent {
                 let e = &mut entry[o as usize];
                 e.0 = e.0.min(k);
                 e.1 = e.1.max(k);
             }
-            if c & ZONE == 0 && ax < band && dp > canal_front[k] {
-                obj[q] = 0;
-                released.push((q as u32, o));
-            } else if ax < band + 2.0 {
-                // Voxels further out reach the zone only through these.
-                front.push(q as u32);
-            }
-        } else if c & ZONE != 0 && ax < p.core_half_width {
-            obj[q] = SPINE_ID;
-            front.push(q as u32);
+            released.extend(rel);
+            front.extend(fr);
         }
     }
     let owner = |q: usize| released.binary_search_by_key(&(q as u32), |r| r.0).ok().map(|n| released[n].1);
@@ -509,14 +550,12 @@ pub fn find_objects(
         .collect();
     grow(&mut obj, d, front, allowed_b);
     // Unreached zone bone is spine; unreached bone elsewhere gets new ids per component.
-    for (q, o) in obj.iter_mut().enumerate() {
-        if *o == 0 && cls[q] & BONE != 0 && cls[q] & ZONE != 0 {
+    let mut rest = vec![0u8; d.len()];
+    rest.par_iter_mut().zip(obj.par_iter_mut()).zip(cls.par_iter()).for_each(|((r, o), &c)| {
+        if *o == 0 && c & BONE != 0 && c & ZONE != 0 {
             *o = SPINE_ID;
         }
-    }
-    let mut rest = vec![0u8; d.len()];
-    rest.par_iter_mut().zip(obj.par_iter()).zip(cls.par_iter()).for_each(|((r, &o), &c)| {
-        *r = (o == 0 && c & BONE != 0) as u8;
+        *r = (*o == 0 && c & BONE != 0) as u8;
     });
     for c in morph::components_3d(&rest, d, |t| t == 1, true) {
         if id as usize >= 65000 {

@@ -907,12 +907,30 @@ pub fn run(
 
     // Report.
     let mut ribs_out: Vec<RibInfo> = Vec::new();
-    let mut counts = std::collections::HashMap::new();
-    for &x in &lab {
-        if labels::rib_of_label(x).is_some() {
-            *counts.entry(x).or_insert(0usize) += 1;
-        }
-    }
+    // Voxels per rib label (counted per slice in parallel).
+    let counts: std::collections::HashMap<u8, usize> = lab
+        .par_chunks(n)
+        .fold(
+            || vec![0usize; 256],
+            |mut h, s| {
+                for &x in s {
+                    h[x as usize] += 1;
+                }
+                h
+            },
+        )
+        .reduce(
+            || vec![0usize; 256],
+            |mut a, b| {
+                a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
+                a
+            },
+        )
+        .into_iter()
+        .enumerate()
+        .filter(|&(l, c)| c > 0 && labels::rib_of_label(l as u8).is_some())
+        .map(|(l, c)| (l as u8, c))
+        .collect();
     // One RibInfo per (side, number); unnumbered rib objects each get their own.
     for (m, side, nb, conf, reason) in &numbered {
         if nb.is_none() {

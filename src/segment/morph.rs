@@ -351,6 +351,8 @@ pub fn components_3d(mask: &[u8], d: Dims, pred: impl Fn(u8) -> bool + Sync, con
     let n = d.slice_len();
     // Per slice: runs as (row, first i, last i), and the index of each row's first run (nj + 1 entries).
     type SliceRuns = (Vec<(u32, u32, u32)>, Vec<u32>);
+    // Where `pred` rejects 0, a row of zeros (most rows of a sparse mask) holds no run: skipped by a quick test.
+    let zero_is_out = !pred(0);
     let slices: Vec<SliceRuns> = mask
         .par_chunks(n)
         .map(|sl| {
@@ -359,6 +361,9 @@ pub fn components_3d(mask: &[u8], d: Dims, pred: impl Fn(u8) -> bool + Sync, con
             for j in 0..nj {
                 row_start.push(runs.len() as u32);
                 let row = &sl[j * ni..(j + 1) * ni];
+                if zero_is_out && row.iter().fold(0u8, |a, &v| a | v) == 0 {
+                    continue;
+                }
                 let mut i = 0;
                 while i < ni {
                     if pred(row[i]) {

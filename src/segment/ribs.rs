@@ -824,12 +824,22 @@ pub fn object_lists(obj: &[u16], n: usize, keep: impl Fn(usize, u16) -> bool + S
         .par_chunks(SLAB)
         .enumerate()
         .map(|(c, ch)| {
-            let base = c * SLAB;
-            ch.iter()
-                .enumerate()
-                .filter(|&(p, &o)| o != 0 && o != SPINE_ID && keep(base + p, o))
-                .map(|(p, &o)| (o, (base + p) as u32))
-                .collect()
+            // In blocks, skipping those of background alone (most of the volume) by a quick test.
+            const BLOCK: usize = 64;
+            let mut out = Vec::new();
+            for (b, blk) in ch.chunks(BLOCK).enumerate() {
+                if blk.iter().fold(0u16, |a, &o| a | o) == 0 {
+                    continue;
+                }
+                let base = c * SLAB + b * BLOCK;
+                out.extend(
+                    blk.iter()
+                        .enumerate()
+                        .filter(|&(p, &o)| o != 0 && o != SPINE_ID && keep(base + p, o))
+                        .map(|(p, &o)| (o, (base + p) as u32)),
+                );
+            }
+            out
         })
         .collect();
     let mut lists: Vec<Vec<u32>> = vec![Vec::new(); n + 1];

@@ -47,8 +47,12 @@ pub fn trace(cls: &[u8], d: Dims, di: f64, dj: f64, dk: f64, sy: f64) -> Option<
                 if (j as f64 - yc) * dj * sy <= -30.0 {
                     continue;
                 }
-                for (i, &v) in row.iter().enumerate() {
-                    band[j * d.ni + i] = v & BONE != 0 && ((i as f64 - xc) * di).abs() < 30.0;
+                // Only columns within 30 mm of the centroid can be in the band (with a column to spare).
+                let r = (30.0 / di).ceil() + 1.0;
+                let lo = (xc - r).floor().max(0.0) as usize;
+                let hi = ((xc + r).ceil().max(0.0) as usize).min(d.ni - 1);
+                for i in lo..=hi {
+                    band[j * d.ni + i] = row[i] & BONE != 0 && ((i as f64 - xc) * di).abs() < 30.0;
                 }
             }
             let (lab, sizes) = morph::label_2d(&band, d.ni, d.nj, true);

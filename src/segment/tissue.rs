@@ -90,19 +90,20 @@ pub fn body(hu: &[i16], d: Dims, di: f64, cls: &mut [u8]) {
     cls.par_chunks_mut(n).zip(hu.par_chunks(n)).for_each(|(c, h)| {
         // A coarse pixel is "dense" when most of its block is above -400 HU.
         let mut t = vec![false; ci * cj];
-        for y in 0..cj {
-            for x in 0..ci {
-                let (mut cnt, mut tot) = (0, 0);
-                for dy in 0..fct {
-                    for dx in 0..fct {
-                        let (i, j) = (fct * x + dx, fct * y + dy);
-                        if i < d.ni && j < d.nj {
-                            tot += 1;
-                            cnt += (h[j * d.ni + i] > -400) as usize;
-                        }
-                    }
+        let mut cnt = vec![0usize; ci];
+        for (y, trow) in t.chunks_exact_mut(ci).enumerate() {
+            // The block's rows inside the slice; each row's pixels counted per block of `fct` columns.
+            let rows = fct * y..(fct * y + fct).min(d.nj);
+            let nrows = rows.len();
+            cnt.fill(0);
+            for j in rows {
+                for (c, px) in cnt.iter_mut().zip(h[j * d.ni..(j + 1) * d.ni].chunks(fct)) {
+                    *c += px.iter().filter(|&&v| v > -400).count();
                 }
-                t[y * ci + x] = cnt * 2 >= tot;
+            }
+            for (x, (tv, &c)) in trow.iter_mut().zip(&cnt).enumerate() {
+                let tot = nrows * (fct * x + fct).min(d.ni).saturating_sub(fct * x);
+                *tv = c * 2 >= tot;
             }
         }
         let opened = morph::square_morph_2d(&morph::square_morph_2d(&t, ci, cj, r, true), ci, cj, r, false);
@@ -163,20 +164,22 @@ pub fn lungs(hu: &[i16], d: Dims, voxel_ml: f64, cls: &mut [u8]) -> usize {
         }
     });
     let comps = morph::components_3d(cls, d, |c| c & AIR != 0, false);
-    let mut n = 0;
-    if let Some(first) = comps.first() {
-        let big = first.len();
-        for c in &comps {
-            // Lungs are litres; bowel gas and small airways are not. Keep the largest and anything a fifth of it.
-            if (c.len() as f64) * voxel_ml < 30.0 || c.len() * 5 < big {
-                break;
-            }
-            n += c.len();
-            for &p in c {
-                cls[p as usize] |= LUNG;
+    // Lungs are litres; bowel gas and small airways are not. Keep the largest and anything a fifth of it.
+    let big = comps.first().map_or(0, |c| c.len());
+    let kept: Vec<&Vec<u32>> =
+        comps.iter().take_while(|c| (c.len() as f64) * voxel_ml >= 30.0 && c.len() * 5 >= big).collect();
+    let n: usize = kept.iter().map(|c| c.len()).sum();
+    // Each component's voxels are in ascending order: a slice's share is a contiguous stretch of them.
+    let sl = d.slice_len();
+    cls.par_chunks_mut(sl).enumerate().for_each(|(k, s)| {
+        let (lo, hi) = ((k * sl) as u32, ((k + 1) * sl) as u32);
+        for c in &kept {
+            let (a, b) = (c.partition_point(|&p| p < lo), c.partition_point(|&p| p < hi));
+            for &p in &c[a..b] {
+                s[(p - lo) as usize] |= LUNG;
             }
         }
-    }
+    });
     cls.par_iter_mut().for_each(|c| *c &= !AIR);
     n
 }

@@ -301,7 +301,7 @@ fn segment_chest_series_ribs_numbered_from_rib_1() {
     let Some(vol) = load("chest-midrc-419639-000082") else { return };
     let seg = run(&vol, &SegmentConfig::default());
     // The series runs from the neck to the 12th ribs, which are short (4-5 cm from the head): cut at the spine zone,
-    // their lateral parts were small pieces (about 0.6 ml left, 0.9 ml right) that only `ribs::accept_rib12` took as
+    // their lateral parts were small pieces (about 0.6 ml left, 0.9 ml right) that only `rib12::accept_rib12` took as
     // rib 12; with their necks and heads given back by the zone's brightness flood they are ribs like the others.
     let n = check_rib_cage(&vol, &seg, 12);
     // Left rib 5's label covered part of the left scapula's blade and inferior angle (636 voxels, 2.04%; z -187 to

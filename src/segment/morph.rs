@@ -296,19 +296,38 @@ fn dt1d(f: &[f64], h: f64, out: &mut [f64], v: &mut Vec<usize>, z: &mut Vec<f64>
 /// `di` x `dj` mm. Pixels of an empty mask get `f32::INFINITY`.
 pub fn edt_2d(mask: &[bool], ni: usize, nj: usize, di: f32, dj: f32) -> Vec<f32> {
     const BIG: f64 = 1e12;
+    // Along the columns the input is 0 at the mask and BIG elsewhere, so the squared distance is that to the nearest
+    // mask pixel of the column, `((j - p) * dj)^2`, the value the 1D transform gives (BIG in a column without one):
+    // two scans over the rows (down, then up) find it with the rows contiguous in memory.
+    let h = dj as f64;
     let mut g = vec![BIG; ni * nj];
-    let (mut v, mut z) = (Vec::new(), Vec::new());
-    let mut col = vec![0f64; nj];
-    let mut colo = vec![0f64; nj];
-    for i in 0..ni {
-        for j in 0..nj {
-            col[j] = if mask[j * ni + i] { 0.0 } else { BIG };
-        }
-        dt1d(&col, dj as f64, &mut colo, &mut v, &mut z);
-        for j in 0..nj {
-            g[j * ni + i] = colo[j].min(BIG);
+    let mut last = vec![usize::MAX; ni];
+    for j in 0..nj {
+        let (mrow, grow) = (&mask[j * ni..(j + 1) * ni], &mut g[j * ni..(j + 1) * ni]);
+        for i in 0..ni {
+            if mrow[i] {
+                last[i] = j;
+            }
+            if last[i] != usize::MAX {
+                let d = (j as f64 - last[i] as f64) * h;
+                grow[i] = d * d;
+            }
         }
     }
+    last.fill(usize::MAX);
+    for j in (0..nj).rev() {
+        let (mrow, grow) = (&mask[j * ni..(j + 1) * ni], &mut g[j * ni..(j + 1) * ni]);
+        for i in 0..ni {
+            if mrow[i] {
+                last[i] = j;
+            }
+            if last[i] != usize::MAX {
+                let d = (j as f64 - last[i] as f64) * h;
+                grow[i] = grow[i].min(d * d);
+            }
+        }
+    }
+    let (mut v, mut z) = (Vec::new(), Vec::new());
     let mut out = vec![0f32; ni * nj];
     let mut rowo = vec![0f64; ni];
     for j in 0..nj {
@@ -332,6 +351,8 @@ pub fn components_3d(mask: &[u8], d: Dims, pred: impl Fn(u8) -> bool + Sync, con
     let n = d.slice_len();
     // Per slice: runs as (row, first i, last i), and the index of each row's first run (nj + 1 entries).
     type SliceRuns = (Vec<(u32, u32, u32)>, Vec<u32>);
+    // Where `pred` rejects 0, a row of zeros (most rows of a sparse mask) holds no run: skipped by a quick test.
+    let zero_is_out = !pred(0);
     let slices: Vec<SliceRuns> = mask
         .par_chunks(n)
         .map(|sl| {
@@ -340,6 +361,9 @@ pub fn components_3d(mask: &[u8], d: Dims, pred: impl Fn(u8) -> bool + Sync, con
             for j in 0..nj {
                 row_start.push(runs.len() as u32);
                 let row = &sl[j * ni..(j + 1) * ni];
+                if zero_is_out && row.iter().fold(0u8, |a, &v| a | v) == 0 {
+                    continue;
+                }
                 let mut i = 0;
                 while i < ni {
                     if pred(row[i]) {

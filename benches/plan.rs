@@ -1,8 +1,10 @@
 //! Plan-stage benchmarks: one pair evaluation (15 targets, both arms, all constraints) and one pair's search, SQP
 //! starts and exchange rounds, on a synthetic cylinder-body anatomy (the same as tests/plan.rs); and the whole CABG
 //! plan stage (port sites from the label map, 9 pairs, verification, robustness) on the phantom and on each shared
-//! chest series, beside the same series' ingest as a reference measured in the same run: the plan's time as a ratio
-//! to it says what the plan costs on another machine. `cargo bench --bench plan -- cabg` for those alone.
+//! chest series, beside a fixed reference workload measured in the same run: the plan's time as a ratio to it says
+//! what the plan costs on another machine. The reference is the ingest of chest-midrc (decoding 255 JPEG Lossless
+//! slices: CPU-bound, unlike the ingest of an uncompressed series, which is a read from the page cache), or without
+//! the shared data generating the phantom. `cargo bench --bench plan -- cabg` for those alone.
 
 use std::path::Path;
 
@@ -74,13 +76,23 @@ fn whole_plans(c: &mut Criterion) {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
+    let time = |f: &dyn Fn()| {
+        let t0 = std::time::Instant::now();
+        f();
+        t0.elapsed().as_secs_f64()
+    };
+    let midrc = series().into_iter().find(|(n, _)| n == "chest-midrc-419639-000082").and_then(|(_, d)| d);
+    let (ref_name, reference): (&str, Box<dyn Fn()>) = match midrc {
+        Some(d) => ("the ingest of chest-midrc", Box::new(move || drop(portplan::ingest::load_dir(&d).unwrap()))),
+        None => ("generating the phantom", Box::new(|| drop(portplan::phantom::generate(&Default::default())))),
+    };
+    let t_ref = median((0..3).map(|_| time(&|| reference())).collect());
     let mut ratios = Vec::new();
     for (name, dir) in series() {
-        let load = || match &dir {
+        let volume = match &dir {
             Some(d) => portplan::ingest::load_dir(d).unwrap(),
             None => portplan::phantom::generate(&Default::default()).volume,
         };
-        let volume = load();
         let seg = segment::run(&volume, &p.segment, &pb).unwrap();
         let input = FitInput { volume: &volume, labels: &seg.labels, ribs: &seg.report, targets: None, abdomen: None };
         let anatomy = fit::run(&input, &p.fit, &pb).unwrap();
@@ -88,21 +100,14 @@ fn whole_plans(c: &mut Criterion) {
             let sites = SiteGrid::new(&volume.geometry, &seg.labels, &volume.hu);
             cabg::plan_with_progress(&anatomy, Some(&sites), &robot, &cfg, "bench", &pb).unwrap()
         };
-        // The reference: this series' ingest (reading and decoding the DICOM files), timed beside the plan.
-        let time = |f: &dyn Fn()| {
-            let t0 = std::time::Instant::now();
-            f();
-            t0.elapsed().as_secs_f64()
-        };
-        let t_ingest = median((0..3).map(|_| time(&|| drop(std::hint::black_box(load())))).collect());
         let t_plan = median((0..3).map(|_| time(&|| drop(std::hint::black_box(plan())))).collect());
-        eprintln!("cabg/{name}: plan {t_plan:.2} s, ingest {t_ingest:.2} s: plan / ingest = {:.2}", t_plan / t_ingest);
-        ratios.push((name.clone(), t_plan, t_ingest));
+        eprintln!("cabg/{name}: plan {t_plan:.2} s = {:.2} x the reference ({ref_name}, {t_ref:.2} s)", t_plan / t_ref);
+        ratios.push((name.clone(), t_plan));
         g.bench_function(format!("plan/{name}"), |b| b.iter(|| plan().pairs.len()));
     }
     g.finish();
-    for (name, t_plan, t_ingest) in ratios {
-        eprintln!("{name}: plan {t_plan:.2} s = {:.2} x its ingest ({t_ingest:.2} s), medians of 3", t_plan / t_ingest);
+    for (name, t_plan) in ratios {
+        eprintln!("{name}: plan {t_plan:.2} s = {:.2} x {ref_name} ({t_ref:.2} s), medians of 3", t_plan / t_ref);
     }
 }
 

@@ -60,6 +60,10 @@ pub enum Command {
         /// procedure (pipelines/cabg.toml).
         #[arg(long)]
         procedure: Option<PathBuf>,
+        /// Print the stage's intermediate findings (rib candidates and levels, the vertebral levels, rib-12 pieces
+        /// weighed, step timings) to stderr when it computes (with --force to recompute a cached result).
+        #[arg(long)]
+        trace: bool,
     },
     /// Segmentation -> ICS curves, reference lines, LIMA/LAD targets, body surface (OUT/fit/).
     Fit {
@@ -297,8 +301,9 @@ pub fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
-        Command::Segment { stage, procedure: p } => {
-            let proc_ = procedure(p)?;
+        Command::Segment { stage, procedure: p, trace } => {
+            let mut proc_ = procedure(p)?;
+            proc_.segment.trace = *trace;
             runner(stage, cli.quiet)
                 .segment(&stage.dir, &ingest_config(stage), &proc_)
                 .with_context(|| format!("segment of {} failed", stage.dir.display()))?;

@@ -444,3 +444,23 @@ mod readers_fuzz {
         }
     }
 }
+
+/// `segment --trace` prints the stage's intermediate findings to stderr and changes nothing else: the same labels,
+/// ribs.json and cache key as without it (issue 19: a config option, not an environment variable the stage reads).
+#[test]
+fn segment_trace_prints_findings_and_changes_no_output() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dicom = phantom_dicom(tmp.path(), 9);
+    let out = tmp.path().join("out");
+    let (d, o) = (dicom.to_str().unwrap(), out.to_str().unwrap());
+    let quiet = run_ok(&["segment", d, "--out", o]);
+    assert!(!quiet.contains("cand "), "no trace without --trace: {quiet}");
+    let read = |f: &str| std::fs::read(out.join("segment").join(f)).unwrap();
+    let key = |m: Vec<u8>| serde_json::from_slice::<serde_json::Value>(&m).unwrap()["key"].clone();
+    let (labels, ribs, k0) = (read("labels.nii.gz"), read("ribs.json"), key(read("manifest.json")));
+    let traced = run_ok(&["segment", d, "--out", o, "--force", "--trace"]);
+    assert!(traced.contains("cand ") && traced.contains("segment: computed"), "{traced}");
+    assert_eq!(read("labels.nii.gz"), labels);
+    assert_eq!(read("ribs.json"), ribs);
+    assert_eq!(key(read("manifest.json")), k0, "the trace is not part of the key");
+}

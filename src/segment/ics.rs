@@ -115,6 +115,7 @@ pub fn mid_curves(
     cartilage: &[TaggedRib],
     lab: &Array3<u8>,
     g: &Geometry,
+    trace: bool,
 ) -> (Vec<IcsInfo>, Vec<IcsPairs>) {
     let mut out = Vec::new();
     let mut pairs_out = Vec::new();
@@ -155,7 +156,7 @@ pub fn mid_curves(
                         || crate::volume::norm(super::ribs::sub(p, q)) < 6.0
                         || !m.is_some_and(|m| clear_of_bone(lab, g, m))
                     {
-                        if std::env::var_os("PORTPLAN_DEBUG").is_some() {
+                        if trace {
                             eprintln!(
                                 "{} ICS {k}: continuation stops at {t:.1} deg (last {last:.1}): gap {:.1} mm, centre {m:.0?}, p {p:.0?} q {q:.0?}",
                                 side.name(),

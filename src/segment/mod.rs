@@ -41,11 +41,22 @@ pub struct SegmentConfig {
     /// When neither rib 1 nor rib 12 can be proven in the field of view, still number the ribs (from the lowest rib
     /// as 12, with a warning and low confidence) rather than leaving them unnumbered.
     pub number_unanchored: bool,
+    /// Print the stage's intermediate findings (step timings, rib candidates and levels, the vertebral levels, rib-12
+    /// pieces weighed, ICS continuations) to stderr, for whoever tunes the stage: `portplan segment --trace`. It
+    /// changes no output, so it is neither read from the procedure file nor part of the cache key.
+    #[serde(skip)]
+    pub trace: bool,
 }
 
 impl Default for SegmentConfig {
     fn default() -> Self {
-        SegmentConfig { bone_strong_hu: 200, bone_weak_hu: 130, rib_trim_hu: 160, number_unanchored: false }
+        SegmentConfig {
+            bone_strong_hu: 200,
+            bone_weak_hu: 130,
+            rib_trim_hu: 160,
+            number_unanchored: false,
+            trace: false,
+        }
     }
 }
 
@@ -242,7 +253,7 @@ pub fn run(
     progress.set_length(8);
     let mut warnings = Vec::new();
 
-    let dbg = std::env::var_os("PORTPLAN_DEBUG").is_some();
+    let dbg = config.trace;
     let t0 = std::time::Instant::now();
     let tick = |what: &str| {
         if dbg {
@@ -395,7 +406,7 @@ pub fn run(
         (a.min(b), a.max(b))
     };
     let all_cands: Vec<Vec<ribs::Cand>> =
-        Side::BOTH.iter().map(|&s| ribs::candidates(&info, s, slope, rp.zone_half_width + 12.0, nk)).collect();
+        Side::BOTH.iter().map(|&s| ribs::candidates(&info, s, slope, rp.zone_half_width + 12.0, nk, dbg)).collect();
     // The spine's curve: the spinal canal's front edge, slice by slice, in the sagittal plane.
     let curve = {
         let samples: Vec<(f64, f64)> = (0..nk)
@@ -478,7 +489,7 @@ pub fn run(
     // The rib pieces of both sides (with their side and candidate index) and the ladder they make.
     let number = |info: &[ribs::ObjInfo]| {
         let all_cands: Vec<Vec<ribs::Cand>> =
-            Side::BOTH.iter().map(|&s| ribs::candidates(info, s, slope, rp.zone_half_width + 12.0, nk)).collect();
+            Side::BOTH.iter().map(|&s| ribs::candidates(info, s, slope, rp.zone_half_width + 12.0, nk, dbg)).collect();
         let mut pieces: Vec<numbering::Piece> = Vec::new();
         let mut piece_cand: Vec<(usize, usize)> = Vec::new();
         for (si, side) in Side::BOTH.into_iter().enumerate() {
@@ -996,7 +1007,7 @@ pub fn run(
     }
     ribs_out.sort_by_key(|r| (r.side, r.number.unwrap_or(99)));
     let mut labels_arr = Array3::from_shape_vec((nk, nj, ni), lab).expect("shape");
-    let (mut ics_out, pairs) = ics::mid_curves(&tagged, &cartilages, &labels_arr, g);
+    let (mut ics_out, pairs) = ics::mid_curves(&tagged, &cartilages, &labels_arr, g, dbg);
     for c in ics_out.iter_mut() {
         let rib = |n: u8| ribs_out.iter().find(|r| r.side == c.side && r.number == Some(n));
         let (a, b) = (rib(c.number), rib(c.number + 1));

@@ -1334,7 +1334,7 @@ pub fn continues(objs: &[ObjInfo], a: &[usize], b: &[usize]) -> bool {
 
 /// Group the rib objects of one side into candidates (fragments at the same level with disjoint angle ranges are
 /// one rib) and sort them cranial to caudal.
-pub fn candidates(objs: &[ObjInfo], side: Side, slope: f64, fov_dx_spine: f64, nk: usize) -> Vec<Cand> {
+pub fn candidates(objs: &[ObjInfo], side: Side, slope: f64, fov_dx_spine: f64, nk: usize, trace: bool) -> Vec<Cand> {
     let mut c: Vec<Cand> = objs
         .iter()
         .enumerate()
@@ -1407,7 +1407,7 @@ pub fn candidates(objs: &[ObjInfo], side: Side, slope: f64, fov_dx_spine: f64, n
             merged.remove(0);
         }
     }
-    if std::env::var_os("PORTPLAN_DEBUG").is_some() {
+    if trace {
         for m in &merged {
             eprintln!(
                 "cand {:?} level {:.0} z [{:.0},{:.0}] theta [{:.0},{:.0}] spine {} ant {:?} members {:?}",

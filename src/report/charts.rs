@@ -47,6 +47,53 @@ fn label_of(labels: &[String], v: &SegmentValue<i32>) -> String {
     }
 }
 
+/// The axes the per-pair charts share: one segment per label along x (each written under its segment), `y` up the
+/// side, the title above; `None` when plotters cannot lay them out.
+struct Axes<'s> {
+    title: &'s str,
+    title_size: u32,
+    labels: &'s [String],
+    label_size: u32,
+    y: std::ops::Range<f64>,
+    y_desc: &'s str,
+    x_desc: &'s str,
+}
+
+type CategoryChart<'a, 'b> = ChartContext<
+    'a,
+    BitMapBackend<'b>,
+    plotters::coord::cartesian::Cartesian2d<
+        plotters::coord::ranged1d::SegmentedCoord<plotters::coord::types::RangedCoordi32>,
+        plotters::coord::types::RangedCoordf64,
+    >,
+>;
+
+fn category_axes<'a, 'b>(
+    area: &'a DrawingArea<BitMapBackend<'b>, plotters::coord::Shift>,
+    a: &Axes,
+) -> Option<CategoryChart<'a, 'b>> {
+    let n = a.labels.len().max(1) as i32;
+    let mut chart = ChartBuilder::on(area)
+        .caption(a.title, ("sans-serif", a.title_size).into_font().style(FontStyle::Bold))
+        .margin(16)
+        .x_label_area_size(90)
+        .y_label_area_size(90)
+        .build_cartesian_2d((0..(n - 1).max(1)).into_segmented(), a.y.clone())
+        .ok()?;
+    let _ = chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(n as usize)
+        .x_label_formatter(&|v| label_of(a.labels, v))
+        .x_label_style(("sans-serif", a.label_size))
+        .y_label_style(("sans-serif", 18))
+        .y_desc(a.y_desc)
+        .x_desc(a.x_desc)
+        .axis_desc_style(("sans-serif", 20))
+        .draw();
+    Some(chart)
+}
+
 /// The error-bar range of a pair, if any.
 type SpreadFn<'a> = &'a dyn Fn(&PairView) -> Option<[f64; 2]>;
 
@@ -79,26 +126,16 @@ fn bar_chart(p: &PlanView, b: &Bars) -> RgbImage {
     let mut img = canvas();
     render::draw(&mut img, |area| {
         let _ = area.fill(&WHITE);
-        let Ok(mut chart) = ChartBuilder::on(area)
-            .caption(b.title, ("sans-serif", 28).into_font().style(FontStyle::Bold))
-            .margin(16)
-            .x_label_area_size(90)
-            .y_label_area_size(90)
-            .build_cartesian_2d((0..(n - 1).max(1)).into_segmented(), 0.0..ymax)
-        else {
-            return;
+        let axes = Axes {
+            title: b.title,
+            title_size: 28,
+            labels: &labels,
+            label_size: 17,
+            y: 0.0..ymax,
+            y_desc: b.y_label,
+            x_desc: PAIR_AXIS,
         };
-        let _ = chart
-            .configure_mesh()
-            .disable_x_mesh()
-            .x_labels(n as usize)
-            .x_label_formatter(&|v| label_of(&labels, v))
-            .x_label_style(("sans-serif", 17))
-            .y_label_style(("sans-serif", 18))
-            .y_desc(b.y_label)
-            .x_desc(PAIR_AXIS)
-            .axis_desc_style(("sans-serif", 20))
-            .draw();
+        let Some(mut chart) = category_axes(area, &axes) else { return };
         let mut legend_done = [false; 3];
         for (i, (orig, q)) in pairs.iter().enumerate() {
             let i = i as i32;
@@ -273,29 +310,16 @@ pub fn angles(p: &PlanView) -> RgbImage {
     let mut img = canvas();
     render::draw(&mut img, |area| {
         let _ = area.fill(&WHITE);
-        let Ok(mut chart) = ChartBuilder::on(area)
-            .caption(
-                "Angles per pair against their preferred values",
-                ("sans-serif", 28).into_font().style(FontStyle::Bold),
-            )
-            .margin(16)
-            .x_label_area_size(90)
-            .y_label_area_size(90)
-            .build_cartesian_2d((0..(n - 1).max(1)).into_segmented(), y0..y1)
-        else {
-            return;
+        let axes = Axes {
+            title: "Angles per pair against their preferred values",
+            title_size: 28,
+            labels: &labels,
+            label_size: 17,
+            y: y0..y1,
+            y_desc: "angle (degrees; negative = below the horizontal)",
+            x_desc: PAIR_AXIS,
         };
-        let _ = chart
-            .configure_mesh()
-            .disable_x_mesh()
-            .x_labels(n as usize)
-            .x_label_formatter(&|v| label_of(&labels, v))
-            .x_label_style(("sans-serif", 17))
-            .y_label_style(("sans-serif", 18))
-            .y_desc("angle (degrees; negative = below the horizontal)")
-            .x_desc(PAIR_AXIS)
-            .axis_desc_style(("sans-serif", 20))
-            .draw();
+        let Some(mut chart) = category_axes(area, &axes) else { return };
         if y0 < 0.0 {
             let _ = chart.draw_series(std::iter::once(PathElement::new(
                 vec![(SegmentValue::Exact(0), 0.0), (SegmentValue::Exact(n), 0.0)],
@@ -497,26 +521,16 @@ pub fn robustness(r: &RobustnessView, min_clearance_mm: f64) -> RgbImage {
     render::draw(&mut img, |area| {
         let _ = area.fill(&WHITE);
         let title = format!("Robustness of pair {}: clearance after each perturbation (arms re-posed)", r.label);
-        let Ok(mut chart) = ChartBuilder::on(area)
-            .caption(title, ("sans-serif", 26).into_font().style(FontStyle::Bold))
-            .margin(16)
-            .x_label_area_size(90)
-            .y_label_area_size(90)
-            .build_cartesian_2d((0..(n - 1).max(1)).into_segmented(), ymin..ymax)
-        else {
-            return;
+        let axes = Axes {
+            title: &title,
+            title_size: 26,
+            labels: &labels,
+            label_size: 15,
+            y: ymin..ymax,
+            y_desc: "minimum inter-arm distance over the targets (mm)",
+            x_desc: "R / L: the robot's right / left instrument's port moved -mm medially or +mm laterally along its ICS, or to ICS k; LAD moved 10 mm",
         };
-        let _ = chart
-            .configure_mesh()
-            .disable_x_mesh()
-            .x_labels(n as usize)
-            .x_label_formatter(&|v| label_of(&labels, v))
-            .x_label_style(("sans-serif", 15))
-            .y_label_style(("sans-serif", 18))
-            .y_desc("minimum inter-arm distance over the targets (mm)")
-            .x_desc("R / L: the robot's right / left instrument's port moved -mm medially or +mm laterally along its ICS, or to ICS k; LAD moved 10 mm")
-            .axis_desc_style(("sans-serif", 20))
-            .draw();
+        let Some(mut chart) = category_axes(area, &axes) else { return };
         let mut legend = [false; 3];
         for (i, o) in r.rows.iter().enumerate() {
             let i = i as i32;

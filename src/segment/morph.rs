@@ -302,31 +302,23 @@ pub fn edt_2d(mask: &[bool], ni: usize, nj: usize, di: f32, dj: f32) -> Vec<f32>
     let h = dj as f64;
     let mut g = vec![BIG; ni * nj];
     let mut last = vec![usize::MAX; ni];
-    for j in 0..nj {
-        let (mrow, grow) = (&mask[j * ni..(j + 1) * ni], &mut g[j * ni..(j + 1) * ni]);
-        for i in 0..ni {
-            if mrow[i] {
-                last[i] = j;
-            }
-            if last[i] != usize::MAX {
-                let d = (j as f64 - last[i] as f64) * h;
-                grow[i] = d * d;
-            }
-        }
-    }
-    last.fill(usize::MAX);
-    for j in (0..nj).rev() {
-        let (mrow, grow) = (&mask[j * ni..(j + 1) * ni], &mut g[j * ni..(j + 1) * ni]);
-        for i in 0..ni {
-            if mrow[i] {
-                last[i] = j;
-            }
-            if last[i] != usize::MAX {
-                let d = (j as f64 - last[i] as f64) * h;
-                grow[i] = grow[i].min(d * d);
+    let mut scan = |rows: &mut dyn Iterator<Item = usize>| {
+        last.fill(usize::MAX);
+        for j in rows {
+            let (mrow, grow) = (&mask[j * ni..(j + 1) * ni], &mut g[j * ni..(j + 1) * ni]);
+            for i in 0..ni {
+                if mrow[i] {
+                    last[i] = j;
+                }
+                if last[i] != usize::MAX {
+                    let d = (j as f64 - last[i] as f64) * h;
+                    grow[i] = grow[i].min(d * d);
+                }
             }
         }
-    }
+    };
+    scan(&mut (0..nj));
+    scan(&mut (0..nj).rev());
     let (mut v, mut z) = (Vec::new(), Vec::new());
     let mut out = vec![0f32; ni * nj];
     let mut rowo = vec![0f64; ni];

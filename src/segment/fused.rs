@@ -397,6 +397,7 @@ pub fn repair(
 mod tests {
     use super::*;
     use crate::volume::Geometry;
+    use std::ops::Range;
 
     /// A 1 mm grid with the spine at column 10, its vertebral front at row 10, and two straight "ribs" along +i at
     /// heights z = 20 and 40 mm, 4 x 4 voxels thick, from 10 to 65 mm from the midline.
@@ -412,15 +413,20 @@ mod tests {
         let sp = SpineTrace { xs: vec![10.0; d.nk], ya: vec![10.0; d.nk], found: vec![true; d.nk] };
         let mut obj = vec![0u16; d.len()];
         for k0 in [20, 40] {
-            for k in k0..k0 + 4 {
-                for j in 15..19 {
-                    for i in 20..76 {
-                        obj[d.idx(i, j, k)] = 7;
-                    }
+            fill(&mut obj, d, 20..76, 15..19, k0..k0 + 4);
+        }
+        (obj, f, sp, SpineCurve::vertical(60.0, 0.0))
+    }
+
+    /// Sets the box `is` x `js` x `ks` of `obj` to object 7.
+    fn fill(obj: &mut [u16], d: Dims, is: Range<usize>, js: Range<usize>, ks: Range<usize>) {
+        for k in ks {
+            for j in js.clone() {
+                for i in is.clone() {
+                    obj[d.idx(i, j, k)] = 7;
                 }
             }
         }
-        (obj, f, sp, SpineCurve::vertical(60.0, 0.0))
     }
 
     fn bbox(obj: &[u16], d: Dims) -> [[usize; 3]; 2] {
@@ -442,13 +448,7 @@ mod tests {
         let (mut obj, f, sp, curve) = two_ribs();
         let d = f.d;
         // A bridge 4 x 4 voxels thick from one rib down to the other, 50-53 mm from the midline.
-        for k in 24..40 {
-            for j in 15..19 {
-                for i in 60..64 {
-                    obj[d.idx(i, j, k)] = 7;
-                }
-            }
-        }
+        fill(&mut obj, d, 60..64, 15..19, 24..40);
         let s = split_two_heads(&obj, 7, bbox(&obj, d), &f, &sp, &curve, 20.0).unwrap();
         assert!((s.heads_apart_mm - 20.0).abs() < 0.5, "{s:?}");
         assert!(s.head_z[0] > s.head_z[1]);
@@ -467,24 +467,12 @@ mod tests {
         // the shaft's length.
         let (mut obj, f, sp, curve) = two_ribs();
         let d = f.d;
-        for k in 24..40 {
-            for j in 15..19 {
-                for i in 40..76 {
-                    obj[d.idx(i, j, k)] = 7;
-                }
-            }
-        }
+        fill(&mut obj, d, 40..76, 15..19, 24..40);
         let e = split_two_heads(&obj, 7, bbox(&obj, d), &f, &sp, &curve, 20.0).unwrap_err();
         assert!(e.contains("touch over"), "{e}");
         // Fused at the heads too: one head cluster.
         let (mut obj, f, sp, curve) = two_ribs();
-        for k in 24..40 {
-            for j in 15..19 {
-                for i in 20..30 {
-                    obj[d.idx(i, j, k)] = 7;
-                }
-            }
-        }
+        fill(&mut obj, d, 20..30, 15..19, 24..40);
         let e = split_two_heads(&obj, 7, bbox(&obj, d), &f, &sp, &curve, 20.0).unwrap_err();
         assert!(e.contains("head cluster"), "{e}");
         // Heads too far apart for consecutive ribs.

@@ -81,14 +81,15 @@ fn whole_plans(c: &mut Criterion) {
         f();
         t0.elapsed().as_secs_f64()
     };
-    let midrc = series().into_iter().find(|(n, _)| n == "chest-midrc-419639-000082").and_then(|(_, d)| d);
+    let all = series();
+    let midrc = all.iter().find(|(n, _)| n == "chest-midrc-419639-000082").and_then(|(_, d)| d.clone());
     let (ref_name, reference): (&str, Box<dyn Fn()>) = match midrc {
         Some(d) => ("the ingest of chest-midrc", Box::new(move || drop(portplan::ingest::load_dir(&d).unwrap()))),
         None => ("generating the phantom", Box::new(|| drop(portplan::phantom::generate(&Default::default())))),
     };
     let t_ref = median((0..3).map(|_| time(&|| reference())).collect());
     let mut ratios = Vec::new();
-    for (name, dir) in series() {
+    for (name, dir) in all {
         let volume = match &dir {
             Some(d) => portplan::ingest::load_dir(d).unwrap(),
             None => portplan::phantom::generate(&Default::default()).volume,

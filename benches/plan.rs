@@ -20,7 +20,7 @@ use scene::phantom_anatomy;
 fn bench(c: &mut Criterion) {
     let a = phantom_anatomy();
     let p = Procedure::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/cabg.toml")).unwrap();
-    let mut cfg = p.plan.clone().unwrap();
+    let mut cfg = p.cabg_plan().cloned().unwrap();
     let robot = portplan::pipeline::plan_robot(&p, &cfg).unwrap();
     let pr = Problem::new(&a, robot.model.clone(), &cfg).unwrap();
     let scene = PairScene { problem: &pr, right: a.ics(Side::Left, 3).unwrap(), left: a.ics(Side::Left, 6).unwrap() };
@@ -67,7 +67,7 @@ fn whole_plans(c: &mut Criterion) {
     use portplan::fit::{self, site::SiteGrid, FitInput};
     use portplan::segment;
     let p = Procedure::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/cabg.toml")).unwrap();
-    let cfg = p.plan.clone().unwrap();
+    let cfg = p.cabg_plan().cloned().unwrap();
     let robot = portplan::pipeline::plan_robot(&p, &cfg).unwrap();
     let pb = indicatif::ProgressBar::hidden();
     let mut g = c.benchmark_group("cabg");

@@ -17,7 +17,8 @@ fn bench(c: &mut Criterion) {
     let model = song_model(&BodyMeasurements::song_typical());
     let cfg = AbdominalConfig::default();
     let geo = Geometry::new(&model, &robot, &cfg).unwrap();
-    let plan = abdominal::plan(&model, &robot, &cfg).unwrap();
+    let run = abdominal::plan(&model, &robot, &cfg).unwrap();
+    let plan = &run.plan;
     let s = plan.schemes.as_ref().unwrap();
     let dump = serde_json::json!({
         "geometry": geo,
@@ -26,7 +27,7 @@ fn bench(c: &mut Criterion) {
         "hv_reference": cfg.hv_reference,
         "rust_front": plan.front.iter().map(|m| (m.x_rad, m.objectives)).collect::<Vec<_>>(),
         "rust_hypervolume": plan.hypervolume,
-        "rust_nsga2_seconds": plan.nsga2_seconds,
+        "rust_nsga2_seconds": run.nsga2_seconds,
         "constraint_names": CONSTRAINT_NAMES,
     });
     let out = root.join("target/plan_abdominal_problem.json");
@@ -48,10 +49,10 @@ fn bench(c: &mut Criterion) {
     });
     let no_schemes = AbdominalConfig { schemes: false, seed_with_schemes: false, ..cfg.clone() };
     g.bench_function("nsga2_pop100_gen250", |b| {
-        b.iter(|| black_box(abdominal::plan(&model, &robot, &no_schemes).unwrap().hypervolume))
+        b.iter(|| black_box(abdominal::plan(&model, &robot, &no_schemes).unwrap().plan.hypervolume))
     });
     g.bench_function("plan_pop100_gen250_with_schemes", |b| {
-        b.iter(|| black_box(abdominal::plan(&model, &robot, &cfg).unwrap().hypervolume))
+        b.iter(|| black_box(abdominal::plan(&model, &robot, &cfg).unwrap().plan.hypervolume))
     });
     g.finish();
 }

@@ -33,7 +33,7 @@ fn main() -> anyhow::Result<()> {
     }
     let mut p = Procedure::parse("pipelines/cabg.toml", &text)?;
     p.base_dir = Some(std::path::PathBuf::from("pipelines"));
-    let base = p.plan.clone().ok_or_else(|| anyhow::anyhow!("no [plan]"))?;
+    let base = p.cabg_plan().cloned().ok_or_else(|| anyhow::anyhow!("no [plan]"))?;
     let robot = portplan::pipeline::plan_robot(&p, &base)?;
     let mut per_pair: std::collections::BTreeMap<(u8, u8), Vec<Option<f64>>> = Default::default();
     for seed in 1..=n {

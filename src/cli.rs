@@ -313,7 +313,7 @@ pub fn run(cli: Cli) -> Result<()> {
             let proc_ = Procedure::load(p)?;
             let r = runner(stage, cli.quiet);
             let opts = FitOptions { targets: targets.clone() };
-            match proc_.kind {
+            match proc_.kind() {
                 ProcedureKind::Abdominal => {
                     r.plan_abdominal(&stage.dir, &ingest_config(stage), &proc_, &opts).map(|_| ())
                 }

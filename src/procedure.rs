@@ -6,8 +6,10 @@
 //!
 //! Every setting is read and every typo is an error naming the key and the file: the top level and every section
 //! refuse unknown keys (a misspelt section such as `[segmnet]` is an unknown top-level key), so a typo never
-//! silently falls back to a default. `[plan]` belongs to the CABG planner ([`PlanConfig`]) in a CABG procedure; in
-//! an abdominal one it holds only `[plan.abdominal]` ([`AbdominalConfig`]).
+//! silently falls back to a default. `[plan]` is typed by the procedure's `kind` ([`PlanSection`]), read once from
+//! the file: the CABG planner's [`PlanConfig`] in a CABG procedure; in an abdominal one it holds only
+//! `[plan.abdominal]` ([`AbdominalConfig`]). `[abdomen]` (the body measurements) is required in an abdominal
+//! procedure and refused in a CABG one, where nothing would read it.
 
 use std::path::{Path, PathBuf};
 
@@ -34,36 +36,56 @@ pub enum ProcedureKind {
     Abdominal,
 }
 
-/// A procedure file. Unknown keys anywhere are errors (see the module doc).
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+/// A procedure file, parsed and typed. Unknown keys anywhere are errors (see the module doc).
+#[derive(Debug, Clone)]
 pub struct Procedure {
     pub name: String,
-    pub kind: ProcedureKind,
-    #[serde(default)]
     pub description: String,
     /// `[segment]`; its keys are checked against [`SegmentConfig`]'s fields ([`strict_segment`]).
-    #[serde(default, deserialize_with = "strict_segment")]
     pub segment: SegmentConfig,
-    #[serde(default)]
     pub fit: FitConfig,
-    /// Body measurements (abdominal procedures).
-    #[serde(default)]
+    /// Body measurements (`[abdomen]`): present in every abdominal procedure, absent in a CABG one.
     pub abdomen: Option<BodyMeasurements>,
-    /// The `[plan]` section as written; its typed form is [`Procedure::plan`] (CABG) or [`Procedure::abdominal`].
-    #[serde(default, rename = "plan", skip_serializing)]
-    pub plan_table: Option<toml::Table>,
-    /// The CABG planner's settings (`[plan]`, typed, unknown keys are errors; defaults when the section is absent).
-    /// `None` for abdominal procedures, whose `[plan]` section belongs to `plan::abdominal`.
-    #[serde(skip)]
-    pub plan: Option<PlanConfig>,
-    /// The abdominal planner's settings (`[plan.abdominal]`, typed, unknown keys are errors; defaults when the
-    /// section is absent). `None` for CABG procedures.
-    #[serde(skip)]
-    pub abdominal: Option<AbdominalConfig>,
+    /// The `[plan]` section, typed by the procedure's kind; its variant is the procedure's [`ProcedureKind`].
+    pub plan: PlanSection,
     /// Directory that relative paths in the file (robot models) are resolved against.
-    #[serde(skip)]
     pub base_dir: Option<PathBuf>,
+}
+
+/// The `[plan]` section of a procedure, one variant per kind of procedure, each parsed from the file's `[plan]` table
+/// exactly once and refusing unknown keys.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PlanSection {
+    /// The CABG planner's settings (defaults when the section is absent).
+    Cabg(PlanConfig),
+    /// The abdominal planner's settings, `[plan.abdominal]` (defaults when absent).
+    Abdominal(AbdominalConfig),
+}
+
+/// `[plan]` of an abdominal procedure: it holds only `[plan.abdominal]`.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AbdominalPlanTable {
+    #[serde(default)]
+    abdominal: AbdominalConfig,
+}
+
+/// The file as written: every section typed except `[plan]`, whose type depends on `kind`.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ProcedureFile {
+    name: String,
+    kind: ProcedureKind,
+    #[serde(default)]
+    description: String,
+    #[serde(default, deserialize_with = "strict_segment")]
+    segment: SegmentConfig,
+    #[serde(default)]
+    fit: FitConfig,
+    #[serde(default)]
+    abdomen: Option<BodyMeasurements>,
+    #[serde(default)]
+    plan: Option<toml::Value>,
 }
 
 /// `[segment]`, with unknown keys refused. [`SegmentConfig`] lives with the segment stage and does not deny unknown
@@ -88,10 +110,8 @@ pub enum ProcedureError {
     Toml { path: String, source: toml::de::Error },
     #[error("{path}: [plan]: {source}")]
     Plan { path: String, source: toml::de::Error },
-    #[error("{path}: [plan.abdominal]: {source}")]
-    Abdominal { path: String, source: toml::de::Error },
-    #[error("{path}: [plan]: unknown key `{key}` in an abdominal procedure (its settings go in [plan.abdominal])")]
-    AbdominalPlanKey { path: String, key: String },
+    #[error("{path}: [abdomen] belongs to an abdominal procedure; this one is `kind = \"cabg\"`")]
+    AbdomenInCabg { path: String },
     #[error("{path}: an abdominal procedure needs an [abdomen] section with the body measurements")]
     MissingAbdomen { path: String },
 }
@@ -99,30 +119,60 @@ pub enum ProcedureError {
 impl Procedure {
     /// Parse TOML text (`path` only names it in errors).
     pub fn parse(path: &str, text: &str) -> Result<Procedure, ProcedureError> {
-        let mut p: Procedure =
+        let f: ProcedureFile =
             toml::from_str(text).map_err(|source| ProcedureError::Toml { path: path.into(), source })?;
-        if p.kind == ProcedureKind::Abdominal && p.abdomen.is_none() {
-            return Err(ProcedureError::MissingAbdomen { path: path.into() });
-        }
-        let table = p.plan_table.clone().unwrap_or_default();
-        match p.kind {
+        let table = f.plan.unwrap_or_else(|| toml::Value::Table(Default::default()));
+        let plan = match f.kind {
             ProcedureKind::Cabg => {
-                p.plan = Some(
-                    toml::Value::Table(table)
-                        .try_into()
-                        .map_err(|source| ProcedureError::Plan { path: path.into(), source })?,
-                );
+                if f.abdomen.is_some() {
+                    return Err(ProcedureError::AbdomenInCabg { path: path.into() });
+                }
+                PlanSection::Cabg(
+                    table.try_into().map_err(|source| ProcedureError::Plan { path: path.into(), source })?,
+                )
             }
             ProcedureKind::Abdominal => {
-                if let Some(key) = table.keys().find(|k| k.as_str() != "abdominal") {
-                    return Err(ProcedureError::AbdominalPlanKey { path: path.into(), key: key.clone() });
+                if f.abdomen.is_none() {
+                    return Err(ProcedureError::MissingAbdomen { path: path.into() });
                 }
-                let section = table.get("abdominal").cloned().unwrap_or(toml::Value::Table(Default::default()));
-                p.abdominal =
-                    Some(section.try_into().map_err(|source| ProcedureError::Abdominal { path: path.into(), source })?);
+                let t: AbdominalPlanTable =
+                    table.try_into().map_err(|source| ProcedureError::Plan { path: path.into(), source })?;
+                PlanSection::Abdominal(t.abdominal)
             }
+        };
+        Ok(Procedure {
+            name: f.name,
+            description: f.description,
+            segment: f.segment,
+            fit: f.fit,
+            abdomen: f.abdomen,
+            plan,
+            base_dir: None,
+        })
+    }
+
+    /// What kind of plan the procedure asks for.
+    pub fn kind(&self) -> ProcedureKind {
+        match self.plan {
+            PlanSection::Cabg(_) => ProcedureKind::Cabg,
+            PlanSection::Abdominal(_) => ProcedureKind::Abdominal,
         }
-        Ok(p)
+    }
+
+    /// The CABG planner's settings, if this is a CABG procedure.
+    pub fn cabg_plan(&self) -> Option<&PlanConfig> {
+        match &self.plan {
+            PlanSection::Cabg(c) => Some(c),
+            PlanSection::Abdominal(_) => None,
+        }
+    }
+
+    /// The abdominal planner's settings, if this is an abdominal procedure.
+    pub fn abdominal_plan(&self) -> Option<&AbdominalConfig> {
+        match &self.plan {
+            PlanSection::Abdominal(c) => Some(c),
+            PlanSection::Cabg(_) => None,
+        }
     }
 
     /// Read a procedure file.
@@ -150,12 +200,15 @@ mod tests {
     #[test]
     fn built_in_procedures_parse_with_their_documented_values() {
         let c = Procedure::default_cabg();
-        assert_eq!(c.kind, ProcedureKind::Cabg);
+        assert_eq!(c.kind(), ProcedureKind::Cabg);
         assert_eq!(c.fit.lima_points, 10);
         assert_eq!(c.fit.lad_points, 5);
         let a = Procedure::parse("x", DEFAULT_ABDOMINAL).unwrap();
-        assert_eq!(a.kind, ProcedureKind::Abdominal);
-        assert_eq!(a.abdomen.unwrap(), BodyMeasurements::song_typical());
+        assert_eq!(a.kind(), ProcedureKind::Abdominal);
+        assert_eq!(a.abdomen, Some(BodyMeasurements::song_typical()));
+        // The plan section's variant is the kind, and each planner's settings are there only for its kind.
+        assert!(matches!(c.plan, PlanSection::Cabg(_)) && c.abdominal_plan().is_none());
+        assert!(matches!(a.plan, PlanSection::Abdominal(_)) && a.cabg_plan().is_none());
     }
 
     #[test]
@@ -195,6 +248,7 @@ mod tests {
             ("[plan.abdominal]", with_line(abd, "[plan.abdominal]\n", "generation = 4"), "generation"),
             ("[plan] of an abdominal procedure", format!("{abd}\n[plan.abdominl]\nseed = 2\n"), "abdominl"),
             ("[plan.abdominal] in a CABG procedure", format!("{cabg}\n[plan.abdominal]\nseed = 2\n"), "abdominal"),
+            ("[abdomen] in a CABG procedure", format!("{cabg}\n[abdomen]\nh_mm = 1700.0\n"), "[abdomen]"),
         ];
         for (what, text, key) in cases {
             let e = match Procedure::parse("pipelines/bad.toml", &text) {

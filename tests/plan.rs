@@ -42,7 +42,7 @@ fn cabg_stage(command: &str, dir: &Path, out: &Path) {
 }
 
 fn small_cfg() -> PlanConfig {
-    let mut cfg = procedure().plan.unwrap();
+    let mut cfg = procedure().cabg_plan().cloned().unwrap();
     cfg.right_ics = vec![3];
     cfg.left_ics = vec![6];
     cfg
@@ -67,7 +67,7 @@ fn smooth_max_is_an_upper_bound_within_tau_ln_n() {
 fn table_and_skin_distances_match_brute_force() {
     let a = phantom_anatomy();
     let p = procedure();
-    let cfg = p.plan.clone().unwrap();
+    let cfg = p.cabg_plan().cloned().unwrap();
     let robot = portplan::pipeline::plan_robot(&p, &cfg).unwrap();
     let pr = Problem::new(&a, robot.model, &cfg).unwrap();
     // Skin of a circle: |r - R| (the 72-gon is within R (1 - cos 2.5 deg) = 0.15 mm of the circle).
@@ -252,12 +252,12 @@ fn abdominal_procedures_are_not_planned_here() {
 
 #[test]
 fn built_in_plan_section_has_the_documented_values() {
-    let cfg = procedure().plan.unwrap();
+    let cfg = procedure().cabg_plan().cloned().unwrap();
     assert_eq!((cfg.right_ics.clone(), cfg.left_ics.clone()), (vec![2, 3, 4], vec![5, 6, 7]));
     assert!(cfg.restarts >= 6 && cfg.exchange_rounds >= 1);
     assert_eq!((cfg.manipulation_angle_deg, cfg.elevation_lad_deg, cfg.elevation_lima_deg), (60.0, 45.0, -20.0));
     assert_eq!(cfg.min_clearance_mm, 20.0);
-    assert_eq!(Procedure::default_cabg().plan.unwrap(), cfg);
+    assert_eq!(Procedure::default_cabg().cabg_plan().cloned().unwrap(), cfg);
 }
 
 #[test]
@@ -433,7 +433,7 @@ fn windowed_skin_distance_matches_all_edges_on_an_irregular_body() {
         r.radius_mm = radius.clone();
     }
     let p = procedure();
-    let cfg = p.plan.clone().unwrap();
+    let cfg = p.cabg_plan().cloned().unwrap();
     let robot = portplan::pipeline::plan_robot(&p, &cfg).unwrap();
     let pr = Problem::new(&a, robot.model, &cfg).unwrap();
     let poly: Vec<(f64, f64)> = (0..72)
@@ -485,7 +485,7 @@ fn skin_distance_is_three_dimensional_and_the_field_matches_it() {
         }
     }
     let p = procedure();
-    let cfg = p.plan.clone().unwrap();
+    let cfg = p.cabg_plan().cloned().unwrap();
     let robot = portplan::pipeline::plan_robot(&p, &cfg).unwrap();
     let pr = Problem::new(&a, robot.model, &cfg).unwrap();
     let field = pr.skin.as_ref().expect("a skin field");
@@ -559,7 +559,7 @@ fn skin_distance_is_three_dimensional_and_the_field_matches_it() {
 /// basins 0.023 apart that the search does not always tell apart, so "every pair" is not asserted: see the README.)
 #[test]
 fn ten_seeds_give_the_same_recommendation_and_top_optima() {
-    let base = procedure().plan.unwrap();
+    let base = procedure().cabg_plan().cloned().unwrap();
     let mut runs = Vec::new();
     for seed in 0..10u64 {
         let mut cfg = base.clone();
@@ -619,7 +619,7 @@ fn ten_seeds_give_the_same_recommendation_and_top_optima() {
 
 #[test]
 fn pairs_within_the_tie_tolerance_are_all_recommended_and_the_tie_is_said() {
-    let mut cfg = procedure().plan.unwrap();
+    let mut cfg = procedure().cabg_plan().cloned().unwrap();
     cfg.right_ics = vec![3];
     cfg.left_ics = vec![5, 6];
     cfg.tie_tolerance = 0.0;
@@ -689,7 +689,7 @@ fn ten_seeds_recommend_the_same_pair(series: &str) {
     cabg_stage("fit", &data, out.path());
     let a: Anatomy = serde_json::from_slice(&std::fs::read(out.path().join("fit/anatomy.json")).unwrap()).unwrap();
     let p = procedure();
-    let base = p.plan.clone().unwrap();
+    let base = p.cabg_plan().cloned().unwrap();
     let robot = portplan::pipeline::plan_robot(&p, &base).unwrap();
     let mut tops = Vec::new();
     let mut objectives: std::collections::BTreeMap<(u8, u8), Vec<Option<f64>>> = Default::default();
@@ -768,7 +768,7 @@ fn ports_stay_on_the_stretch_of_their_space_where_a_port_may_be_cut() {
 
 #[test]
 fn robustness_of_the_best_pairs_is_recorded_and_fragile_means_a_5_mm_shift_fails() {
-    let cfg = procedure().plan.unwrap();
+    let cfg = procedure().cabg_plan().cloned().unwrap();
     let (a, _, plan) = phantom_plan(&cfg);
     let feasible: Vec<&portplan::plan::PairResult> = plan.pairs.iter().filter(|p| p.feasible).collect();
     assert_eq!(plan.robustness.len(), feasible.len().min(3));

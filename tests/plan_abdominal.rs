@@ -48,10 +48,14 @@ const TABLE4: [[f64; 6]; 10] = [
     [0.6766, -0.5495, -2.6113, -0.8737, 0.932, -0.7179],
 ];
 
-fn default_plan() -> &'static AbdominalPlan {
+fn default_run() -> &'static abdominal::AbdominalRun {
     use std::sync::OnceLock;
-    static PLAN: OnceLock<AbdominalPlan> = OnceLock::new();
-    PLAN.get_or_init(|| abdominal::plan(&typical(), &robot(), &AbdominalConfig::default()).unwrap())
+    static RUN: OnceLock<abdominal::AbdominalRun> = OnceLock::new();
+    RUN.get_or_init(|| abdominal::plan(&typical(), &robot(), &AbdominalConfig::default()).unwrap())
+}
+
+fn default_plan() -> &'static AbdominalPlan {
+    &default_run().plan
 }
 
 #[test]
@@ -280,13 +284,14 @@ fn front_is_non_dominated_feasible_and_hypervolume_by_hand() {
 #[test]
 fn deterministic_for_a_seed_and_thread_count() {
     let small = AbdominalConfig { population: 40, generations: 60, seed: 7, ..AbdominalConfig::default() };
-    let a = abdominal::plan(&typical(), &robot(), &small).unwrap();
-    let b = abdominal::plan(&typical(), &robot(), &small).unwrap();
-    let serial = abdominal::plan(&typical(), &robot(), &AbdominalConfig { parallel: false, ..small.clone() }).unwrap();
+    let a = abdominal::plan(&typical(), &robot(), &small).unwrap().plan;
+    let b = abdominal::plan(&typical(), &robot(), &small).unwrap().plan;
+    let serial =
+        abdominal::plan(&typical(), &robot(), &AbdominalConfig { parallel: false, ..small.clone() }).unwrap().plan;
     assert_eq!(a.front, b.front);
     assert_eq!(a.front, serial.front);
     assert_eq!(a.chosen, b.chosen);
-    let other = abdominal::plan(&typical(), &robot(), &AbdominalConfig { seed: 8, ..small }).unwrap();
+    let other = abdominal::plan(&typical(), &robot(), &AbdominalConfig { seed: 8, ..small }).unwrap().plan;
     assert_ne!(a.front, other.front);
 }
 
@@ -327,15 +332,15 @@ fn schemes_i_to_iii_and_the_papers_comparison() {
     assert_eq!(back.front, p.front);
     println!(
         "Scheme I GDI {:.4} CI {:.3}; II GDI {:.4} CI {:.3}; III GDI {:.4} CI {:.3}; ours {:?}; HV {:.4}; NSGA-II {:.3} s",
-        i.gdi, i.ci_deg, ii.gdi, ii.ci_deg, iii.gdi, iii.ci_deg, s.ours, p.hypervolume, p.nsga2_seconds
+        i.gdi, i.ci_deg, ii.gdi, ii.ci_deg, iii.gdi, iii.ci_deg, s.ours, p.hypervolume, default_run().nsga2_seconds
     );
 }
 
 #[test]
 fn nsga2_budget_runs_within_five_seconds() {
-    let p = default_plan();
-    assert_eq!((p.population, p.generations), (100, 250));
-    assert!(p.nsga2_seconds < 5.0, "{} s", p.nsga2_seconds);
+    let r = default_run();
+    assert_eq!((r.plan.population, r.plan.generations), (100, 250));
+    assert!(r.nsga2_seconds < 5.0, "{} s", r.nsga2_seconds);
 }
 
 #[test]
@@ -363,13 +368,15 @@ fn weighted_choice_follows_the_weights() {
         &robot(),
         &AbdominalConfig { choice: abdominal::ChoiceRule::Weighted, weights: [1.0, 0.0], ..base.clone() },
     )
-    .unwrap();
+    .unwrap()
+    .plan;
     let ci = abdominal::plan(
         &typical(),
         &robot(),
         &AbdominalConfig { choice: abdominal::ChoiceRule::Weighted, weights: [0.0, 1.0], ..base },
     )
-    .unwrap();
+    .unwrap()
+    .plan;
     let min_gdi = gdi.front.iter().map(|m| m.objectives[0]).fold(f64::INFINITY, f64::min);
     let min_ci = ci.front.iter().map(|m| m.objectives[1]).fold(f64::INFINITY, f64::min);
     assert_eq!(gdi.chosen.evaluation.gdi, min_gdi);
@@ -432,7 +439,7 @@ fn plan_on_the_ct_derived_model() {
         // The fit stage fell back to Song's model (e.g. no 12th rib found); say so, the plan still runs.
         println!("note: the fit stage built Song's model from the procedure file (frame `{}`)", model.frame);
     }
-    let p = abdominal::plan(&model, &robot(), &AbdominalConfig::default()).unwrap();
+    let p = abdominal::plan(&model, &robot(), &AbdominalConfig::default()).unwrap().plan;
     assert!(p.chosen.feasible);
     for (port, area) in
         [(p.chosen.left.port_lps_mm, model.port_area_left), (p.chosen.right.port_lps_mm, model.port_area_right)]
@@ -491,7 +498,7 @@ fn ct_frame_model_gives_the_translated_plan() {
         }
     }
     let small = AbdominalConfig { population: 40, generations: 60, schemes: false, ..cfg };
-    let b = abdominal::plan(&m, &robot(), &small).unwrap();
+    let b = abdominal::plan(&m, &robot(), &small).unwrap().plan;
     let pb = b.chosen.left.port_lps_mm;
     let back = [pb[0] - o[0], pb[1] - o[1], pb[2] - o[2]];
     assert!(

@@ -16,7 +16,7 @@ use super::cache::Stage;
 use super::runner::{progress_bar, Computed, Runner, StageSpec};
 use crate::fit::{self, Anatomy};
 use crate::ingest::IngestConfig;
-use crate::procedure::{Procedure, ProcedureKind};
+use crate::procedure::Procedure;
 use crate::provenance::hash_parts;
 
 /// Options of the fit stage that come from the command line rather than the procedure.
@@ -46,7 +46,7 @@ impl Runner {
             }
             None => None,
         };
-        let abdomen = (procedure.kind == ProcedureKind::Abdominal).then(|| procedure.abdomen.clone()).flatten();
+        let abdomen = procedure.abdomen.clone();
         let spec = StageSpec {
             stage: "fit",
             label: "fit",

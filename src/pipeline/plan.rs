@@ -47,10 +47,10 @@ impl Runner {
         procedure: &Procedure,
         options: &FitOptions,
     ) -> Result<Arc<Stage<Plan>>> {
-        if procedure.kind == ProcedureKind::Abdominal {
+        if procedure.kind() == ProcedureKind::Abdominal {
             return Err(PlanError::AbdominalNotHere.into());
         }
-        let cfg = procedure.plan.clone().ok_or(PlanError::NoPlanSection)?;
+        let cfg = procedure.cabg_plan().cloned().ok_or(PlanError::NoPlanSection)?;
         let fit = self.fit(dir, ingest_cfg, procedure, options)?;
         let robot = plan_robot(procedure, &cfg)?;
         let spec = StageSpec {
@@ -162,7 +162,8 @@ impl Runner {
         };
         self.step(spec, load, |w| {
             let model = fit.value.abdomen.as_ref().context("the fit stage built no abdominal model")?;
-            let result = plan::abdominal::plan(model, &robot, &cfg)?;
+            let run = plan::abdominal::plan(model, &robot, &cfg)?;
+            let result = run.plan;
             w.write("plan.json", &serde_json::to_vec_pretty(&result)?)?;
             w.write(
                 "ports.mrk.json",
@@ -175,7 +176,10 @@ impl Runner {
                 if result.chosen.feasible { "satisfies its constraints" } else { "VIOLATES a constraint" }
             );
             Ok(Computed {
-                timings_s: BTreeMap::from([("nsga2".to_string(), result.nsga2_seconds)]),
+                timings_s: BTreeMap::from([
+                    ("nsga2".to_string(), run.nsga2_seconds),
+                    ("planner".to_string(), run.total_seconds),
+                ]),
                 warnings: result.warnings.clone(),
                 metadata: serde_json::json!({
                     "front": result.front.len(),

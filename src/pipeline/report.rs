@@ -124,7 +124,7 @@ impl Runner {
                 anonymise: config.anonymise,
                 date,
                 procedure_name: procedure.name.clone(),
-                procedure_kind: procedure.kind,
+                procedure_kind: procedure.kind(),
                 procedure_description: procedure.description.clone(),
                 config_key: upstream.last().cloned().unwrap_or_default(),
                 tool_version: TOOL_VERSION.into(),
@@ -187,11 +187,10 @@ impl Runner {
             self.say(&format!("{what} failed ({e:#}); the report says so"));
             (PlanStatus::Absent(format!("the {what} stage failed: {e:#}")), None, Some(e))
         };
-        match procedure.kind {
+        match procedure.kind() {
             ProcedureKind::Cabg => match self.plan(dir, ingest_cfg, procedure, fit_options) {
                 Ok(stage) => {
-                    let robot =
-                        procedure.plan.as_ref().and_then(|cfg| plan_robot(procedure, cfg).ok()).map(|r| r.model);
+                    let robot = procedure.cabg_plan().and_then(|cfg| plan_robot(procedure, cfg).ok()).map(|r| r.model);
                     let view = report::adapt::from_cabg(&stage.value, &stage.manifest.key, robot.as_ref());
                     let record = (stage.manifest.key.clone(), stage.manifest.warnings.clone());
                     (PlanStatus::Present(Box::new(view)), Some(record), None)

@@ -97,6 +97,7 @@ use serde::{Deserialize, Serialize};
 use crate::fit::abdomen::AbdomenModel;
 use crate::optim::nsga2::{self, MultiObjectiveProblem, Nsga2Error, Nsga2Options};
 use crate::robot::{ik, indices, JointKind, JointVector, ModelError, RobotModel};
+use crate::volume::{dot, norm, sub};
 
 /// Table 2: bounds of `(theta_l2, theta_l3, theta_l4, theta_r2, theta_r3, theta_r4)`, rad.
 pub const TABLE2_BOUNDS_RAD: [(f64, f64); 6] =
@@ -228,7 +229,7 @@ impl AbdominalConfig {
     /// The `[plan.abdominal]` table of a parsed procedure (defaults when absent).
     pub fn from_procedure(p: &crate::procedure::Procedure) -> Result<Self, AbdominalError> {
         // `Procedure::parse` has read `[plan.abdominal]` (unknown keys are errors there); absent: the defaults.
-        let cfg = p.abdominal.clone().unwrap_or_default();
+        let cfg = p.abdominal_plan().ok_or(AbdominalError::NotAbdominal)?.clone();
         cfg.validate()?;
         Ok(cfg)
     }
@@ -275,6 +276,8 @@ pub enum AbdominalError {
     RobotShape { name: String, reason: String },
     #[error("[plan.abdominal] {field}: {reason}")]
     Config { field: String, reason: String },
+    #[error("the procedure is not an abdominal one: it has no [plan.abdominal] settings")]
+    NotAbdominal,
     #[error("abdomen model: {0}")]
     Model(String),
     #[error("NSGA-II: {0}")]
@@ -386,15 +389,6 @@ pub struct Geometry {
     pub theta6_max: f64,
 }
 
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-fn norm(a: [f64; 3]) -> f64 {
-    (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt()
-}
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
 fn dist2d(a: [f64; 3], b: [f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
 }
@@ -873,13 +867,18 @@ pub struct AbdominalPlan {
     pub population: usize,
     /// Per-generation hypervolume of the feasible first front.
     pub hypervolume_history: Vec<f64>,
-    /// Wall-clock times of this run. Not written to plan.json (the same input must give the same bytes): the
-    /// runner records them in the stage's manifest; 0 when read back.
-    #[serde(skip)]
-    pub nsga2_seconds: f64,
-    #[serde(skip)]
-    pub total_seconds: f64,
     pub warnings: Vec<String>,
+}
+
+/// One run of the abdominal planner: the plan exactly as plan.json holds it, and the run's wall-clock times, which
+/// are not part of the plan (the same input must give the same plan.json bytes) and go to the stage's manifest.
+#[derive(Debug, Clone)]
+pub struct AbdominalRun {
+    pub plan: AbdominalPlan,
+    /// Seconds in NSGA-II.
+    pub nsga2_seconds: f64,
+    /// Seconds in the whole planner (geometry, schemes, NSGA-II, choice).
+    pub total_seconds: f64,
 }
 
 /// The chosen set-up's ports as named points for 3D Slicer: both instrument ports and the endoscope port, LPS mm.
@@ -1030,7 +1029,7 @@ pub fn fixed_port_schemes(geo: &Geometry, ports: [[f64; 2]; 2], step_deg: f64) -
 }
 
 /// Runs the plan (see the module docs).
-pub fn plan(model: &AbdomenModel, robot: &RobotModel, cfg: &AbdominalConfig) -> Result<AbdominalPlan, AbdominalError> {
+pub fn plan(model: &AbdomenModel, robot: &RobotModel, cfg: &AbdominalConfig) -> Result<AbdominalRun, AbdominalError> {
     let t0 = Instant::now();
     let geo = Geometry::new(model, robot, cfg)?;
     let problem = Problem { geo: &geo };
@@ -1179,7 +1178,7 @@ pub fn plan(model: &AbdomenModel, robot: &RobotModel, cfg: &AbdominalConfig) -> 
         }
         _ => None,
     };
-    Ok(AbdominalPlan {
+    let plan = AbdominalPlan {
         method: "Song et al. 2020 (IEEE Access 8:173508) Sections II-C/D: NSGA-II over the six passive joint angles, \
                  objectives GDI (eq. 8) and CI (eq. 9)"
             .into(),
@@ -1215,10 +1214,9 @@ pub fn plan(model: &AbdomenModel, robot: &RobotModel, cfg: &AbdominalConfig) -> 
         generations: cfg.generations,
         population: cfg.population,
         hypervolume_history: res.stats.iter().map(|s| s.hypervolume.unwrap_or(0.0)).collect(),
-        nsga2_seconds,
-        total_seconds: t0.elapsed().as_secs_f64(),
         warnings,
-    })
+    };
+    Ok(AbdominalRun { plan, nsga2_seconds, total_seconds: t0.elapsed().as_secs_f64() })
 }
 
 fn explain(s1: &Setup, s2: &Setup, s3: &Setup, ours: &Improvements) -> Vec<String> {

@@ -237,7 +237,7 @@ impl ObliqueProjector {
 
     /// Pixel (column, row) of an LPS point.
     pub fn to_px(&self, p: Vec3) -> (i32, i32) {
-        let d = [p[0] - self.centre[0], p[1] - self.centre[1], p[2] - self.centre[2]];
+        let d = crate::volume::sub(p, self.centre);
         let x = crate::volume::dot(d, self.right) / self.px_mm + self.width as f64 / 2.0;
         let y = -crate::volume::dot(d, self.up) / self.px_mm + self.height as f64 / 2.0;
         (x.round() as i32, y.round() as i32)
@@ -245,7 +245,7 @@ impl ObliqueProjector {
 
     /// Depth of a point along the viewing direction relative to the centre, mm (larger is farther).
     pub fn depth(&self, p: Vec3) -> f64 {
-        crate::volume::dot([p[0] - self.centre[0], p[1] - self.centre[1], p[2] - self.centre[2]], self.view)
+        crate::volume::dot(crate::volume::sub(p, self.centre), self.view)
     }
 }
 

@@ -151,6 +151,37 @@ pub fn norm(a: Vec3) -> f64 {
     dot(a, a).sqrt()
 }
 
+/// `a - b`.
+pub fn sub(a: Vec3, b: Vec3) -> Vec3 {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+/// `a + b`.
+pub fn add(a: Vec3, b: Vec3) -> Vec3 {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+}
+
+/// `a * s`.
+pub fn scale(a: Vec3, s: f64) -> Vec3 {
+    [a[0] * s, a[1] * s, a[2] * s]
+}
+
+/// `a / |a|` (the zero vector stays zero: the norm is floored at 1e-12).
+pub fn unit(a: Vec3) -> Vec3 {
+    let n = norm(a).max(1e-12);
+    [a[0] / n, a[1] / n, a[2] / n]
+}
+
+/// Distance between two points.
+pub fn dist(a: Vec3, b: Vec3) -> f64 {
+    norm(sub(a, b))
+}
+
+/// The point a fraction `t` of the way from `a` to `b`.
+pub fn lerp(a: Vec3, b: Vec3, t: f64) -> Vec3 {
+    [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, a[2] + (b[2] - a[2]) * t]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -340,32 +340,11 @@ pub fn export_items(a: &Anatomy) -> Vec<markups::NamedPoints> {
     out
 }
 
-/// Vector helpers used across the fit modules.
+/// Vector helpers used across the fit modules: the [`crate::volume`] ones, and the closest point on a polyline.
 pub(crate) mod v {
     use crate::volume::Vec3;
+    pub use crate::volume::{add, dist, lerp, norm, scale, sub, unit};
 
-    pub fn sub(a: Vec3, b: Vec3) -> Vec3 {
-        [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-    }
-    pub fn add(a: Vec3, b: Vec3) -> Vec3 {
-        [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-    }
-    pub fn scale(a: Vec3, s: f64) -> Vec3 {
-        [a[0] * s, a[1] * s, a[2] * s]
-    }
-    pub fn norm(a: Vec3) -> f64 {
-        (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt()
-    }
-    pub fn unit(a: Vec3) -> Vec3 {
-        let n = norm(a).max(1e-12);
-        [a[0] / n, a[1] / n, a[2] / n]
-    }
-    pub fn dist(a: Vec3, b: Vec3) -> f64 {
-        norm(sub(a, b))
-    }
-    pub fn lerp(a: Vec3, b: Vec3, t: f64) -> Vec3 {
-        [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, a[2] + (b[2] - a[2]) * t]
-    }
     /// Closest point on a polyline to `p`, with the segment index and fraction.
     pub fn closest_on_polyline(line: &[Vec3], p: Vec3) -> Option<(Vec3, f64)> {
         let mut best: Option<(Vec3, f64)> = None;

@@ -116,8 +116,7 @@ impl Spline {
     /// Unit tangent at `u`.
     pub fn tangent(&self, u: f64) -> Vec3 {
         let d = self.derivative(u);
-        let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-12);
-        [d[0] / n, d[1] / n, d[2] / n]
+        crate::volume::unit(d)
     }
 
     /// Arc length, by dense sampling.
@@ -226,9 +225,9 @@ fn project(s: &Spline, p: Vec3, t0: f64) -> f64 {
     for _ in 0..8 {
         let c = s.point(t);
         let d1 = s.derivative(t);
-        let r = [c[0] - p[0], c[1] - p[1], c[2] - p[2]];
-        let g = r[0] * d1[0] + r[1] * d1[1] + r[2] * d1[2];
-        let h = d1[0] * d1[0] + d1[1] * d1[1] + d1[2] * d1[2];
+        let r = crate::volume::sub(c, p);
+        let g = crate::volume::dot(r, d1);
+        let h = crate::volume::dot(d1, d1);
         if h <= 0.0 {
             break;
         }

@@ -137,7 +137,7 @@ pub fn grow(hu: &[i16], lab: &mut [u8], f: &Frame, sp: &SpineTrace, axis: &Axis,
                         continue;
                     }
                     let p = f.lps(i as f64, j as f64, k as f64);
-                    if crate::volume::norm(ribs::sub(p, e.end)) <= 8.0 && !reached.contains_key(&(q as u32)) {
+                    if crate::volume::norm(crate::volume::sub(p, e.end)) <= 8.0 && !reached.contains_key(&(q as u32)) {
                         reached.insert(q as u32, (0.0, (e_i + 1) as u8));
                         heap.push((Reverse(0), q as u32));
                     }

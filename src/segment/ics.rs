@@ -62,7 +62,7 @@ fn clear_of_bone(lab: &Array3<u8>, g: &Geometry, m: Vec3) -> bool {
 /// steps), the clear stretch (no bone label) whose centre lies nearest the midpoint, if at least 4 mm long. The
 /// angular centroids of calcified cartilage are rougher than a bony rib's, so the plain midpoint can touch one.
 fn gap_centre(lab: &Array3<u8>, g: &Geometry, p: Vec3, q: Vec3) -> Option<Vec3> {
-    let len = crate::volume::norm(super::ribs::sub(q, p));
+    let len = crate::volume::norm(crate::volume::sub(q, p));
     let n = (len / 0.5).ceil().max(1.0) as usize;
     let at = |s: usize| {
         let f = s as f64 / n as f64;
@@ -153,14 +153,14 @@ pub fn mid_curves(
                     let (Some(p), Some(q)) = (p, q) else { continue };
                     let m = gap_centre(lab, g, p, q);
                     if t - last > 9.0
-                        || crate::volume::norm(super::ribs::sub(p, q)) < 6.0
+                        || crate::volume::norm(crate::volume::sub(p, q)) < 6.0
                         || !m.is_some_and(|m| clear_of_bone(lab, g, m))
                     {
                         if trace {
                             eprintln!(
                                 "{} ICS {k}: continuation stops at {t:.1} deg (last {last:.1}): gap {:.1} mm, centre {m:.0?}, p {p:.0?} q {q:.0?}",
                                 side.name(),
-                                crate::volume::norm(super::ribs::sub(p, q)),
+                                crate::volume::norm(crate::volume::sub(p, q)),
                             );
                         }
                         break;
@@ -198,7 +198,7 @@ pub fn paint_regions(lab: &mut Array3<u8>, g: &Geometry, ics: &[IcsPairs]) {
     let step = g.spacing[0].min(g.spacing[1]).min(g.spacing[2]) * 0.7;
     for s in ics {
         for (p, q) in &s.pairs {
-            let d = [q[0] - p[0], q[1] - p[1], q[2] - p[2]];
+            let d = crate::volume::sub(*q, *p);
             let len = crate::volume::norm(d);
             if len < 10.0 {
                 continue;

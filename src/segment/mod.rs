@@ -1173,7 +1173,7 @@ fn longest_run<T: Clone>(cl: &[T], pos: impl Fn(&T) -> Vec3, gap: f64) -> Vec<T>
     let mut best = (0usize, 0usize);
     let mut start = 0;
     for n in 1..=cl.len() {
-        let brk = n == cl.len() || crate::volume::norm(ribs::sub(pos(&cl[n]), pos(&cl[n - 1]))) > gap;
+        let brk = n == cl.len() || crate::volume::norm(crate::volume::sub(pos(&cl[n]), pos(&cl[n - 1]))) > gap;
         if brk {
             if n - start > best.1 - best.0 {
                 best = (start, n);

@@ -42,7 +42,7 @@ use super::morph::{self, Dims};
 use super::spine::SpineTrace;
 use super::tissue::{BONE, CLOSE, MEASURED, NEAR, ZONE};
 use crate::labels::Side;
-use crate::volume::{Geometry, Vec3};
+use crate::volume::{dot, norm, sub, Geometry, Vec3};
 
 /// A rib whose most medial voxel lies nearer the midline than this (mm) has its head in its own label, and the head's
 /// height is that of its most medial voxels; a rib that ends further out (cut at the spine zone without reaching its
@@ -859,11 +859,11 @@ pub fn polyline_distance(p: Vec3, l: &[Vec3]) -> (f64, bool) {
         let (a, b) = (w[0], w[1]);
         let ab = sub(b, a);
         let ap = sub(p, a);
-        let l2 = ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2];
-        let t_raw = if l2 > 0.0 { (ap[0] * ab[0] + ap[1] * ab[1] + ap[2] * ab[2]) / l2 } else { 0.0 };
+        let l2 = dot(ab, ab);
+        let t_raw = if l2 > 0.0 { dot(ap, ab) / l2 } else { 0.0 };
         let t = t_raw.clamp(0.0, 1.0);
         let q = [a[0] + t * ab[0] - p[0], a[1] + t * ab[1] - p[1], a[2] + t * ab[2] - p[2]];
-        let d = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt();
+        let d = norm(q);
         if d < best {
             best = d;
             beyond = (s == 0 && t_raw <= 0.0) || (s == last && t_raw >= 1.0);
@@ -888,7 +888,7 @@ impl PathSegments {
             .map(|w| {
                 let (a, b) = (w[0], w[1]);
                 let ab = sub(b, a);
-                let l2 = ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2];
+                let l2 = dot(ab, ab);
                 let c = [0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]), 0.5 * (a[2] + b[2])];
                 (a, ab, l2, c, 0.5 * l2.sqrt())
             })
@@ -901,10 +901,10 @@ impl PathSegments {
     fn seg_distance(&self, p: Vec3, s: usize) -> (f64, f64) {
         let (a, ab, l2, _, _) = self.segs[s];
         let ap = sub(p, a);
-        let t_raw = if l2 > 0.0 { (ap[0] * ab[0] + ap[1] * ab[1] + ap[2] * ab[2]) / l2 } else { 0.0 };
+        let t_raw = if l2 > 0.0 { dot(ap, ab) / l2 } else { 0.0 };
         let t = t_raw.clamp(0.0, 1.0);
         let q = [a[0] + t * ab[0] - p[0], a[1] + t * ab[1] - p[1], a[2] + t * ab[2] - p[2]];
-        ((q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt(), t_raw)
+        (norm(q), t_raw)
     }
 
     /// Whether [`polyline_distance`] of `p` would say `dist > limit && !beyond`, with the same result, evaluating
@@ -928,8 +928,8 @@ impl PathSegments {
         for s in 0..n {
             let (_, _, _, c, r) = self.segs[s];
             let reach = bound + r + 1e-6;
-            let dc = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
-            if dc[0] * dc[0] + dc[1] * dc[1] + dc[2] * dc[2] > reach * reach {
+            let dc = sub(p, c);
+            if dot(dc, dc) > reach * reach {
                 continue;
             }
             let (d, t_raw) = self.seg_distance(p, s);
@@ -1062,10 +1062,6 @@ pub fn return_scapula_beside_ribs(
         }
     }
     moved
-}
-
-pub fn sub(a: Vec3, b: Vec3) -> Vec3 {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }
 
 /// The height (LPS z, mm) of a rib's head, from `seeds`, the rib's most medial voxels.

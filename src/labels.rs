@@ -90,12 +90,12 @@ pub fn lumbar_vertebra(n: u8) -> u8 {
     32 - n
 }
 
-/// True for any vertebra label (TotalSegmentator 26-50) or the unresolved spine.
 /// Either lung.
 pub fn is_lung(label: u8) -> bool {
     label == LUNG_LEFT || label == LUNG_RIGHT
 }
 
+/// True for any vertebra label (TotalSegmentator 26-50) or the unresolved spine.
 pub fn is_spine(label: u8) -> bool {
     (26..=50).contains(&label) || label == SPINE
 }

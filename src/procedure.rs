@@ -57,7 +57,7 @@ pub struct Procedure {
 #[derive(Debug, Clone, PartialEq)]
 pub enum PlanSection {
     /// The CABG planner's settings (defaults when the section is absent).
-    Cabg(PlanConfig),
+    Cabg(Box<PlanConfig>),
     /// The abdominal planner's settings, `[plan.abdominal]` (defaults when absent).
     Abdominal(AbdominalConfig),
 }

@@ -102,15 +102,12 @@ pub fn render(
     hi: f64,
     colour: Option<&(dyn Fn([usize; 3]) -> Option<[u8; 3]> + Sync)>,
 ) -> (RgbImage, Projector) {
-    let (min, max) = lps_bounds(v);
-    let (w_mm, h_mm) = match kind {
-        ViewKind::Coronal => (max[0] - min[0], max[2] - min[2]),
-        ViewKind::Sagittal => (max[1] - min[1], max[2] - min[2]),
-        ViewKind::Axial(_) => (max[0] - min[0], max[1] - min[1]),
-    };
-    let width = (w_mm / px_mm).round() as u32 + 1;
-    let height = (h_mm / px_mm).round() as u32 + 1;
-    let proj = Projector { kind, min, max, px_mm, width, height };
+    if let Some(mip) = axis_aligned_mip(v, kind) {
+        // Fast path: the projection was reduced along the array axis (sequential memory); look it up per pixel.
+        return project(v, kind, px_mm, &mip, |ii, h| shade(h as f64, lo, hi, colour.and_then(|c| c(ii))));
+    }
+    let proj = projector(v, kind, px_mm);
+    let (min, max, width, height) = (proj.min, proj.max, proj.width, proj.height);
     let g = &v.geometry;
     let depth_range = match kind {
         ViewKind::Coronal => (min[1], max[1], g.spacing[1]),
@@ -118,40 +115,6 @@ pub fn render(
         ViewKind::Axial(z) => (z, z, 1.0),
     };
     let mut img = RgbImage::new(width, height);
-    if let Some(mip) = axis_aligned_mip(v, kind) {
-        // Fast path: the projection was reduced along the array axis (sequential memory); look it up per pixel.
-        let [ni, _, nk] = g.dims;
-        let rows: Vec<Vec<[u8; 3]>> = (0..height)
-            .into_par_iter()
-            .map(|row| {
-                (0..width)
-                    .map(|col| {
-                        let f = g.lps_to_index(proj.to_lps(col as f64, row as f64, depth_range.0));
-                        let (a, k) = match kind {
-                            ViewKind::Coronal => (f[0].round(), f[2].round()),
-                            _ => (f[1].round(), f[2].round()),
-                        };
-                        let na = if matches!(kind, ViewKind::Coronal) { ni } else { g.dims[1] };
-                        if a < 0.0 || k < 0.0 || a >= na as f64 || k >= nk as f64 {
-                            return [0u8; 3];
-                        }
-                        let (h, d) = mip[k as usize * na + a as usize];
-                        let ii = match kind {
-                            ViewKind::Coronal => [a as usize, d as usize, k as usize],
-                            _ => [d as usize, a as usize, k as usize],
-                        };
-                        shade(h as f64, lo, hi, colour.and_then(|c| c(ii)))
-                    })
-                    .collect()
-            })
-            .collect();
-        for (r, row) in rows.into_iter().enumerate() {
-            for (c, px) in row.into_iter().enumerate() {
-                img.put_pixel(c as u32, r as u32, Rgb(px));
-            }
-        }
-        return (img, proj);
-    }
     let rows: Vec<Vec<[u8; 3]>> = (0..height)
         .into_par_iter()
         .map(|row| {
@@ -348,6 +311,94 @@ pub fn render_surface(
     (img, depth)
 }
 
+/// The projector of a `kind` view of `v`'s whole grid at `px_mm`.
+fn projector(v: &Volume, kind: ViewKind, px_mm: f64) -> Projector {
+    let (min, max) = lps_bounds(v);
+    let (w_mm, h_mm) = match kind {
+        ViewKind::Coronal => (max[0] - min[0], max[2] - min[2]),
+        ViewKind::Sagittal => (max[1] - min[1], max[2] - min[2]),
+        ViewKind::Axial(_) => (max[0] - min[0], max[1] - min[1]),
+    };
+    let width = (w_mm / px_mm).round() as u32 + 1;
+    let height = (h_mm / px_mm).round() as u32 + 1;
+    Projector { kind, min, max, px_mm, width, height }
+}
+
+/// The image of a projection from [`index_mip`]: per pixel, the (k, a) cell it falls in, and `pixel` of the winning
+/// voxel's index [i, j, k] and value; black outside the grid and where no voxel competed.
+fn project(
+    v: &Volume,
+    kind: ViewKind,
+    px_mm: f64,
+    mip: &[(i16, u16)],
+    pixel: impl Fn([usize; 3], i16) -> [u8; 3] + Sync,
+) -> (RgbImage, Projector) {
+    let proj = projector(v, kind, px_mm);
+    let g = &v.geometry;
+    let [ni, nj, nk] = g.dims;
+    let coronal = matches!(kind, ViewKind::Coronal);
+    let na = if coronal { ni } else { nj };
+    let depth0 = if coronal { proj.min[1] } else { proj.min[0] };
+    let rows: Vec<Vec<[u8; 3]>> = (0..proj.height)
+        .into_par_iter()
+        .map(|row| {
+            (0..proj.width)
+                .map(|col| {
+                    let f = g.lps_to_index(proj.to_lps(col as f64, row as f64, depth0));
+                    let (a, k) = if coronal { (f[0].round(), f[2].round()) } else { (f[1].round(), f[2].round()) };
+                    if a < 0.0 || k < 0.0 || a >= na as f64 || k >= nk as f64 {
+                        return [0u8; 3];
+                    }
+                    let (h, d) = mip[k as usize * na + a as usize];
+                    if d == NO_VOXEL {
+                        return [0u8; 3];
+                    }
+                    let ii = if coronal {
+                        [a as usize, d as usize, k as usize]
+                    } else {
+                        [d as usize, a as usize, k as usize]
+                    };
+                    pixel(ii, h)
+                })
+                .collect()
+        })
+        .collect();
+    let mut img = RgbImage::new(proj.width, proj.height);
+    for (r, row) in rows.into_iter().enumerate() {
+        for (c, px) in row.into_iter().enumerate() {
+            img.put_pixel(c as u32, r as u32, Rgb(px));
+        }
+    }
+    (img, proj)
+}
+
+/// A coronal or sagittal maximum-intensity projection of a labelled volume, for the segment stage's picture: only
+/// voxels whose label `boost` accepts compete, with that label's HU boost added (so that ribs stay in front of the
+/// spine at equal brightness); the pixel is the winning value windowed to [lo, hi] and tinted by `colour` of the
+/// winning voxel's label, black where no voxel competes. The projection runs along the array axes, so each grid
+/// axis must be dominated by one LPS axis (|cos| >= 0.999, what the segment stage accepts); `None` otherwise, for
+/// an axial view, or when the label map's shape is not the volume's. Pixels are isotropic (`px_mm`) and oriented
+/// as in [`render`].
+#[allow(clippy::too_many_arguments)]
+pub fn label_mip(
+    v: &Volume,
+    labels: &ndarray::Array3<u8>,
+    kind: ViewKind,
+    px_mm: f64,
+    lo: f64,
+    hi: f64,
+    boost: &(dyn Fn(u8) -> Option<i16> + Sync),
+    colour: &(dyn Fn(u8) -> Option<[u8; 3]> + Sync),
+) -> Option<(RgbImage, Projector)> {
+    let g = &v.geometry;
+    if !(0..3).all(|a| g.axes[a][a].abs() >= 0.999) || labels.dim() != v.hu.dim() {
+        return None;
+    }
+    let table: Vec<Option<i16>> = (0..=255u8).map(boost).collect();
+    let mip = index_mip(v, kind, |k, j, i, h| table[labels[[k, j, i]] as usize].map(|b| h.saturating_add(b)))?;
+    Some(project(v, kind, px_mm, &mip, |ii, h| shade(h as f64, lo, hi, colour(labels[[ii[2], ii[1], ii[0]]]))))
+}
+
 /// Grey from HU in [lo, hi], blended with a tint.
 fn shade(h: f64, lo: f64, hi: f64, tint: Option<[u8; 3]>) -> [u8; 3] {
     let gval = (((h - lo) / (hi - lo)).clamp(0.0, 1.0) * 255.0) as u8;
@@ -364,28 +415,45 @@ fn shade(h: f64, lo: f64, hi: f64, tint: Option<[u8; 3]>) -> [u8; 3] {
     }
 }
 
+/// The depth recorded in an [`index_mip`] cell that no voxel won.
+const NO_VOXEL: u16 = u16::MAX;
+
 /// For a coronal (sagittal) MIP of a grid whose axes are the LPS axes (rows along y, columns along x): per (k, i)
 /// (per (k, j)) the maximum HU along j (along i) and where it is; row-major over k. None for other grids or views.
 fn axis_aligned_mip(v: &Volume, kind: ViewKind) -> Option<Vec<(i16, u16)>> {
     let g = &v.geometry;
     let aligned = (0..3)
-        .all(|a| (0..3).all(|c| if a == c { g.axes[a][c].abs() > 1.0 - 1e-9 } else { g.axes[a][c].abs() < 1e-9 }));
-    if !aligned || !matches!(kind, ViewKind::Coronal | ViewKind::Sagittal) {
+        .all(|a| (0..3).all(|c| if a == c { g.axes[a][a].abs() > 1.0 - 1e-9 } else { g.axes[a][c].abs() < 1e-9 }));
+    if !aligned {
         return None;
     }
-    let [ni, nj, nk] = g.dims;
+    index_mip(v, kind, |_, _, _, h| Some(h))
+}
+
+/// A coronal (sagittal) projection along the array's j (i) axis: per (k, i) (per (k, j)), the largest `value(k, j, i,
+/// hu)` and the depth index it came from (the first of equals, in array order; [`NO_VOXEL`] where `value` gave
+/// `None` for every voxel); row-major over k. None for an axial view.
+fn index_mip(
+    v: &Volume,
+    kind: ViewKind,
+    value: impl Fn(usize, usize, usize, i16) -> Option<i16> + Sync,
+) -> Option<Vec<(i16, u16)>> {
+    if !matches!(kind, ViewKind::Coronal | ViewKind::Sagittal) {
+        return None;
+    }
+    let [ni, nj, nk] = v.geometry.dims;
     let coronal = matches!(kind, ViewKind::Coronal);
     let na = if coronal { ni } else { nj };
     let per_k: Vec<Vec<(i16, u16)>> = (0..nk)
         .into_par_iter()
         .map(|k| {
             let slice = v.hu.index_axis(ndarray::Axis(0), k);
-            let mut best = vec![(i16::MIN, 0u16); na];
+            let mut best = vec![(i16::MIN, NO_VOXEL); na];
             for j in 0..nj {
                 for i in 0..ni {
-                    let h = slice[[j, i]];
+                    let Some(h) = value(k, j, i, slice[[j, i]]) else { continue };
                     let (a, d) = if coronal { (i, j) } else { (j, i) };
-                    if h > best[a].0 {
+                    if h > best[a].0 || best[a].1 == NO_VOXEL {
                         best[a] = (h, d as u16);
                     }
                 }
@@ -396,7 +464,7 @@ fn axis_aligned_mip(v: &Volume, kind: ViewKind) -> Option<Vec<(i16, u16)>> {
     Some(per_k.into_iter().flatten().collect())
 }
 
-/// A distinct colour for index `n` (a fixed palette, cycled).
+/// A distinct colour for index `n` (a fixed palette of 12, cycled; rib k is drawn in entry k - 1).
 pub fn palette(n: usize) -> [u8; 3] {
     const P: [[u8; 3]; 12] = [
         [230, 25, 75],
@@ -410,7 +478,7 @@ pub fn palette(n: usize) -> [u8; 3] {
         [210, 245, 60],
         [250, 190, 212],
         [0, 128, 128],
-        [220, 190, 255],
+        [170, 110, 40],
     ];
     P[n % P.len()]
 }

@@ -22,7 +22,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::targets::{HeartModel, TargetCurve};
+use super::targets::{Heart, HeartModel, TargetCurve};
 use super::v::*;
 use super::{Grid, Provenance};
 use crate::edt::edt_sq;
@@ -77,7 +77,7 @@ fn is_rib_or_sternum(l: u8) -> bool {
 }
 
 /// The deposits on a heart estimate, largest first, at `threshold` HU (see [`calcium_threshold`]).
-pub fn deposits(grid: &Grid, heart: &HeartModel, threshold: i16) -> Vec<CalciumDeposit> {
+pub fn deposits(grid: &Grid, heart: &Heart, threshold: i16) -> Vec<CalciumDeposit> {
     let g = grid.g;
     let [ni, nj, nk] = g.dims;
     if heart.mask.is_empty() {
@@ -192,7 +192,7 @@ pub fn deposits(grid: &Grid, heart: &HeartModel, threshold: i16) -> Vec<CalciumD
 
 /// The calcium threshold on this scan: [`CALCIUM_HU`], or above the blood when contrast brightens it (the 99.5th
 /// percentile of the heart's HU plus [`CONTRAST_MARGIN_HU`]).
-pub fn calcium_threshold(grid: &Grid, heart: &HeartModel) -> i16 {
+pub fn calcium_threshold(grid: &Grid, heart: &Heart) -> i16 {
     let mut hu: Vec<i16> = heart.mask.iter().map(|&[i, j, k]| grid.hu[[k, j, i]]).collect();
     if hu.is_empty() {
         return CALCIUM_HU;
@@ -399,7 +399,6 @@ mod tests {
             bbox: [[0.0; 3], [1.0; 3]],
             anterior_surface: curve.clone(),
             source: "test".into(),
-            mask: vec![],
         };
         // Right of the midline (x = 20): not the LAD, though near the curve.
         let mut right = vec![dep([6.0, 0.0, -50.0])];

@@ -254,7 +254,8 @@ pub fn run(input: &FitInput, config: &FitConfig, progress: &indicatif::ProgressB
         Some(c) => Some(c),
         None => targets::lima(&grid, &ics, config, &mut warnings),
     };
-    let heart = targets::heart(&grid, &mut warnings);
+    let heart_voxels = targets::heart(&grid, &mut warnings);
+    let heart = heart_voxels.as_ref().map(|h| h.model.clone());
     if let Some((path, _)) = &input.targets {
         for c in [&from_markups.0, &from_markups.1].into_iter().flatten() {
             targets::check_near_anatomy(path, c, &body, heart.as_ref())?;
@@ -262,17 +263,17 @@ pub fn run(input: &FitInput, config: &FitConfig, progress: &indicatif::ProgressB
     }
     let mut lad = match from_markups.1 {
         Some(c) => Some(c),
-        None => heart.as_ref().and_then(|h| {
+        None => heart_voxels.as_ref().and_then(|h| {
             let mut c = targets::lad(&grid, h, config, &mut warnings)?;
-            targets::snap_to_anterior_surface(&mut c.curve, h);
+            targets::snap_to_anterior_surface(&mut c.curve, &h.model);
             Some(c)
         }),
     };
     // Coronary calcium guides an automatic LAD through the deposits on it; the others are reported.
     let coronary_calcium_threshold_hu =
-        heart.as_ref().map(|h| coronary::calcium_threshold(&grid, h)).unwrap_or(coronary::CALCIUM_HU);
+        heart_voxels.as_ref().map(|h| coronary::calcium_threshold(&grid, h)).unwrap_or(coronary::CALCIUM_HU);
     let mut coronary_calcium =
-        heart.as_ref().map(|h| coronary::deposits(&grid, h, coronary_calcium_threshold_hu)).unwrap_or_default();
+        heart_voxels.as_ref().map(|h| coronary::deposits(&grid, h, coronary_calcium_threshold_hu)).unwrap_or_default();
     if let (Some(c), Some(h)) = (lad.as_mut(), heart.as_ref()) {
         coronary::guide_lad(c, &mut coronary_calcium, h, targets::midline_x(&grid, h));
     }

@@ -48,8 +48,13 @@ pub struct HeartModel {
     /// Anterior surface points (for the report and checks), LPS mm.
     pub anterior_surface: Vec<Vec3>,
     pub source: String,
-    /// Voxel indices [i, j, k] are not stored; the mask is recomputed from the label map when needed.
-    #[serde(skip)]
+}
+
+/// The heart as the fit stage works with it: the model that anatomy.json holds, and the voxels [i, j, k] it was
+/// measured from (not stored: they are the label map's, or the estimate's from it).
+#[derive(Debug, Clone)]
+pub struct Heart {
+    pub model: HeartModel,
     pub mask: Vec<[usize; 3]>,
 }
 
@@ -244,7 +249,7 @@ pub fn lima(grid: &Grid, ics: &[IcsCurve], config: &FitConfig, warnings: &mut Ve
 }
 
 /// Segment the heart (or take the segment stage's label).
-pub fn heart(grid: &Grid, warnings: &mut Vec<String>) -> Option<HeartModel> {
+pub fn heart(grid: &Grid, warnings: &mut Vec<String>) -> Option<Heart> {
     let g = grid.g;
     let mut mask: Vec<[usize; 3]> = Vec::new();
     for ((k, j, i), &l) in grid.labels.indexed_iter() {
@@ -317,10 +322,9 @@ pub fn heart(grid: &Grid, warnings: &mut Vec<String>) -> Option<HeartModel> {
         bbox: [lo, hi],
         anterior_surface: vec![],
         source: format!("{source}; long axis: {axis_source}"),
-        mask,
     };
-    model.anterior_surface = anterior_surface(grid, &model);
-    Some(model)
+    model.anterior_surface = anterior_surface(grid, &model, &mask);
+    Some(Heart { model, mask })
 }
 
 /// The groove is looked for this far (in x) either side of the geometric estimate at each level, mm.
@@ -384,8 +388,8 @@ fn in_mask(set: &std::collections::HashSet<[usize; 3]>, g: &crate::volume::Geome
     set.contains(&[idx[0] as usize, idx[1] as usize, idx[2] as usize])
 }
 
-fn anterior_surface(grid: &Grid, h: &HeartModel) -> Vec<Vec3> {
-    let set: std::collections::HashSet<[usize; 3]> = h.mask.iter().copied().collect();
+fn anterior_surface(grid: &Grid, h: &HeartModel, mask: &[[usize; 3]]) -> Vec<Vec3> {
+    let set: std::collections::HashSet<[usize; 3]> = mask.iter().copied().collect();
     let g = grid.g;
     let mut out = Vec::new();
     let step_z = 2.5;
@@ -416,11 +420,12 @@ fn anterior_surface(grid: &Grid, h: &HeartModel) -> Vec<Vec3> {
 /// [`GROOVE_CHORD_MM`] half-width and at least [`GROOVE_MIN_DEPTH_MM`] deep, so that a notch in a sloping outline
 /// counts too; the LAD point lies 1 mm in front of the outline there. The points from the top of the mask to the
 /// apex are smoothed by a spline; with fewer than 5 levels the geometric estimate is used.
-pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<String>) -> Option<TargetCurve> {
+pub fn lad(grid: &Grid, heart: &Heart, config: &FitConfig, warnings: &mut Vec<String>) -> Option<TargetCurve> {
+    let h = &heart.model;
     let g = grid.g;
     let [ni, _, nk] = g.dims;
     let mut by_k: Vec<Vec<(usize, usize)>> = vec![Vec::new(); nk];
-    for &[i, j, k] in &h.mask {
+    for &[i, j, k] in &heart.mask {
         by_k[k].push((i, j));
     }
     let ks: Vec<usize> = (0..nk).filter(|&k| by_k[k].len() > 50).collect();
@@ -428,7 +433,7 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
     let span = (k_hi - k_lo) as f64;
     // The geometric estimate is the prior: the groove is looked for within GROOVE_WINDOW_MM of it in x, level by
     // level.
-    let prior = geometric_lad_points(grid, h);
+    let prior = geometric_lad_points(grid, heart);
     let prior_x = |z: f64| -> Option<f64> {
         prior
             .iter()
@@ -500,7 +505,7 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
         pts.push(p);
     }
     if pts.len() < 5 {
-        return lad_on_axis(grid, h, config, warnings);
+        return lad_on_axis(grid, heart, config, warnings);
     }
     // Base (superior) to apex (inferior); drop levels whose groove jumps more than 12 mm in x from the median of
     // their neighbours (a dent of another structure), the groove being continuous.
@@ -510,7 +515,7 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
         pts.retain(|p| p[0] >= mx - LAD_MIDLINE_MARGIN_MM);
     }
     if pts.len() < 5 {
-        return lad_on_axis(grid, h, config, warnings);
+        return lad_on_axis(grid, heart, config, warnings);
     }
     pts.sort_by(|a, b| b[2].total_cmp(&a[2]));
     let xs: Vec<f64> = pts.iter().map(|p| p[0]).collect();
@@ -524,7 +529,7 @@ pub fn lad(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<S
     let pts: Vec<Vec3> = pts.iter().zip(&keep).filter(|(_, k)| **k).map(|(p, _)| *p).collect();
     if pts.len() < 5 {
         // A smooth heart (no fat in the groove, or a model): place the groove geometrically.
-        return lad_on_axis(grid, h, config, warnings);
+        return lad_on_axis(grid, heart, config, warnings);
     }
     let how = format!(
         "anterior interventricular groove (deepest concavity of the heart's anterior outline per level, {} levels) on \
@@ -565,8 +570,9 @@ pub fn snap_to_anterior_surface(targets: &mut [Vec3], h: &HeartModel) {
 /// The LAD where no groove shows: along the heart's long axis (principal axis, turned towards the apex), on the
 /// epicardial surface in the anterior direction turned 30 degrees to the patient's left (where the groove lies
 /// between the right ventricle in front and the left ventricle), from 20 % to 98 % of the axis.
-fn lad_on_axis(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut Vec<String>) -> Option<TargetCurve> {
-    let pts = geometric_lad_points(grid, h);
+fn lad_on_axis(grid: &Grid, heart: &Heart, config: &FitConfig, warnings: &mut Vec<String>) -> Option<TargetCurve> {
+    let h = &heart.model;
+    let pts = geometric_lad_points(grid, heart);
     if pts.len() < 4 {
         warnings.push("LAD: the anterior surface of the heart was not found".into());
         return None;
@@ -581,12 +587,13 @@ fn lad_on_axis(grid: &Grid, h: &HeartModel, config: &FitConfig, warnings: &mut V
 }
 
 /// The geometric LAD's points, base to apex (see [`lad_on_axis`]).
-fn geometric_lad_points(grid: &Grid, h: &HeartModel) -> Vec<Vec3> {
-    let set: std::collections::HashSet<[usize; 3]> = h.mask.iter().copied().collect();
+fn geometric_lad_points(grid: &Grid, heart: &Heart) -> Vec<Vec3> {
+    let h = &heart.model;
+    let set: std::collections::HashSet<[usize; 3]> = heart.mask.iter().copied().collect();
     let g = grid.g;
     let a = h.long_axis;
     let (mut tmin, mut tmax) = (f64::INFINITY, f64::NEG_INFINITY);
-    for &[i, j, k] in &h.mask {
+    for &[i, j, k] in &heart.mask {
         let t = dot(sub(g.index_to_lps([i as f64, j as f64, k as f64]), h.centroid), a);
         tmin = tmin.min(t);
         tmax = tmax.max(t);

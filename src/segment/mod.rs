@@ -209,6 +209,7 @@ use crate::labels;
 use crate::volume::Volume;
 use morph::Dims;
 use ribs::{Kind, SPINE_ID};
+use spine::SpineTrace;
 use tissue::{BODY, BONE, LUNG};
 
 /// Errors of the segment stage.
@@ -228,196 +229,32 @@ pub fn run(
     config: &SegmentConfig,
     progress: &indicatif::ProgressBar,
 ) -> Result<Segmentation, SegmentError> {
-    let g = &volume.geometry;
-    let [ni, nj, nk] = g.dims;
-    if ni < 32 || nj < 32 || nk < 3 {
-        return Err(SegmentError::TooSmall(format!("{ni}x{nj}x{nk}")));
-    }
-    for a in 0..3 {
-        let dom = g.axes[a][a].abs();
-        if dom < 0.999 {
-            return Err(SegmentError::Oblique(g.axes));
-        }
-    }
+    let f = frame(volume)?;
     let hu = volume.hu.as_slice().expect("standard layout");
-    let d = Dims { ni, nj, nk };
-    let f = ribs::Frame {
-        d,
-        di: g.spacing[0],
-        dj: g.spacing[1],
-        dk: g.spacing[2],
-        sx: g.axes[0][0].signum(),
-        sy: g.axes[1][1].signum(),
-        geom: g.clone(),
-    };
     progress.set_length(8);
+    let steps = Steps { progress, trace: config.trace, t0: std::time::Instant::now() };
     let mut warnings = Vec::new();
-
-    let dbg = config.trace;
-    let t0 = std::time::Instant::now();
-    let tick = |what: &str| {
-        if dbg {
-            eprintln!("  {what}: {:.2?}", t0.elapsed());
-        }
-    };
-    let mut cls = vec![0u8; d.len()];
-    tissue::body(hu, d, f.di, &mut cls);
-    tick("tissue::body");
-    progress.inc(1);
-    let voxel_ml = g.voxel_volume_mm3() / 1000.0;
-    let n_lung = tissue::lungs(hu, d, voxel_ml, &mut cls);
-    tick("tissue::lungs");
-    if n_lung == 0 {
-        warnings.push("no lungs found in the field of view".to_string());
-    }
-    progress.inc(1);
-    tissue::bone(hu, d, f.di, f.dj, config.bone_strong_hu, config.bone_weak_hu, &mut cls);
-    tick("tissue::bone");
-    progress.inc(1);
-    let sp = spine::trace(&cls, d, f.di, f.dj, f.dk, f.sy)
-        .ok_or_else(|| SegmentError::NoSpine("no midline bone behind the body centre in 3 slices".into()))?;
+    let mut cls = tissue_classes(hu, &f, config, &steps, &mut warnings);
     let rp = ribs::RibParams::default();
-    ribs::mark_zone(&mut cls, &f, &sp, &rp);
-    tick("ribs::mark_zone");
-    tissue::near_lung(&mut cls, d, f.di, f.dj, 18.0, 8.0, 0.4);
-    tick("tissue::near_lung");
-    progress.inc(1);
-
-    // Chest axis: a vertical line in front of the vertebral bodies, at the lungs' mean depth (80 mm without lungs).
+    let sp = spine_and_rib_zone(&mut cls, &f, &rp, &steps)?;
+    let sc = Scene::new(hu, f, sp, rp, &cls, config);
+    let bones = bone_objects(&sc, &cls, &steps);
+    let g = &volume.geometry;
+    let Scene { f, sp, axis, rp, canal, vox, .. } = &sc;
+    let Dims { ni, nj, nk } = f.d;
+    let d = f.d;
+    let dbg = config.trace;
+    let tick = |what: &str| steps.tick(what);
     let n = d.slice_len();
-    let (sj, cnt) = cls
-        .par_chunks(n)
-        .enumerate()
-        .map(|(k, c)| {
-            let (mut s, mut m) = (0.0f64, 0usize);
-            for (p, &v) in c.iter().enumerate() {
-                if v & LUNG != 0 {
-                    s += sp.ya[k] - (p / ni) as f64;
-                    m += 1;
-                }
-            }
-            (s, m)
-        })
-        .reduce(|| (0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
-    let off = if cnt > 1000 { sj / cnt as f64 } else { 80.0 / f.dj * f.sy };
-    let axis = ribs::Axis { off };
-
-    // The spinal canal's front edge per slice (mm behind the vertebral front), for the bounds of the ribs' growth
-    // into the spine zone: the nearest slice's where none was found, 25 mm (a thoracic body's depth) without any.
-    let canal = levels::canal(hu, &f, &sp);
-    let canal_front = {
-        let known: Vec<(usize, f64)> = canal.iter().enumerate().filter_map(|(k, c)| c.map(|c| (k, c.0))).collect();
-        (0..nk).map(|k| known.iter().min_by_key(|(q, _)| q.abs_diff(k)).map_or(25.0, |&(_, v)| v)).collect::<Vec<f64>>()
-    };
-    let mut objs = ribs::find_objects(&cls, hu, config.bone_weak_hu, &canal_front, &f, &sp, &rp);
-    tick("ribs::find_objects");
-    progress.inc(1);
-    let mut info = ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, rp.zone_half_width, None);
-    let vox = g.voxel_volume_mm3();
-    classify(&mut info, &objs, vox);
-    // Scapulae lie beside the upper ribs: nothing a hand's breadth below the lowest rib's top is a scapula (the iliac
-    // wings look alike to the shape test).
-    let rib_tops: Vec<f64> = info.iter().filter(|o| o.kind == Kind::Rib).map(|o| o.bbox_lps[1][2]).collect();
-    if let Some(top) = rib_tops.iter().copied().reduce(f64::max) {
-        for o in info.iter_mut() {
-            if o.kind == Kind::Scapula && o.centroid_z < top - 220.0 {
-                o.kind = Kind::Other;
-            }
-        }
-    }
-    // Scapula voxels a rib took beside its own path go back to the scapula (see
-    // [`ribs::return_scapula_beside_ribs`]); the objects that changed are then described again, keeping their kinds.
-    {
-        let mut rib_ids = vec![false; objs.n + 1];
-        let mut scapula_ids = vec![false; objs.n + 1];
-        for o in &info {
-            rib_ids[o.id as usize] = o.kind == Kind::Rib;
-            scapula_ids[o.id as usize] = o.kind == Kind::Scapula;
-        }
-        // A piece of scapula the size of the rib's cross-section pulls the medians of its bins towards it, so that
-        // part of it lies within the distance of the first path; with the piece given back, the next path is clean.
-        let mut moved = 0;
-        let mut changed = vec![false; objs.n + 1];
-        for _ in 0..3 {
-            let m = ribs::return_scapula_beside_ribs(&mut objs, &rib_ids, &scapula_ids, &f, &sp, &axis, &mut changed);
-            if dbg {
-                eprintln!("scapula voxels given back from the ribs: {m}");
-            }
-            moved += m;
-            if m == 0 {
-                break;
-            }
-        }
-        if moved > 0 {
-            let kinds: std::collections::BTreeMap<u16, Kind> = info.iter().map(|o| (o.id, o.kind)).collect();
-            let again =
-                ribs::describe(&objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, rp.zone_half_width, Some(&changed));
-            // The others are as they were: merge by id (an object left without voxels drops out, as a full
-            // description would leave it out).
-            let mut fresh = again.into_iter().peekable();
-            let mut merged = Vec::with_capacity(info.len());
-            for o in info.into_iter().filter(|o| !changed[o.id as usize]) {
-                while let Some(n) = fresh.next_if(|n| n.id < o.id) {
-                    merged.push(n);
-                }
-                merged.push(o);
-            }
-            merged.extend(fresh);
-            info = merged;
-            for o in info.iter_mut() {
-                o.kind = kinds.get(&o.id).copied().unwrap_or(Kind::Other);
-            }
-        }
-    }
-    let slope = ribs::rib_slope(&info);
-    if dbg {
-        for o in info.iter().filter(|o| o.kind != Kind::Rib && o.count as f64 * vox > 2000.0) {
-            eprintln!(
-                "obj {} {:?} {:?} ml {:.1} dx {:.0} dp {:.0} bbox {:?}",
-                o.id,
-                o.kind,
-                o.side,
-                o.count as f64 * vox / 1000.0,
-                o.mean_dx,
-                o.mean_dp,
-                o.bbox_lps
-            );
-        }
-        for o in info
-            .iter()
-            .filter(|o| o.kind != Kind::Rib && o.count as f64 * vox > 300.0 && o.count as f64 * vox <= 2000.0)
-        {
-            let span =
-                o.centreline.first().map(|a| a.0).unwrap_or(0.0) - o.centreline.last().map(|a| a.0).unwrap_or(0.0);
-            eprintln!(
-                "small {} {:?} {:?} ml {:.2} dx {:.0} mindx {:.0} dp {:.0} arc {:.0} span {:.0} area {:.0} medz {:.0} bbox {:.0?} cl {:.0?}",
-                o.id, o.kind, o.side, o.count as f64 * vox / 1000.0, o.mean_dx, o.min_abs_dx, o.mean_dp, o.arc_mm, span,
-                o.count as f64 * vox / o.arc_mm.max(1.0), o.medial_z, o.bbox_lps, o.centreline
-            );
-        }
-    }
-    tick("ribs::rib_slope");
-    progress.inc(1);
+    let Bones { mut objs, mut info, slope } = bones;
+    let vox = *vox;
 
     // Numbering: both sides and the spine together (see [`numbering`]).
-    let z_of = |k: f64| f.lps(0.0, 0.0, k)[2];
-    let (fov_bottom, fov_top) = {
-        let (a, b) = (z_of(0.0), z_of((nk - 1) as f64));
-        (a.min(b), a.max(b))
-    };
+    let z_of = |k: f64| sc.z_of(k);
+    let (fov_bottom, fov_top) = (sc.fov.z_bottom, sc.fov.z_top);
     let all_cands: Vec<Vec<ribs::Cand>> =
         Side::BOTH.iter().map(|&s| ribs::candidates(&info, s, slope, rp.zone_half_width + 12.0, nk, dbg)).collect();
-    // The spine's curve: the spinal canal's front edge, slice by slice, in the sagittal plane.
-    let curve = {
-        let samples: Vec<(f64, f64)> = (0..nk)
-            .map(|k| {
-                let p = f.lps(sp.xs[k], sp.ya[k] + canal_front[k] / f.dj * f.sy, k as f64);
-                (p[2], p[1])
-            })
-            .collect();
-        numbering::SpineCurve::new(&samples, 15.0)
-            .unwrap_or_else(|| numbering::SpineCurve::vertical(fov_top, fov_bottom))
-    };
+    let curve = &sc.curve;
     // Bone beside the spine (45-62 mm from the midline, 0-65 mm behind the vertebral front: where every rib runs from
     // its neck to its angle) per slice and side, by object: what lies there above the highest rib and belongs to no
     // rib piece may be a rib merged into another object (the shoulder girdle).
@@ -1081,6 +918,311 @@ pub fn run(
     tick("qc::render");
     progress.inc(1);
     Ok(Segmentation { labels: labels_arr, report, qc })
+}
+
+/// The stage's progress bar (eight steps) and its `--trace` timings, read from the clock started with the stage.
+struct Steps<'a> {
+    progress: &'a indicatif::ProgressBar,
+    trace: bool,
+    t0: std::time::Instant,
+}
+
+impl Steps<'_> {
+    /// With `--trace`, print the time since the stage began, after the step `what`.
+    fn tick(&self, what: &str) {
+        if self.trace {
+            eprintln!("  {what}: {:.2?}", self.t0.elapsed());
+        }
+    }
+
+    /// One more of the progress bar's steps is done.
+    fn inc(&self) {
+        self.progress.inc(1);
+    }
+}
+
+/// The frame every step measures in (see [`ribs::Frame`]): the grid's dimensions, spacings and axis directions. A
+/// grid smaller than 32 x 32 x 3 voxels is refused, and so is an oblique one: the steps work along its rows, columns
+/// and slices, taken as the patient's left-right, front-back and head-foot directions.
+fn frame(volume: &Volume) -> Result<ribs::Frame, SegmentError> {
+    let g = &volume.geometry;
+    let [ni, nj, nk] = g.dims;
+    if ni < 32 || nj < 32 || nk < 3 {
+        return Err(SegmentError::TooSmall(format!("{ni}x{nj}x{nk}")));
+    }
+    for a in 0..3 {
+        let dom = g.axes[a][a].abs();
+        if dom < 0.999 {
+            return Err(SegmentError::Oblique(g.axes));
+        }
+    }
+    Ok(ribs::Frame {
+        d: Dims { ni, nj, nk },
+        di: g.spacing[0],
+        dj: g.spacing[1],
+        dk: g.spacing[2],
+        sx: g.axes[0][0].signum(),
+        sy: g.axes[1][1].signum(),
+        geom: g.clone(),
+    })
+}
+
+/// The tissue class of every voxel (see [`tissue`]): body, lungs (a warning when the field holds none) and bone, by
+/// hysteresis between the configured thresholds.
+fn tissue_classes(
+    hu: &[i16],
+    f: &ribs::Frame,
+    config: &SegmentConfig,
+    steps: &Steps,
+    warnings: &mut Vec<String>,
+) -> Vec<u8> {
+    let d = f.d;
+    let mut cls = vec![0u8; d.len()];
+    tissue::body(hu, d, f.di, &mut cls);
+    steps.tick("tissue::body");
+    steps.inc();
+    let voxel_ml = f.geom.voxel_volume_mm3() / 1000.0;
+    let n_lung = tissue::lungs(hu, d, voxel_ml, &mut cls);
+    steps.tick("tissue::lungs");
+    if n_lung == 0 {
+        warnings.push("no lungs found in the field of view".to_string());
+    }
+    steps.inc();
+    tissue::bone(hu, d, f.di, f.dj, config.bone_strong_hu, config.bone_weak_hu, &mut cls);
+    steps.tick("tissue::bone");
+    steps.inc();
+    cls
+}
+
+/// The spine, traced slice by slice in the bone class (see [`spine`]); every later step measures from it, so without
+/// it the stage fails. Then the spine zone, where the ribs are parted from the vertebrae ([`ribs::mark_zone`]), and
+/// the band near the lungs where ribs grow ([`tissue::near_lung`]) are marked in `cls`.
+fn spine_and_rib_zone(
+    cls: &mut [u8],
+    f: &ribs::Frame,
+    rp: &ribs::RibParams,
+    steps: &Steps,
+) -> Result<SpineTrace, SegmentError> {
+    let d = f.d;
+    let sp = spine::trace(cls, d, f.di, f.dj, f.dk, f.sy)
+        .ok_or_else(|| SegmentError::NoSpine("no midline bone behind the body centre in 3 slices".into()))?;
+    ribs::mark_zone(cls, f, &sp, rp);
+    steps.tick("ribs::mark_zone");
+    tissue::near_lung(cls, d, f.di, f.dj, 18.0, 8.0, 0.4);
+    steps.tick("tissue::near_lung");
+    steps.inc();
+    Ok(sp)
+}
+
+/// What the steps after the spine trace measure with: the HU, the frame and spine, the chest axis the ribs' angles
+/// are taken round, the spinal canal, the spine's curve the ribs' levels are taken along, the field of view's height
+/// and the settings. No step changes it.
+struct Scene<'a> {
+    hu: &'a [i16],
+    f: ribs::Frame,
+    sp: SpineTrace,
+    axis: ribs::Axis,
+    rp: ribs::RibParams,
+    config: &'a SegmentConfig,
+    /// Voxel volume, mm^3.
+    vox: f64,
+    /// LPS z of the field's top and bottom slices, mm.
+    fov: numbering::Field,
+    /// The spinal canal per slice, where found ([`levels::canal`]) ...
+    canal: Vec<Option<(f64, f64)>>,
+    /// ... and its front edge in every slice ([`canal_front`]).
+    canal_front: Vec<f64>,
+    /// The spine's curve in the sagittal plane ([`spine_curve`]).
+    curve: numbering::SpineCurve,
+}
+
+impl<'a> Scene<'a> {
+    fn new(
+        hu: &'a [i16],
+        f: ribs::Frame,
+        sp: SpineTrace,
+        rp: ribs::RibParams,
+        cls: &[u8],
+        config: &'a SegmentConfig,
+    ) -> Scene<'a> {
+        let axis = chest_axis(cls, &f, &sp);
+        let canal = levels::canal(hu, &f, &sp);
+        let canal_front = canal_front(&canal, f.d.nk);
+        let fov = {
+            let z_of = |k: f64| f.lps(0.0, 0.0, k)[2];
+            let (a, b) = (z_of(0.0), z_of((f.d.nk - 1) as f64));
+            numbering::Field { z_top: a.max(b), z_bottom: a.min(b) }
+        };
+        let curve = spine_curve(&f, &sp, &canal_front, &fov);
+        let vox = f.geom.voxel_volume_mm3();
+        Scene { hu, f, sp, axis, rp, config, vox, fov, canal, canal_front, curve }
+    }
+
+    /// LPS z of slice `k`, mm.
+    fn z_of(&self, k: f64) -> f64 {
+        self.f.lps(0.0, 0.0, k)[2]
+    }
+
+    /// The descriptions of the objects ([`ribs::describe`]): of all of them, or of those flagged in `only`.
+    fn describe(&self, objs: &ribs::Objects, cls: &[u8], only: Option<&[bool]>) -> Vec<ribs::ObjInfo> {
+        let c = self.config;
+        ribs::describe(objs, cls, self.hu, c.rib_trim_hu, &self.f, &self.sp, &self.axis, self.rp.zone_half_width, only)
+    }
+}
+
+/// The chest axis the ribs' angles are measured round ([`ribs::theta`]): a vertical line in front of the vertebral
+/// bodies, at the lungs' mean depth (80 mm without lungs).
+fn chest_axis(cls: &[u8], f: &ribs::Frame, sp: &SpineTrace) -> ribs::Axis {
+    let (n, ni) = (f.d.slice_len(), f.d.ni);
+    let (sj, cnt) = cls
+        .par_chunks(n)
+        .enumerate()
+        .map(|(k, c)| {
+            let (mut s, mut m) = (0.0f64, 0usize);
+            for (p, &v) in c.iter().enumerate() {
+                if v & LUNG != 0 {
+                    s += sp.ya[k] - (p / ni) as f64;
+                    m += 1;
+                }
+            }
+            (s, m)
+        })
+        .reduce(|| (0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+    let off = if cnt > 1000 { sj / cnt as f64 } else { 80.0 / f.dj * f.sy };
+    ribs::Axis { off }
+}
+
+/// The spinal canal's front edge per slice (mm behind the vertebral front), for the bounds of the ribs' growth into
+/// the spine zone and for the spine's curve: the nearest slice's where none was found, 25 mm (a thoracic body's
+/// depth) without any.
+fn canal_front(canal: &[Option<(f64, f64)>], nk: usize) -> Vec<f64> {
+    let known: Vec<(usize, f64)> = canal.iter().enumerate().filter_map(|(k, c)| c.map(|c| (k, c.0))).collect();
+    (0..nk).map(|k| known.iter().min_by_key(|(q, _)| q.abs_diff(k)).map_or(25.0, |&(_, v)| v)).collect()
+}
+
+/// The spine's curve, along which the ribs' levels are measured (see [`numbering::SpineCurve`]): the spinal canal's
+/// front edge, slice by slice, in the sagittal plane; a vertical line through the field where it cannot be fitted.
+fn spine_curve(f: &ribs::Frame, sp: &SpineTrace, canal_front: &[f64], fov: &numbering::Field) -> numbering::SpineCurve {
+    let samples: Vec<(f64, f64)> = (0..f.d.nk)
+        .map(|k| {
+            let p = f.lps(sp.xs[k], sp.ya[k] + canal_front[k] / f.dj * f.sy, k as f64);
+            (p[2], p[1])
+        })
+        .collect();
+    numbering::SpineCurve::new(&samples, 15.0)
+        .unwrap_or_else(|| numbering::SpineCurve::vertical(fov.z_top, fov.z_bottom))
+}
+
+/// The bone objects and their descriptions, as the steps refine them.
+struct Bones {
+    objs: ribs::Objects,
+    info: Vec<ribs::ObjInfo>,
+    /// How the ribs fall from back to front ([`ribs::rib_slope`]).
+    slope: f64,
+}
+
+/// The bone objects (see [`ribs::find_objects`]), described and classified by shape and position ([`classify`]),
+/// with the scapulae set right ([`no_low_scapulae`], [`give_back_scapula_voxels`]), and the ribs' slope.
+fn bone_objects(sc: &Scene, cls: &[u8], steps: &Steps) -> Bones {
+    let mut objs = ribs::find_objects(cls, sc.hu, sc.config.bone_weak_hu, &sc.canal_front, &sc.f, &sc.sp, &sc.rp);
+    steps.tick("ribs::find_objects");
+    steps.inc();
+    let mut info = sc.describe(&objs, cls, None);
+    classify(&mut info, &objs, sc.vox);
+    no_low_scapulae(&mut info);
+    give_back_scapula_voxels(sc, cls, &mut objs, &mut info);
+    let slope = ribs::rib_slope(&info);
+    if sc.config.trace {
+        trace_objects(&info, sc.vox);
+    }
+    steps.tick("ribs::rib_slope");
+    steps.inc();
+    Bones { objs, info, slope }
+}
+
+/// Scapulae lie beside the upper ribs: nothing a hand's breadth (220 mm) below the top of the highest rib is a
+/// scapula (the iliac wings look alike to the shape test); such an object is other bone.
+fn no_low_scapulae(info: &mut [ribs::ObjInfo]) {
+    let rib_tops: Vec<f64> = info.iter().filter(|o| o.kind == Kind::Rib).map(|o| o.bbox_lps[1][2]).collect();
+    if let Some(top) = rib_tops.iter().copied().reduce(f64::max) {
+        for o in info.iter_mut() {
+            if o.kind == Kind::Scapula && o.centroid_z < top - 220.0 {
+                o.kind = Kind::Other;
+            }
+        }
+    }
+}
+
+/// Scapula voxels a rib took beside its own path go back to the scapula (see [`ribs::return_scapula_beside_ribs`]),
+/// in up to three passes: a piece of scapula the size of the rib's cross-section pulls the medians of its bins
+/// towards it, so that part of it lies within the distance of the first path; with the piece given back, the next
+/// path is clean. The objects that changed are then described again, keeping their kinds.
+fn give_back_scapula_voxels(sc: &Scene, cls: &[u8], objs: &mut ribs::Objects, info: &mut Vec<ribs::ObjInfo>) {
+    let mut rib_ids = vec![false; objs.n + 1];
+    let mut scapula_ids = vec![false; objs.n + 1];
+    for o in info.iter() {
+        rib_ids[o.id as usize] = o.kind == Kind::Rib;
+        scapula_ids[o.id as usize] = o.kind == Kind::Scapula;
+    }
+    let mut moved = 0;
+    let mut changed = vec![false; objs.n + 1];
+    for _ in 0..3 {
+        let m = ribs::return_scapula_beside_ribs(objs, &rib_ids, &scapula_ids, &sc.f, &sc.sp, &sc.axis, &mut changed);
+        if sc.config.trace {
+            eprintln!("scapula voxels given back from the ribs: {m}");
+        }
+        moved += m;
+        if m == 0 {
+            break;
+        }
+    }
+    if moved == 0 {
+        return;
+    }
+    let kinds: std::collections::BTreeMap<u16, Kind> = info.iter().map(|o| (o.id, o.kind)).collect();
+    let again = sc.describe(objs, cls, Some(&changed));
+    // The others are as they were: merge by id (an object left without voxels drops out, as a full description
+    // would leave it out).
+    let mut fresh = again.into_iter().peekable();
+    let mut merged = Vec::with_capacity(info.len());
+    for o in std::mem::take(info).into_iter().filter(|o| !changed[o.id as usize]) {
+        while let Some(n) = fresh.next_if(|n| n.id < o.id) {
+            merged.push(n);
+        }
+        merged.push(o);
+    }
+    merged.extend(fresh);
+    *info = merged;
+    for o in info.iter_mut() {
+        o.kind = kinds.get(&o.id).copied().unwrap_or(Kind::Other);
+    }
+}
+
+/// `--trace`: the objects other than ribs, large (over 2 ml) and small (0.3-2 ml), with what their kind was judged
+/// by.
+fn trace_objects(info: &[ribs::ObjInfo], vox: f64) {
+    for o in info.iter().filter(|o| o.kind != Kind::Rib && o.count as f64 * vox > 2000.0) {
+        eprintln!(
+            "obj {} {:?} {:?} ml {:.1} dx {:.0} dp {:.0} bbox {:?}",
+            o.id,
+            o.kind,
+            o.side,
+            o.count as f64 * vox / 1000.0,
+            o.mean_dx,
+            o.mean_dp,
+            o.bbox_lps
+        );
+    }
+    for o in
+        info.iter().filter(|o| o.kind != Kind::Rib && o.count as f64 * vox > 300.0 && o.count as f64 * vox <= 2000.0)
+    {
+        let span = o.centreline.first().map(|a| a.0).unwrap_or(0.0) - o.centreline.last().map(|a| a.0).unwrap_or(0.0);
+        eprintln!(
+            "small {} {:?} {:?} ml {:.2} dx {:.0} mindx {:.0} dp {:.0} arc {:.0} span {:.0} area {:.0} medz {:.0} bbox {:.0?} cl {:.0?}",
+            o.id, o.kind, o.side, o.count as f64 * vox / 1000.0, o.mean_dx, o.min_abs_dx, o.mean_dp, o.arc_mm, span,
+            o.count as f64 * vox / o.arc_mm.max(1.0), o.medial_z, o.bbox_lps, o.centreline
+        );
+    }
 }
 
 /// Cross-check the rib numbers against the vertebral levels found along the spine (see [`levels`]): consecutive

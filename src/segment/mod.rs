@@ -238,360 +238,30 @@ pub fn run(
     let rp = ribs::RibParams::default();
     let sp = spine_and_rib_zone(&mut cls, &f, &rp, &steps)?;
     let sc = Scene::new(hu, f, sp, rp, &cls, config);
-    let bones = bone_objects(&sc, &cls, &steps);
+    let mut bones = bone_objects(&sc, &cls, &steps);
+    let rungs = rib_ladder(&sc, &cls, &mut bones);
+    let count = choose_numbers(&sc, rungs, bones.objs.sternum_top, &mut warnings);
+    let mut nums = number_ribs(&sc, &count, &bones.info, &mut warnings);
+    add_rib_12(&sc, &count, &cls, &mut bones, &mut nums, &mut warnings);
+    let lr_bad = left_right_disagree(&nums.side_levels, count.rungs.lad.spacing, &mut warnings);
+    let (vlevels, vcheck) = cross_check_vertebrae(&sc, &nums, &mut warnings);
+    steps.inc();
+    let Bones { objs, mut info, .. } = bones;
+    let RibNumbers { assigned: numbered, heads, .. } = nums;
     let g = &volume.geometry;
-    let Scene { f, sp, axis, rp, canal, vox, .. } = &sc;
+    let Scene { f, sp, axis, .. } = &sc;
     let Dims { ni, nj, nk } = f.d;
     let d = f.d;
     let dbg = config.trace;
     let tick = |what: &str| steps.tick(what);
     let n = d.slice_len();
-    let Bones { mut objs, mut info, slope } = bones;
-    let vox = *vox;
-
-    // Numbering: both sides and the spine together (see [`numbering`]).
-    let z_of = |k: f64| sc.z_of(k);
-    let (fov_bottom, fov_top) = (sc.fov.z_bottom, sc.fov.z_top);
-    let all_cands: Vec<Vec<ribs::Cand>> =
-        Side::BOTH.iter().map(|&s| ribs::candidates(&info, s, slope, rp.zone_half_width + 12.0, nk, dbg)).collect();
-    let curve = &sc.curve;
-    // Bone beside the spine (45-62 mm from the midline, 0-65 mm behind the vertebral front: where every rib runs from
-    // its neck to its angle) per slice and side, by object: what lies there above the highest rib and belongs to no
-    // rib piece may be a rib merged into another object (the shoulder girdle).
-    let is_rib_obj: Vec<bool> = {
-        let mut v = vec![false; objs.n + 1];
-        for c in all_cands.iter().flatten() {
-            for &m in &c.members {
-                v[info[m].id as usize] = true;
-            }
-        }
-        v
-    };
-    let band_bone: Vec<[f64; 2]> = (0..nk)
-        .into_par_iter()
-        .map(|k| {
-            let mut out = [0.0f64; 2];
-            for j in 0..nj {
-                let dp = f.dp(&sp, j, k);
-                if !(0.0..=65.0).contains(&dp) {
-                    continue;
-                }
-                let (lo, hi) = (
-                    (sp.xs[k] - 62.0 / f.di).floor().max(0.0) as usize,
-                    ((sp.xs[k] + 62.0 / f.di).ceil().max(0.0) as usize).min(ni - 1),
-                );
-                for i in lo..=hi {
-                    let dx = f.dx(&sp, i, k);
-                    if !(45.0..=62.0).contains(&dx.abs()) {
-                        continue;
-                    }
-                    let q = d.idx(i, j, k);
-                    let o = objs.obj[q];
-                    if cls[q] & BONE != 0 && o != 0 && o != SPINE_ID && !is_rib_obj[o as usize] {
-                        out[(dx < 0.0) as usize] += vox / 1000.0;
-                    }
-                }
-            }
-            out
-        })
-        .collect();
-    let sternum_top = objs.sternum_top;
-    let piece_of = |c: &ribs::Cand, side: Side| {
-        let at_manubrium =
-            sternum_top.is_some_and(|st| fov_top - st >= 8.0 && c.z_anterior >= st - 25.0 && c.z_anterior <= st + 15.0);
-        let head_z = if c.head_z.is_finite() { c.head_z } else { c.level };
-        // Two spacings of a typical upper thoracic spine (22 mm) above the head, from half a spacing up.
-        let bone_above_ml: f64 = (0..nk)
-            .filter(|&k| {
-                let z = z_of(k as f64);
-                z > head_z + 11.0 && z <= head_z + 44.0
-            })
-            .map(|k| band_bone[k][(side == Side::Right) as usize])
-            .sum();
-        numbering::Piece {
-            side,
-            s: if c.reaches_spine { curve.s_of(c.head_y, c.level) } else { curve.s_at_z(c.level) },
-            head_z,
-            reaches_spine: c.reaches_spine,
-            z_top: c.z_top,
-            z_bottom: c.z_bottom,
-            theta_span: c.theta_max - c.theta_min,
-            theta_max: c.theta_max,
-            voxels: c.voxels,
-            truncated: c.truncated,
-            at_manubrium,
-            bone_above_ml,
-        }
-    };
-    // The rib pieces of both sides (with their side and candidate index) and the ladder they make.
-    let number = |info: &[ribs::ObjInfo]| {
-        let all_cands: Vec<Vec<ribs::Cand>> =
-            Side::BOTH.iter().map(|&s| ribs::candidates(info, s, slope, rp.zone_half_width + 12.0, nk, dbg)).collect();
-        let mut pieces: Vec<numbering::Piece> = Vec::new();
-        let mut piece_cand: Vec<(usize, usize)> = Vec::new();
-        for (si, side) in Side::BOTH.into_iter().enumerate() {
-            for (ci, c) in all_cands[si].iter().enumerate() {
-                pieces.push(piece_of(c, side));
-                piece_cand.push((si, ci));
-            }
-        }
-        let lad = numbering::ladder(&pieces);
-        fused::Numbered { all_cands, pieces, piece_cand, lad }
-    };
-    let mut numbered_pieces = number(&info);
-    // A piece standing for two ribs is split into them where it cleanly can be (see [`fused`]).
-    if !numbered_pieces.lad.two_ribs.is_empty() {
-        let describe_some = |objs: &ribs::Objects, only: &[bool]| {
-            ribs::describe(objs, &cls, hu, config.rib_trim_hu, &f, &sp, &axis, rp.zone_half_width, Some(only))
-        };
-        let notes =
-            fused::repair(&mut objs, &mut info, &mut numbered_pieces, &f, &sp, &curve, vox, describe_some, number);
-        numbered_pieces.lad.notes.extend(notes);
-    }
-    let fused::Numbered { all_cands, pieces, piece_cand, lad } = numbered_pieces;
-    for (si, side) in Side::BOTH.into_iter().enumerate() {
-        if all_cands[si].is_empty() {
-            warnings.push(format!("no {} ribs found", side.name()));
-        }
-    }
-    let search = numbering::anchors(&pieces, &lad, &numbering::Field { z_top: fov_top, z_bottom: fov_bottom });
-    let choice = numbering::choose(search.cues.clone());
-    if dbg {
-        for (n, p) in pieces.iter().enumerate() {
-            let c = &all_cands[piece_cand[n].0][piece_cand[n].1];
-            eprintln!(
-                "piece {n} {:?} s {:.0} head z {:.0} ant z {:.0} bone above {:.2} ml {:?} {:?}",
-                p.side, p.s, p.head_z, c.z_anterior, p.bone_above_ml, lad.roles[n], c.members
-            );
-        }
-        eprintln!(
-            "numbering: {} (first {:?}, confidence {:.2}) sternum top {:?}",
-            choice.summary, choice.first, choice.confidence, objs.sternum_top
-        );
-        eprintln!("not found: {:?}", search.not_found);
-    }
-    warnings.extend(lad.notes.iter().cloned());
-    // Without an anchor the ladder may still be numbered up from its lowest level as 12, on request, UNVERIFIED.
-    let unverified = choice.first.is_none() && config.number_unanchored;
-    let first = match choice.first {
-        Some(f) => Some(f),
-        None if unverified => Some(12 - (lad.levels.len() as i32 - 1)),
-        None => None,
-    };
-    if choice.first.is_none() {
-        warnings.push(format!(
-            "rib numbers not proven: {}{}",
-            choice.summary,
-            if unverified {
-                "; numbered from the lowest rib seen as 12, UNVERIFIED"
-            } else {
-                "; ribs left unnumbered (neither rib 1 nor rib 12 is provably in the field of view)"
-            }
-        ));
-    } else if choice.confidence < numbering::CONFLICT_CONFIDENCE + 1e-9 {
-        warnings.push(format!("rib numbering is NOT reliable: {}", choice.summary));
-    }
-    let counted = if choice.cues.iter().any(|c| c.agrees && c.number == 1) {
-        "counted down from rib 1"
-    } else if choice.cues.iter().any(|c| c.agrees && c.number == 12) {
-        "counted up from rib 12"
-    } else {
-        "UNVERIFIED: counted up from the lowest rib seen, assumed 12"
-    };
-    let base_conf = if unverified { 0.25 } else { choice.confidence };
-    let number_of = |k: usize| first.map(|f| f + k as i32);
-    let mut numbered: Vec<(usize, Side, Option<u8>, f64, String)> = Vec::new();
-    // Head height (LPS z, mm) and arc level of each numbered rib that reaches the spine.
-    let mut heads: Vec<(Side, u8, f64)> = Vec::new();
-    let mut heads_s: Vec<(Side, u8, f64)> = Vec::new();
-    // Ribs reaching the spine whose head may lie above the field of view (not cross-checked).
-    let mut cut_heads: Vec<(Side, u8)> = Vec::new();
-    #[allow(clippy::type_complexity)]
-    let mut side_levels: Vec<(Side, Vec<(u8, f64)>, f64)> =
-        Side::BOTH.iter().map(|&s| (s, Vec::new(), lad.spacing)).collect();
-    let continues = |a: &ribs::Cand, b: &ribs::Cand| ribs::continues(&info, &a.members, &b.members);
-    for (n, role) in lad.roles.iter().enumerate() {
-        let (si, ci) = piece_cand[n];
-        let side = Side::BOTH[si];
-        let c = &all_cands[si][ci];
-        let pair = |k: usize| {
-            let lv = &lad.levels[k];
-            match (lv.left, lv.right) {
-                (Some(_), Some(_)) => "paired with the other side's rib at the same vertebra",
-                _ => "the other side has no rib at this level",
-            }
-        };
-        let (nb, conf, reason) = match *role {
-            numbering::Role::Main(k) | numbering::Role::Extra(k) => {
-                let main = if side == Side::Left { lad.levels[k].left } else { lad.levels[k].right };
-                let joins = match *role {
-                    numbering::Role::Extra(_) => {
-                        main.is_some_and(|m| continues(c, &all_cands[piece_cand[m].0][piece_cand[m].1]))
-                    }
-                    _ => true,
-                };
-                match number_of(k) {
-                    Some(num) if (1..=12).contains(&num) && joins => (
-                        Some(num as u8),
-                        base_conf,
-                        format!(
-                            "level {} of the rib ladder {counted} ({}, {:.0} mm along the spine); {}{}",
-                            k + 1,
-                            pair(k),
-                            lad.levels[k].s_mm,
-                            if unverified { "no anchor" } else { choice.summary.as_str() },
-                            if matches!(*role, numbering::Role::Extra(_)) {
-                                "; a second piece of this rib at its level, continuing it"
-                            } else {
-                                ""
-                            }
-                        ),
-                    ),
-                    Some(num) if joins => {
-                        warnings.push(format!(
-                            "{} rib at ladder level {} would be number {num}: left unnumbered",
-                            side.name(),
-                            k + 1
-                        ));
-                        (None, 0.0, format!("ladder level {} would be number {num}: unnumbered", k + 1))
-                    }
-                    Some(num) => (
-                        None,
-                        0.0,
-                        format!(
-                            "a second {} piece at the level of rib {num} that does not continue it: unnumbered",
-                            side.name()
-                        ),
-                    ),
-                    None => (None, 0.0, format!("level {} of the rib ladder; {}", k + 1, choice.summary)),
-                }
-            }
-            numbering::Role::Above => {
-                (None, 0.0, "a rib-like piece above the highest rib level: unnumbered".to_string())
-            }
-            numbering::Role::Stray => (None, 0.0, "a rib-like piece at no rib level: unnumbered".to_string()),
-        };
-        if let (Some(nn), numbering::Role::Main(_)) = (nb, *role) {
-            side_levels[si].1.push((nn, pieces[n].s));
-            // A rib that reaches the top slice may have its head above the field: its height is not known.
-            if c.reaches_spine && c.head_z.is_finite() {
-                if c.z_top >= fov_top - 1.5 * f.dk.abs() {
-                    cut_heads.push((side, nn));
-                } else {
-                    heads.push((side, nn, c.head_z));
-                    heads_s.push((side, nn, -curve.s_of(c.head_y, c.head_z)));
-                }
-            }
-        }
-        for &m in &c.members {
-            numbered.push((m, side, nb, conf, reason.clone()));
-        }
-    }
-    // Below rib 11 of a side counted from rib 1, a short piece may be rib 12 (see [`rib12`]).
-    let rib12_sides: [rib12::SideRibs; 2] = [0, 1].map(|si| rib12::SideRibs {
-        side: Side::BOTH[si],
-        mains: lad
-            .roles
-            .iter()
-            .enumerate()
-            .filter(|(n, r)| piece_cand[*n].0 == si && matches!(r, numbering::Role::Main(_)))
-            .filter_map(|(n, r)| {
-                let numbering::Role::Main(k) = *r else { return None };
-                let num = number_of(k)?;
-                (1..=12).contains(&num).then(|| (num as u8, all_cands[si][piece_cand[n].1].level))
-            })
-            .collect(),
-        lowest_candidate_level: all_cands[si].iter().map(|c| c.level).fold(f64::INFINITY, f64::min),
-    });
-    let found12 = rib12::find(
-        &rib12::Input {
-            info: &info,
-            sides: &rib12_sides,
-            slope,
-            zone_half_width: rp.zone_half_width,
-            vox_mm3: vox,
-            fov_bottom,
-            from_rib1: !unverified && choice.cues.iter().any(|c| c.agrees && c.number == 1),
-            summary: &choice.summary,
-            base_confidence: base_conf,
-        },
-        |o| ribs::joined_to_vertebra_in_plane(&objs, o, &cls, &f, &sp, rp.zone_half_width),
-    );
-    if dbg {
-        for c in &found12.considered {
-            eprintln!("{} rib 12? obj {} {:?}: {:?}", c.side.name(), info[c.obj].id, c.evidence, c.verdict);
-        }
-    }
-    for r in found12.ribs {
-        let si = Side::BOTH.iter().position(|&s| s == r.side).expect("a side");
-        side_levels[si].1.push((12, curve.s_at_z(r.level)));
-        if let Some(hz) = r.head_z {
-            heads.push((r.side, 12, hz));
-            heads_s.push((r.side, 12, -curve.s_at_z(hz)));
-        }
-        info[r.obj].kind = Kind::Rib;
-        numbered.push((r.obj, r.side, Some(12), r.confidence, r.reason));
-    }
-    warnings.extend(found12.warnings);
-    // Left/right agreement: rib k on both sides at the same level.
-    let mut lr_bad = false;
-    if side_levels.len() == 2 {
-        let (l, r) = (&side_levels[0].1, &side_levels[1].1);
-        let gap = 0.5 * (side_levels[0].2 + side_levels[1].2);
-        let mut diffs: Vec<f64> = Vec::new();
-        for (nl, zl) in l {
-            if let Some((_, zr)) = r.iter().find(|(nr, _)| nr == nl) {
-                diffs.push(zl - zr);
-            }
-        }
-        diffs.sort_by(|a, b| a.partial_cmp(b).unwrap());
-        if let Some(&md) = diffs.get(diffs.len() / 2) {
-            if md.abs() > 0.5 * gap {
-                lr_bad = true;
-                warnings.push(format!(
-                    "left and right rib numbers disagree: left rib k sits {md:.0} mm from right rib k (rib spacing \
-                     {gap:.0} mm); numbering is NOT reliable"
-                ));
-            }
-        }
-    }
-    // The discs are looked for where the rib heads are (+-40 mm): the spacing of the thoracic discs, not the
-    // taller lumbar or shorter cervical ones, sets the suppression and gap-filling distances.
-    let zr = heads.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, h| (a.0.min(h.2), a.1.max(h.2)));
-    // The foramina first (they survive thick slices); the discs when no foramen pattern stands out.
-    let vlevels = if heads.is_empty() {
-        None
-    } else {
-        let zr = (zr.0 - 40.0, zr.1 + 40.0);
-        levels::find_foramina(hu, &f, &sp, &canal, zr, dbg).or_else(|| levels::find(hu, &f, &sp, zr, dbg))
-    };
-    // The cross-check counts levels along the spine's curve too: heads and foramina as (negated) arc lengths.
-    let vlevels_s = vlevels.as_ref().map(|l| {
-        let disc_z: Vec<f64> = l.disc_z.iter().map(|&z| -curve.s_at_z(z)).collect();
-        let mut gaps: Vec<f64> = disc_z.windows(2).map(|w| w[0] - w[1]).collect();
-        gaps.sort_by(|a, b| a.total_cmp(b));
-        let spacing = gaps.get(gaps.len() / 2).copied().unwrap_or(l.spacing);
-        levels::Levels { disc_z, filled: l.filled.clone(), spacing, marker: l.marker }
-    });
-    let mut vcheck = vertebral_cross_check(vlevels_s.as_ref(), &heads_s, &mut warnings);
-    for key in cut_heads {
-        vcheck.insert(
-            key,
-            (
-                "; vertebral cross-check: the rib reaches the top of the field, its head may lie above it: not checked"
-                    .to_string(),
-                1.0,
-            ),
-        );
-    }
-    progress.inc(1);
 
     // Numbered ribs: members, centreline (merged fragments, the longest connected run) and the costochondral
     // junction, where the bony rib ends and its (calcified) cartilage begins.
     let mut by_key: std::collections::BTreeMap<(Side, u8), Vec<usize>> = Default::default();
-    for (m, side, nb, _, _) in &numbered {
-        if let Some(nn) = nb {
-            by_key.entry((*side, *nn)).or_default().push(*m);
+    for a in &numbered {
+        if let Some(nn) = a.number {
+            by_key.entry((a.side, nn)).or_default().push(a.obj);
         }
     }
     let mut ccj_of = vec![f64::INFINITY; objs.n + 1];
@@ -629,7 +299,8 @@ pub fn run(
     // Small bright groups taken for costal cartilage or spine by their position alone: cartilage lies in the
     // anterior chest wall, not in the mediastinum and not more than 30 mm below the lowest numbered rib (its
     // lowest calcified cartilage at the costal margin); a spine fragment touches the spine.
-    let rib_bottom = numbered.iter().filter(|x| x.2.is_some()).map(|x| info[x.0].bbox_lps[0][2]).reduce(f64::min);
+    let rib_bottom =
+        numbered.iter().filter(|x| x.number.is_some()).map(|x| info[x.obj].bbox_lps[0][2]).reduce(f64::min);
     not_bone_calcifications(&mut info, &objs, &cls, &f, rib_bottom.map(|z| z - 30.0), dbg);
 
     // Label map.
@@ -639,9 +310,9 @@ pub fn run(
     for o in &info {
         kind_of[o.id as usize] = o.kind;
     }
-    for (m, side, nb, _, _) in &numbered {
-        let id = info[*m].id as usize;
-        rib_label[id] = nb.map(|n| labels::rib(*side, n)).unwrap_or(labels::OTHER_BONE);
+    for a in &numbered {
+        let id = info[a.obj].id as usize;
+        rib_label[id] = a.number.map(|n| labels::rib(a.side, n)).unwrap_or(labels::OTHER_BONE);
     }
     let side_of: Vec<Side> = {
         let mut v = vec![Side::Left; objs.n + 1];
@@ -780,18 +451,18 @@ pub fn run(
         .map(|(l, c)| (l as u8, c))
         .collect();
     // One RibInfo per (side, number); unnumbered rib objects each get their own.
-    for (m, side, nb, conf, reason) in &numbered {
-        if nb.is_none() {
-            let o = &info[*m];
+    for x in &numbered {
+        if x.number.is_none() {
+            let o = &info[x.obj];
             ribs_out.push(RibInfo {
-                side: *side,
+                side: x.side,
                 number: None,
                 label: labels::OTHER_BONE,
                 voxel_count: o.count,
                 centreline: o.centreline.iter().map(|p| p.1).collect(),
                 bbox: o.bbox_lps,
-                confidence: *conf,
-                reason: reason.clone(),
+                confidence: x.confidence,
+                reason: x.reason.clone(),
                 head_z: None,
             });
         }
@@ -799,7 +470,7 @@ pub fn run(
     let mut tagged: Vec<ics::TaggedRib> = Vec::new();
     let mut cartilages: Vec<ics::TaggedRib> = Vec::new();
     for ((side, nn), members, cl, ccj, cart) in &groups {
-        let (_, _, _, conf, reason) = numbered.iter().find(|x| x.0 == members[0]).unwrap();
+        let Assigned { confidence: conf, reason, .. } = numbered.iter().find(|x| x.obj == members[0]).unwrap();
         let mut bb = info[members[0]].bbox_lps;
         for &m in members {
             for a in 0..3 {
@@ -865,47 +536,7 @@ pub fn run(
     ics::paint_regions(&mut labels_arr, g, &pairs);
     let vertebral_levels =
         vlevels.map(|l| VertebralLevels { marker: l.marker.name().to_string(), z: l.disc_z, inferred: l.filled });
-    let numbering = NumberingReport {
-        summary: if unverified { format!("UNVERIFIED: {}", choice.summary) } else { choice.summary.clone() },
-        confidence: base_conf,
-        first_number: first,
-        spacing_mm: lad.spacing,
-        cues: choice.cues.clone(),
-        not_found: search.not_found.clone(),
-        repairs: lad.notes.clone(),
-        levels: lad
-            .levels
-            .iter()
-            .enumerate()
-            .map(|(k, l)| {
-                let hz = |p: Option<usize>| {
-                    p.map(|n| {
-                        let c = &all_cands[piece_cand[n].0][piece_cand[n].1];
-                        if c.head_z.is_finite() {
-                            c.head_z
-                        } else {
-                            c.level
-                        }
-                    })
-                };
-                LevelReport {
-                    number: number_of(k).filter(|n| (1..=12).contains(n)).map(|n| n as u8),
-                    s_mm: l.s_mm,
-                    left_head_z: hz(l.left),
-                    right_head_z: hz(l.right),
-                    inserted: l.inserted,
-                }
-            })
-            .collect(),
-        sides: Side::BOTH
-            .iter()
-            .map(|&side| SideNumbering {
-                side,
-                fixed_by: choice.cues.iter().filter(|c| c.agrees && !unverified).map(|c| c.name.clone()).collect(),
-                numbers: ribs_out.iter().filter(|r| r.side == side).filter_map(|r| r.number).collect(),
-            })
-            .collect(),
-    };
+    let numbering = numbering_report(&count, &ribs_out);
     let report = RibsReport {
         format_version: RIBS_FORMAT_VERSION,
         ribs: ribs_out,
@@ -1222,6 +853,519 @@ fn trace_objects(info: &[ribs::ObjInfo], vox: f64) {
             o.id, o.kind, o.side, o.count as f64 * vox / 1000.0, o.mean_dx, o.min_abs_dx, o.mean_dp, o.arc_mm, span,
             o.count as f64 * vox / o.arc_mm.max(1.0), o.medial_z, o.bbox_lps, o.centreline
         );
+    }
+}
+
+/// Each side's rib candidates ([`ribs::candidates`]), within 12 mm outside the spine zone of the midline.
+fn rib_candidates(sc: &Scene, info: &[ribs::ObjInfo], slope: f64) -> Vec<Vec<ribs::Cand>> {
+    let (dx_spine, nk) = (sc.rp.zone_half_width + 12.0, sc.f.d.nk);
+    Side::BOTH.iter().map(|&s| ribs::candidates(info, s, slope, dx_spine, nk, sc.config.trace)).collect()
+}
+
+/// Bone beside the spine (45-62 mm from the midline, 0-65 mm behind the vertebral front: where every rib runs from
+/// its neck to its angle) per slice and side (left, right), ml, of the objects that are no rib candidate's: what lies
+/// there above the highest rib may be a rib merged into another object (the shoulder girdle).
+fn bone_beside_spine(sc: &Scene, cls: &[u8], bones: &Bones, cands: &[Vec<ribs::Cand>]) -> Vec<[f64; 2]> {
+    let (f, sp, objs) = (&sc.f, &sc.sp, &bones.objs);
+    let d = f.d;
+    let mut is_rib_obj = vec![false; objs.n + 1];
+    for c in cands.iter().flatten() {
+        for &m in &c.members {
+            is_rib_obj[bones.info[m].id as usize] = true;
+        }
+    }
+    (0..d.nk)
+        .into_par_iter()
+        .map(|k| {
+            let mut out = [0.0f64; 2];
+            for j in 0..d.nj {
+                let dp = f.dp(sp, j, k);
+                if !(0.0..=65.0).contains(&dp) {
+                    continue;
+                }
+                let (lo, hi) = (
+                    (sp.xs[k] - 62.0 / f.di).floor().max(0.0) as usize,
+                    ((sp.xs[k] + 62.0 / f.di).ceil().max(0.0) as usize).min(d.ni - 1),
+                );
+                for i in lo..=hi {
+                    let dx = f.dx(sp, i, k);
+                    if !(45.0..=62.0).contains(&dx.abs()) {
+                        continue;
+                    }
+                    let q = d.idx(i, j, k);
+                    let o = objs.obj[q];
+                    if cls[q] & BONE != 0 && o != 0 && o != SPINE_ID && !is_rib_obj[o as usize] {
+                        out[(dx < 0.0) as usize] += sc.vox / 1000.0;
+                    }
+                }
+            }
+            out
+        })
+        .collect()
+}
+
+/// What turns rib candidates into the numbering's pieces and their ladder (see [`numbering`]).
+struct PieceMaker<'a> {
+    sc: &'a Scene<'a>,
+    slope: f64,
+    /// Bone beside the spine that belongs to no rib candidate, per slice and side ([`bone_beside_spine`]).
+    band_bone: Vec<[f64; 2]>,
+    /// LPS z of the jugular notch, mm ([`ribs::Objects::sternum_top`]).
+    sternum_top: Option<f64>,
+}
+
+impl PieceMaker<'_> {
+    /// A candidate as the numbering sees it: its level along the spine's curve, whether its anterior end lies at
+    /// the manubrium's height (8 mm or more below the top of the field), and the bone above its head that is no
+    /// rib's.
+    fn piece(&self, c: &ribs::Cand, side: Side) -> numbering::Piece {
+        let (sc, curve) = (self.sc, &self.sc.curve);
+        let at_manubrium = self
+            .sternum_top
+            .is_some_and(|st| sc.fov.z_top - st >= 8.0 && c.z_anterior >= st - 25.0 && c.z_anterior <= st + 15.0);
+        let head_z = if c.head_z.is_finite() { c.head_z } else { c.level };
+        // Two spacings of a typical upper thoracic spine (22 mm) above the head, from half a spacing up.
+        let bone_above_ml: f64 = (0..sc.f.d.nk)
+            .filter(|&k| {
+                let z = sc.z_of(k as f64);
+                z > head_z + 11.0 && z <= head_z + 44.0
+            })
+            .map(|k| self.band_bone[k][(side == Side::Right) as usize])
+            .sum();
+        numbering::Piece {
+            side,
+            s: if c.reaches_spine { curve.s_of(c.head_y, c.level) } else { curve.s_at_z(c.level) },
+            head_z,
+            reaches_spine: c.reaches_spine,
+            z_top: c.z_top,
+            z_bottom: c.z_bottom,
+            theta_span: c.theta_max - c.theta_min,
+            theta_max: c.theta_max,
+            voxels: c.voxels,
+            truncated: c.truncated,
+            at_manubrium,
+            bone_above_ml,
+        }
+    }
+
+    /// The rib pieces of both sides (with their side and candidate index) and the ladder they make.
+    fn number(&self, info: &[ribs::ObjInfo]) -> fused::Numbered {
+        let all_cands = rib_candidates(self.sc, info, self.slope);
+        let mut pieces: Vec<numbering::Piece> = Vec::new();
+        let mut piece_cand: Vec<(usize, usize)> = Vec::new();
+        for (si, side) in Side::BOTH.into_iter().enumerate() {
+            for (ci, c) in all_cands[si].iter().enumerate() {
+                pieces.push(self.piece(c, side));
+                piece_cand.push((si, ci));
+            }
+        }
+        let lad = numbering::ladder(&pieces);
+        fused::Numbered { all_cands, pieces, piece_cand, lad }
+    }
+}
+
+/// The ladder of rib levels, both sides and the spine together (see [`numbering::ladder`]); a piece standing for two
+/// ribs is split into them where it cleanly can be (see [`fused`]), which changes the objects.
+fn rib_ladder(sc: &Scene, cls: &[u8], bones: &mut Bones) -> fused::Numbered {
+    let cands = rib_candidates(sc, &bones.info, bones.slope);
+    let band_bone = bone_beside_spine(sc, cls, bones, &cands);
+    let pm = PieceMaker { sc, slope: bones.slope, band_bone, sternum_top: bones.objs.sternum_top };
+    let mut rungs = pm.number(&bones.info);
+    if !rungs.lad.two_ribs.is_empty() {
+        let describe_some = |objs: &ribs::Objects, only: &[bool]| sc.describe(objs, cls, Some(only));
+        let number = |info: &[ribs::ObjInfo]| pm.number(info);
+        let (objs, info) = (&mut bones.objs, &mut bones.info);
+        let notes = fused::repair(objs, info, &mut rungs, &sc.f, &sc.sp, &sc.curve, sc.vox, describe_some, number);
+        rungs.lad.notes.extend(notes);
+    }
+    rungs
+}
+
+/// The numbering of the ladder (see [`numbering`]): its pieces, the anchors found and the numbers chosen from them.
+struct Count {
+    rungs: fused::Numbered,
+    search: numbering::AnchorSearch,
+    choice: numbering::Choice,
+    /// No anchor fixes the count, and the ladder is numbered up from its lowest level as 12 on request.
+    unverified: bool,
+    /// The number of the ladder's top level.
+    first: Option<i32>,
+    /// The confidence of every number the ladder gives.
+    base_conf: f64,
+}
+
+impl Count {
+    /// The number of ladder level `k`, when the ladder is numbered (it may lie outside 1-12).
+    fn number_of(&self, k: usize) -> Option<i32> {
+        self.first.map(|f| f + k as i32)
+    }
+
+    /// The rib candidate of piece `n`.
+    fn cand(&self, n: usize) -> &ribs::Cand {
+        let (si, ci) = self.rungs.piece_cand[n];
+        &self.rungs.all_cands[si][ci]
+    }
+
+    /// Whether an agreeing cue names rib `number`.
+    fn anchored_at(&self, number: u8) -> bool {
+        self.choice.cues.iter().any(|c| c.agrees && c.number == number)
+    }
+
+    /// How the numbers were counted, in words.
+    fn counted(&self) -> &'static str {
+        if self.anchored_at(1) {
+            "counted down from rib 1"
+        } else if self.anchored_at(12) {
+            "counted up from rib 12"
+        } else {
+            "UNVERIFIED: counted up from the lowest rib seen, assumed 12"
+        }
+    }
+}
+
+/// The numbers of the ladder's levels: the anchors found on the ladder ([`numbering::anchors`]) and the numbering
+/// most of their weight agrees with ([`numbering::choose`]). Without an anchor the ladder is numbered up from its
+/// lowest level as 12 only on request ([`SegmentConfig::number_unanchored`]; UNVERIFIED, confidence 0.25). Warns of
+/// a side without ribs, of what the ladder repaired, and of numbers not proven or not reliable.
+fn choose_numbers(sc: &Scene, rungs: fused::Numbered, sternum_top: Option<f64>, warnings: &mut Vec<String>) -> Count {
+    for (si, side) in Side::BOTH.into_iter().enumerate() {
+        if rungs.all_cands[si].is_empty() {
+            warnings.push(format!("no {} ribs found", side.name()));
+        }
+    }
+    let search = numbering::anchors(&rungs.pieces, &rungs.lad, &sc.fov);
+    let choice = numbering::choose(search.cues.clone());
+    warnings.extend(rungs.lad.notes.iter().cloned());
+    let unverified = choice.first.is_none() && sc.config.number_unanchored;
+    let first = match choice.first {
+        Some(f) => Some(f),
+        None if unverified => Some(12 - (rungs.lad.levels.len() as i32 - 1)),
+        None => None,
+    };
+    if choice.first.is_none() {
+        warnings.push(format!(
+            "rib numbers not proven: {}{}",
+            choice.summary,
+            if unverified {
+                "; numbered from the lowest rib seen as 12, UNVERIFIED"
+            } else {
+                "; ribs left unnumbered (neither rib 1 nor rib 12 is provably in the field of view)"
+            }
+        ));
+    } else if choice.confidence < numbering::CONFLICT_CONFIDENCE + 1e-9 {
+        warnings.push(format!("rib numbering is NOT reliable: {}", choice.summary));
+    }
+    let base_conf = if unverified { 0.25 } else { choice.confidence };
+    let count = Count { rungs, search, choice, unverified, first, base_conf };
+    if sc.config.trace {
+        trace_numbering(&count, sternum_top);
+    }
+    count
+}
+
+/// `--trace`: each piece with its level, head, anterior end, bone above and role on the ladder; the numbering chosen
+/// and the anchors not found.
+fn trace_numbering(count: &Count, sternum_top: Option<f64>) {
+    let (lad, choice) = (&count.rungs.lad, &count.choice);
+    for (n, p) in count.rungs.pieces.iter().enumerate() {
+        let c = count.cand(n);
+        eprintln!(
+            "piece {n} {:?} s {:.0} head z {:.0} ant z {:.0} bone above {:.2} ml {:?} {:?}",
+            p.side, p.s, p.head_z, c.z_anterior, p.bone_above_ml, lad.roles[n], c.members
+        );
+    }
+    eprintln!(
+        "numbering: {} (first {:?}, confidence {:.2}) sternum top {:?}",
+        choice.summary, choice.first, choice.confidence, sternum_top
+    );
+    eprintln!("not found: {:?}", count.search.not_found);
+}
+
+/// One rib object's number (`None`: unnumbered), with the confidence and the reason for it.
+struct Assigned {
+    /// Index into the objects' descriptions.
+    obj: usize,
+    side: Side,
+    number: Option<u8>,
+    confidence: f64,
+    reason: String,
+}
+
+/// The numbers given to the rib objects, and what the checks of the numbers need.
+struct RibNumbers {
+    assigned: Vec<Assigned>,
+    /// Head height (LPS z, mm) of each numbered rib that reaches the spine ...
+    heads: Vec<(Side, u8, f64)>,
+    /// ... and the same heads as (negated) arc lengths along the spine's curve.
+    heads_s: Vec<(Side, u8, f64)>,
+    /// Ribs reaching the spine whose head may lie above the field of view (not cross-checked).
+    cut_heads: Vec<(Side, u8)>,
+    /// Per side (left, right): each numbered rib's level along the spine's curve.
+    side_levels: [Vec<(u8, f64)>; 2],
+}
+
+/// Every piece's objects get the piece's number ([`piece_number`]); each numbered rib that is a level's main piece
+/// gives its level and, when it reaches the spine, its head height for the checks.
+fn number_ribs(sc: &Scene, count: &Count, info: &[ribs::ObjInfo], warnings: &mut Vec<String>) -> RibNumbers {
+    let mut nums = RibNumbers {
+        assigned: Vec::new(),
+        heads: Vec::new(),
+        heads_s: Vec::new(),
+        cut_heads: Vec::new(),
+        side_levels: [Vec::new(), Vec::new()],
+    };
+    for (n, role) in count.rungs.lad.roles.iter().enumerate() {
+        let si = count.rungs.piece_cand[n].0;
+        let side = Side::BOTH[si];
+        let c = count.cand(n);
+        let (number, confidence, reason) = piece_number(count, info, n, warnings);
+        if let (Some(nn), numbering::Role::Main(_)) = (number, *role) {
+            nums.side_levels[si].push((nn, count.rungs.pieces[n].s));
+            // A rib that reaches the top slice may have its head above the field: its height is not known.
+            if c.reaches_spine && c.head_z.is_finite() {
+                if c.z_top >= sc.fov.z_top - 1.5 * sc.f.dk.abs() {
+                    nums.cut_heads.push((side, nn));
+                } else {
+                    nums.heads.push((side, nn, c.head_z));
+                    nums.heads_s.push((side, nn, -sc.curve.s_of(c.head_y, c.head_z)));
+                }
+            }
+        }
+        for &m in &c.members {
+            nums.assigned.push(Assigned { obj: m, side, number, confidence, reason: reason.clone() });
+        }
+    }
+    nums
+}
+
+/// The number of ladder piece `n`, with its confidence and the reason: its level's number when that is 1-12 and the
+/// piece is its side's main piece there or continues it ([`ribs::continues`]); unnumbered otherwise, with a warning
+/// when the level's number falls outside 1-12.
+fn piece_number(
+    count: &Count,
+    info: &[ribs::ObjInfo],
+    n: usize,
+    warnings: &mut Vec<String>,
+) -> (Option<u8>, f64, String) {
+    let (lad, choice) = (&count.rungs.lad, &count.choice);
+    let side = Side::BOTH[count.rungs.piece_cand[n].0];
+    let role = lad.roles[n];
+    let k = match role {
+        numbering::Role::Main(k) | numbering::Role::Extra(k) => k,
+        numbering::Role::Above => {
+            return (None, 0.0, "a rib-like piece above the highest rib level: unnumbered".to_string());
+        }
+        numbering::Role::Stray => return (None, 0.0, "a rib-like piece at no rib level: unnumbered".to_string()),
+    };
+    let extra = matches!(role, numbering::Role::Extra(_));
+    let main = if side == Side::Left { lad.levels[k].left } else { lad.levels[k].right };
+    let joins = !extra || main.is_some_and(|m| ribs::continues(info, &count.cand(n).members, &count.cand(m).members));
+    let pair = match (lad.levels[k].left, lad.levels[k].right) {
+        (Some(_), Some(_)) => "paired with the other side's rib at the same vertebra",
+        _ => "the other side has no rib at this level",
+    };
+    match count.number_of(k) {
+        Some(num) if (1..=12).contains(&num) && joins => (
+            Some(num as u8),
+            count.base_conf,
+            format!(
+                "level {} of the rib ladder {} ({pair}, {:.0} mm along the spine); {}{}",
+                k + 1,
+                count.counted(),
+                lad.levels[k].s_mm,
+                if count.unverified { "no anchor" } else { choice.summary.as_str() },
+                if extra { "; a second piece of this rib at its level, continuing it" } else { "" }
+            ),
+        ),
+        Some(num) if joins => {
+            warnings.push(format!(
+                "{} rib at ladder level {} would be number {num}: left unnumbered",
+                side.name(),
+                k + 1
+            ));
+            (None, 0.0, format!("ladder level {} would be number {num}: unnumbered", k + 1))
+        }
+        Some(num) => (
+            None,
+            0.0,
+            format!("a second {} piece at the level of rib {num} that does not continue it: unnumbered", side.name()),
+        ),
+        None => (None, 0.0, format!("level {} of the rib ladder; {}", k + 1, choice.summary)),
+    }
+}
+
+/// Below rib 11 of a side counted from rib 1, a short piece may be rib 12 (see [`rib12`]): each one found becomes a
+/// rib, numbered 12, with its level and head for the checks.
+fn add_rib_12(
+    sc: &Scene,
+    count: &Count,
+    cls: &[u8],
+    bones: &mut Bones,
+    nums: &mut RibNumbers,
+    warnings: &mut Vec<String>,
+) {
+    let (rungs, zone) = (&count.rungs, sc.rp.zone_half_width);
+    let sides: [rib12::SideRibs; 2] = [0, 1].map(|si| rib12::SideRibs {
+        side: Side::BOTH[si],
+        mains: rungs
+            .lad
+            .roles
+            .iter()
+            .enumerate()
+            .filter(|(n, r)| rungs.piece_cand[*n].0 == si && matches!(r, numbering::Role::Main(_)))
+            .filter_map(|(n, r)| {
+                let numbering::Role::Main(k) = *r else { return None };
+                let num = count.number_of(k)?;
+                (1..=12).contains(&num).then(|| (num as u8, count.cand(n).level))
+            })
+            .collect(),
+        lowest_candidate_level: rungs.all_cands[si].iter().map(|c| c.level).fold(f64::INFINITY, f64::min),
+    });
+    let found12 = rib12::find(
+        &rib12::Input {
+            info: &bones.info,
+            sides: &sides,
+            slope: bones.slope,
+            zone_half_width: zone,
+            vox_mm3: sc.vox,
+            fov_bottom: sc.fov.z_bottom,
+            from_rib1: !count.unverified && count.anchored_at(1),
+            summary: &count.choice.summary,
+            base_confidence: count.base_conf,
+        },
+        |o| ribs::joined_to_vertebra_in_plane(&bones.objs, o, cls, &sc.f, &sc.sp, zone),
+    );
+    if sc.config.trace {
+        for c in &found12.considered {
+            eprintln!("{} rib 12? obj {} {:?}: {:?}", c.side.name(), bones.info[c.obj].id, c.evidence, c.verdict);
+        }
+    }
+    for r in found12.ribs {
+        let si = Side::BOTH.iter().position(|&s| s == r.side).expect("a side");
+        nums.side_levels[si].push((12, sc.curve.s_at_z(r.level)));
+        if let Some(hz) = r.head_z {
+            nums.heads.push((r.side, 12, hz));
+            nums.heads_s.push((r.side, 12, -sc.curve.s_at_z(hz)));
+        }
+        bones.info[r.obj].kind = Kind::Rib;
+        nums.assigned.push(Assigned {
+            obj: r.obj,
+            side: r.side,
+            number: Some(12),
+            confidence: r.confidence,
+            reason: r.reason,
+        });
+    }
+    warnings.extend(found12.warnings);
+}
+
+/// Left/right agreement: rib k of both sides should lie at the same level along the spine. When the median offset
+/// is more than half the rib spacing, warns and returns true (the numbers are not reliable).
+fn left_right_disagree(side_levels: &[Vec<(u8, f64)>; 2], spacing: f64, warnings: &mut Vec<String>) -> bool {
+    let (l, r) = (&side_levels[0], &side_levels[1]);
+    let gap = spacing;
+    let mut diffs: Vec<f64> = Vec::new();
+    for (nl, zl) in l {
+        if let Some((_, zr)) = r.iter().find(|(nr, _)| nr == nl) {
+            diffs.push(zl - zr);
+        }
+    }
+    diffs.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let Some(&md) = diffs.get(diffs.len() / 2) else { return false };
+    if md.abs() <= 0.5 * gap {
+        return false;
+    }
+    warnings.push(format!(
+        "left and right rib numbers disagree: left rib k sits {md:.0} mm from right rib k (rib spacing {gap:.0} mm); \
+         numbering is NOT reliable"
+    ));
+    true
+}
+
+/// The vertebral levels along the spine and the cross-check of the rib heads against them
+/// ([`vertebral_cross_check`]): the intervertebral foramina first (they survive thick slices), the discs when no
+/// foramen pattern stands out, looked for where the rib heads are (+-40 mm: the spacing of the thoracic levels, not
+/// the taller lumbar or shorter cervical ones, sets the suppression and gap-filling distances). The check counts
+/// along the spine's curve. Returns the levels (by LPS z, for the report) and, per (side, number), the cross-check's
+/// note and confidence factor.
+#[allow(clippy::type_complexity)]
+fn cross_check_vertebrae(
+    sc: &Scene,
+    nums: &RibNumbers,
+    warnings: &mut Vec<String>,
+) -> (Option<levels::Levels>, std::collections::BTreeMap<(Side, u8), (String, f64)>) {
+    let (hu, f, sp, trace) = (sc.hu, &sc.f, &sc.sp, sc.config.trace);
+    let heads = &nums.heads;
+    let zr = heads.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, h| (a.0.min(h.2), a.1.max(h.2)));
+    let vlevels = if heads.is_empty() {
+        None
+    } else {
+        let zr = (zr.0 - 40.0, zr.1 + 40.0);
+        levels::find_foramina(hu, f, sp, &sc.canal, zr, trace).or_else(|| levels::find(hu, f, sp, zr, trace))
+    };
+    // Heads and levels as (negated) arc lengths along the spine's curve.
+    let vlevels_s = vlevels.as_ref().map(|l| {
+        let disc_z: Vec<f64> = l.disc_z.iter().map(|&z| -sc.curve.s_at_z(z)).collect();
+        let mut gaps: Vec<f64> = disc_z.windows(2).map(|w| w[0] - w[1]).collect();
+        gaps.sort_by(|a, b| a.total_cmp(b));
+        let spacing = gaps.get(gaps.len() / 2).copied().unwrap_or(l.spacing);
+        levels::Levels { disc_z, filled: l.filled.clone(), spacing, marker: l.marker }
+    });
+    let mut vcheck = vertebral_cross_check(vlevels_s.as_ref(), &nums.heads_s, warnings);
+    for &key in &nums.cut_heads {
+        vcheck.insert(
+            key,
+            (
+                "; vertebral cross-check: the rib reaches the top of the field, its head may lie above it: not checked"
+                    .to_string(),
+                1.0,
+            ),
+        );
+    }
+    (vlevels, vcheck)
+}
+
+/// How the rib cage was numbered, for `ribs.json` (see [`NumberingReport`]).
+fn numbering_report(count: &Count, ribs_out: &[RibInfo]) -> NumberingReport {
+    let (lad, choice, unverified) = (&count.rungs.lad, &count.choice, count.unverified);
+    let head_z = |p: Option<usize>| {
+        p.map(|n| {
+            let c = count.cand(n);
+            if c.head_z.is_finite() {
+                c.head_z
+            } else {
+                c.level
+            }
+        })
+    };
+    NumberingReport {
+        summary: if unverified { format!("UNVERIFIED: {}", choice.summary) } else { choice.summary.clone() },
+        confidence: count.base_conf,
+        first_number: count.first,
+        spacing_mm: lad.spacing,
+        cues: choice.cues.clone(),
+        not_found: count.search.not_found.clone(),
+        repairs: lad.notes.clone(),
+        levels: lad
+            .levels
+            .iter()
+            .enumerate()
+            .map(|(k, l)| LevelReport {
+                number: count.number_of(k).filter(|n| (1..=12).contains(n)).map(|n| n as u8),
+                s_mm: l.s_mm,
+                left_head_z: head_z(l.left),
+                right_head_z: head_z(l.right),
+                inserted: l.inserted,
+            })
+            .collect(),
+        sides: Side::BOTH
+            .iter()
+            .map(|&side| SideNumbering {
+                side,
+                fixed_by: choice.cues.iter().filter(|c| c.agrees && !unverified).map(|c| c.name.clone()).collect(),
+                numbers: ribs_out.iter().filter(|r| r.side == side).filter_map(|r| r.number).collect(),
+            })
+            .collect(),
     }
 }
 

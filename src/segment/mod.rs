@@ -246,308 +246,34 @@ pub fn run(
     let lr_bad = left_right_disagree(&nums.side_levels, count.rungs.lad.spacing, &mut warnings);
     let (vlevels, vcheck) = cross_check_vertebrae(&sc, &nums, &mut warnings);
     steps.inc();
-    let Bones { objs, mut info, .. } = bones;
-    let RibNumbers { assigned: numbered, heads, .. } = nums;
-    let g = &volume.geometry;
-    let Scene { f, sp, axis, .. } = &sc;
-    let Dims { ni, nj, nk } = f.d;
-    let d = f.d;
-    let dbg = config.trace;
-    let tick = |what: &str| steps.tick(what);
-    let n = d.slice_len();
-
-    // Numbered ribs: members, centreline (merged fragments, the longest connected run) and the costochondral
-    // junction, where the bony rib ends and its (calcified) cartilage begins.
-    let mut by_key: std::collections::BTreeMap<(Side, u8), Vec<usize>> = Default::default();
-    for a in &numbered {
-        if let Some(nn) = a.number {
-            by_key.entry((a.side, nn)).or_default().push(a.obj);
-        }
-    }
-    let mut ccj_of = vec![f64::INFINITY; objs.n + 1];
-    #[allow(clippy::type_complexity)]
-    let groups: Vec<((Side, u8), Vec<usize>, Vec<(f64, Vec3)>, Option<f64>, Vec<(f64, Vec3)>)> = by_key
-        .into_iter()
-        .map(|(key, members)| {
-            let mut cl: Vec<(f64, Vec3, [f64; 3])> =
-                members.iter().flat_map(|&m| info[m].reported.iter().copied()).collect();
-            cl.sort_by(|a, b| b.0.total_cmp(&a.0));
-            let cl = longest_run(&cl, |c| c.1, 16.0);
-            let ccj = ribs::costochondral_junction(&cl);
-            if dbg {
-                eprintln!("rib {:?} {}: junction {ccj:?}", key.0, key.1);
-                for (t, p, h) in &cl {
-                    eprintln!(
-                        "    {t:.0}: ({:.0},{:.0},{:.0}) vol {:.0} hu {:.0} dense {:.2}",
-                        p[0], p[1], p[2], h[0], h[1], h[2]
-                    );
-                }
-            }
-            let cut: Vec<(f64, Vec3)> = cl.iter().filter(|c| ccj.is_none_or(|j| c.0 < j)).map(|c| (c.0, c.1)).collect();
-            // The (calcified) costal cartilage in front of the junction: the same object's angular centroids.
-            let cart: Vec<(f64, Vec3)> =
-                cl.iter().filter(|c| ccj.is_some_and(|j| c.0 >= j)).map(|c| (c.0, c.1)).collect();
-            (key, members, cut, ccj, cart)
-        })
-        .collect();
-    for (_, members, _, ccj, _) in &groups {
-        for &m in members {
-            ccj_of[info[m].id as usize] = ccj.unwrap_or(f64::INFINITY);
-        }
-    }
-
-    // Small bright groups taken for costal cartilage or spine by their position alone: cartilage lies in the
-    // anterior chest wall, not in the mediastinum and not more than 30 mm below the lowest numbered rib (its
-    // lowest calcified cartilage at the costal margin); a spine fragment touches the spine.
-    let rib_bottom =
-        numbered.iter().filter(|x| x.number.is_some()).map(|x| info[x.obj].bbox_lps[0][2]).reduce(f64::min);
-    not_bone_calcifications(&mut info, &objs, &cls, &f, rib_bottom.map(|z| z - 30.0), dbg);
-
-    // Label map.
-    // Rib-shaped objects left out of the count (a fragment at no rib's level) are other bone, not background.
-    let mut rib_label = vec![labels::OTHER_BONE; objs.n + 1];
-    let mut kind_of = vec![Kind::Other; objs.n + 1];
-    for o in &info {
-        kind_of[o.id as usize] = o.kind;
-    }
-    for a in &numbered {
-        let id = info[a.obj].id as usize;
-        rib_label[id] = a.number.map(|n| labels::rib(a.side, n)).unwrap_or(labels::OTHER_BONE);
-    }
-    let side_of: Vec<Side> = {
-        let mut v = vec![Side::Left; objs.n + 1];
-        for o in &info {
-            v[o.id as usize] = o.side;
-        }
-        v
-    };
-    let mut lab = vec![0u8; d.len()];
-    lab.par_chunks_mut(n).enumerate().for_each(|(k, lrow)| {
-        for (j, i) in (0..nj).flat_map(|j| (0..ni).map(move |i| (j, i))) {
-            let p = j * ni + i;
-            let q = k * n + p;
-            let c = cls[q];
-            let v = if c & BONE != 0 {
-                let o = objs.obj[q];
-                if o == SPINE_ID {
-                    labels::SPINE
-                } else if o == 0 {
-                    labels::OTHER_BONE
-                } else {
-                    let oi = o as usize;
-                    match kind_of[oi] {
-                        Kind::Rib if hu[q] < config.rib_trim_hu => labels::BODY,
-                        Kind::Rib => {
-                            let l = rib_label[oi];
-                            let t = ribs::theta(&f, &sp, &axis, i, j, k);
-                            if l != labels::OTHER_BONE
-                                && (t > ccj_of[oi] || (t > 120.0 && f.dx(&sp, i, k).abs() < 35.0))
-                            {
-                                labels::COSTAL_CARTILAGE
-                            } else {
-                                l
-                            }
-                        }
-                        Kind::Sternum => {
-                            if f.dx(&sp, i, k).abs() > 22.0 {
-                                labels::COSTAL_CARTILAGE
-                            } else {
-                                labels::STERNUM
-                            }
-                        }
-                        Kind::Cartilage => labels::COSTAL_CARTILAGE,
-                        // The clavicle's growth can run on through the acromioclavicular joint: what lies behind
-                        // the vertebral front is acromion and scapula.
-                        Kind::Clavicle if f.dp(&sp, j, k) > 10.0 => match side_of[oi] {
-                            Side::Left => labels::SCAPULA_LEFT,
-                            Side::Right => labels::SCAPULA_RIGHT,
-                        },
-                        Kind::Clavicle => match side_of[oi] {
-                            Side::Left => labels::CLAVICLE_LEFT,
-                            Side::Right => labels::CLAVICLE_RIGHT,
-                        },
-                        Kind::Scapula => match side_of[oi] {
-                            Side::Left => labels::SCAPULA_LEFT,
-                            Side::Right => labels::SCAPULA_RIGHT,
-                        },
-                        Kind::Spine => labels::SPINE,
-                        Kind::Calcification => labels::BODY,
-                        Kind::Other => labels::OTHER_BONE,
-                    }
-                }
-            } else if c & LUNG != 0 {
-                if f.dx(&sp, i, k) >= 0.0 {
-                    labels::LUNG_LEFT
-                } else {
-                    labels::LUNG_RIGHT
-                }
-            } else if c & BODY != 0 {
-                labels::BODY
-            } else {
-                labels::BACKGROUND
-            };
-            lrow[p] = v;
-        }
-    });
+    let groups = rib_groups(&bones.info, &nums.assigned, config.trace);
+    mark_calcifications(&sc, &cls, &mut bones, &nums.assigned);
+    let mut lab = label_map(&sc, &cls, &bones, &nums.assigned, &groups);
     drop(cls);
-    fill_rib_marrow(&mut lab, d);
-    tick("drop");
-    // Uncalcified costal cartilage, grown from each numbered rib's anterior end (see [`cartilage`]).
-    let ends: Vec<cartilage::RibEnd> = groups
-        .iter()
-        .filter_map(|((side, nn), _, cl, _, _)| {
-            cl.first().map(|p| cartilage::RibEnd { side: *side, number: *nn, label: labels::rib(*side, *nn), end: p.1 })
-        })
-        .collect();
-    let grown = cartilage::grow(hu, &mut lab, &f, &sp, &axis, &ends);
-    for g in &grown {
-        if dbg {
-            eprintln!(
-                "cartilage {} rib {}: {} voxels ({:.1} ml), {} angle bins{}",
-                g.side.name(),
-                g.number,
-                g.voxels,
-                g.ml,
-                g.centreline.len(),
-                if g.leaked { ", LEAKED" } else { "" }
-            );
-        }
-        if g.leaked {
-            warnings.push(format!(
-                "{} rib {}: its costal cartilage was not labelled: the soft-tissue growth from its anterior end passed \
-                 {:.0} ml (leaked beyond the cartilage)",
-                g.side.name(),
-                g.number,
-                cartilage::MAX_ML
-            ));
-        }
-    }
-    tick("cartilage::grow");
-
-    // Report.
-    let mut ribs_out: Vec<RibInfo> = Vec::new();
-    // Voxels per rib label (counted per slice in parallel).
-    let counts: std::collections::HashMap<u8, usize> = lab
-        .par_chunks(n)
-        .fold(
-            || vec![0usize; 256],
-            |mut h, s| {
-                for &x in s {
-                    h[x as usize] += 1;
-                }
-                h
-            },
-        )
-        .reduce(
-            || vec![0usize; 256],
-            |mut a, b| {
-                a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
-                a
-            },
-        )
-        .into_iter()
-        .enumerate()
-        .filter(|&(l, c)| c > 0 && labels::rib_of_label(l as u8).is_some())
-        .map(|(l, c)| (l as u8, c))
-        .collect();
-    // One RibInfo per (side, number); unnumbered rib objects each get their own.
-    for x in &numbered {
-        if x.number.is_none() {
-            let o = &info[x.obj];
-            ribs_out.push(RibInfo {
-                side: x.side,
-                number: None,
-                label: labels::OTHER_BONE,
-                voxel_count: o.count,
-                centreline: o.centreline.iter().map(|p| p.1).collect(),
-                bbox: o.bbox_lps,
-                confidence: x.confidence,
-                reason: x.reason.clone(),
-                head_z: None,
-            });
-        }
-    }
-    let mut tagged: Vec<ics::TaggedRib> = Vec::new();
-    let mut cartilages: Vec<ics::TaggedRib> = Vec::new();
-    for ((side, nn), members, cl, ccj, cart) in &groups {
-        let Assigned { confidence: conf, reason, .. } = numbered.iter().find(|x| x.obj == members[0]).unwrap();
-        let mut bb = info[members[0]].bbox_lps;
-        for &m in members {
-            for a in 0..3 {
-                bb[0][a] = bb[0][a].min(info[m].bbox_lps[0][a]);
-                bb[1][a] = bb[1][a].max(info[m].bbox_lps[1][a]);
-            }
-        }
-        let label = labels::rib(*side, *nn);
-        tagged.push((*side, *nn, cl.clone()));
-        // The calcified cartilage's own centroids, and the grown cartilage's at the angles they do not cover.
-        let mut cart = cart.clone();
-        if let Some(g) = grown.iter().find(|g| g.side == *side && g.number == *nn) {
-            let seen: Vec<f64> = cart.iter().map(|c| c.0).collect();
-            cart.extend(g.centreline.iter().filter(|c| !seen.iter().any(|&t| (t - c.0).abs() < 1.0)).cloned());
-            cart.sort_by(|a, b| b.0.total_cmp(&a.0));
-        }
-        if !cart.is_empty() {
-            cartilages.push((*side, *nn, cart.clone()));
-        }
-        let junction = match ccj {
-            Some(j) => format!(
-                "; bony part ends at the costochondral junction, {j:.0} deg round the chest axis (calcified \
-                 cartilage in front of it is costal cartilage)"
-            ),
-            None => String::new(),
-        };
-        let (vnote, vfactor) = vcheck
-            .get(&(*side, *nn))
-            .cloned()
-            .unwrap_or_else(|| ("; vertebral cross-check: head not at the spine, not checked".to_string(), 1.0));
-        ribs_out.push(RibInfo {
-            side: *side,
-            number: Some(*nn),
-            label,
-            voxel_count: counts.get(&label).copied().unwrap_or(0),
-            centreline: cl.iter().map(|p| p.1).collect(),
-            bbox: bb,
-            confidence: if lr_bad { conf * 0.4 } else { *conf } * vfactor,
-            reason: format!("{reason}{junction}{vnote}"),
-            head_z: heads.iter().find(|h| h.0 == *side && h.1 == *nn).map(|h| h.2),
-        });
-    }
-    ribs_out.sort_by_key(|r| (r.side, r.number.unwrap_or(99)));
+    fill_rib_marrow(&mut lab, sc.f.d);
+    steps.tick("drop");
+    let grown = grow_cartilage(&sc, &mut lab, &groups, &mut warnings);
+    steps.tick("cartilage::grow");
+    let counts = rib_voxel_counts(&lab, sc.f.d);
+    let ribs_out = rib_infos(&bones.info, &nums, &groups, &counts, &vcheck, lr_bad);
+    let Dims { ni, nj, nk } = sc.f.d;
     let mut labels_arr = Array3::from_shape_vec((nk, nj, ni), lab).expect("shape");
-    let (mut ics_out, pairs) = ics::mid_curves(&tagged, &cartilages, &labels_arr, g, dbg);
-    for c in ics_out.iter_mut() {
-        let rib = |n: u8| ribs_out.iter().find(|r| r.side == c.side && r.number == Some(n));
-        let (a, b) = (rib(c.number), rib(c.number + 1));
-        c.numbering_confidence = a.map_or(0.0, |r| r.confidence).min(b.map_or(0.0, |r| r.confidence));
-        if c.numbering_confidence < NUMBERING_SURE_CONFIDENCE {
-            let low = [a, b].into_iter().flatten().min_by(|x, y| x.confidence.total_cmp(&y.confidence));
-            c.numbering_note = low.map_or_else(String::new, |r| {
-                format!(
-                    "{} rib {} has confidence {:.2}: {}",
-                    r.side.name(),
-                    r.number.unwrap_or(0),
-                    r.confidence,
-                    r.reason
-                )
-            });
-        }
-    }
-    ics::paint_regions(&mut labels_arr, g, &pairs);
-    let vertebral_levels =
-        vlevels.map(|l| VertebralLevels { marker: l.marker.name().to_string(), z: l.disc_z, inferred: l.filled });
-    let numbering = numbering_report(&count, &ribs_out);
+    let ics_out = intercostal_spaces(&ribs_out, &groups, &grown, &mut labels_arr, &sc.f.geom, config.trace);
     let report = RibsReport {
         format_version: RIBS_FORMAT_VERSION,
+        numbering: Some(numbering_report(&count, &ribs_out)),
         ribs: ribs_out,
         ics: ics_out,
-        vertebral_levels,
-        numbering: Some(numbering),
+        vertebral_levels: vlevels.map(|l| VertebralLevels {
+            marker: l.marker.name().to_string(),
+            z: l.disc_z,
+            inferred: l.filled,
+        }),
         warnings,
     };
     let qc = qc::render(volume, &labels_arr, &report);
-    tick("qc::render");
-    progress.inc(1);
+    steps.tick("qc::render");
+    steps.inc();
     Ok(Segmentation { labels: labels_arr, report, qc })
 }
 
@@ -1367,6 +1093,370 @@ fn numbering_report(count: &Count, ribs_out: &[RibInfo]) -> NumberingReport {
             })
             .collect(),
     }
+}
+
+/// One numbered rib: its objects, its bony centreline and its costochondral junction, where the bony rib ends and its
+/// (calcified) cartilage begins.
+struct RibGroup {
+    side: Side,
+    number: u8,
+    /// Indices into the objects' descriptions.
+    members: Vec<usize>,
+    /// The bony part's centreline (angle round the chest axis, deg; LPS point), sternal end first.
+    centreline: Vec<(f64, Vec3)>,
+    /// The junction's angle round the chest axis, deg.
+    ccj: Option<f64>,
+    /// The (calcified) costal cartilage in front of the junction: the same objects' angular centroids.
+    cartilage: Vec<(f64, Vec3)>,
+}
+
+/// The numbered ribs, by side and number: the members' centrelines merged (fragments included), kept to the longest
+/// connected run ([`longest_run`]) and cut at the costochondral junction ([`ribs::costochondral_junction`]).
+fn rib_groups(info: &[ribs::ObjInfo], assigned: &[Assigned], trace: bool) -> Vec<RibGroup> {
+    let mut by_key: std::collections::BTreeMap<(Side, u8), Vec<usize>> = Default::default();
+    for a in assigned {
+        if let Some(nn) = a.number {
+            by_key.entry((a.side, nn)).or_default().push(a.obj);
+        }
+    }
+    by_key
+        .into_iter()
+        .map(|((side, number), members)| {
+            let mut cl: Vec<(f64, Vec3, [f64; 3])> =
+                members.iter().flat_map(|&m| info[m].reported.iter().copied()).collect();
+            cl.sort_by(|a, b| b.0.total_cmp(&a.0));
+            let cl = longest_run(&cl, |c| c.1, 16.0);
+            let ccj = ribs::costochondral_junction(&cl);
+            if trace {
+                eprintln!("rib {side:?} {number}: junction {ccj:?}");
+                for (t, p, h) in &cl {
+                    eprintln!(
+                        "    {t:.0}: ({:.0},{:.0},{:.0}) vol {:.0} hu {:.0} dense {:.2}",
+                        p[0], p[1], p[2], h[0], h[1], h[2]
+                    );
+                }
+            }
+            let centreline = cl.iter().filter(|c| ccj.is_none_or(|j| c.0 < j)).map(|c| (c.0, c.1)).collect();
+            let cartilage = cl.iter().filter(|c| ccj.is_some_and(|j| c.0 >= j)).map(|c| (c.0, c.1)).collect();
+            RibGroup { side, number, members, centreline, ccj, cartilage }
+        })
+        .collect()
+}
+
+/// Small bright groups taken for costal cartilage or spine by their position alone are set right
+/// ([`not_bone_calcifications`]): cartilage lies in the anterior chest wall, not in the mediastinum and not more than
+/// 30 mm below the lowest numbered rib (its lowest calcified cartilage at the costal margin); a spine fragment
+/// touches the spine.
+fn mark_calcifications(sc: &Scene, cls: &[u8], bones: &mut Bones, assigned: &[Assigned]) {
+    let info = &mut bones.info;
+    let rib_bottom =
+        assigned.iter().filter(|x| x.number.is_some()).map(|x| info[x.obj].bbox_lps[0][2]).reduce(f64::min);
+    not_bone_calcifications(info, &bones.objs, cls, &sc.f, rib_bottom.map(|z| z - 30.0), sc.config.trace);
+}
+
+/// What the label map needs to know of each object id.
+struct ObjectLabels {
+    kind: Vec<Kind>,
+    side: Vec<Side>,
+    /// The rib label of the object's number; other bone for objects not numbered (a rib-shaped fragment at no rib's
+    /// level is other bone, not background).
+    rib: Vec<u8>,
+    /// The angle round the chest axis of the costochondral junction of the object's rib (infinite when none).
+    ccj: Vec<f64>,
+}
+
+impl ObjectLabels {
+    fn new(bones: &Bones, assigned: &[Assigned], groups: &[RibGroup]) -> ObjectLabels {
+        let (info, n) = (&bones.info, bones.objs.n + 1);
+        let mut ol = ObjectLabels {
+            kind: vec![Kind::Other; n],
+            side: vec![Side::Left; n],
+            rib: vec![labels::OTHER_BONE; n],
+            ccj: vec![f64::INFINITY; n],
+        };
+        for g in groups {
+            for &m in &g.members {
+                ol.ccj[info[m].id as usize] = g.ccj.unwrap_or(f64::INFINITY);
+            }
+        }
+        for o in info {
+            ol.kind[o.id as usize] = o.kind;
+        }
+        for a in assigned {
+            let id = info[a.obj].id as usize;
+            ol.rib[id] = a.number.map(|n| labels::rib(a.side, n)).unwrap_or(labels::OTHER_BONE);
+        }
+        for o in info {
+            ol.side[o.id as usize] = o.side;
+        }
+        ol
+    }
+
+    /// The label of bone voxel (i, j, k) (index `q`) of object `oi` (not the spine): by the object's kind; rib
+    /// voxels below the trim threshold are body, and in front of the rib's costochondral junction (or past 120 deg
+    /// within 35 mm of the midline) costal cartilage; the sternum's sides beyond 22 mm from the midline are costal
+    /// cartilage.
+    fn object_bone(&self, sc: &Scene, oi: usize, (i, j, k): (usize, usize, usize), q: usize) -> u8 {
+        let (f, sp) = (&sc.f, &sc.sp);
+        match self.kind[oi] {
+            Kind::Rib if sc.hu[q] < sc.config.rib_trim_hu => labels::BODY,
+            Kind::Rib => {
+                let l = self.rib[oi];
+                let t = ribs::theta(f, sp, &sc.axis, i, j, k);
+                if l != labels::OTHER_BONE && (t > self.ccj[oi] || (t > 120.0 && f.dx(sp, i, k).abs() < 35.0)) {
+                    labels::COSTAL_CARTILAGE
+                } else {
+                    l
+                }
+            }
+            Kind::Sternum => {
+                if f.dx(sp, i, k).abs() > 22.0 {
+                    labels::COSTAL_CARTILAGE
+                } else {
+                    labels::STERNUM
+                }
+            }
+            Kind::Cartilage => labels::COSTAL_CARTILAGE,
+            // The clavicle's growth can run on through the acromioclavicular joint: what lies behind the vertebral
+            // front is acromion and scapula.
+            Kind::Clavicle if f.dp(sp, j, k) > 10.0 => match self.side[oi] {
+                Side::Left => labels::SCAPULA_LEFT,
+                Side::Right => labels::SCAPULA_RIGHT,
+            },
+            Kind::Clavicle => match self.side[oi] {
+                Side::Left => labels::CLAVICLE_LEFT,
+                Side::Right => labels::CLAVICLE_RIGHT,
+            },
+            Kind::Scapula => match self.side[oi] {
+                Side::Left => labels::SCAPULA_LEFT,
+                Side::Right => labels::SCAPULA_RIGHT,
+            },
+            Kind::Spine => labels::SPINE,
+            Kind::Calcification => labels::BODY,
+            Kind::Other => labels::OTHER_BONE,
+        }
+    }
+}
+
+/// The label map from the tissue classes and the objects: bone by its object ([`ObjectLabels::object_bone`]; the
+/// spine, and other bone where no object reached), lungs split left and right at the spine's midline, body, and
+/// background.
+fn label_map(sc: &Scene, cls: &[u8], bones: &Bones, assigned: &[Assigned], groups: &[RibGroup]) -> Vec<u8> {
+    let ol = ObjectLabels::new(bones, assigned, groups);
+    let (f, sp, obj) = (&sc.f, &sc.sp, &bones.objs.obj);
+    let Dims { ni, nj, .. } = f.d;
+    let n = f.d.slice_len();
+    let mut lab = vec![0u8; f.d.len()];
+    lab.par_chunks_mut(n).enumerate().for_each(|(k, lrow)| {
+        for (j, i) in (0..nj).flat_map(|j| (0..ni).map(move |i| (j, i))) {
+            let p = j * ni + i;
+            let q = k * n + p;
+            let c = cls[q];
+            lrow[p] = if c & BONE != 0 {
+                match obj[q] {
+                    SPINE_ID => labels::SPINE,
+                    0 => labels::OTHER_BONE,
+                    o => ol.object_bone(sc, o as usize, (i, j, k), q),
+                }
+            } else if c & LUNG != 0 {
+                if f.dx(sp, i, k) >= 0.0 {
+                    labels::LUNG_LEFT
+                } else {
+                    labels::LUNG_RIGHT
+                }
+            } else if c & BODY != 0 {
+                labels::BODY
+            } else {
+                labels::BACKGROUND
+            };
+        }
+    });
+    lab
+}
+
+/// Uncalcified costal cartilage, grown in the label map from each numbered rib's anterior end (see [`cartilage`]);
+/// a growth that leaked is dropped, with a warning.
+fn grow_cartilage(
+    sc: &Scene,
+    lab: &mut [u8],
+    groups: &[RibGroup],
+    warnings: &mut Vec<String>,
+) -> Vec<cartilage::Grown> {
+    let ends: Vec<cartilage::RibEnd> = groups
+        .iter()
+        .filter_map(|g| {
+            g.centreline.first().map(|p| cartilage::RibEnd {
+                side: g.side,
+                number: g.number,
+                label: labels::rib(g.side, g.number),
+                end: p.1,
+            })
+        })
+        .collect();
+    let grown = cartilage::grow(sc.hu, lab, &sc.f, &sc.sp, &sc.axis, &ends);
+    for g in &grown {
+        if sc.config.trace {
+            eprintln!(
+                "cartilage {} rib {}: {} voxels ({:.1} ml), {} angle bins{}",
+                g.side.name(),
+                g.number,
+                g.voxels,
+                g.ml,
+                g.centreline.len(),
+                if g.leaked { ", LEAKED" } else { "" }
+            );
+        }
+        if g.leaked {
+            warnings.push(format!(
+                "{} rib {}: its costal cartilage was not labelled: the soft-tissue growth from its anterior end passed \
+                 {:.0} ml (leaked beyond the cartilage)",
+                g.side.name(),
+                g.number,
+                cartilage::MAX_ML
+            ));
+        }
+    }
+    grown
+}
+
+/// Voxels per rib label in the label map (counted per slice in parallel).
+fn rib_voxel_counts(lab: &[u8], d: Dims) -> std::collections::HashMap<u8, usize> {
+    lab.par_chunks(d.slice_len())
+        .fold(
+            || vec![0usize; 256],
+            |mut h, s| {
+                for &x in s {
+                    h[x as usize] += 1;
+                }
+                h
+            },
+        )
+        .reduce(
+            || vec![0usize; 256],
+            |mut a, b| {
+                a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
+                a
+            },
+        )
+        .into_iter()
+        .enumerate()
+        .filter(|&(l, c)| c > 0 && labels::rib_of_label(l as u8).is_some())
+        .map(|(l, c)| (l as u8, c))
+        .collect()
+}
+
+/// The ribs of the report, by side and number: one per numbered rib (its voxels in the label map, its bony
+/// centreline, the bounding box of its objects, the reason for its number with its junction and the vertebral
+/// cross-check's note, its confidence lowered by a left/right disagreement and by the cross-check), and one per
+/// unnumbered rib object.
+fn rib_infos(
+    info: &[ribs::ObjInfo],
+    nums: &RibNumbers,
+    groups: &[RibGroup],
+    counts: &std::collections::HashMap<u8, usize>,
+    vcheck: &std::collections::BTreeMap<(Side, u8), (String, f64)>,
+    lr_bad: bool,
+) -> Vec<RibInfo> {
+    let mut ribs_out: Vec<RibInfo> = Vec::new();
+    for x in nums.assigned.iter().filter(|x| x.number.is_none()) {
+        let o = &info[x.obj];
+        ribs_out.push(RibInfo {
+            side: x.side,
+            number: None,
+            label: labels::OTHER_BONE,
+            voxel_count: o.count,
+            centreline: o.centreline.iter().map(|p| p.1).collect(),
+            bbox: o.bbox_lps,
+            confidence: x.confidence,
+            reason: x.reason.clone(),
+            head_z: None,
+        });
+    }
+    for g in groups {
+        let (side, nn, members) = (g.side, g.number, &g.members);
+        let Assigned { confidence: conf, reason, .. } = nums.assigned.iter().find(|x| x.obj == members[0]).unwrap();
+        let mut bb = info[members[0]].bbox_lps;
+        for &m in members {
+            for a in 0..3 {
+                bb[0][a] = bb[0][a].min(info[m].bbox_lps[0][a]);
+                bb[1][a] = bb[1][a].max(info[m].bbox_lps[1][a]);
+            }
+        }
+        let label = labels::rib(side, nn);
+        let junction = match g.ccj {
+            Some(j) => format!(
+                "; bony part ends at the costochondral junction, {j:.0} deg round the chest axis (calcified \
+                 cartilage in front of it is costal cartilage)"
+            ),
+            None => String::new(),
+        };
+        let (vnote, vfactor) = vcheck
+            .get(&(side, nn))
+            .cloned()
+            .unwrap_or_else(|| ("; vertebral cross-check: head not at the spine, not checked".to_string(), 1.0));
+        ribs_out.push(RibInfo {
+            side,
+            number: Some(nn),
+            label,
+            voxel_count: counts.get(&label).copied().unwrap_or(0),
+            centreline: g.centreline.iter().map(|p| p.1).collect(),
+            bbox: bb,
+            confidence: if lr_bad { conf * 0.4 } else { *conf } * vfactor,
+            reason: format!("{reason}{junction}{vnote}"),
+            head_z: nums.heads.iter().find(|h| h.0 == side && h.1 == nn).map(|h| h.2),
+        });
+    }
+    ribs_out.sort_by_key(|r| (r.side, r.number.unwrap_or(99)));
+    ribs_out
+}
+
+/// The intercostal spaces (see [`ics`]): mid-curves between the numbered ribs' bony centrelines, continued between
+/// their costal cartilages (the calcified cartilage's own centroids, and the grown cartilage's at the angles they do
+/// not cover), each space as sure as the less sure of its two ribs; their chest-wall regions are painted into
+/// `labels`.
+fn intercostal_spaces(
+    ribs_out: &[RibInfo],
+    groups: &[RibGroup],
+    grown: &[cartilage::Grown],
+    labels: &mut Array3<u8>,
+    g: &crate::volume::Geometry,
+    trace: bool,
+) -> Vec<IcsInfo> {
+    let mut tagged: Vec<ics::TaggedRib> = Vec::new();
+    let mut cartilages: Vec<ics::TaggedRib> = Vec::new();
+    for rg in groups {
+        let (side, nn) = (rg.side, rg.number);
+        tagged.push((side, nn, rg.centreline.clone()));
+        let mut cart = rg.cartilage.clone();
+        if let Some(gc) = grown.iter().find(|gc| gc.side == side && gc.number == nn) {
+            let seen: Vec<f64> = cart.iter().map(|c| c.0).collect();
+            cart.extend(gc.centreline.iter().filter(|c| !seen.iter().any(|&t| (t - c.0).abs() < 1.0)).cloned());
+            cart.sort_by(|a, b| b.0.total_cmp(&a.0));
+        }
+        if !cart.is_empty() {
+            cartilages.push((side, nn, cart));
+        }
+    }
+    let (mut ics_out, pairs) = ics::mid_curves(&tagged, &cartilages, labels, g, trace);
+    for c in ics_out.iter_mut() {
+        let rib = |n: u8| ribs_out.iter().find(|r| r.side == c.side && r.number == Some(n));
+        let (a, b) = (rib(c.number), rib(c.number + 1));
+        c.numbering_confidence = a.map_or(0.0, |r| r.confidence).min(b.map_or(0.0, |r| r.confidence));
+        if c.numbering_confidence < NUMBERING_SURE_CONFIDENCE {
+            let low = [a, b].into_iter().flatten().min_by(|x, y| x.confidence.total_cmp(&y.confidence));
+            c.numbering_note = low.map_or_else(String::new, |r| {
+                format!(
+                    "{} rib {} has confidence {:.2}: {}",
+                    r.side.name(),
+                    r.number.unwrap_or(0),
+                    r.confidence,
+                    r.reason
+                )
+            });
+        }
+    }
+    ics::paint_regions(labels, g, &pairs);
+    ics_out
 }
 
 /// Cross-check the rib numbers against the vertebral levels found along the spine (see [`levels`]): consecutive

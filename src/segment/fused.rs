@@ -250,8 +250,9 @@ pub fn split_two_heads(
     Ok(Split { lower, voxels: [nu, nl], interface, head_z: [a.1, b.1], heads_apart_mm: apart })
 }
 
-/// The numbering's input and ladder, as `segment::run` builds them from the objects' descriptions: each side's rib
-/// candidates, the pieces (with their side and candidate index) and the ladder.
+/// The numbering's input and ladder, as the segment stage builds them from the objects' descriptions
+/// (`segment::PieceMaker::number`): each side's rib candidates, the pieces (with their side and candidate index) and
+/// the ladder.
 #[derive(Debug, Clone)]
 pub struct Numbered {
     pub all_cands: Vec<Vec<Cand>>,

@@ -2,11 +2,23 @@
 //!
 //! The stage runs classical image processing only (see the submodules): [`tissue`] (body, lungs, bone masks),
 //! [`spine`] (the vertebral column traced per slice), [`ribs`] (rib objects split from the spine, sternum, scapulae
-//! and clavicles, and numbered by their level along the spine with explicit anchors; a 12th rib too short to look like
-//! a rib is taken only on the evidence of [`rib12::accept_rib12`]), [`levels`] (intervertebral foramina or discs
-//! along the spine, for an independent cross-check of the rib numbers that warns and lowers the confidence but never
-//! renumbers), [`ics`] (intercostal mid-curves, continued between the costal cartilages, and chest-wall regions) and [`qc`] (the quick-look picture). It does no file I/O: the pipeline runner writes
-//! `labels.nii.gz`, `ribs.json` and `qc.png` from the returned [`Segmentation`].
+//! and clavicles), [`numbering`] (the ribs numbered by their level along the spine with explicit anchors; a piece
+//! standing for two fused ribs split in [`fused`]; a 12th rib too short to look like a rib taken only on the
+//! evidence of [`rib12::accept_rib12`]), [`levels`] (intervertebral foramina or discs along the spine, for an
+//! independent cross-check of the rib numbers that warns and lowers the confidence but never renumbers),
+//! [`cartilage`] (uncalcified costal cartilage grown from the rib ends), [`ics`] (intercostal mid-curves, continued
+//! between the costal cartilages, and chest-wall regions), [`morph`] (the morphology they share) and [`qc`] (the
+//! quick-look picture). It does no file I/O: the pipeline runner writes the stage folder (`labels.nii.gz`,
+//! `ribs.json`, `qc.png`, ...) from the returned [`Segmentation`].
+//!
+//! [`run`] is a short sequence of steps, each a private function of this module (in the file in the order they run):
+//! the grid's frame; the tissue classes; the spine and the rib zone beside it; the chest axis, spinal canal and
+//! spine's curve the later steps measure with; the bone objects, classified, with the scapulae set right; the ladder
+//! of rib levels (a piece standing for two ribs split); the numbers chosen from its anchors and given to the pieces;
+//! rib 12; the left/right and vertebral checks of the numbers; each numbered rib's centreline and costochondral
+//! junction; calcifications told from cartilage; the label map with the ribs' marrow filled; the costal cartilage
+//! grown from the rib ends; the report's ribs, intercostal spaces and numbering; the QC picture. With `--trace` the
+//! steps print their findings and timings ([`SegmentConfig::trace`]).
 //!
 //! Small bright groups that no seed reached are called costal cartilage or spine by their position; those in the
 //! mediastinum (inside the lungs' per-slice convex hull: coronary and aortic calcium) or below the rib cage (vascular
@@ -223,7 +235,7 @@ pub enum SegmentError {
     NoSpine(String),
 }
 
-/// Run the stage: label map, rib/ICS report and QC picture for `volume`.
+/// Run the stage: label map, rib/ICS report and QC picture for `volume` (the steps are listed in the module doc).
 pub fn run(
     volume: &Volume,
     config: &SegmentConfig,
@@ -234,11 +246,13 @@ pub fn run(
     progress.set_length(8);
     let steps = Steps { progress, trace: config.trace, t0: std::time::Instant::now() };
     let mut warnings = Vec::new();
+    // Tissue classes, the spine, and what the later steps measure with.
     let mut cls = tissue_classes(hu, &f, config, &steps, &mut warnings);
     let rp = ribs::RibParams::default();
     let sp = spine_and_rib_zone(&mut cls, &f, &rp, &steps)?;
     let sc = Scene::new(hu, f, sp, rp, &cls, config);
     let mut bones = bone_objects(&sc, &cls, &steps);
+    // The ribs' numbers, and their checks.
     let rungs = rib_ladder(&sc, &cls, &mut bones);
     let count = choose_numbers(&sc, rungs, bones.objs.sternum_top, &mut warnings);
     let mut nums = number_ribs(&sc, &count, &bones.info, &mut warnings);
@@ -246,6 +260,7 @@ pub fn run(
     let lr_bad = left_right_disagree(&nums.side_levels, count.rungs.lad.spacing, &mut warnings);
     let (vlevels, vcheck) = cross_check_vertebrae(&sc, &nums, &mut warnings);
     steps.inc();
+    // The label map.
     let groups = rib_groups(&bones.info, &nums.assigned, config.trace);
     mark_calcifications(&sc, &cls, &mut bones, &nums.assigned);
     let mut lab = label_map(&sc, &cls, &bones, &nums.assigned, &groups);
@@ -254,6 +269,7 @@ pub fn run(
     steps.tick("drop");
     let grown = grow_cartilage(&sc, &mut lab, &groups, &mut warnings);
     steps.tick("cartilage::grow");
+    // The report and the QC picture.
     let counts = rib_voxel_counts(&lab, sc.f.d);
     let ribs_out = rib_infos(&bones.info, &nums, &groups, &counts, &vcheck, lr_bad);
     let Dims { ni, nj, nk } = sc.f.d;
@@ -394,6 +410,7 @@ struct Scene<'a> {
 }
 
 impl<'a> Scene<'a> {
+    /// The scene of the spine `sp` traced in `cls` (see [`chest_axis`], [`canal_front`], [`spine_curve`]).
     fn new(
         hu: &'a [i16],
         f: ribs::Frame,
@@ -495,6 +512,37 @@ fn bone_objects(sc: &Scene, cls: &[u8], steps: &Steps) -> Bones {
     steps.tick("ribs::rib_slope");
     steps.inc();
     Bones { objs, info, slope }
+}
+
+/// Decide what each object is from its shape and position.
+fn classify(info: &mut [ribs::ObjInfo], objs: &ribs::Objects, vox: f64) {
+    for o in info.iter_mut() {
+        let ml = o.count as f64 * vox / 1000.0;
+        let ext = [
+            o.bbox_lps[1][0] - o.bbox_lps[0][0],
+            o.bbox_lps[1][1] - o.bbox_lps[0][1],
+            o.bbox_lps[1][2] - o.bbox_lps[0][2],
+        ];
+        o.kind = if Some(o.id) == objs.sternum {
+            Kind::Sternum
+        } else if objs.clavicles.contains(&o.id) {
+            Kind::Clavicle
+        } else if objs.scapulae.contains(&o.id) {
+            Kind::Scapula
+        } else if ribs::rib_like(o, vox) {
+            Kind::Rib
+        } else if ml >= 15.0 && o.mean_dx.abs() >= 50.0 && o.mean_dp >= -20.0 {
+            Kind::Scapula
+        } else if ml >= 3.0 && ext[0] >= 60.0 && ext[2] <= 0.8 * ext[0] && o.mean_dp < -20.0 {
+            Kind::Clavicle
+        } else if o.mean_dp < -40.0 && ml < 20.0 {
+            Kind::Cartilage
+        } else if o.min_abs_dx < 45.0 && ml < 10.0 {
+            Kind::Spine
+        } else {
+            Kind::Other
+        };
+    }
 }
 
 /// Scapulae lie beside the upper ribs: nothing a hand's breadth (220 mm) below the top of the highest rib is a
@@ -1014,12 +1062,11 @@ fn left_right_disagree(side_levels: &[Vec<(u8, f64)>; 2], spacing: f64, warnings
 /// the taller lumbar or shorter cervical ones, sets the suppression and gap-filling distances). The check counts
 /// along the spine's curve. Returns the levels (by LPS z, for the report) and, per (side, number), the cross-check's
 /// note and confidence factor.
-#[allow(clippy::type_complexity)]
 fn cross_check_vertebrae(
     sc: &Scene,
     nums: &RibNumbers,
     warnings: &mut Vec<String>,
-) -> (Option<levels::Levels>, std::collections::BTreeMap<(Side, u8), (String, f64)>) {
+) -> (Option<levels::Levels>, CrossCheck) {
     let (hu, f, sp, trace) = (sc.hu, &sc.f, &sc.sp, sc.config.trace);
     let heads = &nums.heads;
     let zr = heads.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, h| (a.0.min(h.2), a.1.max(h.2)));
@@ -1051,48 +1098,91 @@ fn cross_check_vertebrae(
     (vlevels, vcheck)
 }
 
-/// How the rib cage was numbered, for `ribs.json` (see [`NumberingReport`]).
-fn numbering_report(count: &Count, ribs_out: &[RibInfo]) -> NumberingReport {
-    let (lad, choice, unverified) = (&count.rungs.lad, &count.choice, count.unverified);
-    let head_z = |p: Option<usize>| {
-        p.map(|n| {
-            let c = count.cand(n);
-            if c.head_z.is_finite() {
-                c.head_z
-            } else {
-                c.level
-            }
-        })
+/// The vertebral cross-check's verdict per (side, number): the note for the rib's `reason` and its confidence factor.
+type CrossCheck = std::collections::BTreeMap<(Side, u8), (String, f64)>;
+
+/// Cross-check the rib numbers against the vertebral levels found along the spine (see [`levels`]): consecutive
+/// rib numbers on a side must have their heads one vertebra apart (0.5-1.6 levels), and left and right rib k within
+/// half a level of each other. The head heights are those of [`ribs::head_height`], followed into the spine label;
+/// a rib reaching the top slice is left out (its head may be above the field). Returns, per (side, number), the text
+/// for its `reason` and a confidence factor (0.6 for every rib of a side where the check disagrees); disagreements are
+/// also warnings. Numbers are never changed.
+fn vertebral_cross_check(
+    lv: Option<&levels::Levels>,
+    heads: &[(Side, u8, f64)],
+    warnings: &mut Vec<String>,
+) -> CrossCheck {
+    let mut out = std::collections::BTreeMap::new();
+    let Some(lv) = lv else {
+        if !heads.is_empty() {
+            warnings.push(
+                "vertebral cross-check not done: no regular pattern of intervertebral discs found along the spine"
+                    .to_string(),
+            );
+        }
+        for &(side, n, _) in heads {
+            out.insert((side, n), ("; vertebral cross-check: not done (no disc pattern along the spine)".into(), 1.0));
+        }
+        return out;
     };
-    NumberingReport {
-        summary: if unverified { format!("UNVERIFIED: {}", choice.summary) } else { choice.summary.clone() },
-        confidence: count.base_conf,
-        first_number: count.first,
-        spacing_mm: lad.spacing,
-        cues: choice.cues.clone(),
-        not_found: count.search.not_found.clone(),
-        repairs: lad.notes.clone(),
-        levels: lad
-            .levels
-            .iter()
-            .enumerate()
-            .map(|(k, l)| LevelReport {
-                number: count.number_of(k).filter(|n| (1..=12).contains(n)).map(|n| n as u8),
-                s_mm: l.s_mm,
-                left_head_z: head_z(l.left),
-                right_head_z: head_z(l.right),
-                inserted: l.inserted,
-            })
-            .collect(),
-        sides: Side::BOTH
-            .iter()
-            .map(|&side| SideNumbering {
-                side,
-                fixed_by: choice.cues.iter().filter(|c| c.agrees && !unverified).map(|c| c.name.clone()).collect(),
-                numbers: ribs_out.iter().filter(|r| r.side == side).filter_map(|r| r.number).collect(),
-            })
-            .collect(),
+    let at: std::collections::BTreeMap<(Side, u8), Option<f64>> =
+        heads.iter().map(|&(s, n, z)| ((s, n), lv.coord(z))).collect();
+    let mut issues: Vec<(Vec<Side>, String)> = Vec::new();
+    for side in Side::BOTH {
+        for n in 1..12u8 {
+            if let (Some(Some(a)), Some(Some(b))) = (at.get(&(side, n)), at.get(&(side, n + 1))) {
+                let d = b - a;
+                if !(0.5..=1.6).contains(&d) {
+                    issues.push((
+                        vec![side],
+                        format!(
+                            "{} ribs {n} and {}: heads {d:.1} vertebral levels apart (vertebrae {} and {} from the top \
+                             of the traced spine), 1 expected",
+                            side.name(),
+                            n + 1,
+                            levels::vertebra_of(*a),
+                            levels::vertebra_of(*b)
+                        ),
+                    ));
+                }
+            }
+        }
     }
+    for n in 1..=12u8 {
+        if let (Some(Some(l)), Some(Some(r))) = (at.get(&(Side::Left, n)), at.get(&(Side::Right, n))) {
+            if (l - r).abs() > 0.5 {
+                issues.push((
+                    Side::BOTH.to_vec(),
+                    format!(
+                        "rib {n}: left head at vertebral level {l:.1} (vertebra {}), right at {r:.1} (vertebra {})",
+                        levels::vertebra_of(*l),
+                        levels::vertebra_of(*r)
+                    ),
+                ));
+            }
+        }
+    }
+    for (_, msg) in &issues {
+        warnings.push(format!("vertebral cross-check conflicts with the rib numbers: {msg} (numbers not changed)"));
+    }
+    let n_inferred = lv.filled.iter().filter(|&&f| f).count();
+    for (&(side, n), c) in &at {
+        let bad: Vec<&str> = issues.iter().filter(|(s, _)| s.contains(&side)).map(|(_, m)| m.as_str()).collect();
+        let text = match c {
+            None => "; vertebral cross-check: head outside the levels found, not checked".to_string(),
+            Some(c) => format!(
+                "; vertebral cross-check: head at level {c:.2}, vertebra {} from the top of the traced spine ({} \
+                 {}, {n_inferred} inferred, {:.0} mm apart): {}",
+                levels::vertebra_of(*c),
+                lv.disc_z.len(),
+                lv.marker.name(),
+                lv.spacing,
+                if bad.is_empty() { "agrees".to_string() } else { format!("CONFLICTS ({})", bad.join("; ")) }
+            ),
+        };
+        out.insert((side, n), (text, if bad.is_empty() { 1.0 } else { 0.6 }));
+    }
+    out
 }
 
 /// One numbered rib: its objects, its bony centreline and its costochondral junction, where the bony rib ends and its
@@ -1143,6 +1233,23 @@ fn rib_groups(info: &[ribs::ObjInfo], assigned: &[Assigned], trace: bool) -> Vec
         .collect()
 }
 
+/// The longest run of consecutive centreline points (position by `pos`) no more than `gap` mm apart: a stray
+/// fragment merged into a rib (a calcification at the same level) must not bend its centreline.
+fn longest_run<T: Clone>(cl: &[T], pos: impl Fn(&T) -> Vec3, gap: f64) -> Vec<T> {
+    let mut best = (0usize, 0usize);
+    let mut start = 0;
+    for n in 1..=cl.len() {
+        let brk = n == cl.len() || crate::volume::norm(ribs::sub(pos(&cl[n]), pos(&cl[n - 1]))) > gap;
+        if brk {
+            if n - start > best.1 - best.0 {
+                best = (start, n);
+            }
+            start = n;
+        }
+    }
+    cl[best.0..best.1].to_vec()
+}
+
 /// Small bright groups taken for costal cartilage or spine by their position alone are set right
 /// ([`not_bone_calcifications`]): cartilage lies in the anterior chest wall, not in the mediastinum and not more than
 /// 30 mm below the lowest numbered rib (its lowest calcified cartilage at the costal margin); a spine fragment
@@ -1152,6 +1259,103 @@ fn mark_calcifications(sc: &Scene, cls: &[u8], bones: &mut Bones, assigned: &[As
     let rib_bottom =
         assigned.iter().filter(|x| x.number.is_some()).map(|x| info[x.obj].bbox_lps[0][2]).reduce(f64::min);
     not_bone_calcifications(info, &bones.objs, cls, &sc.f, rib_bottom.map(|z| z - 30.0), sc.config.trace);
+}
+
+/// Bright groups that [`classify`] called costal cartilage or spine by their position alone, but which are
+/// calcifications: a "cartilage" group with most of its voxels inside the lungs' per-slice convex hull (the
+/// mediastinum: coronary and aortic calcium; the costal cartilages lie in the anterior chest wall, in front of the
+/// lungs) or centred below the lowest rib (vascular calcium in the abdomen and pelvis), and a "spine" group mostly
+/// inside the hull that touches no spine voxel (aortic calcium beside the vertebral body). They become
+/// [`Kind::Calcification`] (labelled body). Seeded objects (ribs, sternum, scapulae, clavicles) are not touched.
+fn not_bone_calcifications(
+    info: &mut [ribs::ObjInfo],
+    objs: &ribs::Objects,
+    cls: &[u8],
+    f: &ribs::Frame,
+    rib_bottom: Option<f64>,
+    dbg: bool,
+) {
+    let d = f.d;
+    let n = d.slice_len();
+    let mut cand = vec![false; objs.n + 1];
+    for o in info.iter() {
+        cand[o.id as usize] = matches!(o.kind, Kind::Cartilage | Kind::Spine);
+    }
+    // Per candidate id: voxels, voxels inside the lung hull, voxels touching the spine (26-neighbourhood).
+    let offs = morph::neighbour_offsets(true);
+    let obj = &objs.obj;
+    let stats: Vec<(u16, usize, usize, usize)> = (0..d.nk)
+        .into_par_iter()
+        .flat_map_iter(|k| {
+            let c = &cls[k * n..(k + 1) * n];
+            let mut m: std::collections::BTreeMap<u16, (usize, usize, usize)> = Default::default();
+            let mut hull: Option<Vec<[f64; 2]>> = None;
+            for p in 0..n {
+                let o = obj[k * n + p];
+                if o == 0 || o == SPINE_ID || !cand[o as usize] {
+                    continue;
+                }
+                let (i, j) = (p % d.ni, p / d.ni);
+                let h = hull.get_or_insert_with(|| lung_hull(c, d.ni));
+                let e = m.entry(o).or_insert((0, 0, 0));
+                e.0 += 1;
+                e.1 += in_hull(h, i as f64, j as f64) as usize;
+                let touches = offs.iter().any(|&(a, b, cc)| {
+                    let (x, y, z) = (i as isize + a, j as isize + b, k as isize + cc);
+                    x >= 0
+                        && y >= 0
+                        && z >= 0
+                        && (x as usize) < d.ni
+                        && (y as usize) < d.nj
+                        && (z as usize) < d.nk
+                        && obj[d.idx(x as usize, y as usize, z as usize)] == SPINE_ID
+                });
+                e.2 += touches as usize;
+            }
+            m.into_iter().map(|(o, (a, b, c))| (o, a, b, c)).collect::<Vec<_>>()
+        })
+        .collect();
+    let mut tot = vec![(0usize, 0usize, 0usize); objs.n + 1];
+    for (o, a, b, c) in stats {
+        let t = &mut tot[o as usize];
+        t.0 += a;
+        t.1 += b;
+        t.2 += c;
+    }
+    for o in info.iter_mut() {
+        let (count, inside, touch) = tot[o.id as usize];
+        if count == 0 {
+            continue;
+        }
+        let mediastinal = 2 * inside > count;
+        let below = rib_bottom.is_some_and(|z| o.centroid_z < z);
+        let calc = match o.kind {
+            Kind::Cartilage => mediastinal || below,
+            Kind::Spine => mediastinal && touch == 0,
+            _ => false,
+        };
+        if dbg && calc {
+            eprintln!(
+                "calcification: obj {} was {:?}, {count} voxels ({inside} inside the lung hull, {touch} touching the \
+                 spine), bbox {:.0?}",
+                o.id, o.kind, o.bbox_lps
+            );
+        }
+        if calc {
+            o.kind = Kind::Calcification;
+        }
+    }
+}
+
+/// Convex hull (counter-clockwise, in (i, j) pixel coordinates) of the lung pixels of one slice, from the first and
+/// last lung pixel of each row; empty without lung.
+fn lung_hull(c: &[u8], ni: usize) -> Vec<[f64; 2]> {
+    crate::hull::row_extent_hull(c, ni, |v| v & LUNG != 0)
+}
+
+/// Whether pixel (x, y) lies inside (or on) the convex polygon `h` (counter-clockwise).
+fn in_hull(h: &[[f64; 2]], x: f64, y: f64) -> bool {
+    crate::hull::inside_hull(h, [x, y])
 }
 
 /// What the label map needs to know of each object id.
@@ -1274,6 +1478,54 @@ fn label_map(sc: &Scene, cls: &[u8], bones: &Bones, assigned: &[Assigned], group
     lab
 }
 
+/// Fill the marrow of every rib, slice by slice: holes enclosed by one rib label in an axial slice (a rib cut
+/// obliquely shows as a ring whose fatty marrow no bone threshold keeps) take that label. The rib is first closed by
+/// the 3x3 cross ([`morph::close_cross_2d`]): a thin rib cut obliquely shows its marrow as a narrow cleft whose
+/// cortex does not meet on one side, so the cleft opens to the outside through a slot a pixel or two wide and a plain hole
+/// fill leaves it out (on the abdominal slab TotalSegmentator's left rib 9 lost a stripe of marrow in slices 13-19
+/// that way: Dice 0.79, 0.85 with the slot closed). Only body, lung or background pixels are relabelled. Works in each rib's small
+/// in-slice bounding box.
+fn fill_rib_marrow(lab: &mut [u8], d: Dims) {
+    let n = d.slice_len();
+    lab.par_chunks_mut(n).for_each(|s| {
+        let mut bb: std::collections::BTreeMap<u8, [usize; 4]> = Default::default();
+        for (p, &v) in s.iter().enumerate() {
+            if labels::rib_of_label(v).is_some() {
+                let (i, j) = (p % d.ni, p / d.ni);
+                let e = bb.entry(v).or_insert([i, i, j, j]);
+                e[0] = e[0].min(i);
+                e[1] = e[1].max(i);
+                e[2] = e[2].min(j);
+                e[3] = e[3].max(j);
+            }
+        }
+        for (v, [i0, i1, j0, j1]) in bb {
+            // A margin of 2 pixels: the closing's dilation must not reach the edge of the box.
+            let (w, h) = (i1 - i0 + 5, j1 - j0 + 5);
+            let mut before = vec![false; w * h];
+            for y in 0..h - 4 {
+                for x in 0..w - 4 {
+                    before[(y + 2) * w + x + 2] = s[(j0 + y) * d.ni + i0 + x] == v;
+                }
+            }
+            let mut m = morph::close_cross_2d(&before, w, h);
+            morph::fill_holes_2d(&mut m, w, h, usize::MAX);
+            for y in 0..h - 4 {
+                for x in 0..w - 4 {
+                    let q = (j0 + y) * d.ni + i0 + x;
+                    let p = (y + 2) * w + x + 2;
+                    if m[p]
+                        && !before[p]
+                        && matches!(s[q], labels::BODY | labels::BACKGROUND | labels::LUNG_LEFT | labels::LUNG_RIGHT)
+                    {
+                        s[q] = v;
+                    }
+                }
+            }
+        }
+    });
+}
+
 /// Uncalcified costal cartilage, grown in the label map from each numbered rib's anterior end (see [`cartilage`]);
 /// a growth that leaked is dropped, with a warning.
 fn grow_cartilage(
@@ -1354,7 +1606,7 @@ fn rib_infos(
     nums: &RibNumbers,
     groups: &[RibGroup],
     counts: &std::collections::HashMap<u8, usize>,
-    vcheck: &std::collections::BTreeMap<(Side, u8), (String, f64)>,
+    vcheck: &CrossCheck,
     lr_bad: bool,
 ) -> Vec<RibInfo> {
     let mut ribs_out: Vec<RibInfo> = Vec::new();
@@ -1459,280 +1711,47 @@ fn intercostal_spaces(
     ics_out
 }
 
-/// Cross-check the rib numbers against the vertebral levels found along the spine (see [`levels`]): consecutive
-/// rib numbers on a side must have their heads one vertebra apart (0.5-1.6 levels), and left and right rib k within
-/// half a level of each other. The head heights are those of [`ribs::head_height`], followed into the spine label;
-/// a rib reaching the top slice is left out (its head may be above the field). Returns, per (side, number), the text
-/// for its `reason` and a confidence factor (0.6 for every rib of a side where the check disagrees); disagreements are
-/// also warnings. Numbers are never changed.
-fn vertebral_cross_check(
-    lv: Option<&levels::Levels>,
-    heads: &[(Side, u8, f64)],
-    warnings: &mut Vec<String>,
-) -> std::collections::BTreeMap<(Side, u8), (String, f64)> {
-    let mut out = std::collections::BTreeMap::new();
-    let Some(lv) = lv else {
-        if !heads.is_empty() {
-            warnings.push(
-                "vertebral cross-check not done: no regular pattern of intervertebral discs found along the spine"
-                    .to_string(),
-            );
-        }
-        for &(side, n, _) in heads {
-            out.insert((side, n), ("; vertebral cross-check: not done (no disc pattern along the spine)".into(), 1.0));
-        }
-        return out;
-    };
-    let at: std::collections::BTreeMap<(Side, u8), Option<f64>> =
-        heads.iter().map(|&(s, n, z)| ((s, n), lv.coord(z))).collect();
-    let mut issues: Vec<(Vec<Side>, String)> = Vec::new();
-    for side in Side::BOTH {
-        for n in 1..12u8 {
-            if let (Some(Some(a)), Some(Some(b))) = (at.get(&(side, n)), at.get(&(side, n + 1))) {
-                let d = b - a;
-                if !(0.5..=1.6).contains(&d) {
-                    issues.push((
-                        vec![side],
-                        format!(
-                            "{} ribs {n} and {}: heads {d:.1} vertebral levels apart (vertebrae {} and {} from the top \
-                             of the traced spine), 1 expected",
-                            side.name(),
-                            n + 1,
-                            levels::vertebra_of(*a),
-                            levels::vertebra_of(*b)
-                        ),
-                    ));
-                }
+/// How the rib cage was numbered, for `ribs.json` (see [`NumberingReport`]).
+fn numbering_report(count: &Count, ribs_out: &[RibInfo]) -> NumberingReport {
+    let (lad, choice, unverified) = (&count.rungs.lad, &count.choice, count.unverified);
+    let head_z = |p: Option<usize>| {
+        p.map(|n| {
+            let c = count.cand(n);
+            if c.head_z.is_finite() {
+                c.head_z
+            } else {
+                c.level
             }
-        }
-    }
-    for n in 1..=12u8 {
-        if let (Some(Some(l)), Some(Some(r))) = (at.get(&(Side::Left, n)), at.get(&(Side::Right, n))) {
-            if (l - r).abs() > 0.5 {
-                issues.push((
-                    Side::BOTH.to_vec(),
-                    format!(
-                        "rib {n}: left head at vertebral level {l:.1} (vertebra {}), right at {r:.1} (vertebra {})",
-                        levels::vertebra_of(*l),
-                        levels::vertebra_of(*r)
-                    ),
-                ));
-            }
-        }
-    }
-    for (_, msg) in &issues {
-        warnings.push(format!("vertebral cross-check conflicts with the rib numbers: {msg} (numbers not changed)"));
-    }
-    let n_inferred = lv.filled.iter().filter(|&&f| f).count();
-    for (&(side, n), c) in &at {
-        let bad: Vec<&str> = issues.iter().filter(|(s, _)| s.contains(&side)).map(|(_, m)| m.as_str()).collect();
-        let text = match c {
-            None => "; vertebral cross-check: head outside the levels found, not checked".to_string(),
-            Some(c) => format!(
-                "; vertebral cross-check: head at level {c:.2}, vertebra {} from the top of the traced spine ({} \
-                 {}, {n_inferred} inferred, {:.0} mm apart): {}",
-                levels::vertebra_of(*c),
-                lv.disc_z.len(),
-                lv.marker.name(),
-                lv.spacing,
-                if bad.is_empty() { "agrees".to_string() } else { format!("CONFLICTS ({})", bad.join("; ")) }
-            ),
-        };
-        out.insert((side, n), (text, if bad.is_empty() { 1.0 } else { 0.6 }));
-    }
-    out
-}
-
-/// The longest run of consecutive centreline points (position by `pos`) no more than `gap` mm apart: a stray
-/// fragment merged into a rib (a calcification at the same level) must not bend its centreline.
-fn longest_run<T: Clone>(cl: &[T], pos: impl Fn(&T) -> Vec3, gap: f64) -> Vec<T> {
-    let mut best = (0usize, 0usize);
-    let mut start = 0;
-    for n in 1..=cl.len() {
-        let brk = n == cl.len() || crate::volume::norm(ribs::sub(pos(&cl[n]), pos(&cl[n - 1]))) > gap;
-        if brk {
-            if n - start > best.1 - best.0 {
-                best = (start, n);
-            }
-            start = n;
-        }
-    }
-    cl[best.0..best.1].to_vec()
-}
-
-/// Fill the marrow of every rib, slice by slice: holes enclosed by one rib label in an axial slice (a rib cut
-/// obliquely shows as a ring whose fatty marrow no bone threshold keeps) take that label. The rib is first closed by
-/// the 3x3 cross ([`morph::close_cross_2d`]): a thin rib cut obliquely shows its marrow as a narrow cleft whose
-/// cortex does not meet on one side, so the cleft opens to the outside through a slot a pixel or two wide and a plain hole
-/// fill leaves it out (on the abdominal slab TotalSegmentator's left rib 9 lost a stripe of marrow in slices 13-19
-/// that way: Dice 0.79, 0.85 with the slot closed). Only body, lung or background pixels are relabelled. Works in each rib's small
-/// in-slice bounding box.
-fn fill_rib_marrow(lab: &mut [u8], d: Dims) {
-    let n = d.slice_len();
-    lab.par_chunks_mut(n).for_each(|s| {
-        let mut bb: std::collections::BTreeMap<u8, [usize; 4]> = Default::default();
-        for (p, &v) in s.iter().enumerate() {
-            if labels::rib_of_label(v).is_some() {
-                let (i, j) = (p % d.ni, p / d.ni);
-                let e = bb.entry(v).or_insert([i, i, j, j]);
-                e[0] = e[0].min(i);
-                e[1] = e[1].max(i);
-                e[2] = e[2].min(j);
-                e[3] = e[3].max(j);
-            }
-        }
-        for (v, [i0, i1, j0, j1]) in bb {
-            // A margin of 2 pixels: the closing's dilation must not reach the edge of the box.
-            let (w, h) = (i1 - i0 + 5, j1 - j0 + 5);
-            let mut before = vec![false; w * h];
-            for y in 0..h - 4 {
-                for x in 0..w - 4 {
-                    before[(y + 2) * w + x + 2] = s[(j0 + y) * d.ni + i0 + x] == v;
-                }
-            }
-            let mut m = morph::close_cross_2d(&before, w, h);
-            morph::fill_holes_2d(&mut m, w, h, usize::MAX);
-            for y in 0..h - 4 {
-                for x in 0..w - 4 {
-                    let q = (j0 + y) * d.ni + i0 + x;
-                    let p = (y + 2) * w + x + 2;
-                    if m[p]
-                        && !before[p]
-                        && matches!(s[q], labels::BODY | labels::BACKGROUND | labels::LUNG_LEFT | labels::LUNG_RIGHT)
-                    {
-                        s[q] = v;
-                    }
-                }
-            }
-        }
-    });
-}
-
-/// Convex hull (counter-clockwise, in (i, j) pixel coordinates) of the lung pixels of one slice, from the first and
-/// last lung pixel of each row; empty without lung.
-fn lung_hull(c: &[u8], ni: usize) -> Vec<[f64; 2]> {
-    crate::hull::row_extent_hull(c, ni, |v| v & LUNG != 0)
-}
-
-/// Whether pixel (x, y) lies inside (or on) the convex polygon `h` (counter-clockwise).
-fn in_hull(h: &[[f64; 2]], x: f64, y: f64) -> bool {
-    crate::hull::inside_hull(h, [x, y])
-}
-
-/// Bright groups that [`classify`] called costal cartilage or spine by their position alone, but which are
-/// calcifications: a "cartilage" group with most of its voxels inside the lungs' per-slice convex hull (the
-/// mediastinum: coronary and aortic calcium; the costal cartilages lie in the anterior chest wall, in front of the
-/// lungs) or centred below the lowest rib (vascular calcium in the abdomen and pelvis), and a "spine" group mostly
-/// inside the hull that touches no spine voxel (aortic calcium beside the vertebral body). They become
-/// [`Kind::Calcification`] (labelled body). Seeded objects (ribs, sternum, scapulae, clavicles) are not touched.
-fn not_bone_calcifications(
-    info: &mut [ribs::ObjInfo],
-    objs: &ribs::Objects,
-    cls: &[u8],
-    f: &ribs::Frame,
-    rib_bottom: Option<f64>,
-    dbg: bool,
-) {
-    let d = f.d;
-    let n = d.slice_len();
-    let mut cand = vec![false; objs.n + 1];
-    for o in info.iter() {
-        cand[o.id as usize] = matches!(o.kind, Kind::Cartilage | Kind::Spine);
-    }
-    // Per candidate id: voxels, voxels inside the lung hull, voxels touching the spine (26-neighbourhood).
-    let offs = morph::neighbour_offsets(true);
-    let obj = &objs.obj;
-    let stats: Vec<(u16, usize, usize, usize)> = (0..d.nk)
-        .into_par_iter()
-        .flat_map_iter(|k| {
-            let c = &cls[k * n..(k + 1) * n];
-            let mut m: std::collections::BTreeMap<u16, (usize, usize, usize)> = Default::default();
-            let mut hull: Option<Vec<[f64; 2]>> = None;
-            for p in 0..n {
-                let o = obj[k * n + p];
-                if o == 0 || o == SPINE_ID || !cand[o as usize] {
-                    continue;
-                }
-                let (i, j) = (p % d.ni, p / d.ni);
-                let h = hull.get_or_insert_with(|| lung_hull(c, d.ni));
-                let e = m.entry(o).or_insert((0, 0, 0));
-                e.0 += 1;
-                e.1 += in_hull(h, i as f64, j as f64) as usize;
-                let touches = offs.iter().any(|&(a, b, cc)| {
-                    let (x, y, z) = (i as isize + a, j as isize + b, k as isize + cc);
-                    x >= 0
-                        && y >= 0
-                        && z >= 0
-                        && (x as usize) < d.ni
-                        && (y as usize) < d.nj
-                        && (z as usize) < d.nk
-                        && obj[d.idx(x as usize, y as usize, z as usize)] == SPINE_ID
-                });
-                e.2 += touches as usize;
-            }
-            m.into_iter().map(|(o, (a, b, c))| (o, a, b, c)).collect::<Vec<_>>()
         })
-        .collect();
-    let mut tot = vec![(0usize, 0usize, 0usize); objs.n + 1];
-    for (o, a, b, c) in stats {
-        let t = &mut tot[o as usize];
-        t.0 += a;
-        t.1 += b;
-        t.2 += c;
-    }
-    for o in info.iter_mut() {
-        let (count, inside, touch) = tot[o.id as usize];
-        if count == 0 {
-            continue;
-        }
-        let mediastinal = 2 * inside > count;
-        let below = rib_bottom.is_some_and(|z| o.centroid_z < z);
-        let calc = match o.kind {
-            Kind::Cartilage => mediastinal || below,
-            Kind::Spine => mediastinal && touch == 0,
-            _ => false,
-        };
-        if dbg && calc {
-            eprintln!(
-                "calcification: obj {} was {:?}, {count} voxels ({inside} inside the lung hull, {touch} touching the \
-                 spine), bbox {:.0?}",
-                o.id, o.kind, o.bbox_lps
-            );
-        }
-        if calc {
-            o.kind = Kind::Calcification;
-        }
-    }
-}
-
-/// Decide what each object is from its shape and position.
-fn classify(info: &mut [ribs::ObjInfo], objs: &ribs::Objects, vox: f64) {
-    for o in info.iter_mut() {
-        let ml = o.count as f64 * vox / 1000.0;
-        let ext = [
-            o.bbox_lps[1][0] - o.bbox_lps[0][0],
-            o.bbox_lps[1][1] - o.bbox_lps[0][1],
-            o.bbox_lps[1][2] - o.bbox_lps[0][2],
-        ];
-        o.kind = if Some(o.id) == objs.sternum {
-            Kind::Sternum
-        } else if objs.clavicles.contains(&o.id) {
-            Kind::Clavicle
-        } else if objs.scapulae.contains(&o.id) {
-            Kind::Scapula
-        } else if ribs::rib_like(o, vox) {
-            Kind::Rib
-        } else if ml >= 15.0 && o.mean_dx.abs() >= 50.0 && o.mean_dp >= -20.0 {
-            Kind::Scapula
-        } else if ml >= 3.0 && ext[0] >= 60.0 && ext[2] <= 0.8 * ext[0] && o.mean_dp < -20.0 {
-            Kind::Clavicle
-        } else if o.mean_dp < -40.0 && ml < 20.0 {
-            Kind::Cartilage
-        } else if o.min_abs_dx < 45.0 && ml < 10.0 {
-            Kind::Spine
-        } else {
-            Kind::Other
-        };
+    };
+    NumberingReport {
+        summary: if unverified { format!("UNVERIFIED: {}", choice.summary) } else { choice.summary.clone() },
+        confidence: count.base_conf,
+        first_number: count.first,
+        spacing_mm: lad.spacing,
+        cues: choice.cues.clone(),
+        not_found: count.search.not_found.clone(),
+        repairs: lad.notes.clone(),
+        levels: lad
+            .levels
+            .iter()
+            .enumerate()
+            .map(|(k, l)| LevelReport {
+                number: count.number_of(k).filter(|n| (1..=12).contains(n)).map(|n| n as u8),
+                s_mm: l.s_mm,
+                left_head_z: head_z(l.left),
+                right_head_z: head_z(l.right),
+                inserted: l.inserted,
+            })
+            .collect(),
+        sides: Side::BOTH
+            .iter()
+            .map(|&side| SideNumbering {
+                side,
+                fixed_by: choice.cues.iter().filter(|c| c.agrees && !unverified).map(|c| c.name.clone()).collect(),
+                numbers: ribs_out.iter().filter(|r| r.side == side).filter_map(|r| r.number).collect(),
+            })
+            .collect(),
     }
 }
 

@@ -15,7 +15,7 @@
 //! before marking the ports. Without any anchor the ribs stay unnumbered.
 //!
 //! A piece that stands for two ribs (its head between two levels its side lacks, or far more voxels than its side's
-//! ribs nearby beside such a level) makes no level and is listed in [`Ladder::two_ribs`]: `segment::run` tries to
+//! ribs nearby beside such a level) makes no level and is listed in [`Ladder::two_ribs`]: the segment stage tries to
 //! split it into its two ribs ([`super::fused`]) and builds the ladder again; where the split is not clean, it stays
 //! unnumbered.
 //!
@@ -201,10 +201,11 @@ pub struct Piece {
     pub voxels: usize,
     /// Cut by the first or last slice of the field.
     pub truncated: bool,
-    /// Its anterior end lies at the manubrium's height, just below the jugular notch (see `segment::run`).
+    /// Its anterior end lies at the manubrium's height, just below the jugular notch (see
+    /// `segment::PieceMaker::piece`).
     pub at_manubrium: bool,
     /// Bone at a rib's place beside the spine above this piece, within two rib spacings, that belongs to no rib
-    /// piece (ml; see `segment::run`): a rib merged into the shoulder girdle would show there.
+    /// piece (ml; see `segment::bone_beside_spine`): a rib merged into the shoulder girdle would show there.
     pub bone_above_ml: f64,
 }
 

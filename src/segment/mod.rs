@@ -22,7 +22,7 @@
 //!
 //! Small bright groups that no seed reached are called costal cartilage or spine by their position; those in the
 //! mediastinum (inside the lungs' per-slice convex hull: coronary and aortic calcium) or below the rib cage (vascular
-//! calcium) are labelled body instead (see [`not_bone_calcifications`]).
+//! calcium) are labelled body instead (see `not_bone_calcifications`).
 //!
 //! Deliberately not done: organs other than the lungs, per-vertebra labels, oblique (non axis-aligned) grids.
 

@@ -950,13 +950,42 @@ pub fn check_series(scan: &Scan, choice: &Choice, config: &IngestConfig) -> Resu
             h.series_uid
         ));
     }
-    for (p, why) in &scan.skipped {
-        if !scan.damaged.iter().any(|(d, _)| d == p) {
-            warnings.push(format!("skipped {}: {why}", p.display()));
-        }
-    }
+    warnings.extend(skipped_summary(scan));
     loud.extend(warnings);
     Ok(CheckedSeries { slices, geometry, warnings: loud })
+}
+
+/// Most file names a [`skipped_summary`] line lists.
+const SKIPPED_NAMES_LISTED: usize = 6;
+
+/// The skipped files that are not damaged, one line per reason: how many, and their names relative to the scanned
+/// folder (the first [`SKIPPED_NAMES_LISTED`], then how many more), e.g. "skipped 3 files in DIR: not a DICOM
+/// Part-10 file (no DICM marker): reference/ribs.json, reference/ribs.nii.gz, reference/ribs.png". Reasons in order
+/// of first appearance. (One line per file buried a study's real warnings under notes about the files beside it.)
+fn skipped_summary(scan: &Scan) -> Vec<String> {
+    let mut by_reason: Vec<(&str, Vec<String>)> = Vec::new();
+    for (p, why) in &scan.skipped {
+        if scan.damaged.iter().any(|(d, _)| d == p) {
+            continue;
+        }
+        let name = p.strip_prefix(&scan.dir).unwrap_or(p).display().to_string();
+        match by_reason.iter_mut().find(|(w, _)| *w == why.as_str()) {
+            Some((_, names)) => names.push(name),
+            None => by_reason.push((why.as_str(), vec![name])),
+        }
+    }
+    by_reason
+        .into_iter()
+        .map(|(why, names)| {
+            let n = names.len();
+            let mut list = names[..n.min(SKIPPED_NAMES_LISTED)].join(", ");
+            if n > SKIPPED_NAMES_LISTED {
+                list.push_str(&format!(" and {} more", n - SKIPPED_NAMES_LISTED));
+            }
+            let files = if n == 1 { "1 file".to_string() } else { format!("{n} files") };
+            format!("skipped {files} in {}: {why}: {list}", scan.dir.display())
+        })
+        .collect()
 }
 
 /// Decode one slice file of a checked series into HU (rows x cols); for tools and tests.
@@ -1053,6 +1082,29 @@ pub fn load_dir(dir: &Path) -> Result<Volume, IngestError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn skipped_files_are_summarised_per_reason_with_names_relative_to_the_folder() {
+        let dir = PathBuf::from("/data/study");
+        let not_dicom = "not a DICOM Part-10 file (no DICM marker)".to_string();
+        let mut skipped: Vec<(PathBuf, String)> =
+            (0..8).map(|i| (dir.join(format!("reference/f{i}.png")), not_dicom.clone())).collect();
+        skipped.insert(1, (dir.join("empty.dcm"), "empty file".into()));
+        skipped.push((dir.join("broken.dcm"), "unreadable header".into()));
+        let damaged = vec![(dir.join("broken.dcm"), "unreadable header".into())];
+        let scan = Scan { dir: dir.clone(), files_seen: 10, series: vec![], skipped, damaged };
+        let lines = skipped_summary(&scan);
+        assert_eq!(
+            lines,
+            vec![
+                "skipped 8 files in /data/study: not a DICOM Part-10 file (no DICM marker): reference/f0.png, \
+                 reference/f1.png, reference/f2.png, reference/f3.png, reference/f4.png, reference/f5.png and 2 more"
+                    .to_string(),
+                "skipped 1 file in /data/study: empty file: empty.dcm".to_string(),
+            ],
+            "damaged files are reported loudly elsewhere, not here"
+        );
+    }
 
     #[test]
     fn orientation_names() {

@@ -2,7 +2,8 @@
 //! the best objective's range over the seeds, the top pair per seed, and the CPU and wall time per plan.
 //!
 //! `cargo run --release --example seed_spread -- OUT/fit/anatomy.json [N] [key=value ...]`, where `key=value`
-//! overrides a `[plan]` number of `pipelines/cabg.toml` (e.g. `max_iterations=40`). The plan runs without the label
+//! overrides a `[plan]` number of `pipelines/cabg.toml` (e.g. `max_iterations=40`), and `show=R/L` prints that pair's
+//! solution for every seed. The plan runs without the label
 //! map (the fitted port loci bound the ports; the final sites are not probed again), as the tests do.
 
 use std::time::Instant;
@@ -25,8 +26,14 @@ fn main() -> anyhow::Result<()> {
     let a: Anatomy = serde_json::from_slice(&std::fs::read(path)?)?;
     let n: u64 = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(10);
     let mut text = std::fs::read_to_string("pipelines/cabg.toml")?;
+    let mut show: Option<(u8, u8)> = None;
     for kv in args.iter().skip(2) {
         let (k, v) = kv.split_once('=').ok_or_else(|| anyhow::anyhow!("{kv}: expected key=value"))?;
+        if k == "show" {
+            let (r, l) = v.split_once('/').ok_or_else(|| anyhow::anyhow!("show={v}: expected show=R/L"))?;
+            show = Some((r.parse()?, l.parse()?));
+            continue;
+        }
         let line = text.lines().find(|l| l.starts_with(&format!("{k} ="))).map(str::to_string);
         let line = line.ok_or_else(|| anyhow::anyhow!("{k}: not a line of pipelines/cabg.toml"))?;
         text = text.replace(&line, &format!("{k} = {v}"));
@@ -50,6 +57,15 @@ fn main() -> anyhow::Result<()> {
             .iter()
             .map(|&k| format!("{}/{}", plan.pairs[k].right_ics, plan.pairs[k].left_ics))
             .collect();
+        if let Some(q) = show.and_then(|(r, l)| plan.pairs.iter().find(|q| (q.right_ics, q.left_ics) == (r, l))) {
+            if let Some(s) = &q.solution {
+                let t = &s.terms;
+                println!(
+                    "  pair {}/{}: feasible {}, objective {:.4} (CGCI {:.4}, clearance {:.1} mm), u {:.3}/{:.3}, x {:.3?}",
+                    q.right_ics, q.left_ics, q.feasible, s.objective, t.cgci, t.clearance_mm, s.x[0], s.x[1], s.x
+                );
+            }
+        }
         let fragile = plan.robustness.iter().filter(|r| r.fragile).count();
         println!(
             "seed {seed:2}: recommended {rec:?}, {wall:.2} s wall, {cpu:.2} s CPU, {fragile} fragile of the best 3"

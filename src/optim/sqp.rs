@@ -6,8 +6,8 @@
 //! constraints are inconsistent the QP is re-solved in elastic mode (l1-penalised slacks on every general
 //! constraint), which always has a solution. Steps are globalised with the l1 exact-penalty merit function
 //! `f + nu (sum |g_i| + sum max(0, h_j))`, a backtracking Armijo line search (each shorter step the minimiser of
-//! the quadratic through the merit at 0 and at the failed step, kept within 0.1-0.5 of it) and one second-order
-//! correction against the Maratos effect. Iterates stay inside the bounds (the functions are only evaluated there,
+//! the quadratic through the merit at 0 and at the failed step, kept within 0.1-0.5 of it) and one second-order correction
+//! against the Maratos effect. Iterates stay inside the bounds (the functions are only evaluated there,
 //! except for finite-difference probes which are made one-sided at a bound). Gradients come from the problem
 //! ([`Nlp::gradient`], [`Nlp::jacobian`]) or from central differences with step
 //! `fd_relative_step * max(1, |x_k|)` (default `cbrt(eps) ~ 6.1e-6`).

@@ -5,8 +5,7 @@
 //! approximation, linearised constraints, the bounds on the step) with clarabel; when the linearised
 //! constraints are inconsistent the QP is re-solved in elastic mode (l1-penalised slacks on every general
 //! constraint), which always has a solution. Steps are globalised with the l1 exact-penalty merit function
-//! `f + nu (sum |g_i| + sum max(0, h_j))`, a backtracking Armijo line search (each shorter step the minimiser of
-//! the quadratic through the merit at 0 and at the failed step, kept within 0.1-0.5 of it) and one second-order correction
+//! `f + nu (sum |g_i| + sum max(0, h_j))`, a backtracking Armijo line search and one second-order correction
 //! against the Maratos effect. Iterates stay inside the bounds (the functions are only evaluated there,
 //! except for finite-difference probes which are made one-sided at a bound). Gradients come from the problem
 //! ([`Nlp::gradient`], [`Nlp::jacobian`]) or from central differences with step
@@ -499,17 +498,6 @@ impl Stencil {
     }
 }
 
-/// The next trial step after `alpha` failed the Armijo test: the minimiser of the quadratic through the merit at 0
-/// (`merit0`, slope `dderiv`) and at `alpha` (`merit`), kept within [0.1, 0.5] of `alpha` (Nocedal and Wright,
-/// section 3.5); half of `alpha` when the merit there is not finite or the quadratic has no minimum.
-fn next_step(alpha: f64, merit0: f64, dderiv: f64, merit: f64) -> f64 {
-    let curvature = 2.0 * (merit - merit0 - dderiv * alpha);
-    if !(merit.is_finite() && dderiv < 0.0 && curvature > 0.0) {
-        return 0.5 * alpha;
-    }
-    (-dderiv * alpha * alpha / curvature).clamp(0.1 * alpha, 0.5 * alpha)
-}
-
 fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
@@ -707,8 +695,7 @@ pub fn solve<P: Nlp + ?Sized>(problem: &P, x0: &[f64], opts: &SqpOptions) -> Res
             s.eval_values(&mut trial);
             let ok = trial.values_finite();
             let armijo_rhs = merit0 + opts.armijo * alpha * dderiv.min(0.0);
-            let merit = trial.f + nu * trial.l1_violation();
-            if ok && merit <= armijo_rhs {
+            if ok && trial.f + nu * trial.l1_violation() <= armijo_rhs {
                 accepted = true;
                 break;
             }
@@ -738,7 +725,7 @@ pub fn solve<P: Nlp + ?Sized>(problem: &P, x0: &[f64], opts: &SqpOptions) -> Res
                     }
                 }
             }
-            alpha = next_step(alpha, merit0, dderiv, if ok { merit } else { f64::NAN });
+            alpha *= 0.5;
         }
         if !accepted {
             if step.elastic && viol_max > opts.tol_feasibility {

@@ -577,27 +577,3 @@ fn optim_sqp_more_hock_schittkowski() {
         assert_close(&r.x, &xstar, 1e-4);
     }
 }
-
-#[test]
-fn line_search_step_is_the_quadratics_minimiser_within_its_safeguards() {
-    // Hand-worked: phi(a) = -a + 2 a^2 has phi(0) = 0, phi'(0) = -1, phi(1) = 1 and its minimum at a = 1/4.
-    assert!((next_step(1.0, 0.0, -1.0, 1.0) - 0.25).abs() < 1e-15);
-    // Brute force on quadratics phi(a) = p0 + g a + c a^2 through a trial at `alpha`: the step is the grid minimiser
-    // of phi clamped to [0.1, 0.5] alpha.
-    for &(p0, g, c, alpha) in
-        &[(1.0, -2.0, 3.0, 1.0), (0.3, -0.1, 40.0, 0.5), (-2.0, -5.0, 6.0, 0.25), (0.0, -1.0, 0.6, 1.0)]
-    {
-        let phi = |a: f64| p0 + g * a + c * a * a;
-        let (lo, hi) = (0.1 * alpha, 0.5 * alpha);
-        let best = (0..=100_000)
-            .map(|i| lo + (hi - lo) * i as f64 / 100_000.0)
-            .min_by(|a, b| phi(*a).total_cmp(&phi(*b)))
-            .unwrap();
-        let got = next_step(alpha, p0, g, phi(alpha));
-        assert!((got - best).abs() <= 1e-5 * alpha, "phi = {p0} + {g} a + {c} a^2 at {alpha}: {got} vs {best}");
-    }
-    // No minimum (concave, or an ascent direction) or a non-finite trial: halve.
-    assert_eq!(next_step(1.0, 0.0, -1.0, -2.0), 0.5);
-    assert_eq!(next_step(1.0, 0.0, 1.0, 3.0), 0.5);
-    assert_eq!(next_step(0.5, 0.0, -1.0, f64::NAN), 0.25);
-}

@@ -734,6 +734,13 @@ fn wholebody_series_ten_seeds_recommend_the_same_pair() {
     ten_seeds_recommend_the_same_pair("wholebody-tcga-de-a4ma");
 }
 
+/// lungdx too: a line search that interpolated its steps instead of halving them was 15-18 % faster, and
+/// recommended 3/7 for two seeds of ten and 4/5 for the others here, because pair 3/7 then missed its best basin.
+#[test]
+fn lungdx_series_ten_seeds_recommend_the_same_pair() {
+    ten_seeds_recommend_the_same_pair("chest-lungdx-a0001");
+}
+
 #[test]
 fn ports_stay_on_the_stretch_of_their_space_where_a_port_may_be_cut() {
     // In the synthetic scene the sternal end of every space (u below about 0.05) is nearer the sternum than the

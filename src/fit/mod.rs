@@ -254,16 +254,16 @@ pub fn run(input: &FitInput, config: &FitConfig, progress: &indicatif::ProgressB
         Some(c) => Some(c),
         None => targets::lima(&grid, &ics, config, &mut warnings),
     };
-    let heart_voxels = targets::heart(&grid, &mut warnings);
-    let heart = heart_voxels.as_ref().map(|h| h.model.clone());
+    let heart = targets::heart(&grid, &mut warnings);
+    let model = heart.as_ref().map(|h| &h.model);
     if let Some((path, _)) = &input.targets {
         for c in [&from_markups.0, &from_markups.1].into_iter().flatten() {
-            targets::check_near_anatomy(path, c, &body, heart.as_ref())?;
+            targets::check_near_anatomy(path, c, &body, model)?;
         }
     }
     let mut lad = match from_markups.1 {
         Some(c) => Some(c),
-        None => heart_voxels.as_ref().and_then(|h| {
+        None => heart.as_ref().and_then(|h| {
             let mut c = targets::lad(&grid, h, config, &mut warnings)?;
             targets::snap_to_anterior_surface(&mut c.curve, &h.model);
             Some(c)
@@ -271,10 +271,10 @@ pub fn run(input: &FitInput, config: &FitConfig, progress: &indicatif::ProgressB
     };
     // Coronary calcium guides an automatic LAD through the deposits on it; the others are reported.
     let coronary_calcium_threshold_hu =
-        heart_voxels.as_ref().map(|h| coronary::calcium_threshold(&grid, h)).unwrap_or(coronary::CALCIUM_HU);
+        heart.as_ref().map(|h| coronary::calcium_threshold(&grid, h)).unwrap_or(coronary::CALCIUM_HU);
     let mut coronary_calcium =
-        heart_voxels.as_ref().map(|h| coronary::deposits(&grid, h, coronary_calcium_threshold_hu)).unwrap_or_default();
-    if let (Some(c), Some(h)) = (lad.as_mut(), heart.as_ref()) {
+        heart.as_ref().map(|h| coronary::deposits(&grid, h, coronary_calcium_threshold_hu)).unwrap_or_default();
+    if let (Some(c), Some(h)) = (lad.as_mut(), model) {
         coronary::guide_lad(c, &mut coronary_calcium, h, targets::midline_x(&grid, h));
     }
     if !coronary_calcium.is_empty() {
@@ -292,7 +292,7 @@ pub fn run(input: &FitInput, config: &FitConfig, progress: &indicatif::ProgressB
     }
     // The LAD lies on the heart: its target points (from the estimate or from a surgeon's curve alike) are put on
     // the heart's anterior surface, the same rule for both so that an exported curve re-imports exactly.
-    if let (Some(c), Some(h)) = (lad.as_mut(), heart.as_ref()) {
+    if let (Some(c), Some(h)) = (lad.as_mut(), model) {
         if let Some(mut t) = targets::resample_targets(&c.curve, config.lad_points, 1.0 / 3.0, 2.0 / 3.0) {
             targets::snap_to_anterior_surface(&mut t, h);
             c.targets = t;
@@ -308,7 +308,7 @@ pub fn run(input: &FitInput, config: &FitConfig, progress: &indicatif::ProgressB
         reference_lines,
         lima,
         lad,
-        heart,
+        heart: heart.map(|h| h.model),
         coronary_calcium,
         coronary_calcium_threshold_hu,
         body,

@@ -734,8 +734,8 @@ fn wholebody_series_ten_seeds_recommend_the_same_pair() {
     ten_seeds_recommend_the_same_pair("wholebody-tcga-de-a4ma");
 }
 
-/// lungdx too: a line search that interpolated its steps instead of halving them was 15-18 % faster, and
-/// recommended 3/7 for two seeds of ten and 4/5 for the others here, because pair 3/7 then missed its best basin.
+/// lungdx too: its pair 3/7 has a best basin (0.51) close to 4/5's optimum (0.54) that a change to the optimiser's
+/// path can make the search miss for some seeds, which changes the recommendation (CHANGELOG: the line search).
 #[test]
 fn lungdx_series_ten_seeds_recommend_the_same_pair() {
     ten_seeds_recommend_the_same_pair("chest-lungdx-a0001");

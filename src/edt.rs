@@ -15,14 +15,22 @@ pub const FAR: f32 = 1e20;
 /// Where no cell matches, every entry is [`FAR`].
 pub fn edt_sq(mask: &[bool], n: [usize; 3], target: bool, spacing: [f32; 3]) -> Vec<f32> {
     assert_eq!(mask.len(), n[0] * n[1] * n[2], "mask size does not match the grid");
-    let mut d: Vec<f32> = mask.iter().map(|&m| if m == target { 0.0 } else { FAR }).collect();
     let (nx, ny, nz) = (n[0], n[1], n[2]);
+    let mut d = vec![0f32; mask.len()];
     if d.is_empty() {
         return d;
     }
     let w = spacing.map(|s| s * s);
-    // x: contiguous rows.
-    d.par_chunks_mut(nx).for_each_init(|| Envelope::new(nx), |s, row| s.run(row, w[0]));
+    // x: contiguous rows, set from the mask in the same pass.
+    d.par_chunks_mut(nx).zip(mask.par_chunks(nx)).for_each_init(
+        || Envelope::new(nx),
+        |s, (row, m)| {
+            for (r, &b) in row.iter_mut().zip(m) {
+                *r = if b == target { 0.0 } else { FAR };
+            }
+            s.run(row, w[0]);
+        },
+    );
     // y: per z plane, each column.
     d.par_chunks_mut(nx * ny).for_each_init(
         || (Envelope::new(ny), vec![0f32; ny]),
@@ -38,24 +46,24 @@ pub fn edt_sq(mask: &[bool], n: [usize; 3], target: bool, spacing: [f32; 3]) -> 
             }
         },
     );
-    // z: gather columns per (x, y) in parallel.
+    // z: the columns gathered into a z-fastest copy (each a contiguous chunk, transformed in parallel), then
+    // scattered back plane by plane in parallel.
     let plane = nx * ny;
-    let cols: Vec<Vec<f32>> = (0..plane)
-        .into_par_iter()
-        .map_init(
-            || Envelope::new(nz),
-            |s, c| {
-                let mut col: Vec<f32> = (0..nz).map(|k| d[k * plane + c]).collect();
-                s.run(&mut col, w[2]);
-                col
-            },
-        )
-        .collect();
-    for (c, col) in cols.iter().enumerate() {
-        for (k, v) in col.iter().enumerate() {
-            d[k * plane + c] = *v;
+    let mut t = vec![0f32; d.len()];
+    t.par_chunks_mut(nz).enumerate().for_each_init(
+        || Envelope::new(nz),
+        |s, (c, col)| {
+            for (k, v) in col.iter_mut().enumerate() {
+                *v = d[k * plane + c];
+            }
+            s.run(col, w[2]);
+        },
+    );
+    d.par_chunks_mut(plane).enumerate().for_each(|(k, pl)| {
+        for (c, v) in pl.iter_mut().enumerate() {
+            *v = t[c * nz + k];
         }
-    }
+    });
     d
 }
 

@@ -5,8 +5,8 @@ use std::path::PathBuf;
 
 use nalgebra::{DMatrix, Matrix3, Point3, Rotation3, SMatrix, Translation3, Unit, UnitQuaternion, Vector3};
 use portplan::robot::collision::{
-    capsule_capsule, capsule_sphere, clearance, distance_to_mesh, distance_to_points, min_distance, min_distance_parry,
-    soft_min_distance, PosedGeometry, WorldCapsule, WorldSphere,
+    capsule_capsule, capsule_sphere, clearance, distance_to_cloud, distance_to_mesh, distance_to_points, min_distance,
+    min_distance_parry, soft_min_distance, PointCloud, PosedGeometry, WorldCapsule, WorldSphere,
 };
 use portplan::robot::dh::{Chain, Jacobian, JointVector, Pose};
 use portplan::robot::ik::{self, IkError, IkTarget};
@@ -473,6 +473,55 @@ mod robot {
             assert!((e - exact.min(capsule_sphere(&a, &s))).abs() < 1e-12);
         }
         assert!(checked > 20, "only {checked} separated pairs");
+    }
+
+    /// The culled distance to a point cloud is the brute force's value, bit for bit: arms posed at random about a
+    /// port on an elliptical "chest" of skin rings (points near, touching and inside the arm included), and a
+    /// cloud whose chunks are scattered (no spatial order to exploit).
+    #[test]
+    fn distance_to_cloud_equals_the_brute_force_exactly() {
+        let mut rng = ChaCha8Rng::seed_from_u64(33);
+        let mut rings = Vec::new();
+        for k in 0..60 {
+            let z = -150.0 + 5.0 * k as f64;
+            for i in 0..72 {
+                let a = std::f64::consts::TAU * i as f64 / 72.0;
+                rings.push(Point3::new(160.0 * a.cos(), 110.0 * a.sin(), z));
+            }
+        }
+        let mut scattered: Vec<Point3<f64>> = (0..3000)
+            .map(|_| {
+                Point3::new(
+                    rng.random_range(-400.0..400.0),
+                    rng.random_range(-400.0..400.0),
+                    rng.random_range(-400.0..400.0),
+                )
+            })
+            .collect();
+        let clouds = [PointCloud::new(rings.clone()), PointCloud::new(std::mem::take(&mut scattered))];
+        let mut near = 0;
+        for name in MODELS {
+            let m = load(name);
+            for _ in 0..100 {
+                let q = random_q(&m, &mut rng, 0.9);
+                // A port on the front of the chest, the shaft pointing in, the base turned at random.
+                let a = rng.random_range(0.5..2.6);
+                let t = Translation3::new(160.0 * f64::cos(a), -110.0 * f64::sin(a), rng.random_range(-100.0..100.0));
+                let r = Rotation3::from_euler_angles(
+                    rng.random_range(-PI..PI),
+                    rng.random_range(-PI..PI),
+                    rng.random_range(-PI..PI),
+                );
+                let g = PosedGeometry::pose(&m, &Pose::from_parts(t, r), &q);
+                for c in &clouds {
+                    let brute = distance_to_points(&g, c.points());
+                    assert_eq!(distance_to_cloud(&g, c).to_bits(), brute.to_bits(), "{name}: {brute}");
+                    near += (brute < 20.0) as usize;
+                }
+            }
+        }
+        assert!(near > 50, "only {near} arms came within 20 mm of the points");
+        assert_eq!(distance_to_cloud(&PosedGeometry::default(), &PointCloud::new(vec![])), f64::INFINITY);
     }
 
     #[test]

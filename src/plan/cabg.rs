@@ -179,6 +179,8 @@ pub struct Problem<'a> {
     /// The skin as a signed distance field (the optimiser's body constraint); `None` without skin rings.
     /// Shared, so that a perturbed copy of the problem ([`super::robustness`]) does not copy the field.
     pub skin: Option<std::sync::Arc<super::skin::SkinField>>,
+    /// The skin's vertices ([`skin_points`]), chunked for the verification's exact arm-to-skin distance.
+    pub skin_cloud: std::sync::Arc<collision::PointCloud>,
     reach_mm: f64,
     insertion_range_mm: f64,
     /// Where on each fitted ICS a port may be cut ([`super::locus`]); empty for a problem built from parts (no
@@ -319,6 +321,7 @@ impl<'a> Problem<'a> {
             insertion_range_mm,
             skin: super::skin::SkinField::new(body, cfg.body_extend_mm, cfg.skin_grid_mm, SKIN_FIELD_MARGIN_MM)
                 .map(std::sync::Arc::new),
+            skin_cloud: std::sync::Arc::new(collision::PointCloud::new(skin_points(body, cfg.body_extend_mm))),
             model,
             cfg: cfg.clone(),
             loci: Vec::new(),
@@ -1943,8 +1946,9 @@ pub fn verify_pair(scene: &PairScene, s: &Solution) -> Verification {
 
 /// Re-checks a solution without the optimiser's functions: IK within limits ([`ik::solve`], which enforces
 /// them) with every joint compared to its limits again, FK back to the target, the shaft direction from FK (wrist
-/// centre minus RCM) against Omega, the inter-arm distance through parry3d, the skin clearance by brute force over
-/// every skin point plus a point-in-polygon test of points along every capsule axis, the table, unit quaternions.
+/// centre minus RCM) against Omega, the inter-arm distance through parry3d, the skin clearance over every skin point
+/// (the brute force's exact value; [`collision::distance_to_cloud`] skips the chunks of points that cannot be nearer)
+/// plus a point-in-polygon test of points along every capsule axis, the table, unit quaternions.
 pub fn verify(problem: &Problem, s: &Solution) -> Verification {
     let m = &problem.model;
     let cfg = &problem.cfg;
@@ -1960,7 +1964,7 @@ pub fn verify(problem: &Problem, s: &Solution) -> Verification {
             }
         })
         .collect();
-    let skin = skin_points(problem.body, cfg.body_extend_mm);
+    let skin = &problem.skin_cloud;
     let mut checks = Vec::new();
     let mut worst_q = (f64::INFINITY, String::new());
     let mut worst_tip: f64 = 0.0;
@@ -2016,7 +2020,7 @@ pub fn verify(problem: &Problem, s: &Solution) -> Verification {
             let defl = shaft.dot(&port.inward_normal).clamp(-1.0, 1.0).acos();
             worst_defl = worst_defl.max(defl);
             let g = PosedGeometry::pose(m, &pose, &sol.q);
-            let d = collision::distance_to_points(&g, &skin);
+            let d = collision::distance_to_cloud(&g, skin);
             if d < worst_body.0 {
                 worst_body = (d, format!("{arm} arm at target {ti}"));
             }

@@ -257,7 +257,8 @@ pub fn min_distance_parry(x: &PosedGeometry, y: &PosedGeometry) -> f64 {
 }
 
 /// Minimum signed distance from an arm's primitives to a set of body-surface points (e.g. skin vertices), mm.
-/// Brute force over the points; negative when a point lies inside a primitive.
+/// Brute force over the points; negative when a point lies inside a primitive. [`distance_to_cloud`] gives the
+/// same value faster.
 pub fn distance_to_points(g: &PosedGeometry, points: &[Point3<f64>]) -> f64 {
     let mut d = f64::INFINITY;
     for p in points {
@@ -266,6 +267,115 @@ pub fn distance_to_points(g: &PosedGeometry, points: &[Point3<f64>]) -> f64 {
         }
         for s in g.spheres() {
             d = d.min((p - s.center).norm() - s.radius);
+        }
+    }
+    d
+}
+
+/// Points of a [`PointCloud`] chunk: consecutive points (a skin ring's vertices lie next to each other).
+const CLOUD_CHUNK: usize = 32;
+/// What a chunk's lower bound must exceed the best distance so far by to be skipped, mm: far above the rounding of
+/// either computation (about 1e-13 mm at body coordinates), so a skipped chunk cannot hold the minimum.
+const CLOUD_SLACK_MM: f64 = 1e-6;
+
+/// A fixed point set (e.g. the skin's vertices) in chunks of consecutive points with their bounding boxes, for
+/// [`distance_to_cloud`].
+#[derive(Debug, Clone, Default)]
+pub struct PointCloud {
+    points: Vec<Point3<f64>>,
+    /// Per chunk: its first point, its end, and its bounding box (lower and upper corner).
+    chunks: Vec<(usize, usize, [f64; 3], [f64; 3])>,
+}
+
+impl PointCloud {
+    pub fn new(points: Vec<Point3<f64>>) -> Self {
+        let chunks = (0..points.len())
+            .step_by(CLOUD_CHUNK)
+            .map(|i0| {
+                let i1 = (i0 + CLOUD_CHUNK).min(points.len());
+                let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+                for p in &points[i0..i1] {
+                    for a in 0..3 {
+                        lo[a] = lo[a].min(p[a]);
+                        hi[a] = hi[a].max(p[a]);
+                    }
+                }
+                (i0, i1, lo, hi)
+            })
+            .collect();
+        PointCloud { points, chunks }
+    }
+
+    pub fn points(&self) -> &[Point3<f64>] {
+        &self.points
+    }
+
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+}
+
+/// Distance between two axis-aligned boxes (0 when they overlap): at most the distance between any point of one
+/// and any point of the other.
+fn box_gap(lo_a: &[f64; 3], hi_a: &[f64; 3], lo_b: &[f64; 3], hi_b: &[f64; 3]) -> f64 {
+    (0..3).map(|k| (lo_b[k] - hi_a[k]).max(lo_a[k] - hi_b[k]).max(0.0).powi(2)).sum::<f64>().sqrt()
+}
+
+/// [`distance_to_points`] over `cloud`, exactly the same value: each point's distance is computed by the same
+/// expression, but chunks whose bounding box lies further from a primitive's box (less its radius) than the best
+/// distance so far are skipped, nearest chunks first. A point in a skipped chunk is at least that far, so the
+/// minimum is unchanged.
+pub fn distance_to_cloud(g: &PosedGeometry, cloud: &PointCloud) -> f64 {
+    // The primitives' boxes: (lower corner, upper corner, radius); capsules first, then spheres.
+    let mut prims = [([0.0; 3], [0.0; 3], 0.0); MAX_CAPSULES + MAX_SPHERES];
+    let mut n = 0;
+    for c in g.capsules() {
+        prims[n] = ([0, 1, 2].map(|k| c.a[k].min(c.b[k])), [0, 1, 2].map(|k| c.a[k].max(c.b[k])), c.radius);
+        n += 1;
+    }
+    let n_caps = n;
+    for s in g.spheres() {
+        prims[n] = (s.center.coords.into(), s.center.coords.into(), s.radius);
+        n += 1;
+    }
+    let prims = &prims[..n];
+    let bound = |ch: &(usize, usize, [f64; 3], [f64; 3]), p: &([f64; 3], [f64; 3], f64)| {
+        box_gap(&p.0, &p.1, &ch.2, &ch.3) - p.2
+    };
+    let mut order: Vec<(f64, usize)> = cloud
+        .chunks
+        .iter()
+        .enumerate()
+        .map(|(i, ch)| (prims.iter().map(|p| bound(ch, p)).fold(f64::INFINITY, f64::min), i))
+        .collect();
+    order.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut d = f64::INFINITY;
+    for (lb, i) in order {
+        if lb >= d + CLOUD_SLACK_MM {
+            // Sorted: every later chunk is at least as far.
+            break;
+        }
+        let ch = &cloud.chunks[i];
+        let pts = &cloud.points[ch.0..ch.1];
+        for (c, prim) in g.capsules().iter().zip(prims) {
+            if bound(ch, prim) >= d + CLOUD_SLACK_MM {
+                continue;
+            }
+            for p in pts {
+                d = d.min(point_segment_distance(p, &c.a, &c.b) - c.radius);
+            }
+        }
+        for (s, prim) in g.spheres().iter().zip(&prims[n_caps..]) {
+            if bound(ch, prim) >= d + CLOUD_SLACK_MM {
+                continue;
+            }
+            for p in pts {
+                d = d.min((p - s.center).norm() - s.radius);
+            }
         }
     }
     d

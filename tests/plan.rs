@@ -676,17 +676,23 @@ fn clearance_fields_hold_the_exact_distance_and_the_robot_hash_is_the_files_sha2
     assert_eq!(plan.robot.toml.as_bytes(), std::fs::read(&file).unwrap().as_slice());
 }
 
-/// Ten seeds on a shared series (fit once through the binary, then the planner in-process): the same recommended
-/// pair every time, or the first seed's pair tied with it (both recommended). Prints each pair's best objective over
-/// the seeds: the stricter criterion (every pair within 0.01) is measured there, not asserted (README).
+/// Ten seeds on a shared series: see [`ten_seeds_on`]; every pair's spread is printed, not asserted (on the real
+/// series some pairs have basins further apart than the tie tolerance that not every seed's search finds: README).
 fn ten_seeds_recommend_the_same_pair(series: &str) {
     let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/ct").join(series);
     if !data.exists() {
         println!("SKIPPED: ../shared/data/ct/{series} not found");
         return;
     }
+    ten_seeds_on(series, &data, None);
+}
+
+/// Ten seeds on the DICOM series in `data` (fit once through the binary, then the planner in-process): the same
+/// recommended pair every time, or the first seed's pair tied with it (both recommended). With `per_pair`, also
+/// every pair feasible for all seeds or none, and each pair's best objective within that over the seeds.
+fn ten_seeds_on(series: &str, data: &Path, per_pair: Option<f64>) {
     let out = tempfile::tempdir().unwrap();
-    cabg_stage("fit", &data, out.path());
+    cabg_stage("fit", data, out.path());
     let a: Anatomy = serde_json::from_slice(&std::fs::read(out.path().join("fit/anatomy.json")).unwrap()).unwrap();
     let p = procedure();
     let base = p.cabg_plan().cloned().unwrap();
@@ -717,11 +723,35 @@ fn ten_seeds_recommend_the_same_pair(series: &str) {
             k.1,
             f.len()
         );
+        if let Some(tol) = per_pair {
+            assert!(f.is_empty() || f.len() == v.len(), "{series}: pair {}/{} feasible for some seeds only", k.0, k.1);
+            assert!(
+                f.is_empty() || hi - lo <= tol,
+                "{series}: pair {}/{} spans {lo:.4}..{hi:.4} over 10 seeds",
+                k.0,
+                k.1
+            );
+        }
     }
     let first = tops[0].0;
     for (t, rec) in &tops {
         assert!(*t == first || rec.contains(&first), "the recommendation changes with the seed: {tops:?}");
     }
+}
+
+/// The project's DICOM phantom (written by the binary, then segmented and fitted like a patient's CT): the issue's
+/// full criterion, every pair's best objective within the tie tolerance over ten seeds, and the same recommendation.
+#[test]
+fn phantom_ten_seeds_give_every_pair_the_same_optimum() {
+    let tmp = tempfile::tempdir().unwrap();
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_portplan"))
+        .args(["phantom", "--quiet", "--out"])
+        .arg(tmp.path().join("phantom"))
+        .status()
+        .unwrap();
+    assert!(status.success(), "portplan phantom failed");
+    let tol = procedure().cabg_plan().unwrap().tie_tolerance;
+    ten_seeds_on("phantom", &tmp.path().join("phantom/dicom"), Some(tol));
 }
 
 #[test]

@@ -771,6 +771,13 @@ fn lungdx_series_ten_seeds_recommend_the_same_pair() {
     ten_seeds_recommend_the_same_pair("chest-lungdx-a0001");
 }
 
+/// rtplan too: its pair 3/5's best basin was missed by one seed in ten (and by the pipeline's seed), which moved the
+/// recommendation to 4/5, until the exchange tried orientations across a pair's runs (`cabg::TRANSPLANTS`).
+#[test]
+fn rtplan_series_ten_seeds_recommend_the_same_pair() {
+    ten_seeds_recommend_the_same_pair("chest-rtplan-itkelastix");
+}
+
 #[test]
 fn ports_stay_on_the_stretch_of_their_space_where_a_port_may_be_cut() {
     // In the synthetic scene the sternal end of every space (u below about 0.05) is nearer the sternum than the

@@ -1062,6 +1062,13 @@ struct RunOut {
 
 /// An exchange round that lowers no pair's best objective by more than this ends the exchange.
 pub const EXCHANGE_GAIN: f64 = 1e-3;
+/// In the first exchange round, each pair also restarts from its optimum with one arm's base orientation replaced
+/// by that arm's orientation at the end of another of its feasible runs, one whose port ended elsewhere: up to this
+/// many per arm, the best runs first, each turned more than 16 degrees from the optimum's and from each other
+/// (|q . q'| < 0.99). A run can find an arm's best orientation at a port where the rest of the set-up does not fit:
+/// on chest-rtplan with seed 10, pair 3/5's best right-arm orientation was reached only by a run whose port slid to
+/// u = 0.16, 0.2 of the curve from the best port, and the pair ended 0.52 worse than with the other nine seeds.
+pub const TRANSPLANTS: usize = 2;
 
 /// Index into `runs` of pair `p`'s best feasible run (`jobs[i].0` is run i's pair; the first of equals), if any.
 fn best_run(runs: &[RunOut], jobs: &[(usize, usize)], p: usize) -> Option<usize> {
@@ -1227,8 +1234,9 @@ pub fn plan_with_progress(
         run_start(&scenes[p], stream_of(p, s), s, x0, opts, cfg)
     };
     let mut runs: Vec<RunOut> = jobs.par_iter().map(|&(p, s)| run(p, s, starts[p][s].x.to_vec(), &opts)).collect();
-    // Exchange: the optima of pairs that share an ICS, and the pair's own optimum with one arm turned one or two
-    // search steps about its port, start further SQP runs (a basin one pair found is tried by its neighbours), until a round
+    // Exchange: the optima of pairs that share an ICS, the pair's own optimum with one arm turned one or two search
+    // steps about its port, and (in the first round) with one arm's orientation from another of its runs
+    // (TRANSPLANTS), start further SQP runs (a basin one run or pair found is tried by the others), until a round
     // improves no pair by more than EXCHANGE_GAIN or `exchange_rounds` have run.
     let roll_step = TAU / cfg.search_roll_samples.max(1) as f64;
     let xopts = SqpOptions { max_iterations: cfg.exchange_iterations, ..opts.clone() };
@@ -1272,6 +1280,34 @@ pub fn plan_with_progress(
                 }
                 for dir in [-2.0, -1.0, 1.0, 2.0] {
                     cands.push(scenes[p].turned(xp, arm, dir * roll_step));
+                }
+            }
+            if round == 0 {
+                // Orientation transplants (see TRANSPLANTS).
+                let mut own: Vec<&Restart> = runs
+                    .iter()
+                    .zip(&jobs)
+                    .filter(|(r, jb)| jb.0 == p && r.restart.feasible)
+                    .map(|(r, _)| &r.restart)
+                    .collect();
+                own.sort_by(|a, b| a.objective.total_cmp(&b.objective));
+                for arm in [Arm::Right, Arm::Left] {
+                    let [u, o, ..] = arm.variables();
+                    let mut taken: Vec<&[f64]> = vec![&xp[o..o + 4]];
+                    for r in &own {
+                        if taken.len() > TRANSPLANTS {
+                            break;
+                        }
+                        let qr = &r.x[o..o + 4];
+                        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>().abs();
+                        if (r.x[u] - xp[u]).abs() < 1e-3 || taken.iter().any(|t| dot(t, qr) > 0.99) {
+                            continue;
+                        }
+                        taken.push(qr);
+                        let mut x = xp.clone();
+                        x[o..o + 4].copy_from_slice(qr);
+                        cands.push(x);
+                    }
                 }
             }
             for x in cands {

@@ -46,22 +46,34 @@ pub fn edt_sq(mask: &[bool], n: [usize; 3], target: bool, spacing: [f32; 3]) -> 
             }
         },
     );
-    // z: the columns gathered into a z-fastest copy (each a contiguous chunk, transformed in parallel), then
-    // scattered back plane by plane in parallel.
+    // z: per y row index j, the slab of the nz rows (x runs) at that j gathered into a buffer (contiguous reads),
+    // each of its nx columns transformed, in parallel over j; then written back plane by plane in parallel.
     let plane = nx * ny;
-    let mut t = vec![0f32; d.len()];
-    t.par_chunks_mut(nz).enumerate().for_each_init(
-        || Envelope::new(nz),
-        |s, (c, col)| {
-            for (k, v) in col.iter_mut().enumerate() {
-                *v = d[k * plane + c];
-            }
-            s.run(col, w[2]);
-        },
-    );
+    let slabs: Vec<Vec<f32>> = (0..ny)
+        .into_par_iter()
+        .map_init(
+            || (Envelope::new(nz), vec![0f32; nz]),
+            |(s, col), j| {
+                let mut slab = vec![0f32; nz * nx];
+                for k in 0..nz {
+                    slab[k * nx..(k + 1) * nx].copy_from_slice(&d[k * plane + j * nx..k * plane + (j + 1) * nx]);
+                }
+                for i in 0..nx {
+                    for k in 0..nz {
+                        col[k] = slab[k * nx + i];
+                    }
+                    s.run(col, w[2]);
+                    for k in 0..nz {
+                        slab[k * nx + i] = col[k];
+                    }
+                }
+                slab
+            },
+        )
+        .collect();
     d.par_chunks_mut(plane).enumerate().for_each(|(k, pl)| {
-        for (c, v) in pl.iter_mut().enumerate() {
-            *v = t[c * nz + k];
+        for (j, slab) in slabs.iter().enumerate() {
+            pl[j * nx..(j + 1) * nx].copy_from_slice(&slab[k * nx..(k + 1) * nx]);
         }
     });
     d

@@ -1070,6 +1070,34 @@ pub const EXCHANGE_GAIN: f64 = 1e-3;
 /// u = 0.16, 0.2 of the curve from the best port, and the pair ended 0.52 worse than with the other nine seeds.
 pub const TRANSPLANTS: usize = 2;
 
+/// The orientation transplants of a pair's optimum `xp` (see [`TRANSPLANTS`]) from the pair's runs `own`: per arm,
+/// `xp` with that arm's quaternion replaced by a feasible run's whose port ended elsewhere (more than 1e-3 in u),
+/// best runs first, each more than 16 degrees from `xp`'s and from the ones taken before.
+fn transplants(xp: &[f64], own: &[&Restart]) -> Vec<Vec<f64>> {
+    let mut feasible: Vec<&Restart> = own.iter().copied().filter(|r| r.feasible).collect();
+    feasible.sort_by(|a, b| a.objective.total_cmp(&b.objective));
+    let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>().abs();
+    let mut out = Vec::new();
+    for arm in [Arm::Right, Arm::Left] {
+        let [u, o, ..] = arm.variables();
+        let mut taken: Vec<&[f64]> = vec![&xp[o..o + 4]];
+        for r in &feasible {
+            if taken.len() > TRANSPLANTS {
+                break;
+            }
+            let q = &r.x[o..o + 4];
+            if (r.x[u] - xp[u]).abs() < 1e-3 || taken.iter().any(|t| dot(t, q) > 0.99) {
+                continue;
+            }
+            taken.push(q);
+            let mut x = xp.to_vec();
+            x[o..o + 4].copy_from_slice(q);
+            out.push(x);
+        }
+    }
+    out
+}
+
 /// Index into `runs` of pair `p`'s best feasible run (`jobs[i].0` is run i's pair; the first of equals), if any.
 fn best_run(runs: &[RunOut], jobs: &[(usize, usize)], p: usize) -> Option<usize> {
     (0..runs.len())
@@ -1283,32 +1311,9 @@ pub fn plan_with_progress(
                 }
             }
             if round == 0 {
-                // Orientation transplants (see TRANSPLANTS).
-                let mut own: Vec<&Restart> = runs
-                    .iter()
-                    .zip(&jobs)
-                    .filter(|(r, jb)| jb.0 == p && r.restart.feasible)
-                    .map(|(r, _)| &r.restart)
-                    .collect();
-                own.sort_by(|a, b| a.objective.total_cmp(&b.objective));
-                for arm in [Arm::Right, Arm::Left] {
-                    let [u, o, ..] = arm.variables();
-                    let mut taken: Vec<&[f64]> = vec![&xp[o..o + 4]];
-                    for r in &own {
-                        if taken.len() > TRANSPLANTS {
-                            break;
-                        }
-                        let qr = &r.x[o..o + 4];
-                        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>().abs();
-                        if (r.x[u] - xp[u]).abs() < 1e-3 || taken.iter().any(|t| dot(t, qr) > 0.99) {
-                            continue;
-                        }
-                        taken.push(qr);
-                        let mut x = xp.clone();
-                        x[o..o + 4].copy_from_slice(qr);
-                        cands.push(x);
-                    }
-                }
+                let own: Vec<&Restart> =
+                    runs.iter().zip(&jobs).filter(|(_, jb)| jb.0 == p).map(|(r, _)| &r.restart).collect();
+                cands.extend(transplants(xp, &own));
             }
             for x in cands {
                 let tried = |y: &[f64]| y.iter().zip(&x).all(|(a, b)| (a - b).abs() < 1e-9);
@@ -2179,4 +2184,70 @@ pub fn port_markups(plan: &Plan) -> Vec<crate::fit::markups::NamedPoints> {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn restart(x: [f64; N_VAR], objective: f64, feasible: bool) -> Restart {
+        Restart {
+            index: 0,
+            seed: 0,
+            stream: 0,
+            x0: x.to_vec(),
+            x: x.to_vec(),
+            status: String::new(),
+            iterations: 0,
+            polish_iterations: 0,
+            objective,
+            max_violation: 0.0,
+            feasible,
+        }
+    }
+
+    /// A unit quaternion turned `deg` degrees about z from the identity (w, x, y, z).
+    fn turned_deg(deg: f64) -> [f64; 4] {
+        let h = deg.to_radians() / 2.0;
+        [h.cos(), 0.0, 0.0, h.sin()]
+    }
+
+    fn x_of(ur: f64, qr: [f64; 4], ul: f64, ql: [f64; 4]) -> [f64; N_VAR] {
+        let mut x = [0.0; N_VAR];
+        x[0] = ur;
+        x[1] = ul;
+        x[2..6].copy_from_slice(&qr);
+        x[6..10].copy_from_slice(&ql);
+        x
+    }
+
+    #[test]
+    fn transplants_take_distinct_orientations_from_runs_whose_port_ended_elsewhere_best_first() {
+        let xp = x_of(0.4, turned_deg(0.0), 0.6, turned_deg(0.0));
+        let runs = [
+            // Right arm: same port as the optimum (skipped), then two good ones, one too close to the first.
+            restart(x_of(0.4, turned_deg(90.0), 0.6, turned_deg(0.0)), 0.1, true),
+            restart(x_of(0.2, turned_deg(40.0), 0.6, turned_deg(0.0)), 0.3, true),
+            restart(x_of(0.1, turned_deg(50.0), 0.6, turned_deg(0.0)), 0.4, true),
+            restart(x_of(0.7, turned_deg(-60.0), 0.6, turned_deg(0.0)), 0.5, true),
+            restart(x_of(0.8, turned_deg(120.0), 0.6, turned_deg(0.0)), 0.6, true),
+            // Infeasible: never a source.
+            restart(x_of(0.9, turned_deg(170.0), 0.2, turned_deg(100.0)), -5.0, false),
+            // Left arm: one distinct orientation at another port, one within 16 degrees of the optimum's.
+            restart(x_of(0.4, turned_deg(0.0), 0.3, turned_deg(10.0)), 0.2, true),
+            restart(x_of(0.4, turned_deg(0.0), 0.9, turned_deg(-45.0)), 0.7, true),
+        ];
+        let own: Vec<&Restart> = runs.iter().collect();
+        let got = transplants(&xp, &own);
+        let want = [
+            x_of(0.4, turned_deg(40.0), 0.6, turned_deg(0.0)),
+            x_of(0.4, turned_deg(-60.0), 0.6, turned_deg(0.0)),
+            x_of(0.4, turned_deg(0.0), 0.6, turned_deg(-45.0)),
+        ];
+        assert_eq!(got.len(), want.len(), "{got:?}");
+        for (g, w) in got.iter().zip(&want) {
+            assert!(g.iter().zip(w).all(|(a, b)| (a - b).abs() < 1e-12), "{g:?} vs {w:?}");
+        }
+        assert_eq!(TRANSPLANTS, 2, "the expectation above takes two per arm");
+    }
 }

@@ -121,6 +121,10 @@ pub const SKIN_EXACT_MM: f64 = 200.0;
 /// Condition numbers are capped at this in the objective.
 pub const KAPPA_CAP: f64 = 1000.0;
 
+/// Exponents below this give terms under 2^-53 (exp(-37) = 8.5e-17 < 1.1e-16): added to a sum of at least 1 they
+/// change no bit, so [`SmoothMax::push`] and [`collision::soft_min_distance`] skip their exp.
+pub const NEGLIGIBLE_EXPONENT: f64 = collision::NEGLIGIBLE_EXPONENT;
+
 /// Streaming log-sum-exp smooth maximum with temperature `tau`: `m + tau ln sum exp((v - m) / tau)`.
 #[derive(Debug, Clone, Copy)]
 pub struct SmoothMax {
@@ -140,7 +144,12 @@ impl SmoothMax {
             self.sum = self.sum * ((self.max - v) / self.tau).exp() + 1.0;
             self.max = v;
         } else {
-            self.sum += ((v - self.max) / self.tau).exp();
+            // The sum is at least 1 (the maximum's own term), so a term below 2^-53 (exp(-37) = 8.5e-17) leaves it
+            // unchanged in rounding: skipping its exp changes no bit.
+            let z = (v - self.max) / self.tau;
+            if z > NEGLIGIBLE_EXPONENT || z.is_nan() {
+                self.sum += z.exp();
+            }
         }
     }
 
@@ -2219,6 +2228,37 @@ mod tests {
         x[2..6].copy_from_slice(&qr);
         x[6..10].copy_from_slice(&ql);
         x
+    }
+
+    /// Skipping the negligible terms' exp in [`SmoothMax::push`] changes no bit of the value: random streams with
+    /// values from within one tau of the maximum to thousands of taus below it, new maxima arriving anywhere.
+    #[test]
+    fn smooth_max_skips_no_bit() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let mut skipped = 0;
+        for _ in 0..5000 {
+            let tau = [0.002, 0.005, 0.5][rng.random_range(0..3)];
+            let n = rng.random_range(1..80);
+            let vals: Vec<f64> = (0..n)
+                .map(|_| rng.random_range(-1.0..1.0) * tau * [1.0, 30.0, 3000.0][rng.random_range(0..3)])
+                .collect();
+            let mut m = SmoothMax::new(tau);
+            let (mut max, mut sum) = (f64::NEG_INFINITY, 0.0);
+            for &v in &vals {
+                m.push(v);
+                if v > max {
+                    sum = sum * ((max - v) / tau).exp() + 1.0;
+                    max = v;
+                } else {
+                    skipped += ((v - max) / tau < NEGLIGIBLE_EXPONENT) as usize;
+                    sum += ((v - max) / tau).exp();
+                }
+            }
+            assert_eq!(m.value().to_bits(), (max + tau * sum.ln()).to_bits(), "tau {tau}: {vals:?}");
+            assert_eq!(m.hard(), max);
+        }
+        assert!(skipped > 10_000, "only {skipped} negligible terms: the test does not exercise the skip");
     }
 
     #[test]

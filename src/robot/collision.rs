@@ -206,9 +206,21 @@ pub fn soft_min_distance(x: &PosedGeometry, y: &PosedGeometry, tau: f64) -> (f64
     if !hard.is_finite() {
         return (hard, hard);
     }
-    let sum: f64 = ds.iter().map(|d| (-(d - hard) / tau).exp()).sum();
+    // Summed in order. Once the sum is at least 1 (every term is at most 1, the hard minimum's is 1), a term below
+    // 2^-53 changes no bit of it, so its exp is skipped: the same value as summing every term.
+    let mut sum = 0.0;
+    for d in ds {
+        let z = -(d - hard) / tau;
+        if sum < 1.0 || z > NEGLIGIBLE_EXPONENT || z.is_nan() {
+            sum += z.exp();
+        }
+    }
     (hard - tau * sum.ln(), hard)
 }
+
+/// An exponent below which `exp` is under 2^-53 (exp(-37) = 8.5e-17 < 1.1e-16): such a term added to a sum of at
+/// least 1 rounds away.
+pub const NEGLIGIBLE_EXPONENT: f64 = -37.0;
 
 /// Eq. 9: clearance `C = inf_k d_min(k)` over per-target minimum distances.
 pub fn clearance(dmins: &[f64]) -> f64 {
@@ -403,6 +415,42 @@ pub fn distance_to_mesh(g: &PosedGeometry, mesh: &TriMesh) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// Skipping the negligible terms' exp gives the full sum's value bit for bit: random arms (spheres, so that every
+    /// pair distance is set directly), distances spread from overlapping to hundreds of taus away, the hard minimum
+    /// anywhere in the order.
+    #[test]
+    fn soft_min_distance_skips_no_bit() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut skipped = 0;
+        for _ in 0..2000 {
+            let mut g = [PosedGeometry::default(), PosedGeometry::default()];
+            for (a, g) in g.iter_mut().enumerate() {
+                g.n_spheres = MAX_SPHERES;
+                g.n_capsules = rng.random_range(0..=MAX_CAPSULES);
+                let spread = if rng.random_bool(0.5) { 5.0 } else { 200.0 };
+                for s in g.spheres.iter_mut() {
+                    let c = [0, 1, 2].map(|_| rng.random_range(-spread..spread));
+                    *s = WorldSphere { center: Point3::new(c[0] + 50.0 * a as f64, c[1], c[2]), radius: 3.0 };
+                }
+                for c in g.capsules.iter_mut() {
+                    let p = [0; 6].map(|_| rng.random_range(-spread..spread));
+                    c.a = Point3::new(p[0], p[1], p[2]);
+                    c.b = Point3::new(p[3], p[4], p[5]);
+                    c.radius = 2.0;
+                }
+            }
+            let tau = if rng.random_bool(0.5) { 0.5 } else { 0.05 };
+            let (soft, hard) = soft_min_distance(&g[0], &g[1], tau);
+            let mut ds = Vec::new();
+            for_each_pair_distance(&g[0], &g[1], |v| ds.push(v));
+            let full: f64 = ds.iter().map(|d| (-(d - hard) / tau).exp()).sum();
+            skipped += ds.iter().filter(|d| -(*d - hard) / tau < NEGLIGIBLE_EXPONENT).count();
+            assert_eq!(soft.to_bits(), (hard - tau * full.ln()).to_bits(), "tau {tau}, distances {ds:?}");
+        }
+        assert!(skipped > 10_000, "only {skipped} negligible terms: the test does not exercise the skip");
+    }
 
     #[test]
     fn crossing_segments() {

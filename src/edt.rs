@@ -32,20 +32,8 @@ pub fn edt_sq(mask: &[bool], n: [usize; 3], target: bool, spacing: [f32; 3]) -> 
         },
     );
     // y: per z plane, each column.
-    d.par_chunks_mut(nx * ny).for_each_init(
-        || (Envelope::new(ny), vec![0f32; ny]),
-        |(s, col), pl| {
-            for i in 0..nx {
-                for j in 0..ny {
-                    col[j] = pl[j * nx + i];
-                }
-                s.run(col, w[1]);
-                for j in 0..ny {
-                    pl[j * nx + i] = col[j];
-                }
-            }
-        },
-    );
+    d.par_chunks_mut(nx * ny)
+        .for_each_init(|| (Envelope::new(ny), vec![0f32; ny]), |(s, col), pl| s.columns(pl, col, w[1]));
     // z: per y row index j, the slab of the nz rows (x runs) at that j gathered into a buffer (contiguous reads),
     // each of its nx columns transformed, in parallel over j; then written back plane by plane in parallel.
     let plane = nx * ny;
@@ -58,15 +46,7 @@ pub fn edt_sq(mask: &[bool], n: [usize; 3], target: bool, spacing: [f32; 3]) -> 
                 for k in 0..nz {
                     slab[k * nx..(k + 1) * nx].copy_from_slice(&d[k * plane + j * nx..k * plane + (j + 1) * nx]);
                 }
-                for i in 0..nx {
-                    for k in 0..nz {
-                        col[k] = slab[k * nx + i];
-                    }
-                    s.run(col, w[2]);
-                    for k in 0..nz {
-                        slab[k * nx + i] = col[k];
-                    }
-                }
+                s.columns(&mut slab, col, w[2]);
                 slab
             },
         )
@@ -90,6 +70,21 @@ pub struct Envelope {
 impl Envelope {
     pub fn new(n: usize) -> Self {
         Envelope { v: vec![0; n], z: vec![0.0; n + 1], out: vec![0.0; n] }
+    }
+
+    /// [`Self::run`] on every column of `block`, `col.len()` rows of `block.len() / col.len()` cells (row-major),
+    /// through `col` as the gathered column.
+    fn columns(&mut self, block: &mut [f32], col: &mut [f32], w: f32) {
+        let nx = block.len() / col.len().max(1);
+        for i in 0..nx {
+            for (r, c) in col.iter_mut().enumerate() {
+                *c = block[r * nx + i];
+            }
+            self.run(col, w);
+            for (r, c) in col.iter().enumerate() {
+                block[r * nx + i] = *c;
+            }
+        }
     }
 
     /// Replace `f` by `min_p w (q - p)^2 + f(p)` (cells at [`FAR`] are no parabola roots).

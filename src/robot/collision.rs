@@ -3,7 +3,9 @@
 //! The fast path uses the exact closed-form segment-segment distance (Ericson, *Real-Time Collision Detection*,
 //! 5.1.9) minus the radii; it is signed (negative = overlap depth along the closest-point line) and continuous, which
 //! an optimiser can use. The `*_parry` functions compute the same quantities with parry3d's general queries
-//! (unsigned: 0 when shapes overlap) and exist to cross-check the fast path.
+//! (unsigned: 0 when shapes overlap) and exist to cross-check the fast path. The distance from an arm to a fixed
+//! point set (the skin's vertices, in the plan's verification) goes through a [`PointCloud`], whose chunks that
+//! cannot hold a nearer point are skipped: the brute force's value, faster.
 
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use parry3d_f64::query;

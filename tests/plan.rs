@@ -771,8 +771,8 @@ fn lungdx_series_ten_seeds_recommend_the_same_pair() {
     ten_seeds_recommend_the_same_pair("chest-lungdx-a0001");
 }
 
-/// rtplan too: its pair 3/5's best basin was missed by one seed in ten (and by the pipeline's seed), which moved the
-/// recommendation to 4/5, until the exchange tried orientations across a pair's runs (`cabg::TRANSPLANTS`).
+/// rtplan too: for some seeds only the orientation transplants (`cabg::TRANSPLANTS`) bring pair 3/5 to its best basin;
+/// missing it moves the recommendation to 4/5.
 #[test]
 fn rtplan_series_ten_seeds_recommend_the_same_pair() {
     ten_seeds_recommend_the_same_pair("chest-rtplan-itkelastix");

@@ -121,10 +121,6 @@ pub const SKIN_EXACT_MM: f64 = 200.0;
 /// Condition numbers are capped at this in the objective.
 pub const KAPPA_CAP: f64 = 1000.0;
 
-/// Exponents below this give terms under 2^-53 (exp(-37) = 8.5e-17 < 1.1e-16): added to a sum of at least 1 they
-/// change no bit, so [`SmoothMax::push`] and [`collision::soft_min_distance`] skip their exp.
-pub const NEGLIGIBLE_EXPONENT: f64 = collision::NEGLIGIBLE_EXPONENT;
-
 /// Streaming log-sum-exp smooth maximum with temperature `tau`: `m + tau ln sum exp((v - m) / tau)`.
 #[derive(Debug, Clone, Copy)]
 pub struct SmoothMax {
@@ -147,7 +143,7 @@ impl SmoothMax {
             // The sum is at least 1 (the maximum's own term), so a term below 2^-53 (exp(-37) = 8.5e-17) leaves it
             // unchanged in rounding: skipping its exp changes no bit.
             let z = (v - self.max) / self.tau;
-            if z > NEGLIGIBLE_EXPONENT || z.is_nan() {
+            if z > collision::NEGLIGIBLE_EXPONENT || z.is_nan() {
                 self.sum += z.exp();
             }
         }
@@ -2251,7 +2247,7 @@ mod tests {
                     sum = sum * ((max - v) / tau).exp() + 1.0;
                     max = v;
                 } else {
-                    skipped += ((v - max) / tau < NEGLIGIBLE_EXPONENT) as usize;
+                    skipped += ((v - max) / tau < collision::NEGLIGIBLE_EXPONENT) as usize;
                     sum += ((v - max) / tau).exp();
                 }
             }

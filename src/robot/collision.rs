@@ -221,7 +221,8 @@ pub fn soft_min_distance(x: &PosedGeometry, y: &PosedGeometry, tau: f64) -> (f64
 }
 
 /// An exponent below which `exp` is under 2^-53 (exp(-37) = 8.5e-17 < 1.1e-16): such a term added to a sum of at
-/// least 1 rounds away.
+/// least 1 rounds away, so [`soft_min_distance`] and the planner's smooth maximum (`plan::cabg::SmoothMax`) skip
+/// its exp.
 pub const NEGLIGIBLE_EXPONENT: f64 = -37.0;
 
 /// Eq. 9: clearance `C = inf_k d_min(k)` over per-target minimum distances.

@@ -1103,6 +1103,33 @@ fn transplants(xp: &[f64], own: &[&Restart]) -> Vec<Vec<f64>> {
     out
 }
 
+/// The neighbour optima of pair `p` for an exchange round: the optimum of every pair whose two spaces are each the
+/// same as `p`'s or the next one up or down (`pairs[q].0` within one of `pairs[p].0`, `.1` within one of `.1`) and
+/// whose objective is lower than `p`'s (or `p` has no feasible run), taken over whole, both arms' ports and
+/// orientations (the SQP projects the ports onto `p`'s loci; `u` is the fraction along each ICS from its sternal end,
+/// so a port keeps its place relative to the sternum and the axilla). Only optima that changed since the last round
+/// (`changed`) are passed on. Neighbouring spaces have similar geometry, so a set-up one pair reaches is often a
+/// start into a basin that its neighbour's own starts miss. On chest-lungdx, pair 3/6 ended between 0.76 (ports at u
+/// 0.28/0.88, three seeds of ten) and 1.42 (u 0.47/0.30) without them; from pair 3/7's optimum (u 0.28/1.0) it reaches
+/// 0.70 for nine seeds of ten. Only better optima are passed (a worse pair's set-up rarely helps, and each is a run):
+/// the single-arm exchange above still takes every changed pair's arm on a shared space, since restricting that one to
+/// better pairs lost chest-midrc's best pair its optimum for one seed of ten.
+fn neighbour_optima<T>(
+    pairs: &[(u8, u8, T, T)],
+    best: &[Option<(f64, Vec<f64>)>],
+    changed: &[bool],
+    p: usize,
+) -> Vec<Vec<f64>> {
+    let (i, j) = (pairs[p].0, pairs[p].1);
+    let fp = best[p].as_ref().map_or(f64::INFINITY, |b| b.0);
+    pairs
+        .iter()
+        .enumerate()
+        .filter(|&(q, &(i2, j2, ..))| q != p && changed[q] && i2.abs_diff(i) <= 1 && j2.abs_diff(j) <= 1)
+        .filter_map(|(q, _)| best[q].as_ref().filter(|b| b.0 < fp).map(|b| b.1.clone()))
+        .collect()
+}
+
 /// Index into `runs` of pair `p`'s best feasible run (`jobs[i].0` is run i's pair; the first of equals), if any.
 fn best_run(runs: &[RunOut], jobs: &[(usize, usize)], p: usize) -> Option<usize> {
     (0..runs.len())
@@ -1267,10 +1294,11 @@ pub fn plan_with_progress(
         run_start(&scenes[p], stream_of(p, s), s, x0, opts, cfg)
     };
     let mut runs: Vec<RunOut> = jobs.par_iter().map(|&(p, s)| run(p, s, starts[p][s].x.to_vec(), &opts)).collect();
-    // Exchange: the optima of pairs that share an ICS, the pair's own optimum with one arm turned one or two search
-    // steps about its port, and (in the first round) with one arm's orientation from another of its runs
-    // (TRANSPLANTS), start further SQP runs (a basin one run or pair found is tried by the others), until a round
-    // improves no pair by more than EXCHANGE_GAIN or `exchange_rounds` have run.
+    // Exchange: the optima of pairs that share an ICS (that arm taken over), the better optima of the pairs one space
+    // away (`neighbour_optima`, both arms), the pair's own optimum with one arm turned one or two search steps about
+    // its port, and (in the first round) with one arm's orientation from another of its runs (TRANSPLANTS), start
+    // further SQP runs (a basin one run or pair found is tried by the others), until a round improves no pair by more
+    // than EXCHANGE_GAIN or `exchange_rounds` have run.
     let roll_step = TAU / cfg.search_roll_samples.max(1) as f64;
     let xopts = SqpOptions { max_iterations: cfg.exchange_iterations, ..opts.clone() };
     // Only what changed is passed on: in round 0 every pair's optimum is new; later, those that improved.
@@ -1281,44 +1309,46 @@ pub fn plan_with_progress(
             .collect();
         let mut extra: Vec<(usize, Vec<f64>)> = Vec::new();
         for (p, &(i, j, _, _)) in pairs_ics.iter().enumerate() {
-            let Some((_, xp)) = &best[p] else { continue };
-            let mut cands: Vec<Vec<f64>> = Vec::new();
-            for (q, &(i2, j2, _, _)) in pairs_ics.iter().enumerate() {
-                let Some((_, xq)) = &best[q] else { continue };
-                if q == p || !changed[q] {
-                    continue;
+            let mut cands: Vec<Vec<f64>> = neighbour_optima(&pairs_ics, &best, &changed, p);
+            // A pair without a feasible run has only its neighbours' optima to try.
+            if let Some((_, xp)) = &best[p] {
+                for (q, &(i2, j2, _, _)) in pairs_ics.iter().enumerate() {
+                    let Some((_, xq)) = &best[q] else { continue };
+                    if q == p || !changed[q] {
+                        continue;
+                    }
+                    // An arm already in the other pair's basin (same port, orientation within about a degree) is not
+                    // tried again.
+                    let same = |u: usize, o: usize| {
+                        (xp[u] - xq[u]).abs() < 1e-3
+                            && xp[o..o + 4].iter().zip(&xq[o..o + 4]).map(|(a, b)| a * b).sum::<f64>().abs() > 0.9999
+                    };
+                    if i2 == i && !same(0, 2) {
+                        let mut x = xp.clone();
+                        x[0] = xq[0];
+                        x[2..6].copy_from_slice(&xq[2..6]);
+                        cands.push(x);
+                    }
+                    if j2 == j && !same(1, 6) {
+                        let mut x = xp.clone();
+                        x[1] = xq[1];
+                        x[6..10].copy_from_slice(&xq[6..10]);
+                        cands.push(x);
+                    }
                 }
-                // An arm already in the other pair's basin (same port, orientation within about a degree) is not
-                // tried again.
-                let same = |u: usize, o: usize| {
-                    (xp[u] - xq[u]).abs() < 1e-3
-                        && xp[o..o + 4].iter().zip(&xq[o..o + 4]).map(|(a, b)| a * b).sum::<f64>().abs() > 0.9999
-                };
-                if i2 == i && !same(0, 2) {
-                    let mut x = xp.clone();
-                    x[0] = xq[0];
-                    x[2..6].copy_from_slice(&xq[2..6]);
-                    cands.push(x);
+                for arm in [Arm::Right, Arm::Left] {
+                    if !changed[p] {
+                        continue;
+                    }
+                    for dir in [-2.0, -1.0, 1.0, 2.0] {
+                        cands.push(scenes[p].turned(xp, arm, dir * roll_step));
+                    }
                 }
-                if j2 == j && !same(1, 6) {
-                    let mut x = xp.clone();
-                    x[1] = xq[1];
-                    x[6..10].copy_from_slice(&xq[6..10]);
-                    cands.push(x);
+                if round == 0 {
+                    let own: Vec<&Restart> =
+                        runs.iter().zip(&jobs).filter(|(_, jb)| jb.0 == p).map(|(r, _)| &r.restart).collect();
+                    cands.extend(transplants(xp, &own));
                 }
-            }
-            for arm in [Arm::Right, Arm::Left] {
-                if !changed[p] {
-                    continue;
-                }
-                for dir in [-2.0, -1.0, 1.0, 2.0] {
-                    cands.push(scenes[p].turned(xp, arm, dir * roll_step));
-                }
-            }
-            if round == 0 {
-                let own: Vec<&Restart> =
-                    runs.iter().zip(&jobs).filter(|(_, jb)| jb.0 == p).map(|(r, _)| &r.restart).collect();
-                cands.extend(transplants(xp, &own));
             }
             for x in cands {
                 let tried = |y: &[f64]| y.iter().zip(&x).all(|(a, b)| (a - b).abs() < 1e-9);
@@ -2285,5 +2315,34 @@ mod tests {
             assert!(g.iter().zip(w).all(|(a, b)| (a - b).abs() < 1e-12), "{g:?} vs {w:?}");
         }
         assert_eq!(TRANSPLANTS, 2, "the expectation above takes two per arm");
+    }
+
+    #[test]
+    fn neighbour_optima_are_the_better_changed_optima_of_pairs_one_space_away() {
+        // Pairs (right ICS, left ICS) with their best objective; x[0] tags the pair.
+        let spec: [(u8, u8, Option<f64>, bool); 9] = [
+            (2, 5, Some(0.1), true),  // 0: neighbour of 4 (diagonal), better: taken
+            (2, 6, Some(0.9), true),  // 1: worse than 4: not taken
+            (2, 7, None, true),       // 2: no feasible run: nothing to give
+            (3, 5, Some(0.2), false), // 3: better but unchanged since the last round: not taken
+            (3, 6, Some(0.5), true),  // 4: the pair asked about
+            (3, 7, Some(0.3), true),  // 5: neighbour (same right space), better: taken
+            (4, 5, Some(0.4), true),  // 6: diagonal, better: taken
+            (4, 6, Some(0.5), true),  // 7: equal, not lower: not taken
+            (4, 7, Some(0.0), true),  // 8: diagonal, better: taken
+        ];
+        let pairs: Vec<(u8, u8, (), ())> = spec.iter().map(|s| (s.0, s.1, (), ())).collect();
+        let best: Vec<Option<(f64, Vec<f64>)>> =
+            spec.iter().enumerate().map(|(k, s)| s.2.map(|f| (f, vec![k as f64; N_VAR]))).collect();
+        let changed: Vec<bool> = spec.iter().map(|s| s.3).collect();
+        let tags =
+            |p: usize| -> Vec<f64> { neighbour_optima(&pairs, &best, &changed, p).iter().map(|x| x[0]).collect() };
+        assert_eq!(tags(4), [0.0, 5.0, 6.0, 8.0]);
+        // Two spaces away is not a neighbour: pair 2/5's neighbours are 2/6, 3/5 and 3/6, none better than 0.1.
+        assert!(tags(0).is_empty());
+        // A pair without a feasible run takes every changed neighbour's optimum: 2/7 from 2/6, 3/6 and 3/7.
+        assert_eq!(tags(2), [1.0, 4.0, 5.0]);
+        // Whole optima, both arms.
+        assert!(neighbour_optima(&pairs, &best, &changed, 4).iter().all(|x| x.len() == N_VAR));
     }
 }

@@ -19,8 +19,9 @@
 //!    third of them at any one port position. The SQP runs from those.
 //!
 //! The planner ([`super::cabg::plan`]) then runs exchange rounds: pairs that share an ICS try each other's optimum
-//! for that arm, and each pair tries its optimum with either arm turned one or two roll steps and, in the first
-//! round, with an arm's orientation from another of its runs ([`super::cabg::TRANSPLANTS`]), until nothing improves.
+//! for that arm, each pair tries the better optima of the pairs one space away whole, its optimum with either arm
+//! turned one or two roll steps and, in the first round, with an arm's orientation from another of its runs
+//! ([`super::cabg::TRANSPLANTS`]), until nothing improves.
 //!
 //! The seed shifts the whole grid (positions by a fraction of a step, rolls by a fraction of a step), one shift per
 //! ICS: it exists so that tests can show the optimum does not hinge on where the grid happens to fall. It does not

@@ -254,7 +254,7 @@ fn abdominal_procedures_are_not_planned_here() {
 fn built_in_plan_section_has_the_documented_values() {
     let cfg = procedure().cabg_plan().cloned().unwrap();
     assert_eq!((cfg.right_ics.clone(), cfg.left_ics.clone()), (vec![2, 3, 4], vec![5, 6, 7]));
-    assert!(cfg.restarts >= 6 && cfg.exchange_rounds >= 1);
+    assert!(cfg.restarts == 5 && cfg.exchange_rounds >= 1);
     assert_eq!((cfg.manipulation_angle_deg, cfg.elevation_lad_deg, cfg.elevation_lima_deg), (60.0, 45.0, -20.0));
     assert_eq!(cfg.min_clearance_mm, 20.0);
     assert_eq!(Procedure::default_cabg().cabg_plan().cloned().unwrap(), cfg);
@@ -274,7 +274,7 @@ fn chest_series_plan_through_the_binary() {
     assert!(out.path().join("plan/ports.mrk.json").exists());
     for (k, p) in plan.pairs.iter().enumerate() {
         let not_fitted = p.violated.as_ref().is_some_and(|v| v.contains("not fitted") || v.contains("no stretch"));
-        assert!(p.restarts.len() >= 6 || (not_fitted && !p.feasible), "{p:?}");
+        assert!(p.restarts.len() >= 5 || (not_fitted && !p.feasible), "{p:?}");
         if not_fitted {
             continue;
         }

@@ -1111,9 +1111,9 @@ fn transplants(xp: &[f64], own: &[&Restart]) -> Vec<Vec<f64>> {
 /// (`changed`) are passed on. Neighbouring spaces have similar geometry, so a set-up one pair reaches is often a
 /// start into a basin that its neighbour's own starts miss. On chest-lungdx, pair 3/6 ended between 0.76 (ports at u
 /// 0.28/0.88, three seeds of ten) and 1.42 (u 0.47/0.30) without them; from pair 3/7's optimum (u 0.28/1.0) it reaches
-/// 0.70 for nine seeds of ten. Only better optima are passed (a worse pair's set-up rarely helps, and each is a run):
-/// the single-arm exchange above still takes every changed pair's arm on a shared space, since restricting that one to
-/// better pairs lost chest-midrc's best pair its optimum for one seed of ten.
+/// 0.70 for nine seeds of ten. Only better optima are passed (a worse pair's set-up rarely helps, and each is a run);
+/// the single-arm exchange (in [`plan_with_progress`]) still takes every changed pair's arm on a shared space, since
+/// restricting that one to better pairs lost chest-midrc's best pair its optimum for one seed of ten.
 fn neighbour_optima<T>(
     pairs: &[(u8, u8, T, T)],
     best: &[Option<(f64, Vec<f64>)>],

@@ -1,8 +1,8 @@
 //! optim: two general-purpose optimisers for the plan stage, independent of the rest of the crate.
 //!
-//! [`sqp`] is a dense SQP solver (damped BFGS, clarabel QP subproblems, l1 merit with backtracking and a
-//! second-order correction, elastic mode for inconsistent linearisations, seeded rayon multistart) for small
-//! smooth constrained problems; [`nsga2`] is Deb et al.'s NSGA-II with constraint-domination, plus exact 2-D
+//! [`sqp`] is a dense SQP solver (damped BFGS, QP subproblems by [`qp`]'s dense dual active-set method and by
+//! clarabel for the elastic ones, l1 merit with backtracking and a second-order correction, elastic mode for
+//! inconsistent linearisations, seeded rayon multistart) for small smooth constrained problems; [`nsga2`] is Deb et al.'s NSGA-II with constraint-domination, plus exact 2-D
 //! hypervolume and knee/weighted choice on a front. Both use the convention that an inequality constraint is
 //! feasible when `h(x) <= 0`, and both are deterministic for a given seed whatever the number of threads.
 //! Neither knows anything about surgery, CT or ports: the plan stage implements [`sqp::Nlp`] or
@@ -32,4 +32,5 @@
 //! ```
 
 pub mod nsga2;
+pub mod qp;
 pub mod sqp;

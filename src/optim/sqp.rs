@@ -1,10 +1,12 @@
 //! Dense SQP (sequential quadratic programming) for small smooth NLPs.
 //!
 //! Solves `min f(x)` subject to `g_i(x) = 0`, `h_j(x) <= 0` and `lo <= x <= hi` for problems of roughly
-//! n <= 20 variables and m <= 100 constraints. Each iteration solves a convex QP (damped-BFGS Hessian
-//! approximation, linearised constraints, the bounds on the step) with clarabel; when the linearised
-//! constraints are inconsistent the QP is re-solved in elastic mode (l1-penalised slacks on every general
-//! constraint), which always has a solution. Steps are globalised with the l1 exact-penalty merit function
+//! n <= 20 variables and m <= 100 constraints. Each iteration solves a strictly convex QP (damped-BFGS Hessian
+//! approximation, linearised constraints, the bounds on the step) with the dense dual active-set solver
+//! [`super::qp`]; when the linearised constraints are inconsistent the QP is re-solved in elastic mode
+//! (l1-penalised slacks on every general constraint, which always has a solution) with clarabel, whose
+//! interior-point method does not need the slacks' curvature. clarabel also takes a regular QP that the dense
+//! solver gives up on (a numerically indefinite Hessian, its step limit). Steps are globalised with the l1 exact-penalty merit function
 //! `f + nu (sum |g_i| + sum max(0, h_j))`, a backtracking Armijo line search and one second-order correction
 //! against the Maratos effect. Iterates stay inside the bounds (the functions are only evaluated there,
 //! except for finite-difference probes which are made one-sided at a bound). Gradients come from the problem
@@ -16,6 +18,7 @@
 //! (use [`multistart`]), or certify infeasibility: [`SqpStatus::Infeasible`] means SQP stalled at a point of
 //! nonzero violation in elastic mode, i.e. (locally) a minimiser of the constraint violation.
 
+use super::qp;
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus, SupportedConeT, ZeroConeT,
@@ -366,6 +369,20 @@ impl<'a, P: Nlp + ?Sized> Solver<'a, P> {
         }
         debug_assert_eq!(row, m);
 
+        // The regular QP (B positive definite) goes to the dense dual active-set solver; clarabel takes the
+        // elastic QP (zero curvature in its slacks) and any regular QP the dense solver cannot handle.
+        let mut z_dense = None;
+        if elastic_rho.is_none() {
+            match qp::solve(n, b_mat.as_slice(), &pt.grad, &a, &bvec, n_eq) {
+                qp::QpOutcome::Solved { x, z } => z_dense = Some((x, z)),
+                qp::QpOutcome::Infeasible => return None,
+                qp::QpOutcome::Failed => {}
+            }
+        }
+        if let Some((x, z)) = z_dense {
+            return Some(QpStep { d: x, mult: self.multipliers_from(&z, &upper, &lower), elastic: false });
+        }
+
         // P: upper triangle of B, column by column.
         let mut colptr = Vec::with_capacity(nv + 1);
         let mut rowval = Vec::with_capacity(n * (n + 1) / 2);
@@ -404,7 +421,17 @@ impl<'a, P: Nlp + ?Sized> Solver<'a, P> {
         if !sol.x.iter().chain(&sol.z).all(|v| v.is_finite()) {
             return None;
         }
-        let z = &sol.z;
+        Some(QpStep {
+            d: sol.x[..n].to_vec(),
+            mult: self.multipliers_from(&sol.z, &upper, &lower),
+            elastic: elastic_rho.is_some(),
+        })
+    }
+
+    /// The multipliers of the QP's rows (equalities, inequalities, finite upper bounds, finite lower bounds,
+    /// in that order; any elastic rows after them are ignored).
+    fn multipliers_from(&self, z: &[f64], upper: &[usize], lower: &[usize]) -> Multipliers {
+        let NlpDims { n, n_eq, n_in } = self.dims;
         let mut mult = Multipliers {
             eq: z[..n_eq].to_vec(),
             ineq: z[n_eq..n_eq + n_in].iter().map(|v| v.max(0.0)).collect(),
@@ -412,15 +439,15 @@ impl<'a, P: Nlp + ?Sized> Solver<'a, P> {
             upper: vec![0.0; n],
         };
         let mut r = n_eq + n_in;
-        for &k in &upper {
+        for &k in upper {
             mult.upper[k] = z[r].max(0.0);
             r += 1;
         }
-        for &k in &lower {
+        for &k in lower {
             mult.lower[k] = z[r].max(0.0);
             r += 1;
         }
-        Some(QpStep { d: sol.x[..n].to_vec(), mult, elastic: elastic_rho.is_some() })
+        mult
     }
 
     /// Relative stationarity and complementarity at `pt` with multipliers `mult`.

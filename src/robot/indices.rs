@@ -38,7 +38,8 @@ pub fn frobenius_kappa_from_gram(s: &Matrix3<f64>) -> f64 {
 }
 
 /// As [`frobenius_kappa_from_gram`], also `+inf` when `tr(S) <= 1e-12 * scale` (S is round-off of a zero matrix).
-/// Positive definiteness by Cholesky; `tr(S^-1) = |L^-1|_F^2`.
+/// Positive definiteness by Sylvester's criterion (the leading principal minors, the test a Cholesky factorisation
+/// makes); `tr(S^-1) = tr(adj S) / det S`, the sum of the three principal 2x2 minors over the determinant.
 #[inline]
 fn frobenius_kappa_scaled(s: &Matrix3<f64>, scale: f64) -> f64 {
     let tr = s.trace();
@@ -50,16 +51,14 @@ fn frobenius_kappa_scaled(s: &Matrix3<f64>, scale: f64) -> f64 {
     if det.is_nan() || det <= 1e-14 * tr * tr * tr {
         return f64::INFINITY;
     }
-    match s.cholesky() {
-        Some(ch) => {
-            let l = ch.l();
-            match l.try_inverse() {
-                Some(li) => (tr * li.norm_squared()).sqrt(),
-                None => f64::INFINITY,
-            }
-        }
-        None => f64::INFINITY,
+    let m01 = s[(0, 0)] * s[(1, 1)] - s[(0, 1)] * s[(1, 0)];
+    let m02 = s[(0, 0)] * s[(2, 2)] - s[(0, 2)] * s[(2, 0)];
+    let m12 = s[(1, 1)] * s[(2, 2)] - s[(1, 2)] * s[(2, 1)];
+    // (NaN entries make the determinant NaN, refused above.)
+    if s[(0, 0)] <= 0.0 || m01 <= 0.0 {
+        return f64::INFINITY;
     }
+    (tr * (m01 + m02 + m12) / det).sqrt()
 }
 
 /// Moore-Penrose pseudo-inverse of a symmetric PSD 3x3 matrix (inverse when well conditioned).

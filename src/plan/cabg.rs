@@ -1431,7 +1431,7 @@ pub fn plan_with_progress(
     }
     let mut pairs = Vec::new();
     let mut solver = SolverRecord {
-        name: "portplan::optim::sqp (damped BFGS, clarabel QP subproblems, l1 merit, elastic mode)".into(),
+        name: "portplan::optim::sqp (damped BFGS, dense dual active-set QP subproblems, clarabel in elastic mode, l1 merit)".into(),
         options: opts.clone(),
         n_starts: runs.len(),
         n_feasible_starts: 0,

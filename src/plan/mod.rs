@@ -3,7 +3,7 @@
 //! For CABG ([`cabg`], after Azimian et al., ICRA 2010, Sections V-VI): every candidate pair of left intercostal
 //! spaces (the robot's right instrument in an upper space, its left instrument in a lower one) is optimised over
 //! the two curve parameters and the two base quaternions (10 variables) with the crate's SQP
-//! ([`crate::optim::sqp`], damped BFGS, clarabel QP subproblems, the paper's method) from the starts of a
+//! ([`crate::optim::sqp`], damped BFGS, dense QP subproblems, the paper's method) from the starts of a
 //! structured search ([`search`]) and exchange rounds between pairs that share a space; pairs are ranked by a
 //! normalised overall index, pairs within `tie_tolerance` of the best are tied and all recommended, and every
 //! feasible pair is re-checked by code that does not use the optimiser's functions ([`cabg::verify`]). The abdominal planner (Song et al. 2020, NSGA-II over the six passive

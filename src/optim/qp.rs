@@ -157,6 +157,12 @@ pub fn solve(n: usize, g: &[f64], q: &[f64], a: &[f64], b: &[f64], n_eq: usize) 
             let t2 = if d2sq > 1e-24 * dsq.max(f64::MIN_POSITIVE) { -slack / d2sq } else { f64::INFINITY };
             let t = t1.min(t2);
             if !t.is_finite() {
+                // An equality that depends on the active ones and already holds (a repeated row) adds nothing.
+                // Equalities come first, before any inequality is active, so no partial step has moved x or the
+                // multipliers on this constraint's behalf yet.
+                if p < n_eq && slack.abs() <= 1e-11 * (1.0 + b[p].abs() + norms[p] * norm(&x)) {
+                    break;
+                }
                 return QpOutcome::Infeasible;
             }
             for i in 0..nq {
@@ -327,6 +333,17 @@ mod tests {
         assert_eq!(solve(2, &[1.0, 0.0, 0.0, -1.0], &[0.0, 0.0], &[], &[], 0), QpOutcome::Failed);
         // A zero row that can never hold.
         assert_eq!(solve(2, &g, &[0.0, 0.0], &[0.0, 0.0], &[-1.0], 0), QpOutcome::Infeasible);
+    }
+
+    /// A repeated equality (rows that depend on each other and agree) is redundant, not infeasible: min |x|^2 / 2
+    /// s.t. x0 + x1 = 2 twice (the second scaled by 2) gives (1, 1).
+    #[test]
+    fn consistent_dependent_equalities_are_redundant() {
+        let g = [1.0, 0.0, 0.0, 1.0];
+        let (x, z) = solved(solve(2, &g, &[0.0, 0.0], &[1.0, 1.0, 2.0, 2.0], &[2.0, 4.0], 2));
+        assert!((x[0] - 1.0).abs() < 1e-14 && (x[1] - 1.0).abs() < 1e-14, "{x:?}");
+        // Stationarity x + z0 (1, 1) + z1 (2, 2) = 0 with one row carrying it all.
+        assert!((x[0] + z[0] + 2.0 * z[1]).abs() < 1e-13, "{z:?}");
     }
 
     /// Random QPs of the SQP's shape (10 variables, 2 equalities, 9 general inequalities, 20 bounds; some

@@ -6,11 +6,11 @@
 //! [`super::qp`]; when the linearised constraints are inconsistent the QP is re-solved in elastic mode
 //! (l1-penalised slacks on every general constraint, which always has a solution) with clarabel, whose
 //! interior-point method does not need the slacks' curvature. clarabel also takes a regular QP that the dense
-//! solver gives up on (a numerically indefinite Hessian, its step limit). Steps are globalised with the l1 exact-penalty merit function
-//! `f + nu (sum |g_i| + sum max(0, h_j))`, a backtracking Armijo line search and one second-order correction
-//! against the Maratos effect. Iterates stay inside the bounds (the functions are only evaluated there,
-//! except for finite-difference probes which are made one-sided at a bound). Gradients come from the problem
-//! ([`Nlp::gradient`], [`Nlp::jacobian`]) or from central differences with step
+//! solver gives up on (a numerically indefinite Hessian, its step limit). Steps are globalised with the l1
+//! exact-penalty merit function `f + nu (sum |g_i| + sum max(0, h_j))`, a backtracking Armijo line search and
+//! one second-order correction against the Maratos effect. Iterates stay inside the bounds (the functions are
+//! only evaluated there, except for finite-difference probes which are made one-sided at a bound). Gradients
+//! come from the problem ([`Nlp::gradient`], [`Nlp::jacobian`]) or from central differences with step
 //! `fd_relative_step * max(1, |x_k|)` (default `cbrt(eps) ~ 6.1e-6`).
 //!
 //! Termination is by the KKT residual evaluated at the iterate with the multipliers of its QP; every number
@@ -114,7 +114,7 @@ pub enum SqpStatus {
     LineSearchFailed,
     /// Stalled in elastic mode at a point with violation above `tol_feasibility`: locally infeasible.
     Infeasible,
-    /// clarabel failed on both the regular and the elastic QP.
+    /// Neither the regular QP (dense solver, then clarabel) nor the elastic QP (clarabel) could be solved.
     SubproblemFailed,
 }
 
@@ -371,16 +371,14 @@ impl<'a, P: Nlp + ?Sized> Solver<'a, P> {
 
         // The regular QP (B positive definite) goes to the dense dual active-set solver; clarabel takes the
         // elastic QP (zero curvature in its slacks) and any regular QP the dense solver cannot handle.
-        let mut z_dense = None;
         if elastic_rho.is_none() {
             match qp::solve(n, b_mat.as_slice(), &pt.grad, &a, &bvec, n_eq) {
-                qp::QpOutcome::Solved { x, z } => z_dense = Some((x, z)),
+                qp::QpOutcome::Solved { x, z } => {
+                    return Some(QpStep { d: x, mult: self.multipliers_from(&z, &upper, &lower), elastic: false });
+                }
                 qp::QpOutcome::Infeasible => return None,
                 qp::QpOutcome::Failed => {}
             }
-        }
-        if let Some((x, z)) = z_dense {
-            return Some(QpStep { d: x, mult: self.multipliers_from(&z, &upper, &lower), elastic: false });
         }
 
         // P: upper triangle of B, column by column.

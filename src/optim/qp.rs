@@ -89,12 +89,13 @@ pub fn solve(n: usize, g: &[f64], q: &[f64], a: &[f64], b: &[f64], n_eq: usize) 
             (i, if s > 0.0 { -1.0 } else { 1.0 })
         } else {
             let mut worst: Option<(usize, f64)> = None;
+            let xnorm = norm(&x);
             for i in n_eq..m {
                 if is_active[i] || norms[i] == 0.0 {
                     continue;
                 }
                 let s = b[i] - dot(row(a, n, i), &x);
-                let tol = 1e-11 * (1.0 + b[i].abs() + norms[i] * norm(&x));
+                let tol = 1e-11 * (1.0 + b[i].abs() + norms[i] * xnorm);
                 if s < -tol {
                     let dist = s / norms[i];
                     if worst.is_none_or(|(_, w)| dist < w) {
@@ -350,7 +351,7 @@ mod tests {
     /// infeasible) against clarabel: the same outcome, the same minimiser and objective, and KKT multipliers.
     #[test]
     fn random_qps_agree_with_clarabel() {
-        use clarabel::algebra::CscMatrix;
+        use super::super::sqp::dense_to_csc;
         use clarabel::solver::{
             DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus, SupportedConeT, ZeroConeT,
         };
@@ -391,28 +392,11 @@ mod tests {
             }
             let ours = solve(N, &g, &q, &a, &b, n_eq);
 
-            let mut colptr = vec![0];
-            let (mut rowval, mut nzval) = (vec![], vec![]);
-            for c in 0..N {
-                for r in 0..=c {
-                    rowval.push(r);
-                    nzval.push(g[r + c * N]);
-                }
-                colptr.push(rowval.len());
-            }
-            let pm = CscMatrix::new(N, N, colptr, rowval, nzval);
-            let mut colptr = vec![0];
-            let (mut rowval, mut nzval) = (vec![], vec![]);
-            for c in 0..N {
-                for r in 0..m {
-                    if a[r * N + c] != 0.0 {
-                        rowval.push(r);
-                        nzval.push(a[r * N + c]);
-                    }
-                }
-                colptr.push(rowval.len());
-            }
-            let am = CscMatrix::new(m, N, colptr, rowval, nzval);
+            // clarabel's P is G's upper triangle (row-major here, for dense_to_csc).
+            let g_upper: Vec<f64> =
+                (0..N * N).map(|k| if k / N <= k % N { g[k / N + (k % N) * N] } else { 0.0 }).collect();
+            let pm = dense_to_csc(N, N, &g_upper);
+            let am = dense_to_csc(m, N, &a);
             let cones: [SupportedConeT<f64>; 2] = [ZeroConeT(n_eq), NonnegativeConeT(m - n_eq)];
             let settings = DefaultSettings { verbose: false, ..DefaultSettings::default() };
             let mut cl = DefaultSolver::new(&pm, &q, &am, &b, &cones, settings).unwrap();

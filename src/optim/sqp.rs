@@ -527,7 +527,8 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
-fn dense_to_csc(m: usize, n: usize, a: &[f64]) -> CscMatrix<f64> {
+/// A row-major dense `m x n` matrix as clarabel's CSC, exact zeros left out.
+pub(super) fn dense_to_csc(m: usize, n: usize, a: &[f64]) -> CscMatrix<f64> {
     let mut colptr = Vec::with_capacity(n + 1);
     let mut rowval = Vec::new();
     let mut nzval = Vec::new();

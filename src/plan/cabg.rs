@@ -1323,17 +1323,14 @@ pub fn plan_with_progress(
                         (xp[u] - xq[u]).abs() < 1e-3
                             && xp[o..o + 4].iter().zip(&xq[o..o + 4]).map(|(a, b)| a * b).sum::<f64>().abs() > 0.9999
                     };
-                    if i2 == i && !same(0, 2) {
-                        let mut x = xp.clone();
-                        x[0] = xq[0];
-                        x[2..6].copy_from_slice(&xq[2..6]);
-                        cands.push(x);
-                    }
-                    if j2 == j && !same(1, 6) {
-                        let mut x = xp.clone();
-                        x[1] = xq[1];
-                        x[6..10].copy_from_slice(&xq[6..10]);
-                        cands.push(x);
+                    for (arm, shared) in [(Arm::Right, i2 == i), (Arm::Left, j2 == j)] {
+                        let [u, o, ..] = arm.variables();
+                        if shared && !same(u, o) {
+                            let mut x = xp.clone();
+                            x[u] = xq[u];
+                            x[o..o + 4].copy_from_slice(&xq[o..o + 4]);
+                            cands.push(x);
+                        }
                     }
                 }
                 for arm in [Arm::Right, Arm::Left] {

@@ -95,8 +95,7 @@ pub fn solve(n: usize, g: &[f64], q: &[f64], a: &[f64], b: &[f64], n_eq: usize) 
                     continue;
                 }
                 let s = b[i] - dot(row(a, n, i), &x);
-                let tol = 1e-11 * (1.0 + b[i].abs() + norms[i] * xnorm);
-                if s < -tol {
+                if s < -slack_tolerance(b[i], norms[i], xnorm) {
                     let dist = s / norms[i];
                     if worst.is_none_or(|(_, w)| dist < w) {
                         worst = Some((i, dist));
@@ -161,7 +160,7 @@ pub fn solve(n: usize, g: &[f64], q: &[f64], a: &[f64], b: &[f64], n_eq: usize) 
                 // An equality that depends on the active ones and already holds (a repeated row) adds nothing.
                 // Equalities come first, before any inequality is active, so no partial step has moved x or the
                 // multipliers on this constraint's behalf yet.
-                if p < n_eq && slack.abs() <= 1e-11 * (1.0 + b[p].abs() + norms[p] * norm(&x)) {
+                if p < n_eq && slack.abs() <= slack_tolerance(b[p], norms[p], norm(&x)) {
                     break;
                 }
                 return QpOutcome::Infeasible;
@@ -202,6 +201,12 @@ fn row(a: &[f64], n: usize, i: usize) -> &[f64] {
 
 fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// The slack within which a row `a x <= b` (or `= b`) counts as met at `x`: relative to the sizes of `b` and of
+/// `|a| |x|`, which bound the rounding error of `b - a x`.
+fn slack_tolerance(b: f64, row_norm: f64, x_norm: f64) -> f64 {
+    1e-11 * (1.0 + b.abs() + row_norm * x_norm)
 }
 
 fn norm(a: &[f64]) -> f64 {

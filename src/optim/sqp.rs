@@ -8,9 +8,10 @@
 //! interior-point method does not need the slacks' curvature. clarabel also takes a regular QP that the dense
 //! solver gives up on (a numerically indefinite Hessian, its step limit). Steps are globalised with the l1
 //! exact-penalty merit function `f + nu (sum |g_i| + sum max(0, h_j))`, a backtracking Armijo line search and
-//! one second-order correction against the Maratos effect. Iterates stay inside the bounds (the functions are
-//! only evaluated there, except for finite-difference probes which are made one-sided at a bound). Gradients
-//! come from the problem ([`Nlp::gradient`], [`Nlp::jacobian`]) or from central differences with step
+//! one second-order correction against the Maratos effect, optionally with an l-infinity trust region on the step
+//! whose radius follows the line search ([`SqpOptions::trust_radius`]). Iterates stay inside the bounds (the
+//! functions are only evaluated there, except for finite-difference probes which are made one-sided at a bound).
+//! Gradients come from the problem ([`Nlp::gradient`], [`Nlp::jacobian`]) or from central differences with step
 //! `fd_relative_step * max(1, |x_k|)` (default `cbrt(eps) ~ 6.1e-6`).
 //!
 //! Termination is by the KKT residual evaluated at the iterate with the multipliers of its QP; every number
@@ -86,7 +87,18 @@ pub struct SqpOptions {
     pub elastic_penalty: f64,
     /// Largest elastic weight; a stall at a violated point with this weight is reported as infeasible.
     pub max_elastic_penalty: f64,
+    /// Initial radius of an l-infinity trust region on the QP step (the box `|d_k| <= radius` joins the
+    /// subproblem's bounds), or `None` for the line search alone. `Some(f64::INFINITY)` starts without a box and
+    /// sets one at the first cut-back. The line search still decides acceptance; the radius then follows it: a step
+    /// taken whole that reaches half the radius doubles it, a step cut back to `alpha` sets it to `alpha |d|_inf`
+    /// (never below [`MIN_TRUST_RADIUS`]). Where the linearisation holds only nearby, the next step then starts
+    /// inside the region where the last one worked instead of backtracking to it from a full step again. A box that
+    /// makes the linearised constraints inconsistent gives way: that step is solved without it.
+    pub trust_radius: Option<f64>,
 }
+
+/// The smallest trust radius (see [`SqpOptions::trust_radius`]).
+pub const MIN_TRUST_RADIUS: f64 = 1e-6;
 
 impl Default for SqpOptions {
     fn default() -> Self {
@@ -100,6 +112,7 @@ impl Default for SqpOptions {
             min_step: 1e-10,
             elastic_penalty: 1e3,
             max_elastic_penalty: 1e7,
+            trust_radius: None,
         }
     }
 }
@@ -233,6 +246,9 @@ struct Solver<'a, P: Nlp + ?Sized> {
     hi: Vec<f64>,
     opts: &'a SqpOptions,
     ev: Evaluations,
+    /// The trust radius (infinite: no box), and whether it follows the line search.
+    radius: f64,
+    trust: bool,
     scratch_x: Vec<f64>,
     scratch_eq: Vec<f64>,
     scratch_in: Vec<f64>,
@@ -317,8 +333,9 @@ impl<'a, P: Nlp + ?Sized> Solver<'a, P> {
     ) -> Option<QpStep> {
         let NlpDims { n, n_eq, n_in } = self.dims;
         self.ev.qp_solves += 1;
-        let upper: Vec<usize> = (0..n).filter(|&k| self.hi[k].is_finite()).collect();
-        let lower: Vec<usize> = (0..n).filter(|&k| self.lo[k].is_finite()).collect();
+        let boxed = self.radius.is_finite();
+        let upper: Vec<usize> = (0..n).filter(|&k| boxed || self.hi[k].is_finite()).collect();
+        let lower: Vec<usize> = (0..n).filter(|&k| boxed || self.lo[k].is_finite()).collect();
         let n_el = if elastic_rho.is_some() { 2 * n_eq + n_in } else { 0 };
         let nv = n + n_el;
         // Rows: eq (zero cone), then ineq, upper bounds, lower bounds, elastic nonnegativity (nonneg cone).
@@ -355,12 +372,12 @@ impl<'a, P: Nlp + ?Sized> Solver<'a, P> {
         }
         for &k in &upper {
             a[row * nv + k] = 1.0;
-            bvec[row] = (self.hi[k] - pt.x[k]).max(0.0);
+            bvec[row] = (self.hi[k] - pt.x[k]).max(0.0).min(self.radius);
             row += 1;
         }
         for &k in &lower {
             a[row * nv + k] = -1.0;
-            bvec[row] = (pt.x[k] - self.lo[k]).max(0.0);
+            bvec[row] = (pt.x[k] - self.lo[k]).max(0.0).min(self.radius);
             row += 1;
         }
         for e in 0..n_el {
@@ -374,7 +391,11 @@ impl<'a, P: Nlp + ?Sized> Solver<'a, P> {
         if elastic_rho.is_none() {
             match qp::solve(n, b_mat.as_slice(), &pt.grad, &a, &bvec, n_eq) {
                 qp::QpOutcome::Solved { x, z } => {
-                    return Some(QpStep { d: x, mult: self.multipliers_from(&z, &upper, &lower), elastic: false });
+                    return Some(QpStep {
+                        d: x,
+                        mult: self.multipliers_from(&z, &upper, &lower, &pt.x),
+                        elastic: false,
+                    });
                 }
                 qp::QpOutcome::Infeasible => return None,
                 qp::QpOutcome::Failed => {}
@@ -421,14 +442,15 @@ impl<'a, P: Nlp + ?Sized> Solver<'a, P> {
         }
         Some(QpStep {
             d: sol.x[..n].to_vec(),
-            mult: self.multipliers_from(&sol.z, &upper, &lower),
+            mult: self.multipliers_from(&sol.z, &upper, &lower, &pt.x),
             elastic: elastic_rho.is_some(),
         })
     }
 
-    /// The multipliers of the QP's rows (equalities, inequalities, finite upper bounds, finite lower bounds,
-    /// in that order; any elastic rows after them are ignored).
-    fn multipliers_from(&self, z: &[f64], upper: &[usize], lower: &[usize]) -> Multipliers {
+    /// The multipliers of the QP's rows (equalities, inequalities, upper bounds, lower bounds, in that order; a
+    /// variable has bound rows where its bound is finite, or always under a trust region; any elastic rows after
+    /// them are ignored).
+    fn multipliers_from(&self, z: &[f64], upper: &[usize], lower: &[usize], x: &[f64]) -> Multipliers {
         let NlpDims { n, n_eq, n_in } = self.dims;
         let mut mult = Multipliers {
             eq: z[..n_eq].to_vec(),
@@ -436,13 +458,19 @@ impl<'a, P: Nlp + ?Sized> Solver<'a, P> {
             lower: vec![0.0; n],
             upper: vec![0.0; n],
         };
+        // A row that is the trust region's edge, not the variable's bound, gives no bound multiplier: the point is
+        // not stationary because the box stops the step, and the KKT test must see that.
         let mut r = n_eq + n_in;
         for &k in upper {
-            mult.upper[k] = z[r].max(0.0);
+            if self.hi[k] - x[k] <= self.radius {
+                mult.upper[k] = z[r].max(0.0);
+            }
             r += 1;
         }
         for &k in lower {
-            mult.lower[k] = z[r].max(0.0);
+            if x[k] - self.lo[k] <= self.radius {
+                mult.lower[k] = z[r].max(0.0);
+            }
             r += 1;
         }
         mult
@@ -575,6 +603,8 @@ pub fn solve<P: Nlp + ?Sized>(problem: &P, x0: &[f64], opts: &SqpOptions) -> Res
         hi,
         opts,
         ev: Evaluations::default(),
+        radius: opts.trust_radius.map_or(f64::INFINITY, |r| r.max(MIN_TRUST_RADIUS)),
+        trust: opts.trust_radius.is_some(),
         scratch_x: vec![0.0; n],
         scratch_eq: vec![0.0; n_eq],
         scratch_in: vec![0.0; n_in],
@@ -627,7 +657,19 @@ pub fn solve<P: Nlp + ?Sized>(problem: &P, x0: &[f64], opts: &SqpOptions) -> Res
     for k in 0..opts.max_iterations {
         iterations = k;
         // 1. QP subproblem (regular, else elastic, else with a reset Hessian).
-        let step = match s.solve_qp(&b_mat, &pt, &pt.ceq, &pt.cin, None) {
+        // A trust box can make consistent linearised constraints inconsistent: the box then gives way (this step
+        // is solved without it) before the elastic mode is tried.
+        let boxed = s.solve_qp(&b_mat, &pt, &pt.ceq, &pt.cin, None);
+        let boxed = boxed.or_else(|| {
+            if !s.radius.is_finite() {
+                return None;
+            }
+            let radius = std::mem::replace(&mut s.radius, f64::INFINITY);
+            let step = s.solve_qp(&b_mat, &pt, &pt.ceq, &pt.cin, None);
+            s.radius = radius;
+            step
+        });
+        let step = match boxed {
             Some(st) => Some(st),
             None => {
                 rho = rho.max(10.0 * max_regular_mult).min(opts.max_elastic_penalty.max(opts.elastic_penalty));
@@ -764,6 +806,15 @@ pub fn solve<P: Nlp + ?Sized>(problem: &P, x0: &[f64], opts: &SqpOptions) -> Res
                 status = SqpStatus::LineSearchFailed;
             }
             break;
+        }
+
+        // The trust radius follows the line search (see `SqpOptions::trust_radius`).
+        if s.trust {
+            if alpha < 1.0 {
+                s.radius = (alpha * dnorm).max(MIN_TRUST_RADIUS);
+            } else if dnorm >= 0.5 * s.radius {
+                s.radius *= 2.0;
+            }
         }
 
         // 5. New derivatives and damped BFGS update with the new multipliers.

@@ -577,3 +577,47 @@ fn optim_sqp_more_hock_schittkowski() {
         assert_close(&r.x, &xstar, 1e-4);
     }
 }
+
+/// The trust region (`SqpOptions::trust_radius`) reaches the published optima of HS071, HS035, HS007 and
+/// Rosenbrock from their standard starts, with an initial radius of 0.1 and with none (the box from the first
+/// cut-back on).
+#[test]
+fn optim_sqp_trust_region_reaches_the_same_optima() {
+    let hs071_x = [1.0, 4.742_999_4, 3.821_150_3, 1.379_408_2];
+    let cases: Vec<(&str, Prob, Vec<f64>, Vec<f64>)> = vec![
+        ("HS071", hs071(), vec![1.0, 5.0, 5.0, 1.0], hs071_x.to_vec()),
+        ("HS035", hs035(), vec![0.5, 0.5, 0.5], vec![4.0 / 3.0, 7.0 / 9.0, 4.0 / 9.0]),
+        ("HS007", hs007(), vec![2.0, 2.0], vec![0.0, 3f64.sqrt()]),
+        ("Rosenbrock", rosenbrock(vec![-INF; 2], vec![INF; 2]), vec![-1.2, 1.0], vec![1.0, 1.0]),
+    ];
+    for (name, p, x0, x_star) in &cases {
+        for radius in [0.1, f64::INFINITY] {
+            let opts = SqpOptions { trust_radius: Some(radius), ..SqpOptions::default() };
+            let r = solve(p, x0, &opts).unwrap();
+            eprintln!("{name} radius {radius}: {:?} it {} ev {:?} x {:?}", r.status, r.iterations, r.evaluations, r.x);
+            assert_converged(&r);
+            assert_close(&r.x, x_star, 1e-4);
+        }
+    }
+}
+
+/// A box far smaller than the step to the optimum is not mistaken for a KKT point: the multiplier of its edge is
+/// not a bound multiplier, so the SQP keeps going, the radius doubling with each whole step, to x = 3.
+#[test]
+fn optim_sqp_trust_region_edge_is_not_a_kkt_point() {
+    let p = Prob {
+        dims: NlpDims { n: 1, n_eq: 0, n_in: 1 },
+        lo: vec![-10.0],
+        hi: vec![10.0],
+        f: |x| (x[0] - 3.0).powi(2),
+        c: |x, _, ineq| ineq[0] = x[0] - 5.0,
+        grad: None,
+        jac: None,
+    };
+    let opts = SqpOptions { trust_radius: Some(1e-3), ..SqpOptions::default() };
+    let r = solve(&p, &[0.0], &opts).unwrap();
+    assert_converged(&r);
+    assert_close(&r.x, &[3.0], 1e-6);
+    // 1e-3 doubled until it covers the distance of 3: at least 11 whole steps.
+    assert!(r.iterations >= 11, "{} iterations", r.iterations);
+}

@@ -84,6 +84,10 @@ fn main() -> anyhow::Result<()> {
             objs.len(),
             hi - lo
         );
+        if hi - lo > 0.01 {
+            let each: Vec<String> = objs.iter().map(|o| o.map_or("-".into(), |v| format!("{v:.3}"))).collect();
+            println!("  per seed: {}", each.join(" "));
+        }
     }
     println!("largest spread of a pair feasible for every seed: {worst:.4}");
     Ok(())

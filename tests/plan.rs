@@ -18,10 +18,13 @@ fn procedure() -> Procedure {
     Procedure::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/cabg.toml")).unwrap()
 }
 
+/// The synthetic scene's anatomy and the robot that `cfg` plans with.
+fn phantom_inputs(cfg: &PlanConfig) -> (Anatomy, cabg::RobotInput) {
+    (phantom_anatomy(), portplan::pipeline::plan_robot(&procedure(), cfg).unwrap())
+}
+
 fn phantom_plan(cfg: &PlanConfig) -> (Anatomy, cabg::RobotInput, Plan) {
-    let a = phantom_anatomy();
-    let p = procedure();
-    let robot = portplan::pipeline::plan_robot(&p, cfg).unwrap();
+    let (a, robot) = phantom_inputs(cfg);
     let plan = cabg::plan(&a, &robot, cfg, "test").unwrap();
     (a, robot, plan)
 }
@@ -207,6 +210,91 @@ fn perturbing_the_optimum_never_improves_it_while_feasible() {
         }
     }
     assert!(feasible_probes > 20, "only {feasible_probes} feasible probes");
+}
+
+/// The SQP's gradient and Jacobians (forward differences, with one quaternion column per arm derived from the
+/// values' homogeneity in q, and the norm equalities exact) against central differences of the values, column by
+/// column, at the phantom's optimum and at the same point with both quaternions scaled off the unit sphere.
+#[test]
+fn pair_derivatives_match_central_differences() {
+    use portplan::optim::sqp::Nlp;
+    let cfg = small_cfg();
+    let (a, robot, plan) = phantom_plan(&cfg);
+    let s = plan.pairs[0].solution.as_ref().unwrap();
+    let pr = Problem::new(&a, robot.model, &cfg).unwrap();
+    let scene = PairScene {
+        problem: &pr,
+        right: a.ics(Side::Left, plan.pairs[0].right_ics).unwrap(),
+        left: a.ics(Side::Left, plan.pairs[0].left_ics).unwrap(),
+    };
+    let mut scaled = s.x.clone();
+    scaled[2..6].iter_mut().for_each(|c| *c *= 1.1);
+    scaled[6..10].iter_mut().for_each(|c| *c *= 0.9);
+    // Away from the locus ends, so that the central step stays inside u's bounds.
+    scaled[0] = scaled[0].clamp(0.05, 0.95);
+    scaled[1] = scaled[1].clamp(0.05, 0.95);
+    for x in [s.x.clone(), scaled] {
+        let nlp = cabg::PairNlp::new(scene);
+        let mut grad = [0.0; cabg::N_VAR];
+        let mut jeq = [0.0; cabg::N_EQ * cabg::N_VAR];
+        let mut jin = [0.0; cabg::N_IN * cabg::N_VAR];
+        assert!(nlp.gradient(&x, &mut grad));
+        assert!(nlp.jacobian(&x, &mut jeq, &mut jin));
+        let mut work = Vec::new();
+        for k in 0..cabg::N_VAR {
+            let h = 1e-5;
+            let (mut xp, mut xm) = (x.clone(), x.clone());
+            xp[k] += h;
+            xm[k] -= h;
+            let (vp, vm) = (scene.evaluate(&xp, &mut work), scene.evaluate(&xm, &mut work));
+            let close = |got: f64, want: f64, what: &str| {
+                // The u columns: at this optimum the inter-arm distance bends sharply in the left port's u (its
+                // second derivative there, from one-sided differences at five steps, is about 3e5 per unit u
+                // squared), so the forward difference's O(h) error is about 2e-3 of the slope.
+                let rel = if k < 2 { 5e-3 } else { 1e-4 };
+                let tol = rel * want.abs().max(1.0);
+                assert!((got - want).abs() <= tol, "column {k}, {what}: {got} vs central {want} (x {x:?})");
+            };
+            close(grad[k], (vp.f - vm.f) / (2.0 * h), "objective");
+            for i in 0..cabg::N_EQ {
+                close(jeq[i * cabg::N_VAR + k], (vp.eq[i] - vm.eq[i]) / (2.0 * h), "equality");
+            }
+            for i in 0..cabg::N_IN {
+                close(jin[i * cabg::N_VAR + k], (vp.ineq[i] - vm.ineq[i]) / (2.0 * h), cabg::CONSTRAINT_NAMES[i]);
+            }
+        }
+    }
+}
+
+/// Screening (`screen_starts`, `screen_iterations`): settings that cannot work are refused with the field named, and
+/// in a plan exactly `restarts` of a pair's screened starts continue; the others are recorded as screened out after at
+/// most `screen_iterations` iterations.
+#[test]
+fn screening_settings_are_checked_and_only_the_best_screened_starts_continue() {
+    let cfg = small_cfg();
+    let (a, robot) = phantom_inputs(&cfg);
+    for (bad, field) in [
+        (PlanConfig { screen_starts: cfg.restarts - 1, ..cfg.clone() }, "screen_starts"),
+        (PlanConfig { screen_iterations: cfg.max_iterations, ..cfg.clone() }, "screen_iterations"),
+        (PlanConfig { screen_iterations: 0, ..cfg.clone() }, "screen_iterations"),
+    ] {
+        match cabg::plan(&a, &robot, &bad, "test") {
+            Err(portplan::plan::PlanError::Config { field: f, .. }) => assert_eq!(f, field),
+            other => panic!("{field}: expected a config error, got {:?}", other.map(|p| p.best)),
+        }
+    }
+    assert!(cfg.screen_starts > cfg.restarts, "cabg.toml screens more starts than it continues");
+    // Without exchange rounds a pair's runs are its screened starts alone.
+    let cfg = PlanConfig { exchange_rounds: 0, ..cfg };
+    let plan = cabg::plan(&a, &robot, &cfg, "test").unwrap();
+    let runs = &plan.pairs[0].restarts;
+    assert!(runs.len() > cfg.restarts && runs.len() <= cfg.screen_starts, "{} screened starts", runs.len());
+    let (out, continued): (Vec<_>, Vec<_>) = runs.iter().partition(|r| r.status.contains("not continued"));
+    assert_eq!(continued.len(), cfg.restarts);
+    assert!(out.iter().all(|r| r.iterations <= cfg.screen_iterations), "{out:?}");
+    // A continued start ran past the screening, or stopped before its end for a reason other than the limit.
+    let ran_on = |r: &&portplan::plan::Restart| r.iterations > cfg.screen_iterations || r.status != "MaxIterations";
+    assert!(continued.iter().all(ran_on), "{continued:?}");
 }
 
 #[test]
@@ -678,13 +766,13 @@ fn clearance_fields_hold_the_exact_distance_and_the_robot_hash_is_the_files_sha2
 
 /// Ten seeds on a shared series: see [`ten_seeds_on`]; every pair's spread is printed, not asserted (on the real
 /// series some pairs have basins further apart than the tie tolerance that not every seed's search finds: README).
-fn ten_seeds_recommend_the_same_pair(series: &str) {
+fn ten_seeds_recommend_the_same_pair(series: &str, per_pair: Option<f64>) {
     let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/ct").join(series);
     if !data.exists() {
         println!("SKIPPED: ../shared/data/ct/{series} not found");
         return;
     }
-    ten_seeds_on(series, &data, None);
+    ten_seeds_on(series, &data, per_pair);
 }
 
 /// Ten seeds on the DICOM series in `data` (fit once through the binary, then the planner in-process): the same
@@ -754,38 +842,39 @@ fn phantom_ten_seeds_give_every_pair_the_same_optimum() {
     ten_seeds_on("phantom", &tmp.path().join("phantom/dicom"), Some(tol));
 }
 
+/// The shared chest: the same recommendation, and (since the screened starts) every feasible pair's best objective
+/// within the tie tolerance over the seeds, the full criterion.
 #[test]
-fn chest_series_ten_seeds_recommend_the_same_pair() {
-    ten_seeds_recommend_the_same_pair("chest-midrc-419639-000082");
+fn chest_series_ten_seeds_recommend_the_same_pair_and_agree_on_every_pair() {
+    let tol = procedure().cabg_plan().unwrap().tie_tolerance;
+    ten_seeds_recommend_the_same_pair("chest-midrc-419639-000082", Some(tol));
 }
 
 #[test]
 fn wholebody_series_ten_seeds_recommend_the_same_pair() {
-    ten_seeds_recommend_the_same_pair("wholebody-tcga-de-a4ma");
+    ten_seeds_recommend_the_same_pair("wholebody-tcga-de-a4ma", None);
 }
 
 /// lungdx too: its pair 3/7 has a best basin (0.51) close to 4/5's optimum (0.54) that a change to the optimiser's
 /// path can make the search miss for some seeds, which changes the recommendation (CHANGELOG: the line search).
 #[test]
 fn lungdx_series_ten_seeds_recommend_the_same_pair() {
-    ten_seeds_recommend_the_same_pair("chest-lungdx-a0001");
+    ten_seeds_recommend_the_same_pair("chest-lungdx-a0001", None);
 }
 
 /// rtplan too: for some seeds only the orientation transplants (`cabg::TRANSPLANTS`) bring pair 3/5 to its best basin;
 /// missing it moves the recommendation to 4/5.
 #[test]
 fn rtplan_series_ten_seeds_recommend_the_same_pair() {
-    ten_seeds_recommend_the_same_pair("chest-rtplan-itkelastix");
+    ten_seeds_recommend_the_same_pair("chest-rtplan-itkelastix", None);
 }
 
 #[test]
 fn ports_stay_on_the_stretch_of_their_space_where_a_port_may_be_cut() {
     // In the synthetic scene the sternal end of every space (u below about 0.05) is nearer the sternum than the
     // 25 mm margin: the locus starts at the first sample beyond it, and the plan's ports stay on it.
-    let a = phantom_anatomy();
-    let p = procedure();
     let cfg = small_cfg();
-    let robot = portplan::pipeline::plan_robot(&p, &cfg).unwrap();
+    let (a, robot) = phantom_inputs(&cfg);
     let problem = Problem::new(&a, robot.model.clone(), &cfg).unwrap();
     let curve = a.ics(Side::Left, 3).unwrap();
     let locus = problem.locus(curve).unwrap();

@@ -751,6 +751,12 @@ fn validate(cfg: &PlanConfig) -> Result<(), PlanError> {
     if !(cfg.max_deflection_deg > 0.0 && cfg.max_deflection_deg <= 90.0) {
         return bad("max_deflection_deg", cfg.max_deflection_deg, "Omega must be in (0, 90] deg");
     }
+    if cfg.screen_starts > 0 && cfg.screen_starts < cfg.restarts {
+        return bad("screen_starts", cfg.screen_starts as f64, "0 (no screening) or at least restarts");
+    }
+    if cfg.screen_starts > 0 && !(1..cfg.max_iterations).contains(&cfg.screen_iterations) {
+        return bad("screen_iterations", cfg.screen_iterations as f64, "at least 1 and fewer than max_iterations");
+    }
     if cfg.restarts == 0 {
         return bad("restarts", 0.0, "at least one start per pair");
     }
@@ -841,7 +847,8 @@ struct Cache {
 }
 
 /// The NLP of one pair for [`sqp::solve`]: objective and constraints come from one evaluation (cached by `x`), and
-/// the gradient and Jacobians from one forward-difference sweep (backward at the upper bound of u), one arm pass per column.
+/// the gradient and Jacobians from one forward-difference sweep (backward at the upper bound of u), one arm pass per
+/// column except one quaternion column per arm, which follows from the values' homogeneity in q (see `derivatives`).
 #[derive(Debug)]
 pub struct PairNlp<'a> {
     pub scene: PairScene<'a>,
@@ -912,7 +919,19 @@ impl<'a> PairNlp<'a> {
                 Arm::Left => scene.problem.combine(&base[0], &moved, xs, &mut work),
             }
         };
+        // An arm's values depend on its quaternion only through the unit quaternion `quat(q)`: they are homogeneous
+        // of degree 0 in q, so `sum_k q_k df/dq_k = 0` for the objective and every inequality. The column of each
+        // arm's largest |q_k| is therefore derived from its other three instead of costing an arm pass (the other
+        // three columns enter with weights |q_j / q_m| <= 1, so its error is at most three times theirs). The
+        // equalities `|q|^2 - 1` have exact derivatives, `2 q_k`.
+        let derived: [Option<usize>; 2] = [2, 6].map(|o| {
+            let m = (o..o + 4).max_by(|&a, &b| x[a].abs().total_cmp(&x[b].abs())).expect("four components");
+            (x[m].abs() > 1e-3).then_some(m)
+        });
         for k in 0..N_VAR {
+            if derived.contains(&Some(k)) {
+                continue;
+            }
             let arm = if Arm::Right.variables().contains(&k) { Arm::Right } else { Arm::Left };
             // Forward differences (backward at the upper bound of u): one arm pass per column. Their O(h) error,
             // about 1e-8 relative at the sqrt(eps) step, is far below the SQP's stationarity tolerance (1e-4).
@@ -922,11 +941,19 @@ impl<'a> PairNlp<'a> {
             let v1 = at(&xs, arm);
             xs[k] = x[k];
             grad[k] = (v1.f - f0.f) / h;
-            for i in 0..N_EQ {
-                jeq[i * N_VAR + k] = (v1.eq[i] - f0.eq[i]) / h;
-            }
             for i in 0..N_IN {
                 jin[i * N_VAR + k] = (v1.ineq[i] - f0.ineq[i]) / h;
+            }
+        }
+        for (i, (o, m)) in [2, 6].into_iter().zip(derived).enumerate() {
+            for k in o..o + 4 {
+                jeq[i * N_VAR + k] = 2.0 * x[k];
+            }
+            let Some(m) = m else { continue };
+            let others = (o..o + 4).filter(|&k| k != m);
+            grad[m] = -others.clone().map(|k| x[k] * grad[k]).sum::<f64>() / x[m];
+            for r in 0..N_IN {
+                jin[r * N_VAR + m] = -others.clone().map(|k| x[k] * jin[r * N_VAR + k]).sum::<f64>() / x[m];
             }
         }
         drop(cache);
@@ -1028,6 +1055,12 @@ fn sqp_options(cfg: &PlanConfig) -> SqpOptions {
         tol_feasibility: cfg.tol_feasibility,
         tol_stationarity: cfg.tol_stationarity,
         tol_complementarity: cfg.tol_stationarity,
+        // The line search alone made 6.9 evaluations per iteration here (most steps cut back, often to 1/64: the
+        // smoothed maxima and the arms' distances bend sharply), more than the derivatives cost; with the trust region
+        // that follows it, 2.5, and the plan's CPU about a third less. The initial radius is the widest bound's
+        // width (the quaternion components' [-2, 2]): no box at first, the first cut-back sets one (a finite value,
+        // unlike infinity, survives plan.json's record of the options).
+        trust_radius: Some(4.0),
         ..SqpOptions::default()
     }
 }
@@ -1281,19 +1314,65 @@ pub fn plan_with_progress(
         }
     }
     let table = |k: u8| tables.iter().find(|t| t.ics == k).expect("a table per ICS in use");
+    // Screening (`screen_starts`): more of each pair's combinations get a few SQP iterations, and the best of those
+    // continue. A combination's merit at the start (the arms aimed at the targets' centroid) is a weak guide to the
+    // basin its SQP ends in; where it stands after a few iterations is a better one.
+    let screen = (cfg.screen_starts > 0).then_some((cfg.screen_starts.max(cfg.restarts), cfg.screen_iterations));
+    let n_wide = screen.map_or(cfg.restarts, |(w, _)| w);
     let starts: Vec<Vec<search::Start>> = pairs_ics
         .iter()
-        .map(|&(i, j, _, _)| search::pair_starts(&problem, table(i), table(j), &grid, cfg.restarts))
+        .map(|&(i, j, _, _)| search::pair_starts(&problem, table(i), table(j), &grid, n_wide))
         .collect();
     let mut jobs: Vec<(usize, usize)> =
         starts.iter().enumerate().flat_map(|(p, st)| (0..st.len()).map(move |s| (p, s))).collect();
     progress.set_length(jobs.len() as u64);
-    progress.set_message(format!("SQP from the search's starts ({} pairs x {})", scenes.len(), cfg.restarts));
+    progress.set_message(format!("SQP from the search's starts ({} pairs x {n_wide})", scenes.len()));
     let run = |p: usize, s: usize, x0: Vec<f64>, opts: &SqpOptions| {
         let _tick = Tick(progress);
         run_start(&scenes[p], stream_of(p, s), s, x0, opts, cfg)
     };
-    let mut runs: Vec<RunOut> = jobs.par_iter().map(|&(p, s)| run(p, s, starts[p][s].x.to_vec(), &opts)).collect();
+    let mut runs: Vec<RunOut> = match screen {
+        None => jobs.par_iter().map(|&(p, s)| run(p, s, starts[p][s].x.to_vec(), &opts)).collect(),
+        Some((_, short)) => {
+            let sopts = SqpOptions { max_iterations: short, ..opts.clone() };
+            let mut wide: Vec<RunOut> =
+                jobs.par_iter().map(|&(p, s)| run(p, s, starts[p][s].x.to_vec(), &sopts)).collect();
+            // Feasible starts first, by objective; then the others, by violation (offset by 1e6, so violations
+            // closer than about 1e-10 rank by start index).
+            let merit = |r: &Restart| if r.feasible { r.objective } else { 1e6 + r.max_violation };
+            let mut cont: Vec<usize> = Vec::new();
+            for p in 0..scenes.len() {
+                let mut idx: Vec<usize> = (0..jobs.len()).filter(|&i| jobs[i].0 == p).collect();
+                idx.sort_by(|&a, &b| merit(&wide[a].restart).total_cmp(&merit(&wide[b].restart)).then(a.cmp(&b)));
+                cont.extend(idx.into_iter().take(cfg.restarts));
+            }
+            for (i, w) in wide.iter_mut().enumerate() {
+                if !cont.contains(&i) {
+                    w.restart.status =
+                        format!("{} after {short} screening iterations (not continued)", w.restart.status);
+                }
+            }
+            progress.inc_length(cont.len() as u64);
+            let rest = SqpOptions { max_iterations: cfg.max_iterations.saturating_sub(short).max(1), ..opts.clone() };
+            let more: Vec<(usize, RunOut)> = cont
+                .par_iter()
+                .map(|&i| {
+                    let (p, s) = jobs[i];
+                    (i, run(p, s, wide[i].restart.x.clone(), &rest))
+                })
+                .collect();
+            for (i, r) in more {
+                let w = &mut wide[i];
+                let (x0, its, ev) = (w.restart.x0.clone(), w.restart.iterations, w.evals);
+                *w = r;
+                w.restart.x0 = x0;
+                w.restart.iterations += its;
+                w.evals.0 += ev.0;
+                w.evals.1 += ev.1;
+            }
+            wide
+        }
+    };
     // Exchange: the optima of pairs that share an ICS (that arm taken over), the better optima of the pairs one space
     // away (`neighbour_optima`, both arms), the pair's own optimum with one arm turned one or two search steps about
     // its port, and (in the first round) with one arm's orientation from another of its runs (TRANSPLANTS), start
@@ -1428,7 +1507,7 @@ pub fn plan_with_progress(
     }
     let mut pairs = Vec::new();
     let mut solver = SolverRecord {
-        name: "portplan::optim::sqp (damped BFGS, dense dual active-set QP subproblems, clarabel in elastic mode, l1 merit)".into(),
+        name: "portplan::optim::sqp (damped BFGS, dense dual active-set QP subproblems, clarabel in elastic mode, l1 merit, trust region following the line search)".into(),
         options: opts.clone(),
         n_starts: runs.len(),
         n_feasible_starts: 0,

@@ -29,7 +29,7 @@ use crate::robot::model::{CollisionSpec, RobotRef};
 use crate::robot::TargetKind;
 
 /// Format version of `plan.json`; bump when the schema changes.
-pub const PLAN_FORMAT_VERSION: u32 = 5;
+pub const PLAN_FORMAT_VERSION: u32 = 6;
 
 /// The `[plan]` section of a CABG procedure file. Every field is documented in `pipelines/cabg.toml`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -109,6 +109,14 @@ pub struct PlanConfig {
     pub exchange_iterations: usize,
     /// Pairs whose best objectives differ by at most this are tied: both are named as recommended.
     pub tie_tolerance: f64,
+    /// Screening of the search's starts: this many of a pair's best distinct combinations (at least `restarts`)
+    /// each get `screen_iterations` SQP iterations, and the `restarts` best of them (the feasible by objective, then
+    /// the others by violation) continue to `max_iterations` in all. 0 = no screening: the `restarts` best
+    /// combinations run in full.
+    #[serde(default)]
+    pub screen_starts: usize,
+    #[serde(default = "default_screen_iterations")]
+    pub screen_iterations: usize,
     /// SQP iterations per start.
     pub max_iterations: usize,
     /// Further SQP iterations for the best feasible start of each pair (its quasi-Newton matrix reset), 0 = none.
@@ -159,6 +167,8 @@ impl Default for PlanConfig {
             search_orientations: 6,
             exchange_rounds: 3,
             exchange_iterations: 30,
+            screen_starts: 15,
+            screen_iterations: default_screen_iterations(),
             tie_tolerance: 0.01,
             max_iterations: 60,
             polish_iterations: default_polish_iterations(),
@@ -525,6 +535,10 @@ fn default_skin_grid_mm() -> f64 {
 
 fn default_polish_iterations() -> usize {
     100
+}
+
+fn default_screen_iterations() -> usize {
+    10
 }
 
 #[cfg(test)]

@@ -16,7 +16,8 @@
 //!    inter-arm distance evaluated ([`Problem::combine`]).
 //! 3. **Distinct starts.** Combinations are ranked by the objective plus a penalty on the violated constraints, and
 //!    the best `starts` are kept whose ports are not both within a grid step of a kept start's, with at most a
-//!    third of them at any one port position. The SQP runs from those.
+//!    third of them at any one port position. The SQP runs from those; with screening (`screen_starts` of them, a
+//!    few iterations each, see [`super::PlanConfig::screen_starts`]) only the best `restarts` of them run on.
 //!
 //! The planner ([`super::cabg::plan`]) then runs exchange rounds: pairs that share an ICS try each other's optimum
 //! for that arm, each pair tries the better optima of the pairs one space away whole, its optimum with either arm

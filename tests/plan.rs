@@ -284,8 +284,9 @@ fn screening_settings_are_checked_and_only_the_best_screened_starts_continue() {
         }
     }
     assert!(cfg.screen_starts > cfg.restarts, "cabg.toml screens more starts than it continues");
-    // Without exchange rounds a pair's runs are its screened starts alone.
-    let cfg = PlanConfig { exchange_rounds: 0, ..cfg };
+    // Without exchange rounds, re-aiming and the polish (which can continue a screened-out start that is the best
+    // of its basin), a pair's runs are its screened starts alone.
+    let cfg = PlanConfig { exchange_rounds: 0, reaim_starts: 0, polish_iterations: 0, ..cfg };
     let plan = cabg::plan(&a, &robot, &cfg, "test").unwrap();
     let runs = &plan.pairs[0].restarts;
     assert!(runs.len() > cfg.restarts && runs.len() <= cfg.screen_starts, "{} screened starts", runs.len());
@@ -295,6 +296,134 @@ fn screening_settings_are_checked_and_only_the_best_screened_starts_continue() {
     // A continued start ran past the screening, or stopped before its end for a reason other than the limit.
     let ran_on = |r: &&portplan::plan::Restart| r.iterations > cfg.screen_iterations || r.status != "MaxIterations";
     assert!(continued.iter().all(ran_on), "{continued:?}");
+}
+
+/// The polish (`polish_basins`, `polish_smoothing`) and re-aiming (`reaim_starts`): settings that cannot work are
+/// refused with the field named; in a plan, the polished starts are at most `polish_basins` per pair with ports
+/// more than `BASIN_U` apart, the re-aimed starts at most `reaim_starts` per basin, starting at a basin's ports,
+/// and the reported objective is the refined model's (the temperatures divided by `polish_smoothing`), evaluated
+/// here independently from a problem built with those temperatures.
+#[test]
+fn polish_settings_are_checked_and_the_basins_are_polished_with_refined_smoothing() {
+    let cfg = small_cfg();
+    let (a, robot) = phantom_inputs(&cfg);
+    for (bad, field) in [
+        (PlanConfig { polish_smoothing: 0.5, ..cfg.clone() }, "polish_smoothing"),
+        (PlanConfig { polish_smoothing: f64::NAN, ..cfg.clone() }, "polish_smoothing"),
+        (PlanConfig { polish_basins: 0, ..cfg.clone() }, "polish_basins"),
+    ] {
+        match cabg::plan(&a, &robot, &bad, "test") {
+            Err(portplan::plan::PlanError::Config { field: f, .. }) => assert_eq!(f, field),
+            other => panic!("{field}: expected a config error, got {:?}", other.map(|p| p.best)),
+        }
+    }
+    assert!(cfg.polish_smoothing > 1.0 && cfg.polish_basins > 1 && cfg.reaim_starts > 0, "cabg.toml polishes");
+    let cfg = PlanConfig { exchange_rounds: 0, ..cfg };
+    let plan = cabg::plan(&a, &robot, &cfg, "test").unwrap();
+    let runs = &plan.pairs[0].restarts;
+    let screened = runs.iter().filter(|r| r.index < cfg.screen_starts).count();
+    let reaimed = &runs[screened..];
+    assert!(!reaimed.is_empty() && reaimed.len() <= cfg.polish_basins * cfg.reaim_starts, "{} re-aimed", reaimed.len());
+    // Re-aimed starts begin at the ports of at most `polish_basins` basins, at most `reaim_starts` at each.
+    let mut ports: Vec<(f64, f64)> = reaimed.iter().map(|r| (r.x0[0], r.x0[1])).collect();
+    ports.dedup();
+    assert!(ports.len() <= cfg.polish_basins, "{ports:?}");
+    for p in &ports {
+        let n = reaimed.iter().filter(|r| (r.x0[0], r.x0[1]) == *p).count();
+        assert!(n <= cfg.reaim_starts, "{n} re-aimed starts at {p:?}");
+    }
+    let polished: Vec<_> = runs.iter().filter(|r| r.polish_iterations > 0).collect();
+    assert!(!polished.is_empty() && polished.len() <= cfg.polish_basins, "{} polished", polished.len());
+    for (i, p) in polished.iter().enumerate() {
+        assert!(p.feasible);
+        for q in &polished[..i] {
+            let apart = (p.x[0] - q.x[0]).abs() > cabg::BASIN_U || (p.x[1] - q.x[1]).abs() > cabg::BASIN_U;
+            // Two basins' polished points may end in one basin; they started apart.
+            assert!(apart || p.x0 != q.x0, "polished starts {} and {} in one basin", p.index, q.index);
+        }
+    }
+    // The reported objective: the refined model's, for the solution and for every feasible start.
+    let f = cfg.polish_smoothing;
+    let fine_cfg = PlanConfig {
+        smooth_margin: cfg.smooth_margin / f,
+        smooth_angle_rad: cfg.smooth_angle_rad / f,
+        smooth_mm: cfg.smooth_mm / f,
+        ..cfg.clone()
+    };
+    let fine = Problem::new(&a, robot.model.clone(), &fine_cfg).unwrap();
+    let coarse = Problem::new(&a, robot.model.clone(), &cfg).unwrap();
+    let scene = |pr| PairScene {
+        problem: pr,
+        right: a.ics(Side::Left, plan.pairs[0].right_ics).unwrap(),
+        left: a.ics(Side::Left, plan.pairs[0].left_ics).unwrap(),
+    };
+    let (sf, sc) = (scene(&fine), scene(&coarse));
+    let s = plan.pairs[0].solution.as_ref().unwrap();
+    let mut work = Vec::new();
+    assert!((sf.evaluate(&s.x, &mut work).f - s.objective).abs() < 1e-12);
+    assert!((sc.evaluate(&s.x, &mut work).f - s.objective).abs() > 1e-6, "the smoothing makes a difference");
+    for r in runs.iter().filter(|r| r.feasible) {
+        assert!((sf.evaluate(&r.x, &mut work).f - r.objective).abs() < 1e-12, "start {}", r.index);
+        assert!(r.objective >= s.objective);
+    }
+}
+
+/// The optimiser's skin model answers beyond the skin's end caps (the scan continued `body_extend_mm`) as far as
+/// the robot's thickest part plus the margins kept: an arm part whose axis lies beyond a cap can touch it, and the
+/// verification's skin points include the caps. (The whole-body series' pair 3/5 had its optimiser's optima 13.8 mm
+/// into the top cap, seen only by the verification.)
+#[test]
+fn the_skin_model_sees_the_end_caps_from_as_far_as_the_thickest_arm_part_reaches() {
+    let cfg = small_cfg();
+    let (a, robot) = phantom_inputs(&cfg);
+    let c = &robot.model.collision;
+    let thickest =
+        c.capsules.iter().map(|k| k.radius_mm).chain(c.spheres.iter().map(|k| k.radius_mm)).fold(0.0, f64::max);
+    let reach = thickest + cfg.body_margin_mm + cfg.body_buffer_mm;
+    let pr = Problem::new(&a, robot.model, &cfg).unwrap();
+    let (_, z1) = a.body.z_range().unwrap();
+    let top = a.body.rings.last().unwrap();
+    let cap = z1 + cfg.body_extend_mm;
+    let (x, y) = (top.centre[0], top.centre[1]);
+    for dz in [10.0, thickest, reach - 1.0] {
+        let d = pr.skin_distance(&Point3::new(x, y, cap + dz)).expect("answered within the reach");
+        let bound = pr.skin.as_ref().unwrap().error_bound_mm();
+        assert!((d - dz).abs() <= bound, "{dz} mm above the cap: {d} (bound {bound})");
+    }
+    assert_eq!(pr.skin_distance(&Point3::new(x, y, cap + reach + 1.0)), None);
+}
+
+/// Re-aimed starts at a set-up's ports: at most `n`, at exactly its ports, unit quaternions, no roll of either arm
+/// used twice, at least one arm turned more than 16 degrees from the set-up's, best merit first.
+#[test]
+fn starts_at_ports_keep_the_ports_and_turn_an_arm_with_distinct_rolls() {
+    use portplan::plan::search;
+    let cfg = small_cfg();
+    let (a, robot, plan) = phantom_plan(&cfg);
+    let x = plan.pairs[0].solution.as_ref().unwrap().x.clone();
+    let pr = Problem::new(&a, robot.model, &cfg).unwrap();
+    let (r, l) =
+        (a.ics(Side::Left, plan.pairs[0].right_ics).unwrap(), a.ics(Side::Left, plan.pairs[0].left_ics).unwrap());
+    let grid = search::SearchGrid {
+        u_samples: cfg.search_u_samples,
+        roll_samples: cfg.search_roll_samples,
+        orientations: cfg.search_orientations,
+    };
+    let starts = search::starts_at_ports(&pr, r, l, &x, &grid, 4);
+    assert!(!starts.is_empty() && starts.len() <= 4, "{} starts", starts.len());
+    let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(p, q)| p * q).sum::<f64>();
+    for (i, st) in starts.iter().enumerate() {
+        assert_eq!(&st.x[..2], &x[..2]);
+        for o in [2, 6] {
+            assert!((dot(&st.x[o..o + 4], &st.x[o..o + 4]) - 1.0).abs() < 1e-12);
+        }
+        assert!(dot(&st.x[2..6], &x[2..6]).abs() < 0.99 || dot(&st.x[6..10], &x[6..10]).abs() < 0.99);
+        for prev in &starts[..i] {
+            assert!(prev.cell[2] != st.cell[2] && prev.cell[3] != st.cell[3], "a roll used twice");
+            assert!(prev.merit <= st.merit);
+        }
+    }
+    assert!(search::starts_at_ports(&pr, r, l, &x, &grid, 0).is_empty());
 }
 
 #[test]
@@ -850,9 +979,12 @@ fn chest_series_ten_seeds_recommend_the_same_pair_and_agree_on_every_pair() {
     ten_seeds_recommend_the_same_pair("chest-midrc-419639-000082", Some(tol));
 }
 
+/// The whole-body series: the same recommendation, and every feasible pair's best objective within the tie tolerance
+/// over the seeds (since the skin model's end caps, the refined polish of each basin and the re-aimed starts).
 #[test]
-fn wholebody_series_ten_seeds_recommend_the_same_pair() {
-    ten_seeds_recommend_the_same_pair("wholebody-tcga-de-a4ma", None);
+fn wholebody_series_ten_seeds_recommend_the_same_pair_and_agree_on_every_pair() {
+    let tol = procedure().cabg_plan().unwrap().tie_tolerance;
+    ten_seeds_recommend_the_same_pair("wholebody-tcga-de-a4ma", Some(tol));
 }
 
 /// lungdx too: its pair 3/7 has a best basin (0.51) close to 4/5's optimum (0.54) that a change to the optimiser's

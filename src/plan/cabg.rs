@@ -111,7 +111,7 @@ pub const VIOLATION_SCALE: [f64; N_IN] = [1.0, 1.0, 1.0, 1.0, 10.0, 10.0, 10.0, 
 pub const SKIN_WINDOW: usize = 8;
 
 /// The skin distance field reaches this far beyond the body's bounding box, mm (the largest arm primitive, the
-/// 140 mm yaw-housing sphere, plus margin); beyond it a lower bound is used.
+/// 140 mm yaw-housing sphere, plus margin; more for a robot with thicker parts); beyond it a lower bound is used.
 pub const SKIN_FIELD_MARGIN_MM: f64 = 160.0;
 
 /// [`Problem::skin_distance_exact`] is the exact 3-D distance to the skin rings up to this distance, mm; beyond it a value
@@ -303,6 +303,12 @@ impl<'a> Problem<'a> {
         let ins = model.joints.iter().find(|j| j.kind == JointKind::Prismatic);
         let insertion_range_mm = ins.map(|j| j.max - j.min).unwrap_or(1.0).max(1e-6);
         let reach_mm = ik::max_reach(&model);
+        // The skin field answers this far beyond the extended body's end caps: an arm part whose axis lies beyond a
+        // cap touches it from up to its radius away (plus the margins kept), and the verification's skin points
+        // include the caps' rings.
+        let c = &model.collision;
+        let thickest = c.capsules.iter().map(|k| k.radius_mm).chain(c.spheres.iter().map(|k| k.radius_mm));
+        let skin_reach_mm = thickest.fold(0.0, f64::max) + cfg.body_margin_mm.max(0.0) + cfg.body_buffer_mm.max(0.0);
         Ok(Problem {
             settings,
             targets,
@@ -324,8 +330,14 @@ impl<'a> Problem<'a> {
             },
             reach_mm,
             insertion_range_mm,
-            skin: super::skin::SkinField::new(body, cfg.body_extend_mm, cfg.skin_grid_mm, SKIN_FIELD_MARGIN_MM)
-                .map(std::sync::Arc::new),
+            skin: super::skin::SkinField::new(
+                body,
+                cfg.body_extend_mm,
+                cfg.skin_grid_mm,
+                SKIN_FIELD_MARGIN_MM.max(skin_reach_mm + cfg.skin_grid_mm),
+                skin_reach_mm,
+            )
+            .map(std::sync::Arc::new),
             skin_cloud: std::sync::Arc::new(collision::PointCloud::new(skin_points(body, cfg.body_extend_mm))),
             model,
             cfg: cfg.clone(),
@@ -760,6 +772,12 @@ fn validate(cfg: &PlanConfig) -> Result<(), PlanError> {
     if cfg.restarts == 0 {
         return bad("restarts", 0.0, "at least one start per pair");
     }
+    if !(cfg.polish_smoothing >= 1.0 && cfg.polish_smoothing.is_finite()) {
+        return bad("polish_smoothing", cfg.polish_smoothing, "at least 1 (1 = the global phase's temperatures)");
+    }
+    if cfg.polish_iterations > 0 && cfg.polish_basins == 0 {
+        return bad("polish_basins", 0.0, "at least one basin per pair when polish_iterations > 0");
+    }
     if cfg.search_u_samples < 2 || cfg.search_u_samples > 64 {
         return bad("search_u_samples", cfg.search_u_samples as f64, "2 to 64 positions per ICS curve");
     }
@@ -1098,6 +1116,32 @@ struct RunOut {
     evals: (usize, usize),
 }
 
+/// Two feasible starts of a pair lie in different basins for the polish when either port differs by more than this
+/// in u (0.02 of an ICS curve: 3-5 mm on the shared chests).
+pub const BASIN_U: f64 = 0.02;
+
+/// Up to `k` of `restarts`' feasible entries, best objective first, each with ports more than [`BASIN_U`] from
+/// every one taken before (indices into `restarts`).
+pub fn basin_bests(restarts: &[&Restart], k: usize) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..restarts.len()).filter(|&i| restarts[i].feasible).collect();
+    order.sort_by(|&a, &b| restarts[a].objective.total_cmp(&restarts[b].objective).then(a.cmp(&b)));
+    let mut taken: Vec<usize> = Vec::new();
+    for i in order {
+        if taken.len() >= k {
+            break;
+        }
+        let x = &restarts[i].x;
+        let apart = |j: &usize| {
+            let y = &restarts[*j].x;
+            (x[0] - y[0]).abs() > BASIN_U || (x[1] - y[1]).abs() > BASIN_U
+        };
+        if taken.iter().all(apart) {
+            taken.push(i);
+        }
+    }
+    taken
+}
+
 /// An exchange round that lowers no pair's best objective by more than this ends the exchange.
 pub const EXCHANGE_GAIN: f64 = 1e-3;
 /// In the first exchange round, each pair also restarts from its optimum with one arm's base orientation replaced
@@ -1373,6 +1417,36 @@ pub fn plan_with_progress(
             wide
         }
     };
+    // Re-aiming (`reaim_starts`): fresh starts at the ports of each of a pair's best basins, the arms aimed anew
+    // (`search::starts_at_ports`), run in full: a basin found by its ports can hold a better orientation than the
+    // one its runs ended in. Before the exchange, so that what it finds is passed on.
+    if cfg.reaim_starts > 0 {
+        let mut extra: Vec<(usize, Vec<f64>)> = Vec::new();
+        for (p, scene) in scenes.iter().enumerate() {
+            let idx: Vec<usize> = (0..runs.len()).filter(|&i| jobs[i].0 == p).collect();
+            let own: Vec<&Restart> = idx.iter().map(|&i| &runs[i].restart).collect();
+            for k in basin_bests(&own, cfg.polish_basins) {
+                for st in search::starts_at_ports(&problem, scene.right, scene.left, &own[k].x, &grid, cfg.reaim_starts)
+                {
+                    extra.push((p, st.x.to_vec()));
+                }
+            }
+        }
+        progress.inc_length(extra.len() as u64);
+        progress.set_message(format!("re-aiming at the best basins' ports: {} SQP runs", extra.len()));
+        let mut count: Vec<usize> = (0..scenes.len()).map(|p| jobs.iter().filter(|j| j.0 == p).count()).collect();
+        let new_jobs: Vec<(usize, usize)> = extra
+            .iter()
+            .map(|&(p, _)| {
+                count[p] += 1;
+                (p, count[p] - 1)
+            })
+            .collect();
+        let new_runs: Vec<RunOut> =
+            new_jobs.par_iter().zip(extra.par_iter()).map(|(&(p, s), (_, x0))| run(p, s, x0.clone(), &opts)).collect();
+        jobs.extend(new_jobs);
+        runs.extend(new_runs);
+    }
     // Exchange: the optima of pairs that share an ICS (that arm taken over), the better optima of the pairs one space
     // away (`neighbour_optima`, both arms), the pair's own optimum with one arm turned one or two search steps about
     // its port, and (in the first round) with one arm's orientation from another of its runs (TRANSPLANTS), start
@@ -1468,17 +1542,42 @@ pub fn plan_with_progress(
             break;
         }
     }
-    // Polish: the best feasible start of each pair continues from where it stopped, with a fresh BFGS matrix
-    // (starts that ran out of iterations are often still creeping along an active constraint). The polished point
-    // replaces the start's only if it is feasible and no worse.
-    let best_of: Vec<Option<usize>> = (0..scenes.len()).map(|p| best_run(&runs, &jobs, p)).collect();
-    progress.set_message("polishing the best start of each pair");
+    // Polish: the best feasible start of each of a pair's basins (`basin_bests`) continues from where it stopped,
+    // with a fresh BFGS matrix (starts that ran out of iterations are often still creeping along an active
+    // constraint) and the smoothing refined by `polish_smoothing` (a start can stall where a constraint's smooth
+    // maximum is violated while the hard one holds). From here on every value is the refined model's: each feasible
+    // start's objective is evaluated with it, so that polished and unpolished starts compare on one scale (the hard
+    // constraints, which decide feasibility, do not depend on the smoothing). A polished point replaces its start's
+    // only if it is feasible and no worse.
+    let fine = Problem {
+        cfg: PlanConfig {
+            smooth_margin: cfg.smooth_margin / cfg.polish_smoothing,
+            smooth_angle_rad: cfg.smooth_angle_rad / cfg.polish_smoothing,
+            smooth_mm: cfg.smooth_mm / cfg.polish_smoothing,
+            ..problem.cfg.clone()
+        },
+        ..problem.clone()
+    };
+    let scenes: Vec<PairScene> = scenes.iter().map(|s| PairScene { problem: &fine, ..*s }).collect();
+    let mut work = Vec::with_capacity(fine.targets.len());
+    for (run, &(p, _)) in runs.iter_mut().zip(&jobs).filter(|(r, _)| r.restart.feasible) {
+        run.restart.objective = scenes[p].evaluate(&run.restart.x, &mut work).f;
+    }
+    progress.set_message("polishing the best start of each basin of each pair");
     if cfg.polish_iterations > 0 {
         let popts = SqpOptions { max_iterations: cfg.polish_iterations, ..opts.clone() };
-        let polished: Vec<(usize, Option<(sqp::SqpResult, Values)>)> = best_of
+        let chosen: Vec<usize> = (0..scenes.len())
+            .flat_map(|p| {
+                let idx: Vec<usize> = (0..runs.len()).filter(|&i| jobs[i].0 == p).collect();
+                let own: Vec<&Restart> = idx.iter().map(|&i| &runs[i].restart).collect();
+                basin_bests(&own, cfg.polish_basins).into_iter().map(move |k| idx[k])
+            })
+            .collect();
+        progress.inc_length(chosen.len() as u64);
+        let polished: Vec<(usize, Option<(sqp::SqpResult, Values)>)> = chosen
             .par_iter()
-            .flatten()
             .map(|&i| {
+                let _tick = Tick(progress);
                 let scene = scenes[jobs[i].0];
                 let nlp = PairNlp::new(scene);
                 let out = sqp::solve(&nlp, &runs[i].restart.x, &popts).ok().map(|mut r| {
@@ -1713,7 +1812,8 @@ pub fn plan_with_progress(
         let unchecked: usize = s.targets.iter().map(|t| t.right.unchecked_samples + t.left.unchecked_samples).sum();
         if unchecked > 0 {
             warnings.push(format!(
-                "{unchecked} arm sample point(s) of the chosen plan lie outside the scanned body range and were not checked against the skin"
+                "{unchecked} arm sample point(s) of the chosen plan lie beyond the skin model (the scanned range continued body_extend_mm = {:.0} mm, and an arm part's thickness past that) and were not checked against the skin: nothing of the patient there was imaged",
+                cfg.body_extend_mm
             ));
         }
     }
@@ -1739,7 +1839,7 @@ pub fn plan_with_progress(
     }
     // How the best pairs hold up when a port lands elsewhere or the LAD estimate is off.
     progress.set_message("robustness of the best pairs");
-    let robustness = super::robustness::assess(&problem, anatomy, &pairs);
+    let robustness = super::robustness::assess(&fine, anatomy, &pairs);
     Ok(Plan {
         format_version: PLAN_FORMAT_VERSION,
         procedure: procedure.to_string(),
@@ -1790,8 +1890,9 @@ pub const OBJECTIVE_DEFINITION: &str = "U = w_cgci * CGCI / (3 (gamma_fp + gamma
 clearance_reference_mm + w_manipulation * mean_k (alpha_k - alpha_0)^2 + w_elevation * mean_{k,arm} (beta - \
 beta_0(k))^2, minimised; CGCI = mean over both arms of gamma_fp FPGCI + gamma_fo FOGCI (means over the targets of \
 the Frobenius condition numbers, insertion in units of insertion_unit_mm, capped at 1000); C_s = smooth minimum \
-(-smooth_mm ln sum exp(-d_k / smooth_mm)) of the inter-arm distances d_k (eq. 8), mm; angles in rad. Constraints \
-h <= 0 aggregate targets by log-sum-exp smooth maxima (>= the hard maximum).";
+(-tau ln sum exp(-d_k / tau), tau = smooth_mm / polish_smoothing) of the inter-arm distances d_k (eq. 8), mm; \
+angles in rad. Constraints h <= 0 aggregate targets by log-sum-exp smooth maxima (>= the hard maximum; the \
+reported values with the temperatures divided by polish_smoothing).";
 
 fn objective_of(p: &PairResult) -> f64 {
     p.solution.as_ref().map(|s| s.objective).unwrap_or(f64::INFINITY)
@@ -2361,6 +2462,26 @@ mod tests {
             assert_eq!(m.hard(), max);
         }
         assert!(skipped > 10_000, "only {skipped} negligible terms: the test does not exercise the skip");
+    }
+
+    #[test]
+    fn basin_bests_are_the_best_feasible_start_of_each_basin_best_first() {
+        let q = [1.0, 0.0, 0.0, 0.0];
+        let at = |ur: f64, ul: f64| x_of(ur, q, ul, q);
+        let runs = [
+            restart(at(0.50, 0.50), 1.0, true),
+            restart(at(0.51, 0.49), 0.8, true),  // the same basin as 0, better
+            restart(at(0.20, 0.50), 0.1, false), // infeasible: never
+            restart(at(0.20, 0.50), 1.5, true),  // right port elsewhere
+            restart(at(0.50, 0.53), 1.2, true),  // left port 0.03 away: another basin
+            restart(at(0.21, 0.51), 0.9, true),  // the basin of 3, better
+            restart(at(0.90, 0.10), 2.0, true),
+        ];
+        let refs: Vec<&Restart> = runs.iter().collect();
+        assert_eq!(basin_bests(&refs, 3), vec![1, 5, 4]);
+        assert_eq!(basin_bests(&refs, 10), vec![1, 5, 4, 6]);
+        assert_eq!(basin_bests(&refs, 1), vec![1]);
+        assert!(basin_bests(&refs[2..3], 3).is_empty());
     }
 
     #[test]

@@ -29,7 +29,7 @@ use crate::robot::model::{CollisionSpec, RobotRef};
 use crate::robot::TargetKind;
 
 /// Format version of `plan.json`; bump when the schema changes.
-pub const PLAN_FORMAT_VERSION: u32 = 6;
+pub const PLAN_FORMAT_VERSION: u32 = 7;
 
 /// The `[plan]` section of a CABG procedure file. Every field is documented in `pipelines/cabg.toml`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -82,7 +82,8 @@ pub struct PlanConfig {
     #[serde(default = "default_skin_grid_mm")]
     pub skin_grid_mm: f64,
     /// Beyond the scanned z range the end skin rings are extended as prisms this far (the neck and shoulders, the
-    /// abdomen continue), mm; arm points further out are not checked against the body.
+    /// abdomen continue), mm; arm points further out (by more than their part's thickness) are not checked against
+    /// the body.
     pub body_extend_mm: f64,
     /// ... and this far from the table, mm.
     pub table_margin_mm: f64,
@@ -119,9 +120,22 @@ pub struct PlanConfig {
     pub screen_iterations: usize,
     /// SQP iterations per start.
     pub max_iterations: usize,
-    /// Further SQP iterations for the best feasible start of each pair (its quasi-Newton matrix reset), 0 = none.
+    /// Further SQP iterations for the best feasible start of each of a pair's basins (its quasi-Newton matrix
+    /// reset, the smoothing refined by `polish_smoothing`), 0 = none.
     #[serde(default = "default_polish_iterations")]
     pub polish_iterations: usize,
+    /// The polish, and every value reported after it, uses the smooth-maximum temperatures (`smooth_margin`,
+    /// `smooth_angle_rad`, `smooth_mm`) divided by this (1 = the global phase's).
+    #[serde(default = "default_polish_smoothing")]
+    pub polish_smoothing: f64,
+    /// Fresh starts per basin at the ports of each of a pair's `polish_basins` best basins, the arms aimed anew
+    /// ([`search::starts_at_ports`]), before the polish; 0 = none.
+    #[serde(default)]
+    pub reaim_starts: usize,
+    /// Basins polished (and re-aimed) per pair: its best feasible starts whose ports differ by more than [`cabg::BASIN_U`] in u
+    /// from every better one polished.
+    #[serde(default = "default_polish_basins")]
+    pub polish_basins: usize,
     /// SQP feasibility tolerance (constraint values are in the units above), and stationarity tolerance.
     pub tol_feasibility: f64,
     pub tol_stationarity: f64,
@@ -172,6 +186,9 @@ impl Default for PlanConfig {
             tie_tolerance: 0.01,
             max_iterations: 60,
             polish_iterations: default_polish_iterations(),
+            polish_smoothing: default_polish_smoothing(),
+            polish_basins: default_polish_basins(),
+            reaim_starts: 3,
             tol_feasibility: 1e-6,
             tol_stationarity: 1e-4,
         }
@@ -368,8 +385,8 @@ pub struct Restart {
     pub status: String,
     /// Iterations, polishing included.
     pub iterations: usize,
-    /// Iterations of the polishing run (the pair's best feasible start continued with a fresh BFGS matrix), 0 if
-    /// this start was not polished.
+    /// Iterations of the polishing run (the best feasible start of one of the pair's basins continued with a fresh
+    /// BFGS matrix and refined smoothing), 0 if this start was not polished.
     #[serde(default)]
     pub polish_iterations: usize,
     pub objective: f64,
@@ -535,6 +552,14 @@ fn default_skin_grid_mm() -> f64 {
 
 fn default_polish_iterations() -> usize {
     100
+}
+
+fn default_polish_smoothing() -> f64 {
+    4.0
+}
+
+fn default_polish_basins() -> usize {
+    3
 }
 
 fn default_screen_iterations() -> usize {

@@ -202,3 +202,73 @@ pub fn pair_starts(
     }
     chosen
 }
+
+/// Fresh starts at the ports of a set-up `x` (a basin's best point): each arm aimed at the targets' centroid from
+/// exactly its port in `x`, `grid.roll_samples` rolls each (offset by half a step from the seed-free origin, not
+/// shifted by the seed: the ports are where the basin is, wherever the grid fell), each arm's `grid.orientations`
+/// best rolls combined, and the `n` best combinations by merit in which at least one arm is turned more than 16
+/// degrees from its orientation in `x` (|q . q'| < 0.99) and no roll of either arm is used twice. A basin found by its ports can hold better orientations
+/// than the one its runs ended in: on the whole-body series with seed 10, pair 2/6's runs reached its best ports
+/// (u 0.48/0.62-0.65) only with orientations that end 0.30 worse than the pair's optimum there.
+pub fn starts_at_ports(
+    problem: &Problem,
+    right: &IcsCurve,
+    left: &IcsCurve,
+    x: &[f64],
+    grid: &SearchGrid,
+    n: usize,
+) -> Vec<Start> {
+    let nr = grid.roll_samples.max(1);
+    let iso = 3.0 * (problem.cfg.gamma_fp + problem.cfg.gamma_fo);
+    let arm = |curve: &IcsCurve, u: f64| -> Vec<Entry> {
+        let pos = Point3::from(Vector3::from(curve.point(u)));
+        let normal = -Vector3::from(curve.normal(u));
+        let mut row: Vec<Entry> = (0..nr)
+            .into_par_iter()
+            .map(|ir| {
+                let roll = TAU * (ir as f64 + 0.5) / nr as f64;
+                let aim = PortPose::aimed_at(&problem.model, pos, problem.centroid, normal, roll);
+                let qc = aim.orientation.quaternion();
+                let q = [qc.w, qc.i, qc.j, qc.k];
+                let pass = problem.arm_pass(curve, u, &q);
+                let merit = 0.5 * problem.cfg.w_cgci * pass.cgci(&problem.cfg) / iso + MERIT_PENALTY * pass.violation();
+                Entry { iu: 0, ir, u, q, pass, merit }
+            })
+            .collect();
+        row.sort_by(|a, b| a.merit.total_cmp(&b.merit).then(a.ir.cmp(&b.ir)));
+        row.truncate(grid.orientations.max(1));
+        row
+    };
+    let (rr, ll) = (arm(right, x[0]), arm(left, x[1]));
+    let turned = |q: &[f64; 4], o: usize| q.iter().zip(&x[o..o + 4]).map(|(a, b)| a * b).sum::<f64>().abs() < 0.99;
+    let mut work = Vec::with_capacity(problem.targets.len());
+    let mut combos: Vec<Start> = Vec::new();
+    for er in &rr {
+        for el in &ll {
+            if !turned(&er.q, 2) && !turned(&el.q, 6) {
+                continue;
+            }
+            let mut y = [0.0; N_VAR];
+            y[0] = er.u;
+            y[1] = el.u;
+            y[2..6].copy_from_slice(&er.q);
+            y[6..10].copy_from_slice(&el.q);
+            let v = problem.combine(&er.pass, &el.pass, &y, &mut work);
+            let f = if v.f.is_finite() { v.f } else { 1e6 };
+            combos.push(Start { x: y, merit: f + MERIT_PENALTY * pair_violation(&v.hard), cell: [0, 0, er.ir, el.ir] });
+        }
+    }
+    combos.sort_by(|p, q| p.merit.total_cmp(&q.merit).then(p.cell.cmp(&q.cell)));
+    // Each roll of either arm in one start at most: the best combinations often share one arm's best roll, and the
+    // merit (the arms aimed at the centroid) is a weak guide to which of them ends best.
+    let mut chosen: Vec<Start> = Vec::with_capacity(n);
+    for c in combos {
+        if chosen.len() >= n {
+            break;
+        }
+        if chosen.iter().all(|s| s.cell[2] != c.cell[2] && s.cell[3] != c.cell[3]) {
+            chosen.push(c);
+        }
+    }
+    chosen
+}

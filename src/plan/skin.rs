@@ -14,8 +14,13 @@
 //! independent verification measures the real distances by brute force. Beyond the grid (more than `margin_mm`
 //! from the body's bounding box), the distance to that box is returned: a lower bound.
 //!
+//! Along z, queries are answered up to `reach_mm` beyond the extended body's end caps (the thickest arm part plus
+//! the margins the planner keeps): an arm part whose axis lies beyond a cap can still touch it, and the
+//! verification's skin points include the caps' rings.
+//!
 //! Deliberately not done: a mesh of the skin (parry3d's TriMesh queries would be exact but two orders of magnitude
-//! slower per query), or anything above and below the checked z range (queries there return `None`: unknown).
+//! slower per query), or anything further above and below (queries there return `None`: unknown, nothing of the
+//! body within reach).
 
 use nalgebra::Point3;
 use rayon::prelude::*;
@@ -34,19 +39,35 @@ pub struct SkinField {
     n: [usize; 3],
     /// Signed distance at the cell centres, x fastest.
     data: Vec<f32>,
-    /// The body's bounding box (the checked z range in z).
+    /// The body's bounding box (the extended body's z range in z).
     bbox: ([f64; 3], [f64; 3]),
+    /// Queries are answered this far beyond `bbox` along z.
+    reach: f64,
 }
 
 impl SkinField {
     /// Voxelises `body` with cells of `spacing_mm`, `margin_mm` around its bounding box, the end rings continued
-    /// `extend_mm` beyond the scan. `None` without rings.
-    pub fn new(body: &BodySurface, extend_mm: f64, spacing_mm: f64, margin_mm: f64) -> Option<SkinField> {
-        Self::build(body, extend_mm, spacing_mm, margin_mm, true)
+    /// `extend_mm` beyond the scan; distances are answered up to `reach_mm` beyond those ends (at most `margin_mm`
+    /// less a cell). `None` without rings.
+    pub fn new(
+        body: &BodySurface,
+        extend_mm: f64,
+        spacing_mm: f64,
+        margin_mm: f64,
+        reach_mm: f64,
+    ) -> Option<SkinField> {
+        Self::build(body, extend_mm, spacing_mm, margin_mm, reach_mm, true)
     }
 
     /// [`Self::new`]; `crop_z` false keeps the full margin along z too (the tests compare the two).
-    fn build(body: &BodySurface, extend_mm: f64, spacing_mm: f64, margin_mm: f64, crop_z: bool) -> Option<SkinField> {
+    fn build(
+        body: &BodySurface,
+        extend_mm: f64,
+        spacing_mm: f64,
+        margin_mm: f64,
+        reach_mm: f64,
+        crop_z: bool,
+    ) -> Option<SkinField> {
         let (z0, z1) = body.z_range()?;
         let n_rays = body.rings.first()?.radius_mm.len();
         if n_rays < 3 || body.rings.iter().any(|r| r.radius_mm.len() != n_rays) {
@@ -68,13 +89,14 @@ impl SkinField {
         }
         let bbox = ([lo[0], lo[1], z0 - extend_mm], [hi[0], hi[1], z1 + extend_mm]);
         let h = spacing_mm;
-        // Along z the grid needs only the checked range (queries beyond it return `None`) and one cell of air
-        // beyond each end, so that the distance inside near an end sees the end's cap. The grid is the full-margin
-        // lattice without its first `k0` slabs (and as many at the top): every value in the checked range is as it
-        // would be with the full margin, from a fraction of the cells (whole-body series: 18 % fewer; a chest: 40 %).
+        // Along z the grid needs only the answered range (the extended body and `reach` beyond its caps; queries
+        // further away return `None`) and a cell more at each end for the interpolation. The grid is the
+        // full-margin lattice without its first `k0` slabs (and as many at the top): every value in the answered
+        // range is as it would be with the full margin (all the inside cells are in the grid), from fewer cells.
+        let reach = reach_mm.clamp(0.0, (margin_mm - h).max(0.0));
         let origin = [0, 1, 2].map(|a| bbox.0[a] - margin_mm);
         let n_full = [0, 1, 2].map(|a| (((bbox.1[a] - bbox.0[a]) + 2.0 * margin_mm) / h).ceil() as usize + 1);
-        let k0 = if crop_z { ((margin_mm - h) / h).floor().max(0.0) as usize } else { 0 };
+        let k0 = if crop_z { ((margin_mm - reach - h) / h).floor().max(0.0) as usize } else { 0 };
         let n = [n_full[0], n_full[1], n_full[2].saturating_sub(2 * k0).max(2)];
         let plane = n[0] * n[1];
         // Inside mask, slice by slice (scanline fill of the interpolated polygon).
@@ -126,7 +148,7 @@ impl SkinField {
             .zip(&inside)
             .map(|((&a, &b), &ins)| if ins { -((b.sqrt() - 0.5) * h as f32) } else { (a.sqrt() - 0.5) * h as f32 })
             .collect();
-        Some(SkinField { origin, k0, h, n, data, bbox })
+        Some(SkinField { origin, k0, h, n, data, bbox, reach })
     }
 
     /// Worst-case difference between [`Self::distance`] and the distance to the skin polygons, mm: half a cell
@@ -140,10 +162,11 @@ impl SkinField {
         self.h
     }
 
-    /// Signed distance from `p` to the skin (> 0 outside), mm; `None` above or below the checked z range.
+    /// Signed distance from `p` to the skin (> 0 outside), mm; `None` more than `reach_mm` above or below the
+    /// extended body.
     pub fn distance(&self, p: &Point3<f64>) -> Option<f64> {
         let (lo, hi) = self.bbox;
-        if p.z < lo[2] || p.z > hi[2] {
+        if p.z < lo[2] - self.reach || p.z > hi[2] + self.reach {
             return None;
         }
         // Exact: `k0` is an integer no larger than the z cell coordinate, so the subtraction rounds nothing.
@@ -198,25 +221,45 @@ mod tests {
     #[test]
     fn cropping_the_grid_along_z_changes_no_distance_in_the_checked_range() {
         let b = body();
-        let full = SkinField::build(&b, 20.0, 3.0, 40.0, false).unwrap();
-        let cropped = SkinField::build(&b, 20.0, 3.0, 40.0, true).unwrap();
+        let full = SkinField::build(&b, 20.0, 3.0, 40.0, 25.0, false).unwrap();
+        let cropped = SkinField::build(&b, 20.0, 3.0, 40.0, 25.0, true).unwrap();
         assert!(cropped.n[2] < full.n[2], "{:?} vs {:?}", cropped.n, full.n);
         assert_eq!(cropped.bbox, full.bbox);
         let mut checked = 0;
         for i in 0..=40 {
             for j in 0..=30 {
                 for k in 0..=50 {
-                    // Inside, near the caps, and out to beyond the grid in x and y.
-                    let p = Point3::new(-260.0 + 13.0 * i as f64, -190.0 + 12.7 * j as f64, -121.0 + 3.3 * k as f64);
+                    // Inside, near the caps, beyond them (answered up to 25 mm: z in [-145, 65]), and out to
+                    // beyond the grid in x and y.
+                    let p = Point3::new(-260.0 + 13.0 * i as f64, -190.0 + 12.7 * j as f64, -151.0 + 4.3 * k as f64);
                     let (a, c) = (full.distance(&p), cropped.distance(&p));
                     assert_eq!(a, c, "{p:?}");
                     checked += a.is_some() as usize;
                 }
             }
         }
-        assert!(checked > 40_000, "{checked} points in the checked range");
+        assert!(checked > 50_000, "{checked} points in the answered range");
         // Inside near the upper cap (z1 + extend = 40 mm) the cap is the nearest skin.
         let d = cropped.distance(&Point3::new(5.0, -3.0, 38.0)).unwrap();
         assert!((d + 2.0).abs() <= cropped.error_bound_mm(), "{d}");
+    }
+
+    /// Beyond an end cap, within the reach, the distance is the distance to the cap (an arm part whose axis is
+    /// there can touch it); further away, unknown.
+    #[test]
+    fn beyond_the_caps_the_field_sees_the_cap_within_its_reach() {
+        let b = body();
+        let f = SkinField::new(&b, 20.0, 3.0, 40.0, 25.0).unwrap();
+        // Upper cap at z = 20 + 20 = 40; lower at -100 - 20 = -120; the section's centre is (5, -3).
+        for (z, want) in [(50.0, 10.0), (64.0, 24.0), (-130.0, 10.0), (-144.0, 24.0)] {
+            let d = f.distance(&Point3::new(5.0, -3.0, z)).unwrap();
+            assert!((d - want).abs() <= f.error_bound_mm(), "z {z}: {d} against {want}");
+        }
+        assert_eq!(f.distance(&Point3::new(5.0, -3.0, 66.0)), None);
+        assert_eq!(f.distance(&Point3::new(5.0, -3.0, -146.0)), None);
+        // The reach is bounded by the grid's margin less a cell.
+        let g = SkinField::new(&b, 20.0, 3.0, 40.0, 100.0).unwrap();
+        assert!(g.distance(&Point3::new(5.0, -3.0, 76.0)).is_some());
+        assert_eq!(g.distance(&Point3::new(5.0, -3.0, 78.0)), None);
     }
 }

@@ -175,7 +175,8 @@ fn perturbing_the_optimum_never_improves_it_while_feasible() {
     let (a, robot, plan) = phantom_plan(&cfg);
     let s = plan.pairs[0].solution.as_ref().unwrap();
     assert!(s.feasible);
-    let pr = Problem::new(&a, robot.model, &cfg).unwrap();
+    // The optimum reported is the refined model's (the polish's temperatures): probe that one.
+    let pr = Problem::new(&a, robot.model, &cfg.refined()).unwrap();
     let scene = PairScene {
         problem: &pr,
         right: a.ics(Side::Left, plan.pairs[0].right_ics).unwrap(),
@@ -343,6 +344,7 @@ fn polish_settings_are_checked_and_the_basins_are_polished_with_refined_smoothin
         }
     }
     // The reported objective: the refined model's, for the solution and for every feasible start.
+    // Built here from the temperatures themselves, not through `PlanConfig::refined`.
     let f = cfg.polish_smoothing;
     let fine_cfg = PlanConfig {
         smooth_margin: cfg.smooth_margin / f,
@@ -350,6 +352,7 @@ fn polish_settings_are_checked_and_the_basins_are_polished_with_refined_smoothin
         smooth_mm: cfg.smooth_mm / f,
         ..cfg.clone()
     };
+    assert_eq!(cfg.refined(), fine_cfg);
     let fine = Problem::new(&a, robot.model.clone(), &fine_cfg).unwrap();
     let coarse = Problem::new(&a, robot.model.clone(), &cfg).unwrap();
     let scene = |pr| PairScene {

@@ -1549,15 +1549,7 @@ pub fn plan_with_progress(
     // start's objective is evaluated with it, so that polished and unpolished starts compare on one scale (the hard
     // constraints, which decide feasibility, do not depend on the smoothing). A polished point replaces its start's
     // only if it is feasible and no worse.
-    let fine = Problem {
-        cfg: PlanConfig {
-            smooth_margin: cfg.smooth_margin / cfg.polish_smoothing,
-            smooth_angle_rad: cfg.smooth_angle_rad / cfg.polish_smoothing,
-            smooth_mm: cfg.smooth_mm / cfg.polish_smoothing,
-            ..problem.cfg.clone()
-        },
-        ..problem.clone()
-    };
+    let fine = Problem { cfg: problem.cfg.refined(), ..problem.clone() };
     let scenes: Vec<PairScene> = scenes.iter().map(|s| PairScene { problem: &fine, ..*s }).collect();
     let mut work = Vec::with_capacity(fine.targets.len());
     for (run, &(p, _)) in runs.iter_mut().zip(&jobs).filter(|(r, _)| r.restart.feasible) {

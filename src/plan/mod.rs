@@ -129,16 +129,30 @@ pub struct PlanConfig {
     #[serde(default = "default_polish_smoothing")]
     pub polish_smoothing: f64,
     /// Fresh starts per basin at the ports of each of a pair's `polish_basins` best basins, the arms aimed anew
-    /// ([`search::starts_at_ports`]), before the polish; 0 = none.
+    /// ([`search::starts_at_ports`]), run in full before the exchange rounds; 0 = none.
     #[serde(default)]
     pub reaim_starts: usize,
-    /// Basins polished (and re-aimed) per pair: its best feasible starts whose ports differ by more than [`cabg::BASIN_U`] in u
-    /// from every better one polished.
+    /// Basins polished (and re-aimed) per pair: its best feasible starts whose ports differ by more than
+    /// [`cabg::BASIN_U`] in u from every better one taken.
     #[serde(default = "default_polish_basins")]
     pub polish_basins: usize,
     /// SQP feasibility tolerance (constraint values are in the units above), and stationarity tolerance.
     pub tol_feasibility: f64,
     pub tol_stationarity: f64,
+}
+
+impl PlanConfig {
+    /// This configuration with the smooth-maximum temperatures divided by `polish_smoothing`: the refined model
+    /// the polish solves and every reported value comes from.
+    pub fn refined(&self) -> PlanConfig {
+        let f = self.polish_smoothing;
+        PlanConfig {
+            smooth_margin: self.smooth_margin / f,
+            smooth_angle_rad: self.smooth_angle_rad / f,
+            smooth_mm: self.smooth_mm / f,
+            ..self.clone()
+        }
+    }
 }
 
 impl Default for PlanConfig {

@@ -19,10 +19,12 @@
 //!    third of them at any one port position. The SQP runs from those; with screening (`screen_starts` of them, a
 //!    few iterations each, see [`super::PlanConfig::screen_starts`]) only the best `restarts` of them run on.
 //!
-//! The planner ([`super::cabg::plan`]) then runs exchange rounds: pairs that share an ICS try each other's optimum
-//! for that arm, each pair tries the better optima of the pairs one space away whole, its optimum with either arm
-//! turned one or two roll steps and, in the first round, with an arm's orientation from another of its runs
-//! ([`super::cabg::TRANSPLANTS`]), until nothing improves.
+//! The planner ([`super::cabg::plan`]) re-aims at the ports of each pair's best basins ([`starts_at_ports`]: both
+//! arms aimed anew from exactly there, not from the grid's positions), then runs exchange rounds: pairs that share
+//! an ICS try each other's optimum for that arm, each pair tries the better optima of the pairs one space away
+//! whole, its optimum with either arm turned one or two roll steps and, in the first round, with an arm's
+//! orientation from another of its runs ([`super::cabg::TRANSPLANTS`]), until nothing improves; last, the best
+//! start of each of its best basins is polished with the smoothing refined.
 //!
 //! The seed shifts the whole grid (positions by a fraction of a step, rolls by a fraction of a step), one shift per
 //! ICS: it exists so that tests can show the optimum does not hinge on where the grid happens to fall. It does not

@@ -1418,8 +1418,10 @@ pub fn plan_with_progress(
         }
     };
     // Re-aiming (`reaim_starts`): fresh starts at the ports of each of a pair's best basins, the arms aimed anew
-    // (`search::starts_at_ports`), run in full: a basin found by its ports can hold a better orientation than the
-    // one its runs ended in. Before the exchange, so that what it finds is passed on.
+    // (`search::starts_at_ports`), `exchange_iterations` each like the exchange's runs (the polish continues the
+    // best of each basin): a basin found by its ports can hold a better orientation than the one its runs ended
+    // in. Before the exchange, so that what it finds is passed on.
+    let xopts = SqpOptions { max_iterations: cfg.exchange_iterations, ..opts.clone() };
     if cfg.reaim_starts > 0 {
         let mut extra: Vec<(usize, Vec<f64>)> = Vec::new();
         for (p, scene) in scenes.iter().enumerate() {
@@ -1443,7 +1445,7 @@ pub fn plan_with_progress(
             })
             .collect();
         let new_runs: Vec<RunOut> =
-            new_jobs.par_iter().zip(extra.par_iter()).map(|(&(p, s), (_, x0))| run(p, s, x0.clone(), &opts)).collect();
+            new_jobs.par_iter().zip(extra.par_iter()).map(|(&(p, s), (_, x0))| run(p, s, x0.clone(), &xopts)).collect();
         jobs.extend(new_jobs);
         runs.extend(new_runs);
     }
@@ -1453,7 +1455,6 @@ pub fn plan_with_progress(
     // further SQP runs (a basin one run or pair found is tried by the others), until a round improves no pair by more
     // than EXCHANGE_GAIN or `exchange_rounds` have run.
     let roll_step = TAU / cfg.search_roll_samples.max(1) as f64;
-    let xopts = SqpOptions { max_iterations: cfg.exchange_iterations, ..opts.clone() };
     // Only what changed is passed on: in round 0 every pair's optimum is new; later, those that improved.
     let mut changed = vec![true; scenes.len()];
     for round in 0..cfg.exchange_rounds {

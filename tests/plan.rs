@@ -474,7 +474,9 @@ fn abdominal_procedures_are_not_planned_here() {
 fn built_in_plan_section_has_the_documented_values() {
     let cfg = procedure().cabg_plan().cloned().unwrap();
     assert_eq!((cfg.right_ics.clone(), cfg.left_ics.clone()), (vec![2, 3, 4], vec![5, 6, 7]));
-    assert!(cfg.restarts == 5 && cfg.exchange_rounds >= 1);
+    assert!(cfg.restarts == 4 && cfg.exchange_rounds >= 1);
+    assert_eq!((cfg.screen_starts, cfg.screen_iterations), (15, 10));
+    assert_eq!((cfg.polish_iterations, cfg.polish_smoothing, cfg.polish_basins, cfg.reaim_starts), (100, 4.0, 3, 3));
     assert_eq!((cfg.manipulation_angle_deg, cfg.elevation_lad_deg, cfg.elevation_lima_deg), (60.0, 45.0, -20.0));
     assert_eq!(cfg.min_clearance_mm, 20.0);
     assert_eq!(Procedure::default_cabg().cabg_plan().cloned().unwrap(), cfg);

@@ -1422,6 +1422,20 @@ pub fn plan_with_progress(
     // best of each basin): a basin found by its ports can hold a better orientation than the one its runs ended
     // in. Before the exchange, so that what it finds is passed on.
     let xopts = SqpOptions { max_iterations: cfg.exchange_iterations, ..opts.clone() };
+    // Further runs (pair, start) of `exchange_iterations` each, numbered on from each pair's last in `jobs`.
+    let run_more = |extra: &[(usize, Vec<f64>)], jobs: &[(usize, usize)]| -> (Vec<(usize, usize)>, Vec<RunOut>) {
+        let mut count: Vec<usize> = (0..scenes.len()).map(|p| jobs.iter().filter(|j| j.0 == p).count()).collect();
+        let new_jobs: Vec<(usize, usize)> = extra
+            .iter()
+            .map(|&(p, _)| {
+                count[p] += 1;
+                (p, count[p] - 1)
+            })
+            .collect();
+        let new_runs =
+            new_jobs.par_iter().zip(extra.par_iter()).map(|(&(p, s), (_, x0))| run(p, s, x0.clone(), &xopts)).collect();
+        (new_jobs, new_runs)
+    };
     if cfg.reaim_starts > 0 {
         let mut extra: Vec<(usize, Vec<f64>)> = Vec::new();
         for (p, scene) in scenes.iter().enumerate() {
@@ -1436,16 +1450,7 @@ pub fn plan_with_progress(
         }
         progress.inc_length(extra.len() as u64);
         progress.set_message(format!("re-aiming at the best basins' ports: {} SQP runs", extra.len()));
-        let mut count: Vec<usize> = (0..scenes.len()).map(|p| jobs.iter().filter(|j| j.0 == p).count()).collect();
-        let new_jobs: Vec<(usize, usize)> = extra
-            .iter()
-            .map(|&(p, _)| {
-                count[p] += 1;
-                (p, count[p] - 1)
-            })
-            .collect();
-        let new_runs: Vec<RunOut> =
-            new_jobs.par_iter().zip(extra.par_iter()).map(|(&(p, s), (_, x0))| run(p, s, x0.clone(), &xopts)).collect();
+        let (new_jobs, new_runs) = run_more(&extra, &jobs);
         jobs.extend(new_jobs);
         runs.extend(new_runs);
     }
@@ -1516,17 +1521,7 @@ pub fn plan_with_progress(
         }
         progress.inc_length(extra.len() as u64);
         progress.set_message(format!("exchange round {}: {} SQP runs", round + 1, extra.len()));
-        // Each pair's runs are numbered on from its last.
-        let mut count: Vec<usize> = (0..scenes.len()).map(|p| jobs.iter().filter(|j| j.0 == p).count()).collect();
-        let new_jobs: Vec<(usize, usize)> = extra
-            .iter()
-            .map(|&(p, _)| {
-                count[p] += 1;
-                (p, count[p] - 1)
-            })
-            .collect();
-        let new_runs: Vec<RunOut> =
-            new_jobs.par_iter().zip(extra.par_iter()).map(|(&(p, s), (_, x0))| run(p, s, x0.clone(), &xopts)).collect();
+        let (new_jobs, new_runs) = run_more(&extra, &jobs);
         changed = (0..scenes.len())
             .map(|p| {
                 new_runs.iter().zip(&new_jobs).any(|(r, &(q, _))| {

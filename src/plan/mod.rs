@@ -129,7 +129,7 @@ pub struct PlanConfig {
     #[serde(default = "default_polish_smoothing")]
     pub polish_smoothing: f64,
     /// Fresh starts per basin at the ports of each of a pair's `polish_basins` best basins, the arms aimed anew
-    /// ([`search::starts_at_ports`]), run in full before the exchange rounds; 0 = none.
+    /// ([`search::starts_at_ports`]), each run for `exchange_iterations` before the exchange rounds; 0 = none.
     #[serde(default)]
     pub reaim_starts: usize,
     /// Basins polished (and re-aimed) per pair: its best feasible starts whose ports differ by more than

@@ -102,27 +102,31 @@ pub fn grid_shift(seed: u64, ics: u8) -> (f64, f64) {
     (rng.random_range(0.0..1.0), rng.random_range(0.0..1.0))
 }
 
+/// The entry of an arm at `u` on `curve` aimed at the targets' centroid with base roll `roll`, with its own merit.
+fn aimed_entry(problem: &Problem, curve: &IcsCurve, u: f64, roll: f64, iu: usize, ir: usize) -> Entry {
+    let pos = Point3::from(Vector3::from(curve.point(u)));
+    let normal = -Vector3::from(curve.normal(u));
+    let aim = PortPose::aimed_at(&problem.model, pos, problem.centroid, normal, roll);
+    let qc = aim.orientation.quaternion();
+    let q = [qc.w, qc.i, qc.j, qc.k];
+    let pass = problem.arm_pass(curve, u, &q);
+    let iso = 3.0 * (problem.cfg.gamma_fp + problem.cfg.gamma_fo);
+    let merit = 0.5 * problem.cfg.w_cgci * pass.cgci(&problem.cfg) / iso + MERIT_PENALTY * pass.violation();
+    Entry { iu, ir, u, q, pass, merit }
+}
+
 /// Builds the table of one ICS curve (entries evaluated in parallel; the result does not depend on the threads).
 pub fn port_table(problem: &Problem, ics: u8, curve: &IcsCurve, grid: &SearchGrid, seed: u64) -> PortTable {
     let (su, sr) = grid_shift(seed, ics);
     let (u0, u1) = problem.u_range(curve).unwrap_or((0.0, 1.0));
     let nu = grid.u_samples.max(1);
     let nr = grid.roll_samples.max(1);
-    let iso = 3.0 * (problem.cfg.gamma_fp + problem.cfg.gamma_fo);
     let entries: Vec<Entry> = (0..nu * nr)
         .into_par_iter()
         .map(|k| {
             let (iu, ir) = (k / nr, k % nr);
             let u = u0 + (u1 - u0) * (iu as f64 + su) / nu as f64;
-            let roll = TAU * (ir as f64 + sr) / nr as f64;
-            let pos = Point3::from(Vector3::from(curve.point(u)));
-            let normal = -Vector3::from(curve.normal(u));
-            let aim = PortPose::aimed_at(&problem.model, pos, problem.centroid, normal, roll);
-            let qc = aim.orientation.quaternion();
-            let q = [qc.w, qc.i, qc.j, qc.k];
-            let pass = problem.arm_pass(curve, u, &q);
-            let merit = 0.5 * problem.cfg.w_cgci * pass.cgci(&problem.cfg) / iso + MERIT_PENALTY * pass.violation();
-            Entry { iu, ir, u, q, pass, merit }
+            aimed_entry(problem, curve, u, TAU * (ir as f64 + sr) / nr as f64, iu, ir)
         })
         .collect();
     let best = (0..nu)
@@ -209,9 +213,10 @@ pub fn pair_starts(
 /// exactly its port in `x`, `grid.roll_samples` rolls each (offset by half a step from the seed-free origin, not
 /// shifted by the seed: the ports are where the basin is, wherever the grid fell), each arm's `grid.orientations`
 /// best rolls combined, and the `n` best combinations by merit in which at least one arm is turned more than 16
-/// degrees from its orientation in `x` (|q . q'| < 0.99) and no roll of either arm is used twice. A basin found by its ports can hold better orientations
-/// than the one its runs ended in: on the whole-body series with seed 10, pair 2/6's runs reached its best ports
-/// (u 0.48/0.62-0.65) only with orientations that end 0.30 worse than the pair's optimum there.
+/// degrees from its orientation in `x` (|q . q'| < 0.99) and no roll of either arm is used twice. A basin found by
+/// its ports can hold better orientations than the one its runs ended in: on the whole-body series with seed 10,
+/// pair 2/6's runs reached its best ports (u 0.48/0.62-0.65) only with orientations that end 0.30 worse than the
+/// pair's optimum there.
 pub fn starts_at_ports(
     problem: &Problem,
     right: &IcsCurve,
@@ -221,21 +226,10 @@ pub fn starts_at_ports(
     n: usize,
 ) -> Vec<Start> {
     let nr = grid.roll_samples.max(1);
-    let iso = 3.0 * (problem.cfg.gamma_fp + problem.cfg.gamma_fo);
     let arm = |curve: &IcsCurve, u: f64| -> Vec<Entry> {
-        let pos = Point3::from(Vector3::from(curve.point(u)));
-        let normal = -Vector3::from(curve.normal(u));
         let mut row: Vec<Entry> = (0..nr)
             .into_par_iter()
-            .map(|ir| {
-                let roll = TAU * (ir as f64 + 0.5) / nr as f64;
-                let aim = PortPose::aimed_at(&problem.model, pos, problem.centroid, normal, roll);
-                let qc = aim.orientation.quaternion();
-                let q = [qc.w, qc.i, qc.j, qc.k];
-                let pass = problem.arm_pass(curve, u, &q);
-                let merit = 0.5 * problem.cfg.w_cgci * pass.cgci(&problem.cfg) / iso + MERIT_PENALTY * pass.violation();
-                Entry { iu: 0, ir, u, q, pass, merit }
-            })
+            .map(|ir| aimed_entry(problem, curve, u, TAU * (ir as f64 + 0.5) / nr as f64, 0, ir))
             .collect();
         row.sort_by(|a, b| a.merit.total_cmp(&b.merit).then(a.ir.cmp(&b.ir)));
         row.truncate(grid.orientations.max(1));

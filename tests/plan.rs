@@ -999,8 +999,8 @@ fn lungdx_series_ten_seeds_recommend_the_same_pair() {
     ten_seeds_recommend_the_same_pair("chest-lungdx-a0001", None);
 }
 
-/// rtplan too: for some seeds only the orientation transplants (`cabg::TRANSPLANTS`) bring pair 3/5 to its best basin;
-/// missing it moves the recommendation to 4/5.
+/// rtplan too: pair 4/5 for every seed (3/5, recommended before the optimiser saw the skin's end caps, had its best
+/// set-up 0.5 mm from the top cap; its neighbours 3/6 and 4/6 still have basins some seeds' searches miss: README).
 #[test]
 fn rtplan_series_ten_seeds_recommend_the_same_pair() {
     ten_seeds_recommend_the_same_pair("chest-rtplan-itkelastix", None);

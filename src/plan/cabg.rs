@@ -390,7 +390,8 @@ impl<'a> Problem<'a> {
 
     /// Signed distance from `p` to the skin (> 0 outside), mm, as the optimiser sees it: the skin distance field
     /// (within [`super::skin::SkinField::error_bound_mm`] of [`Self::skin_distance_exact`], typically within 1 mm);
-    /// `None` more than `body_extend_mm` beyond the scanned z range.
+    /// `None` more than `body_extend_mm` plus the field's reach (the thickest arm part and the margins kept) beyond
+    /// the scanned z range.
     #[inline]
     pub fn skin_distance(&self, p: &Point3<f64>) -> Option<f64> {
         self.skin.as_ref()?.distance(p)

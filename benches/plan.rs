@@ -32,7 +32,7 @@ fn bench(c: &mut Criterion) {
     let (r, l) = (scene.right, scene.left);
     let rt = portplan::plan::search::port_table(&pr, 3, r, &grid, cfg.seed);
     let lt = portplan::plan::search::port_table(&pr, 6, l, &grid, cfg.seed);
-    let x = portplan::plan::search::pair_starts(&pr, &rt, &lt, &grid, 1)[0].x.to_vec();
+    let x = portplan::plan::search::pair_starts(&pr, &rt, &lt, 1)[0].x.to_vec();
     let mut work = Vec::with_capacity(16);
     c.bench_function("plan/evaluate_pair_15_targets", |b| {
         b.iter(|| scene.evaluate(std::hint::black_box(&x), &mut work).f)

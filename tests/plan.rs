@@ -1000,10 +1000,13 @@ fn lungdx_series_ten_seeds_recommend_the_same_pair() {
 }
 
 /// rtplan too: pair 4/5 for every seed (3/5, recommended before the optimiser saw the skin's end caps, had its best
-/// set-up 0.5 mm from the top cap; its neighbours 3/6 and 4/6 still have basins some seeds' searches miss: README).
+/// set-up 0.5 mm from the top cap), and every pair within the tie tolerance since the search takes in the ends of
+/// the port loci (3/6's and 4/6's optima have the right port at its locus's sternal end, the left near its lateral
+/// end; before, some seeds' searches missed them).
 #[test]
-fn rtplan_series_ten_seeds_recommend_the_same_pair() {
-    ten_seeds_recommend_the_same_pair("chest-rtplan-itkelastix", None);
+fn rtplan_series_ten_seeds_recommend_the_same_pair_and_agree_on_every_pair() {
+    let tol = procedure().cabg_plan().unwrap().tie_tolerance;
+    ten_seeds_recommend_the_same_pair("chest-rtplan-itkelastix", Some(tol));
 }
 
 #[test]

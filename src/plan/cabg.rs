@@ -780,7 +780,11 @@ fn validate(cfg: &PlanConfig) -> Result<(), PlanError> {
         return bad("polish_basins", 0.0, "at least one basin per pair when polish_iterations > 0");
     }
     if cfg.search_u_samples < 2 || cfg.search_u_samples > 64 {
-        return bad("search_u_samples", cfg.search_u_samples as f64, "2 to 64 positions per ICS curve");
+        return bad(
+            "search_u_samples",
+            cfg.search_u_samples as f64,
+            "2 to 64 positions per ICS curve between its two ends",
+        );
     }
     if cfg.search_roll_samples < 4 || cfg.search_roll_samples > 360 {
         return bad("search_roll_samples", cfg.search_roll_samples as f64, "4 to 360 rolls per position");
@@ -1364,10 +1368,8 @@ pub fn plan_with_progress(
     // basin its SQP ends in; where it stands after a few iterations is a better one.
     let screen = (cfg.screen_starts > 0).then_some((cfg.screen_starts.max(cfg.restarts), cfg.screen_iterations));
     let n_wide = screen.map_or(cfg.restarts, |(w, _)| w);
-    let starts: Vec<Vec<search::Start>> = pairs_ics
-        .iter()
-        .map(|&(i, j, _, _)| search::pair_starts(&problem, table(i), table(j), &grid, n_wide))
-        .collect();
+    let starts: Vec<Vec<search::Start>> =
+        pairs_ics.iter().map(|&(i, j, _, _)| search::pair_starts(&problem, table(i), table(j), n_wide)).collect();
     let mut jobs: Vec<(usize, usize)> =
         starts.iter().enumerate().flat_map(|(p, st)| (0..st.len()).map(move |s| (p, s))).collect();
     progress.set_length(jobs.len() as u64);

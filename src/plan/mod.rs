@@ -29,7 +29,7 @@ use crate::robot::model::{CollisionSpec, RobotRef};
 use crate::robot::TargetKind;
 
 /// Format version of `plan.json`; bump when the schema changes.
-pub const PLAN_FORMAT_VERSION: u32 = 7;
+pub const PLAN_FORMAT_VERSION: u32 = 8;
 
 /// The `[plan]` section of a CABG procedure file. Every field is documented in `pipelines/cabg.toml`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -99,8 +99,8 @@ pub struct PlanConfig {
     pub smooth_margin: f64,
     pub smooth_angle_rad: f64,
     pub smooth_mm: f64,
-    /// The search grid (see [`search`]): positions per ICS curve, base rolls per position, and the best rolls per
-    /// arm and position that are combined into pairs.
+    /// The search grid (see [`search`]): positions per ICS curve (between the port locus's two ends, which are
+    /// searched too), base rolls per position, and the best rolls per arm and position that are combined into pairs.
     pub search_u_samples: usize,
     pub search_roll_samples: usize,
     pub search_orientations: usize,
@@ -190,7 +190,7 @@ impl Default for PlanConfig {
             smooth_margin: 0.002,
             smooth_angle_rad: 0.005,
             smooth_mm: 0.5,
-            search_u_samples: 8,
+            search_u_samples: 7,
             search_roll_samples: 24,
             search_orientations: 6,
             exchange_rounds: 3,

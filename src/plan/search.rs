@@ -7,7 +7,7 @@
 //!
 //! The search here covers those choices systematically instead:
 //! 1. **Per port, a table.** For every ICS a candidate pair uses, `u_samples` positions along the curve's port locus
-//!    ([`super::locus`], where a port may be cut) crossed with
+//!    ([`super::locus`], where a port may be cut) and its two ends ([`positions`]) crossed with
 //!    `roll_samples` rolls of a base orientation aimed at the targets' centroid. Each entry is one arm's full pass
 //!    ([`Problem::arm_pass`]: inverse kinematics at every target, indices, its skin and table margins). An arm's pass
 //!    does not depend on the other arm, so a table serves every pair its ICS is in.
@@ -26,8 +26,8 @@
 //! orientation from another of its runs ([`super::cabg::TRANSPLANTS`]), until nothing improves; last, the best
 //! start of each of its best basins is polished with the smoothing refined.
 //!
-//! The seed shifts the whole grid (positions by a fraction of a step, rolls by a fraction of a step), one shift per
-//! ICS: it exists so that tests can show the optimum does not hinge on where the grid happens to fall. It does not
+//! The seed shifts the grid (positions between the ends by a fraction of a step, rolls by a fraction of a step), one
+//! shift per ICS: it exists so that tests can show the optimum does not hinge on where the grid happens to fall. It does not
 //! pick starts at random.
 //!
 //! What this deliberately does not do: it does not tilt the start orientations off the aim line (the SQP does), and
@@ -56,7 +56,8 @@ pub const MERIT_PENALTY: f64 = 1.0;
 /// The grid of the search.
 #[derive(Debug, Clone, Copy)]
 pub struct SearchGrid {
-    /// Positions per ICS curve, evenly spaced over its port locus (u in [u0, u1)).
+    /// Positions per ICS curve, evenly spaced over its port locus (u in [u0, u1)); the locus's two ends are added
+    /// (see [`positions`]).
     pub u_samples: usize,
     /// Base rolls per position, evenly spaced over a turn.
     pub roll_samples: usize,
@@ -76,7 +77,7 @@ pub struct Entry {
     pub merit: f64,
 }
 
-/// The table of one ICS curve: `u_samples x roll_samples` entries, row-major by position.
+/// The table of one ICS curve: `(u_samples + 2) x roll_samples` entries (the [`positions`]), row-major by position.
 #[derive(Debug, Clone)]
 pub struct PortTable {
     pub ics: u8,
@@ -115,18 +116,32 @@ fn aimed_entry(problem: &Problem, curve: &IcsCurve, u: f64, roll: f64, iu: usize
     Entry { iu, ir, u, q, pass, merit }
 }
 
+/// The positions of a table on the port locus [u0, u1], ascending: the two ends, and between them `grid.u_samples`
+/// evenly spaced over [u0, u1) and shifted by `shift` of a step (so `u_samples + 2` in all).
+///
+/// The ends are not shifted by the seed. The clearance and dexterity terms often push a port to the end of its
+/// locus (the arms apart: one port at its sternal end, the other at its lateral end), and a shifted grid reaches
+/// such a corner only when its shift happens to fall near the end: on chest-rtplan, pairs 3/6 and 4/6 (optima at u
+/// 0.00/0.94 and 0.00/0.98) ended 0.03 and 0.21 worse for 3 of 20 seeds with 8 shifted positions and no ends;
+/// with 7 and both ends every seed reaches them.
+pub fn positions(grid: &SearchGrid, u0: f64, u1: f64, shift: f64) -> Vec<f64> {
+    let nu = grid.u_samples.max(1);
+    let inner = (0..nu).map(|iu| u0 + (u1 - u0) * (iu as f64 + shift) / nu as f64);
+    std::iter::once(u0).chain(inner).chain(std::iter::once(u1)).collect()
+}
+
 /// Builds the table of one ICS curve (entries evaluated in parallel; the result does not depend on the threads).
 pub fn port_table(problem: &Problem, ics: u8, curve: &IcsCurve, grid: &SearchGrid, seed: u64) -> PortTable {
     let (su, sr) = grid_shift(seed, ics);
     let (u0, u1) = problem.u_range(curve).unwrap_or((0.0, 1.0));
-    let nu = grid.u_samples.max(1);
+    let us = positions(grid, u0, u1, su);
+    let nu = us.len();
     let nr = grid.roll_samples.max(1);
     let entries: Vec<Entry> = (0..nu * nr)
         .into_par_iter()
         .map(|k| {
             let (iu, ir) = (k / nr, k % nr);
-            let u = u0 + (u1 - u0) * (iu as f64 + su) / nu as f64;
-            aimed_entry(problem, curve, u, TAU * (ir as f64 + sr) / nr as f64, iu, ir)
+            aimed_entry(problem, curve, us[iu], TAU * (ir as f64 + sr) / nr as f64, iu, ir)
         })
         .collect();
     let best = (0..nu)
@@ -147,18 +162,12 @@ fn pair_violation(hard: &[f64; N_IN]) -> f64 {
 
 /// The `starts` best distinct combinations of two port tables (right instrument's, left's), best first. Ties are
 /// broken by grid cell, so the order does not depend on the threads.
-pub fn pair_starts(
-    problem: &Problem,
-    right: &PortTable,
-    left: &PortTable,
-    grid: &SearchGrid,
-    starts: usize,
-) -> Vec<Start> {
-    let nu = grid.u_samples.max(1);
-    let mut combos: Vec<Start> = (0..nu * nu)
+pub fn pair_starts(problem: &Problem, right: &PortTable, left: &PortTable, starts: usize) -> Vec<Start> {
+    let (nr, nl) = (right.best.len(), left.best.len());
+    let mut combos: Vec<Start> = (0..nr * nl)
         .into_par_iter()
         .flat_map_iter(|k| {
-            let (a, b) = (k / nu, k % nu);
+            let (a, b) = (k / nl, k % nl);
             let mut work = Vec::with_capacity(problem.targets.len());
             let mut out = Vec::new();
             for &i in &right.best[a] {
@@ -267,4 +276,25 @@ pub fn starts_at_ports(
         }
     }
     chosen
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn positions_are_both_ends_and_the_shifted_grid_between_them() {
+        let grid = SearchGrid { u_samples: 4, roll_samples: 1, orientations: 1 };
+        let at = |shift: f64| positions(&grid, 0.2, 1.0, shift);
+        let expect = [0.2, 0.2 + 0.2 * 0.25, 0.4 + 0.2 * 0.25, 0.6 + 0.2 * 0.25, 0.8 + 0.2 * 0.25, 1.0];
+        assert_eq!(at(0.25).len(), 6);
+        for (u, e) in at(0.25).iter().zip(expect) {
+            assert!((u - e).abs() < 1e-12, "{:?}", at(0.25));
+        }
+        // The ends do not move with the seed's shift; the positions between them do.
+        let (a, b) = (at(0.0), at(0.9));
+        assert!(a[0] == b[0] && a[5] == b[5] && a[0] == 0.2 && a[5] == 1.0);
+        assert!((b[1] - a[1] - 0.18).abs() < 1e-12);
+        assert!(b.windows(2).all(|w| w[0] < w[1]) && a.windows(2).all(|w| w[0] <= w[1]));
+    }
 }

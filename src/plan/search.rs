@@ -27,8 +27,8 @@
 //! start of each of its best basins is polished with the smoothing refined.
 //!
 //! The seed shifts the grid (positions between the ends by a fraction of a step, rolls by a fraction of a step), one
-//! shift per ICS: it exists so that tests can show the optimum does not hinge on where the grid happens to fall. It does not
-//! pick starts at random.
+//! shift per ICS: it exists so that tests can show the optimum does not hinge on where the grid happens to fall.
+//! It does not pick starts at random.
 //!
 //! What this deliberately does not do: it does not tilt the start orientations off the aim line (the SQP does), and
 //! it does not prune pairs against each other (every pair gets the same number of starts, so their optima are
@@ -117,7 +117,8 @@ fn aimed_entry(problem: &Problem, curve: &IcsCurve, u: f64, roll: f64, iu: usize
 }
 
 /// The positions of a table on the port locus [u0, u1], ascending: the two ends, and between them `grid.u_samples`
-/// evenly spaced over [u0, u1) and shifted by `shift` of a step (so `u_samples + 2` in all).
+/// evenly spaced over [u0, u1) and shifted by `shift` of a step (so `u_samples + 2` in all; with a shift of 0 the
+/// first of them is u0 again: a row of the table spent twice, its twin starts merged as any within a grid step).
 ///
 /// The ends are not shifted by the seed. The clearance and dexterity terms often push a port to the end of its
 /// locus (the arms apart: one port at its sternal end, the other at its lateral end), and a shifted grid reaches

@@ -1000,9 +1000,9 @@ fn lungdx_series_ten_seeds_recommend_the_same_pair() {
 }
 
 /// rtplan too: pair 4/5 for every seed (3/5, recommended before the optimiser saw the skin's end caps, had its best
-/// set-up 0.5 mm from the top cap), and every pair within the tie tolerance since the search takes in the ends of
-/// the port loci (3/6's and 4/6's optima have the right port at its locus's sternal end, the left near its lateral
-/// end; before, some seeds' searches missed them).
+/// set-up 0.5 mm from the top cap), and every pair within the tie tolerance: 3/6's and 4/6's optima have the right
+/// port at its locus's sternal end and the left near its lateral end, which the search reaches for every seed
+/// because it always takes in the loci's ends.
 #[test]
 fn rtplan_series_ten_seeds_recommend_the_same_pair_and_agree_on_every_pair() {
     let tol = procedure().cabg_plan().unwrap().tie_tolerance;

@@ -122,9 +122,8 @@ fn aimed_entry(problem: &Problem, curve: &IcsCurve, u: f64, roll: f64, iu: usize
 ///
 /// The ends are not shifted by the seed. The clearance and dexterity terms often push a port to the end of its
 /// locus (the arms apart: one port at its sternal end, the other at its lateral end), and a shifted grid reaches
-/// such a corner only when its shift happens to fall near the end: on chest-rtplan, pairs 3/6 and 4/6 (optima at u
-/// 0.00/0.94 and 0.00/0.98) ended 0.03 and 0.21 worse for 3 of 20 seeds with 8 shifted positions and no ends;
-/// with 7 and both ends every seed reaches them.
+/// such a corner only when its shift happens to fall near the end (chest-rtplan's pairs 3/6 and 4/6 have their
+/// optima at u 0.00/0.94 and 0.00/0.98; CHANGELOG has what the seeds did without the ends).
 pub fn positions(grid: &SearchGrid, u0: f64, u1: f64, shift: f64) -> Vec<f64> {
     let nu = grid.u_samples.max(1);
     let inner = (0..nu).map(|iu| u0 + (u1 - u0) * (iu as f64 + shift) / nu as f64);
@@ -164,11 +163,11 @@ fn pair_violation(hard: &[f64; N_IN]) -> f64 {
 /// The `starts` best distinct combinations of two port tables (right instrument's, left's), best first. Ties are
 /// broken by grid cell, so the order does not depend on the threads.
 pub fn pair_starts(problem: &Problem, right: &PortTable, left: &PortTable, starts: usize) -> Vec<Start> {
-    let (nr, nl) = (right.best.len(), left.best.len());
-    let mut combos: Vec<Start> = (0..nr * nl)
+    let (n_right, n_left) = (right.best.len(), left.best.len());
+    let mut combos: Vec<Start> = (0..n_right * n_left)
         .into_par_iter()
         .flat_map_iter(|k| {
-            let (a, b) = (k / nl, k % nl);
+            let (a, b) = (k / n_left, k % n_left);
             let mut work = Vec::with_capacity(problem.targets.len());
             let mut out = Vec::new();
             for &i in &right.best[a] {
